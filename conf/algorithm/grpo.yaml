@@ -1,0 +1,4 @@
+# Standard GRPO baseline: same loop, no router, no teacher.
+name: grpo
+advantage: grpo
+loss_terms: []

@@ -1,0 +1,3 @@
+# nuScenes from the raw tables (see README, "nuScenes"). root = the nuScenes dataroot.
+name: nuscenes
+root: ???

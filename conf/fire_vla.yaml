@@ -1,0 +1,16 @@
+# FIRE-VLA main config. Every key is typed by recipe/fire_vla/config.py (FireVLAConfig).
+defaults:
+  - fire_vla_schema
+  - model: tiny
+  - data: synthetic
+  - algorithm: fire
+  - preset: demo
+  - _self_
+
+run_dir: runs/default
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra/${now:%Y%m%d-%H%M%S}
+  job:
+    chdir: false

@@ -1,0 +1,16 @@
+# @package _global_
+# CPU demo: the paper's structure at a size that runs in minutes on 2 CPUs with the tiny model.
+# A random tiny model needs a far larger learning rate than the paper's 5e-7 to move at all.
+data:
+  num_scenes: 40
+  samples_per_scene: 12
+  rl_prompts: 96
+  calib_samples: 32
+  calib_scenes: 4
+  eval_scenes: 8
+optim:
+  lr: 2.0e-5
+rollout:
+  max_response_tokens: 96
+sft:
+  lr: 1.0e-3

@@ -1,0 +1,163 @@
+"""The three hook protocols a host trainer calls, their FIRE-VLA implementations, and registries.
+
+A host (our recipe, verl, any GRPO loop) composes FIRE-VLA from three injection points:
+
+1. reward hook      responses + ground truth -> scalar rewards and validity (Eq. 1);
+2. advantage hook   group rewards -> GRPO advantages (Eq. 2) and the training route (Eq. 3-4);
+3. actor-loss term  GRPO policy loss + the routed PSD term (Eq. 6-8).
+
+Each kind has a registry of factories, so config selects implementations by name
+(``algorithm.reward=trajectory``, ``algorithm.advantage=fire_grpo``, ``algorithm.loss_terms=[psd]``).
+Another task registers its own reward and keeps the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+import torch
+
+from .groups import GroupStats, group_stats, grpo_advantages
+from .losses import hybrid_loss
+from .psd import capped_jsd, compact_from_topk, psd_loss
+from .registry import Registry
+from .reward import REWARDS
+from .router import route_unresolved
+
+
+# ---- 1. reward --------------------------------------------------------------------------------
+
+@dataclass
+class RewardOutput:
+    scores: torch.Tensor                       # [B] float
+    valid: torch.Tensor                        # [B] bool: format-valid answers
+    extras: dict[str, list] = field(default_factory=dict)   # per-response extra fields (e.g. l2)
+
+
+class RewardHook(Protocol):
+    def __call__(self, responses: Sequence[str], ground_truths: Sequence[Any],
+                 data_sources: Sequence[str] | None = None,
+                 extra_infos: Sequence[dict] | None = None) -> RewardOutput: ...
+
+
+class ScoreFunctionReward:
+    """Batch reward hook over a verl-style ``compute_score`` registered in ``REWARDS``."""
+
+    def __init__(self, name: str = "trajectory"):
+        self.name = name
+        self.score_fn: Callable[..., dict] = REWARDS.get(name)
+
+    def __call__(self, responses, ground_truths, data_sources=None, extra_infos=None) -> RewardOutput:
+        if len(responses) != len(ground_truths):
+            raise ValueError(f"reward hook: {len(responses)} responses but {len(ground_truths)} ground truths")
+        n = len(responses)
+        data_sources = data_sources or [self.name] * n
+        extra_infos = extra_infos or [None] * n
+        outs = [self.score_fn(ds, text, gt, info)
+                for ds, text, gt, info in zip(data_sources, responses, ground_truths, extra_infos)]
+        extras = {k: [o[k] for o in outs] for k in outs[0] if k not in ("score", "valid")} if outs else {}
+        return RewardOutput(scores=torch.tensor([float(o["score"]) for o in outs], dtype=torch.float64),
+                            valid=torch.tensor([bool(o["valid"]) for o in outs], dtype=torch.bool),
+                            extras=extras)
+
+
+# ---- 2. advantage stage ----------------------------------------------------------------------
+
+@dataclass
+class AdvantageOutput:
+    advantages: torch.Tensor                   # [N, G]
+    routed: torch.Tensor                       # [N] bool: z_i^train (all False for plain GRPO)
+    stats: GroupStats
+
+
+class AdvantageHook(Protocol):
+    def __call__(self, rewards: torch.Tensor, valid: torch.Tensor) -> AdvantageOutput: ...
+
+
+class GRPOAdvantage:
+    """Standard GRPO (Eq. 2); routes nothing."""
+
+    def __init__(self, eps: float = 1e-6):
+        self.eps = eps
+
+    def __call__(self, rewards, valid) -> AdvantageOutput:
+        stats = group_stats(rewards, valid)
+        adv = grpo_advantages(rewards, eps=self.eps)
+        return AdvantageOutput(adv, torch.zeros(len(stats), dtype=torch.bool), stats)
+
+
+class FireAdvantage(GRPOAdvantage):
+    """GRPO advantages for every group plus the batch-relative route of Eq. 4.
+
+    Call it on the WHOLE global batch (all prompt groups of one update, gathered across
+    ranks): the percentiles are batch statistics, never per device or micro-batch.
+    """
+
+    def __init__(self, eps: float = 1e-6, quantile: float = 0.3, min_valid: float = 0.5):
+        super().__init__(eps)
+        self.quantile, self.min_valid = quantile, min_valid
+
+    def __call__(self, rewards, valid) -> AdvantageOutput:
+        out = super().__call__(rewards, valid)
+        out.routed = route_unresolved(out.stats, quantile=self.quantile, min_valid=self.min_valid)
+        return out
+
+
+# ---- 3. actor-loss term ----------------------------------------------------------------------
+
+class ActorLossTerm(Protocol):
+    #: batch keys the host must supply (besides the student logits)
+    requires: tuple[str, ...]
+
+    def __call__(self, policy_loss: torch.Tensor, answer_logits: torch.Tensor,
+                 batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]: ...
+
+
+class PSDLossTerm:
+    """Routed privileged self-distillation added to the GRPO loss (Eq. 6-8).
+
+    ``answer_logits [n, V]``: the student's temperature-1 logits at the answer-mask positions
+    of the routed responses of this micro-batch, in row-major order. ``batch`` supplies the
+    teacher's saved top-k ids/log-probs for exactly those positions (``teacher_ids``,
+    ``teacher_logprobs`` [n, k]), ``answer_mask [B, T]``, ``routed [B]``, ``group_ids [B]``,
+    ``psd_normalizer`` (D_B over the whole actor minibatch) and ``any_routed`` (D_B > 0).
+    """
+
+    requires = ("teacher_ids", "teacher_logprobs", "answer_mask", "routed", "group_ids",
+                "psd_normalizer", "any_routed")
+
+    def __init__(self, lam: float = 0.1, beta: float = 0.5, cap: float = 0.05):
+        self.lam, self.beta, self.cap = lam, beta, cap
+
+    def __call__(self, policy_loss, answer_logits, batch) -> tuple[torch.Tensor, dict]:
+        mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None]
+        n = int(mask.sum())
+        if answer_logits.shape[0] != n or batch["teacher_ids"].shape[0] != n:
+            raise ValueError(f"PSD term: {n} routed answer tokens but {answer_logits.shape[0]} student rows "
+                             f"and {batch['teacher_ids'].shape[0]} teacher rows")
+        token_div = answer_logits.new_zeros(mask.shape)
+        if n:
+            p_s, p_t = compact_from_topk(answer_logits, batch["teacher_ids"], batch["teacher_logprobs"])
+            div = capped_jsd(p_s, p_t, beta=self.beta, cap=self.cap)
+            token_div = token_div.masked_scatter(mask, div.to(token_div.dtype))
+        else:
+            # keep the student graph attached so every rank runs the same backward
+            token_div = token_div + answer_logits.sum() * 0.0
+        psd = psd_loss(token_div, batch["answer_mask"], batch["group_ids"], batch["routed"],
+                       normalizer=batch["psd_normalizer"])
+        loss = hybrid_loss(policy_loss, psd, lam=self.lam, any_routed=bool(batch["any_routed"]))
+        capped = float((token_div[mask] >= self.cap).float().mean()) if n else 0.0
+        return loss, {"psd_loss": float(psd.detach()), "psd_tokens": n, "psd_capped_fraction": capped}
+
+
+# ---- registries --------------------------------------------------------------------------------
+
+REWARD_HOOKS: Registry[Callable[..., RewardHook]] = Registry("reward hook")
+ADVANTAGES: Registry[Callable[..., AdvantageHook]] = Registry("advantage estimator")
+LOSS_TERMS: Registry[Callable[..., ActorLossTerm]] = Registry("actor-loss term")
+
+REWARD_HOOKS.register("score_function", ScoreFunctionReward)
+ADVANTAGES.register("grpo", GRPOAdvantage)
+ADVANTAGES.register("fire_grpo", FireAdvantage)
+LOSS_TERMS.register("psd", PSDLossTerm)

@@ -1,0 +1,145 @@
+"""Structured configs: every paper knob is a typed key with the paper's default.
+
+Registered in Hydra's ConfigStore as ``fire_vla_schema``; ``conf/fire_vla.yaml`` extends it,
+so an unknown key or a wrong type fails at start-up with one message naming the key.
+Defaults follow the paper (Sec. 4.1, App. B); the CPU demo overrides sizes through
+``preset=demo`` (the default) and ``preset=paper`` restores the paper's scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hydra.core.config_store import ConfigStore
+
+
+@dataclass
+class ModelConfig:
+    name: str = "tiny"
+    # HF directory of the policy. Empty for `tiny`: built (offline, random) under the run dir.
+    # Round k > 1 replaces it with round k-1's merged checkpoint (see recipe.fire_vla.rounds).
+    path: str = ""
+    dtype: str = "auto"                 # auto = bf16 on GPU, fp32 on CPU
+    max_pixels: int = 196_608           # App. B: images contain at most 196,608 pixels
+    min_pixels: int = 3_136
+    # Only used when building the tiny random model.
+    tiny_hidden: int = 128
+    tiny_layers: int = 2
+    tiny_heads: int = 4
+    tiny_kv_heads: int = 2
+    tiny_vision_depth: int = 2
+    tiny_vision_hidden: int = 64
+    tiny_vocab_size: int = 1024
+    seed: int = 0
+
+
+@dataclass
+class DataConfig:
+    name: str = "synthetic"
+    root: str = ""                      # dataset dir; synthetic: generated under the run dir
+    num_scenes: int = 40                # synthetic generator size
+    samples_per_scene: int = 12
+    image_width: int = 112
+    image_height: int = 112
+    rl_prompts: int = 1200              # App. B: 1,200 prompts, seed 42
+    calib_samples: int = 256            # Sec. 3.2: 256 samples from 37 scenes
+    calib_scenes: int = 37
+    eval_scenes: int = 150
+    eval_samples: int = 0               # 0 = every sample of the evaluation scenes
+    split_seed: int = 42
+    num_points: int = 6
+    max_prompt_tokens: int = 3072
+
+
+@dataclass
+class AlgorithmConfig:
+    name: str = "fire"                  # fire | grpo
+    reward: str = "trajectory"          # name in fire_plugin.reward.REWARDS
+    advantage: str = "fire_grpo"        # name in fire_plugin.hooks.ADVANTAGES
+    loss_terms: list = field(default_factory=lambda: ["psd"])
+    group_size: int = 4                 # G
+    adv_eps: float = 1e-6
+    route_quantile: float = 0.3
+    route_min_valid: float = 0.5
+    top_k: int = 16
+    jsd_beta: float = 0.5
+    jsd_cap: float = 0.05
+    psd_lambda: float = 0.1
+    clip_ratio: float = 0.2
+    kl_coef: float = 0.0                # GRPO KL penalty disabled (App. B)
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 5e-7
+    weight_decay: float = 1e-2
+    warmup_ratio: float = 0.05
+    grad_clip: float = 1.0
+    betas: list = field(default_factory=lambda: [0.9, 0.999])
+    schedule: str = "constant"          # constant | cosine, after linear warm-up
+
+
+@dataclass
+class RolloutConfig:
+    backend: str = "hf"                 # hf | vllm
+    temperature: float = 1.0            # training rollouts
+    top_p: float = 1.0
+    max_response_tokens: int = 384
+    eval_single_temperature: float = 0.2
+    eval_group_temperature: float = 0.8
+    eval_group_size: int = 4
+
+
+@dataclass
+class TrainerConfig:
+    prompts_per_update: int = 8         # global batch: 8 prompt groups
+    updates: int = 0                    # 0 = one epoch over the round's prompts (75 at paper scale)
+    micro_batch_size: int = 4           # responses per forward/backward
+    world_size: int = 1                 # actor ranks (FSDP2)
+    save_every: int = 25
+    keep_checkpoints: int = 2
+    resume: str = "auto"                # auto | never | <checkpoint dir>
+    seed: int = 42
+    log_every: int = 1
+    device: str = "auto"                # auto | cpu | cuda
+    object_store_mb: int = 256
+
+
+@dataclass
+class SFTConfig:
+    epochs: int = 3
+    lr: float = 1e-5
+    batch_size: int = 8
+    max_steps: int = 0                  # 0 = epochs decide
+    eval_samples: int = 32
+
+
+@dataclass
+class FireVLAConfig:
+    run_dir: str = "runs/default"
+    stage: str = "rl"                   # rl | sft
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    sft: SFTConfig = field(default_factory=SFTConfig)
+    # Self-evolution rounds (Sec. 3.5). A round job is launched with `+round=k`, which adds the
+    # key `round` (it is deliberately absent here: Hydra's `+` only appends absent keys, and a
+    # config group cannot have numeric option names). Read it with `round_index(cfg)`.
+    rounds: int = 2
+
+
+def register_configs() -> None:
+    ConfigStore.instance().store(name="fire_vla_schema", node=FireVLAConfig)
+
+
+def round_index(cfg) -> int:
+    """The `+round=k` value (0 when the job is not a round job, e.g. the GRPO baseline)."""
+    value = cfg.get("round", 0)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"round: expected a positive integer (`+round=1`), got {value!r}")
+    if value > cfg.rounds:
+        raise ValueError(f"round: {value} exceeds rounds={cfg.rounds}")
+    return value

@@ -1,0 +1,205 @@
+"""The verl-style update loop: rollout -> reward -> advantage (+ route) -> teacher -> actor update.
+
+One update = one global batch of ``prompts_per_update`` prompts x G responses and one
+optimizer step. The three plugin hooks are chosen by name from config:
+``algorithm.reward`` (reward hook), ``algorithm.advantage`` (advantage stage: ``grpo`` or
+``fire_grpo`` with the Eq. 4 route) and ``algorithm.loss_terms`` (``[psd]`` adds Eq. 8's term).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
+from fire_plugin.privileged import assert_no_leak
+
+from . import checkpoint
+from .sequences import Sampling
+
+
+@dataclass
+class Job:
+    """What one training launch does: which prompts, from which weights, with which teacher."""
+    name: str                     # "grpo" or "fire/round1", ...
+    out_dir: Path
+    samples: list                 # prompt samples (DrivingSample-like: .sample_id, .future, ...)
+    init_path: str                # round-start weights (HF dir)
+    teacher_path: str | None      # frozen round-start copy; None for GRPO
+    shuffle_seed: int
+    build_messages: object        # sample -> student chat messages
+    build_teacher_messages: object  # (student messages, sample) -> teacher chat messages
+    provenance: dict = field(default_factory=dict)
+
+
+class MetricsLog:
+    """One JSON line per update plus TensorBoard scalars."""
+
+    def __init__(self, out_dir: Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.path = out_dir / "metrics.jsonl"
+        self.writer = SummaryWriter(str(out_dir / "tensorboard"))
+
+    def write(self, step: int, metrics: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"update": step, **metrics}) + "\n")
+        for key, value in metrics.items():
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                self.writer.add_scalar(key, value, step)
+        self.writer.flush()
+
+    def truncate_after(self, step: int) -> None:
+        """Drop lines of updates a resumed run will redo (they were lost with the kill)."""
+        if self.path.exists():
+            keep = [line for line in self.path.read_text().splitlines() if line and json.loads(line)["update"] <= step]
+            checkpoint.atomic_write_text(self.path, "".join(line + "\n" for line in keep))
+
+
+def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: int) -> np.ndarray:
+    """Seeded shuffle without replacement; one epoch = every prompt once (App. B schedule)."""
+    order = np.random.default_rng(seed).permutation(num_samples)
+    if updates * prompts_per_update > num_samples:
+        raise ValueError(f"trainer.updates={updates} x {prompts_per_update} prompts exceeds the "
+                         f"{num_samples} prompts of this job (one epoch without replacement)")
+    return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
+
+
+def num_updates(cfg: dict, num_samples: int) -> int:
+    per = cfg["trainer"]["prompts_per_update"]
+    return cfg["trainer"]["updates"] or num_samples // per
+
+
+class Trainer:
+    def __init__(self, cfg: dict, job: Job, workers_factory=None):
+        self.cfg, self.job = cfg, job
+        alg = cfg["algorithm"]
+        self.G = alg["group_size"]
+        self.P = cfg["trainer"]["prompts_per_update"]
+        self.updates = num_updates(cfg, len(job.samples))
+        self.order = update_order(len(job.samples), self.P, self.updates, job.shuffle_seed)
+        self.reward_hook = REWARD_HOOKS.get("score_function")(alg["reward"])
+        adv_cls = ADVANTAGES.get(alg["advantage"])
+        self.adv_hook = adv_cls(eps=alg["adv_eps"], quantile=alg["route_quantile"],
+                                min_valid=alg["route_min_valid"]) if alg["advantage"] != "grpo" \
+            else adv_cls(eps=alg["adv_eps"])
+        self.uses_teacher = bool(alg["loss_terms"])
+        if self.uses_teacher and job.teacher_path is None:
+            raise ValueError(f"{job.name}: algorithm.loss_terms={alg['loss_terms']} needs a teacher checkpoint")
+        self.workers_factory = workers_factory
+
+    # ---- one update ------------------------------------------------------------------------
+
+    def _rollout(self, workers, samples, step: int):
+        messages = []
+        for s in samples:
+            m = self.job.build_messages(s)
+            assert_no_leak(m)                 # the student never sees <priv>
+            messages += [m] * self.G
+        roll = self.cfg["rollout"]
+        sampling = Sampling(temperature=roll["temperature"], top_p=roll["top_p"],
+                            max_new_tokens=roll["max_response_tokens"], seed=self.cfg["trainer"]["seed"] + 100_003 * step)
+        chunk = self.cfg["trainer"]["micro_batch_size"] * 2
+        return messages, workers.generate(messages, sampling, chunk)
+
+    def step(self, workers, step: int) -> dict:
+        t0 = time.perf_counter()
+        samples = [self.job.samples[i] for i in self.order[step]]
+        messages, responses = self._rollout(workers, samples, step)
+        t_gen = time.perf_counter()
+        gts = [s.future.tolist() for s in samples for _ in range(self.G)]
+        reward = self.reward_hook([r.text for r in responses], gts)
+        rewards, valid = reward.scores.view(self.P, self.G), reward.valid.view(self.P, self.G)
+        adv = self.adv_hook(rewards, valid)
+        t_rew = time.perf_counter()
+        answer_masks = [r.answer_mask for r in responses]
+        routed_resp = adv.routed.repeat_interleave(self.G)
+        teacher_out = {}
+        if self.uses_teacher and bool(adv.routed.any()):
+            idx = [i for i in range(len(responses)) if routed_resp[i] and answer_masks[i].any()]
+            t_msgs = [self.job.build_teacher_messages(messages[i], samples[i // self.G]) for i in idx]
+            tops = workers.teacher_topk(t_msgs, [responses[i].token_ids for i in idx],
+                                        [answer_masks[i] for i in idx], self.cfg["trainer"]["micro_batch_size"])
+            teacher_out = dict(zip(idx, tops))
+        t_teach = time.perf_counter()
+        k = self.cfg["algorithm"]["top_k"]
+        no_tokens = (torch.zeros((0, k), dtype=torch.long), torch.zeros((0, k)))
+        items = []
+        for i, r in enumerate(responses):
+            routed = self.uses_teacher and bool(routed_resp[i])
+            # a routed response without a usable span has N_ig = 0: no teacher rows (Eq. 7)
+            top = teacher_out.get(i, no_tokens) if routed else (None, None)
+            items.append({"messages": messages[i], "response_ids": r.token_ids,
+                          "advantage": float(adv.advantages.view(-1)[i]), "answer_mask": answer_masks[i],
+                          "routed": routed, "group_id": i // self.G,
+                          "teacher_ids": top[0], "teacher_logprobs": top[1]})
+        totals = {"response_tokens": sum(len(r.token_ids) for r in responses),
+                  "psd_tokens": sum(int(it["answer_mask"].sum()) for it in items if it["routed"])}
+        actor = workers.update(items, totals, self.cfg["trainer"]["micro_batch_size"])
+        t_upd = time.perf_counter()
+        l2 = [x for x in reward.extras.get("l2", []) if x == x]
+        return {
+            "reward_mean": float(rewards.mean()), "valid_fraction": float(valid.float().mean()),
+            "mean_l2": float(np.mean(l2)) if l2 else float("nan"),
+            "routed_groups": int(adv.routed.sum()), "routed_responses": int(routed_resp.sum()),
+            "psd_tokens": totals["psd_tokens"], "response_tokens": totals["response_tokens"],
+            **actor, "tokens_per_s": totals["response_tokens"] / max(1e-9, t_upd - t0),
+            "time_generate_s": t_gen - t0, "time_reward_s": t_rew - t_gen, "time_teacher_s": t_teach - t_rew,
+            "time_update_s": t_upd - t_teach, "time_total_s": t_upd - t0,
+            "prompt_ids": [s.sample_id for s in samples],
+        }
+
+    # ---- the loop --------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        from .workers.group import WorkerGroup
+
+        out = self.job.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        final = out / "model"
+        if (final / "config.json").exists() and (out / "done.json").exists():
+            return json.loads((out / "done.json").read_text())
+        factory = self.workers_factory or WorkerGroup
+        workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
+        log = MetricsLog(out)
+        start, totals = 0, {"routed_groups": 0, "routed_responses": 0}
+        resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg["trainer"]["resume"])
+        if resume is not None:
+            extra = workers.load(str(resume))
+            start, totals = extra["update"], extra["totals"]
+            log.truncate_after(start - 1)
+        save_every = self.cfg["trainer"]["save_every"]
+        try:
+            bar = tqdm(range(start, self.updates), initial=start, total=self.updates, desc=self.job.name,
+                       dynamic_ncols=True)
+            for step in bar:
+                metrics = self.step(workers, step)
+                totals["routed_groups"] += metrics["routed_groups"]
+                totals["routed_responses"] += metrics["routed_responses"]
+                log.write(step, metrics)
+                bar.set_postfix(reward=f"{metrics['reward_mean']:.3f}", valid=f"{metrics['valid_fraction']:.2f}",
+                                routed=metrics["routed_groups"])
+                done = step + 1
+                if done == self.updates or (save_every and done % save_every == 0):
+                    workers.save(str(out / "checkpoints"), done, {"update": done, "totals": totals},
+                                 self.cfg["trainer"]["keep_checkpoints"])
+            workers.save_merged(str(final))
+        finally:
+            workers.shutdown()
+        summary = {"job": self.job.name, "updates": self.updates, "prompts": len(self.job.samples),
+                   "rollouts": self.updates * self.P * self.G, **totals,
+                   "init_weights_sha256": checkpoint.dir_weights_hash(self.job.init_path),
+                   "teacher_weights_sha256": checkpoint.dir_weights_hash(self.job.teacher_path)
+                   if self.job.teacher_path else None,
+                   "final_weights_sha256": checkpoint.dir_weights_hash(final),
+                   "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
+                   **self.job.provenance}
+        checkpoint.atomic_write_json(out / "done.json", summary)
+        return summary

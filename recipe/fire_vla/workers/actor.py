@@ -1,0 +1,154 @@
+"""Actor worker: one FSDP2 rank of the trainable policy; also does rollout with its own weights.
+
+Rollout runs on the actor's current (sharded) weights, the colocated "hybrid engine" layout,
+so generation never needs a weight sync. The update takes a list of per-response items,
+computes the GRPO loss for every response and the PSD term for routed ones (via the
+plugin's actor-loss hook), and takes one optimizer step per call (one global batch).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Sequence
+
+import torch
+
+from fire_plugin.hooks import LOSS_TERMS
+from fire_plugin.losses import grpo_policy_loss
+
+from .. import checkpoint
+from ..model import load_model_and_processor
+from ..sequences import Sampling, generate, response_logits, teacher_forced_batch, token_logprobs
+from .dist import init_process_group, resolve_device, shard_model
+
+
+def lr_lambda(total_steps: int, warmup_ratio: float, schedule: str):
+    """Linear warm-up over ``ceil(warmup_ratio * total)`` steps, then constant or cosine."""
+    warmup = max(1, math.ceil(warmup_ratio * total_steps)) if warmup_ratio > 0 else 0
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"optim.schedule: expected 'constant' or 'cosine', got {schedule!r}")
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        if schedule == "constant" or total_steps <= warmup:
+            return 1.0
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / (total_steps - warmup))))
+
+    return factor
+
+
+def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.long) -> torch.Tensor:
+    out = torch.full((len(items), width), fill, dtype=dtype)
+    for i, item in enumerate(items):
+        value = torch.as_tensor(item[key], dtype=dtype)
+        out[i, :len(value)] = value
+    return out
+
+
+class ActorWorker:
+    def __init__(self, cfg: dict, rank: int, world_size: int, port: int, model_path: str, total_steps: int):
+        self.cfg, self.rank, self.world_size = cfg, rank, world_size
+        self.device = resolve_device(cfg["trainer"]["device"])
+        torch.set_num_threads(max(1, cfg["threads_per_worker"]))
+        init_process_group(rank, world_size, port, self.device)
+        bf16 = self.device == "cuda"
+        model, self.processor = load_model_and_processor(
+            model_path, dtype=torch.float32, device=self.device,
+            max_pixels=cfg["model"]["max_pixels"], min_pixels=cfg["model"]["min_pixels"])
+        model.config.use_cache = True
+        self.model = shard_model(model, self.device, bf16)
+        optim = cfg["optim"]
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=optim["lr"], betas=tuple(optim["betas"]),
+                                           weight_decay=optim["weight_decay"])
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lr_lambda(total_steps, optim["warmup_ratio"], optim["schedule"]))
+        alg = cfg["algorithm"]
+        self.loss_terms = [LOSS_TERMS.get(name)(lam=alg["psd_lambda"], beta=alg["jsd_beta"], cap=alg["jsd_cap"])
+                           for name in alg["loss_terms"]]
+
+    # ---- rollout ---------------------------------------------------------------------------
+
+    def generate(self, messages: Sequence[Sequence[dict]], sampling: Sampling, chunk: int) -> list:
+        """Responses for this rank's prompts, ``chunk`` at a time (same count on every rank)."""
+        self.model.eval()
+        out = []
+        for start in range(0, len(messages), chunk):
+            seeded = Sampling(**{**sampling.__dict__, "seed": sampling.seed + 7919 * self.rank + start})
+            out += generate(self.model, self.processor, messages[start:start + chunk], seeded,
+                            synced_gpus=self.world_size > 1)
+        return out
+
+    # ---- update ----------------------------------------------------------------------------
+
+    def _micro_loss(self, items: Sequence[dict], totals: dict) -> tuple[torch.Tensor, dict]:
+        alg, temperature = self.cfg["algorithm"], self.cfg["rollout"]["temperature"]
+        batch = teacher_forced_batch(self.processor, [it["messages"] for it in items],
+                                     [it["response_ids"] for it in items])
+        logits = response_logits(self.model, batch)                          # [b, R, V]
+        width = logits.shape[1]
+        ids, mask = batch["response_ids"].to(logits.device), batch["response_mask"].to(logits.device)
+        logp = token_logprobs(logits, ids, temperature)
+        adv = torch.tensor([it["advantage"] for it in items], dtype=torch.float32, device=logits.device)
+        # One optimizer step per rollout batch: the sampling policy IS the current policy, so
+        # old log-probs are the current ones detached (ratio 1, exactly as a recompute gives).
+        loss, metrics = grpo_policy_loss(logp, logp.detach(), adv, mask, clip_ratio=alg["clip_ratio"],
+                                         kl_coef=alg["kl_coef"], normalizer=totals["response_tokens"])
+        if self.loss_terms:
+            answer = collate(items, "answer_mask", width, fill=False, dtype=torch.bool).to(logits.device)
+            routed = torch.tensor([it["routed"] for it in items], dtype=torch.bool, device=logits.device)
+            sel = answer & routed[:, None]
+            k = alg["top_k"]
+            teacher = [it for it in items if it["routed"] and it["teacher_ids"] is not None]
+            term_batch = {
+                "answer_mask": answer, "routed": routed,
+                "group_ids": torch.tensor([it["group_id"] for it in items], device=logits.device),
+                "teacher_ids": torch.cat([it["teacher_ids"] for it in teacher]).to(logits.device)
+                if teacher else torch.zeros((0, k), dtype=torch.long, device=logits.device),
+                "teacher_logprobs": torch.cat([it["teacher_logprobs"] for it in teacher]).to(logits.device)
+                if teacher else torch.zeros((0, k), device=logits.device),
+                "psd_normalizer": totals["psd_tokens"], "any_routed": totals["psd_tokens"] > 0,
+            }
+            for term in self.loss_terms:
+                loss, term_metrics = term(loss, logits[sel].float(), term_batch)   # temperature-1 logits
+                metrics.update(term_metrics)
+        # FSDP averages gradients over ranks; the normalisers are global, so undo the mean.
+        return loss * self.world_size, metrics
+
+    def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
+        self.model.train()
+        start = time.perf_counter()
+        sums: dict[str, float] = {}
+        for lo in range(0, len(items), micro_batch_size):
+            loss, metrics = self._micro_loss(items[lo:lo + micro_batch_size], totals)
+            loss.backward()
+            for key, value in metrics.items():
+                sums[key] = sums.get(key, 0.0) + float(value)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg["optim"]["grad_clip"])
+        grad_norm = float(grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm)
+        lr = self.scheduler.get_last_lr()[0]
+        if math.isfinite(grad_norm):
+            self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        n_micro = max(1, math.ceil(len(items) / micro_batch_size))
+        out = {k: v / n_micro for k, v in sums.items() if k not in ("psd_loss", "psd_tokens")}
+        out.update(psd_loss=sums.get("psd_loss", 0.0), grad_norm=grad_norm, lr=lr,
+                   skipped_step=float(not math.isfinite(grad_norm)), update_s=time.perf_counter() - start)
+        return out
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    def save(self, root: str, step: int, extra: dict, keep: int) -> str:
+        return str(checkpoint.save_training_state(root, step, self.model, self.optimizer, self.scheduler,
+                                                  extra, rank=self.rank, world_size=self.world_size, keep=keep))
+
+    def load(self, path: str) -> dict:
+        return checkpoint.load_training_state(path, self.model, self.optimizer, self.scheduler)
+
+    def save_merged(self, out_dir: str) -> str:
+        return str(checkpoint.save_merged_hf(self.model, out_dir, processor=self.processor, rank=self.rank))
+
+    def ping(self) -> int:
+        return self.rank

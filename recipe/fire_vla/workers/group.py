@@ -1,0 +1,89 @@
+"""Ray orchestration: the actor worker group (N FSDP2 ranks) and the teacher role."""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+from ..sequences import Sampling
+from .actor import ActorWorker
+from .dist import free_port, init_ray
+from .teacher import TeacherWorker
+
+
+def _split(items: Sequence, parts: int) -> list[list]:
+    if len(items) % parts:
+        raise ValueError(f"{len(items)} items cannot be split evenly over {parts} actor ranks")
+    size = len(items) // parts
+    return [list(items[i * size:(i + 1) * size]) for i in range(parts)]
+
+
+class WorkerGroup:
+    """N actor ranks (``trainer.world_size``) plus an optional teacher, as Ray actors."""
+
+    def __init__(self, cfg: dict, model_path: str, total_steps: int, teacher_path: str | None):
+        import ray
+
+        self.world_size = cfg["trainer"]["world_size"]
+        gpu = cfg["device"] == "cuda"
+        n_roles = self.world_size + (1 if teacher_path else 0)
+        cfg = {**cfg, "threads_per_worker": max(1, (os.cpu_count() or 1) // n_roles)}
+        init_ray(num_cpus=max(n_roles, os.cpu_count() or 1), object_store_mb=cfg["trainer"]["object_store_mb"])
+        port = free_port()
+        actor_cls = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0)(ActorWorker)
+        self.actors = [actor_cls.remote(cfg, rank, self.world_size, port, model_path, total_steps)
+                       for rank in range(self.world_size)]
+        self.teacher = None
+        if teacher_path:
+            # On one GPU the teacher shares the device with the actor; on several it gets its own.
+            teacher_cls = ray.remote(num_cpus=1, num_gpus=(0.5 if gpu else 0))(TeacherWorker)
+            self.teacher = teacher_cls.remote(cfg, teacher_path)
+        ray.get([a.ping.remote() for a in self.actors])
+
+    def generate(self, messages: Sequence, sampling: Sampling, chunk: int) -> list:
+        import ray
+
+        shards = _split(messages, self.world_size)
+        parts = ray.get([a.generate.remote(s, sampling, chunk) for a, s in zip(self.actors, shards)])
+        return [r for part in parts for r in part]
+
+    def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int) -> list:
+        import ray
+
+        if self.teacher is None:
+            raise RuntimeError("teacher_topk called without a teacher (algorithm=grpo)")
+        return ray.get(self.teacher.topk.remote(teacher_messages, responses, answer_masks, micro_batch_size))
+
+    def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
+        import ray
+
+        shards = _split(items, self.world_size)
+        results = ray.get([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)])
+        merged = dict(results[0])
+        for key in ("clip_fraction", "approx_kl", "update_s"):
+            if key in merged:
+                merged[key] = sum(r[key] for r in results) / len(results)
+        if "psd_loss" in merged:   # each rank's share of the globally normalised loss
+            merged["psd_loss"] = sum(r["psd_loss"] for r in results)
+        return merged
+
+    def save(self, root: str, step: int, extra: dict, keep: int) -> str:
+        import ray
+
+        return ray.get([a.save.remote(root, step, extra, keep) for a in self.actors])[0]
+
+    def load(self, path: str) -> dict:
+        import ray
+
+        return ray.get([a.load.remote(path) for a in self.actors])[0]
+
+    def save_merged(self, out_dir: str) -> str:
+        import ray
+
+        return ray.get([a.save_merged.remote(out_dir) for a in self.actors])[0]
+
+    def shutdown(self) -> None:
+        import ray
+
+        for handle in self.actors + ([self.teacher] if self.teacher else []):
+            ray.kill(handle)

@@ -1,0 +1,50 @@
+"""Teacher worker: a frozen copy of the round-start policy under the privileged context.
+
+For each routed response it runs one forward over (teacher context, student response) and
+returns only the top-k ids + log-probs at the response's answer tokens (Eq. 5-6). The full
+vocabulary distribution exists for one micro-batch at a time and never leaves this worker.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from fire_plugin.psd import teacher_topk
+
+from ..model import load_model_and_processor
+from ..sequences import response_logits, teacher_forced_batch
+from .dist import resolve_device
+
+
+class TeacherWorker:
+    def __init__(self, cfg: dict, model_path: str):
+        self.device = resolve_device(cfg["trainer"]["device"])
+        torch.set_num_threads(max(1, cfg["threads_per_worker"]))
+        dtype = torch.bfloat16 if self.device == "cuda" else torch.float32
+        self.model, self.processor = load_model_and_processor(
+            model_path, dtype=dtype, device=self.device,
+            max_pixels=cfg["model"]["max_pixels"], min_pixels=cfg["model"]["min_pixels"])
+        self.model.eval().requires_grad_(False)
+        self.top_k = cfg["algorithm"]["top_k"]
+        self.model_path = model_path
+
+    @torch.no_grad()
+    def topk(self, teacher_messages: Sequence[Sequence[dict]], responses: Sequence[Sequence[int]],
+             answer_masks: Sequence[torch.Tensor], micro_batch_size: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per response: ``(ids [n_i, k], logprobs [n_i, k])`` at its answer-mask positions."""
+        out = []
+        for lo in range(0, len(responses), micro_batch_size):
+            hi = lo + micro_batch_size
+            batch = teacher_forced_batch(self.processor, teacher_messages[lo:hi], responses[lo:hi])
+            logits = response_logits(self.model, batch)                    # [b, R, V], temperature 1
+            for row, mask in enumerate(answer_masks[lo:hi]):
+                mask = torch.as_tensor(mask, dtype=torch.bool)
+                ids, logp = teacher_topk(logits[row, :len(mask)][mask.to(logits.device)].float(), self.top_k)
+                out.append((ids.cpu(), logp.cpu()))
+            del logits
+        return out
+
+    def weights_path(self) -> str:
+        return self.model_path
