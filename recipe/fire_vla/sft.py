@@ -1,0 +1,106 @@
+"""SFT stage: teaches the format (reasoning + six-waypoint answer) and writes the common initial
+checkpoint that GRPO and FIRE-VLA both start from (paper Sec. 4.1).
+
+Single process on purpose: it is a plain supervised loop over a small split. Run it with
+``python -m recipe.fire_vla stage=sft`` (or ``python -m recipe.fire_vla.sft``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fire_plugin.reward import compute_score
+
+from . import checkpoint
+from .model import load_model_and_processor
+from .sequences import Sampling, generate, response_logits, teacher_forced_batch
+
+
+def target_ids(tokenizer, text: str) -> list[int]:
+    """Assistant-turn token ids of an SFT target, ending with ``<|im_end|>`` (the EOS)."""
+    return tokenizer.encode(text, add_special_tokens=False) + [tokenizer.convert_tokens_to_ids("<|im_end|>")]
+
+
+def sft_loss(model, processor, messages: Sequence, targets: Sequence[list[int]]) -> torch.Tensor:
+    """Token-mean cross-entropy on the target tokens only (prompt tokens are context)."""
+    batch = teacher_forced_batch(processor, messages, targets)
+    logits = response_logits(model, batch).float()
+    ids, mask = batch["response_ids"], batch["response_mask"].float()
+    nll = torch.nn.functional.cross_entropy(logits.transpose(1, 2), ids, reduction="none")
+    return (nll * mask).sum() / mask.sum()
+
+
+@torch.no_grad()
+def format_validity(model, processor, messages: Sequence, futures: Sequence, temperature: float,
+                    max_new_tokens: int, seed: int, batch_size: int = 8) -> dict:
+    """Fraction of format-valid answers and mean reward of sampled responses."""
+    model.eval()
+    scores, valid = [], []
+    for lo in range(0, len(messages), batch_size):
+        sampling = Sampling(temperature=temperature, max_new_tokens=max_new_tokens, seed=seed + lo)
+        for resp, fut in zip(generate(model, processor, messages[lo:lo + batch_size], sampling),
+                             futures[lo:lo + batch_size]):
+            out = compute_score("sft-eval", resp.text, np.asarray(fut).tolist())
+            scores.append(out["score"])
+            valid.append(out["valid"])
+    return {"valid_fraction": float(np.mean(valid)), "reward_mean": float(np.mean(scores)), "n": len(valid)}
+
+
+def run_sft(cfg: dict, init_path: str, out_dir: Path, train: Sequence, held_out: Sequence,
+            build_messages: Callable, build_target: Callable) -> dict:
+    """Train on ``train`` samples' targets, check validity on ``held_out``, save ``out_dir/model``."""
+    done_file = out_dir / "done.json"
+    if done_file.exists():
+        return json.loads(done_file.read_text())
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sft, seed = cfg["sft"], cfg["trainer"]["seed"]
+    torch.manual_seed(seed)
+    model, processor = load_model_and_processor(init_path, dtype=torch.float32,
+                                                max_pixels=cfg["model"]["max_pixels"],
+                                                min_pixels=cfg["model"]["min_pixels"])
+    tok = processor.tokenizer
+    messages = [build_messages(s) for s in train]
+    targets = [target_ids(tok, build_target(s)) for s in train]
+    bs = sft["batch_size"]
+    steps_per_epoch = math.ceil(len(train) / bs)
+    total = sft["max_steps"] or sft["epochs"] * steps_per_epoch
+    optimizer = torch.optim.AdamW(model.parameters(), lr=sft["lr"], weight_decay=cfg["optim"]["weight_decay"])
+    warmup = max(1, int(0.05 * total))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / total))))
+    rng = np.random.default_rng(seed)
+    log = open(out_dir / "metrics.jsonl", "w")
+    start, order = time.perf_counter(), np.array([], dtype=int)
+    model.train()
+    for step in tqdm(range(total), desc="sft", dynamic_ncols=True):
+        if len(order) < bs:
+            order = np.concatenate([order, rng.permutation(len(train))])
+        idx, order = order[:bs], order[bs:]
+        loss = sft_loss(model, processor, [messages[i] for i in idx], [targets[i] for i in idx])
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["optim"]["grad_clip"]))
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        log.write(json.dumps({"step": step, "loss": float(loss), "grad_norm": grad_norm,
+                              "lr": scheduler.get_last_lr()[0]}) + "\n")
+    log.close()
+    n_eval = min(len(held_out), sft["eval_samples"])
+    check = format_validity(model, processor, [build_messages(s) for s in held_out[:n_eval]],
+                            [s.future for s in held_out[:n_eval]],
+                            temperature=cfg["rollout"]["eval_group_temperature"],
+                            max_new_tokens=cfg["rollout"]["max_response_tokens"], seed=seed)
+    checkpoint.save_merged_hf(model, out_dir / "model", processor=processor)
+    summary = {"steps": total, "train_samples": len(train), "final_loss": float(loss),
+               "seconds": time.perf_counter() - start, "held_out_t0.8": check,
+               "weights_sha256": checkpoint.dir_weights_hash(out_dir / "model")}
+    checkpoint.atomic_write_json(done_file, summary)
+    return summary
