@@ -1,0 +1,82 @@
+"""The three hook implementations compose the plugin core exactly."""
+
+import math
+
+import pytest
+import torch
+
+from fire_plugin.hooks import ADVANTAGES, LOSS_TERMS, REWARD_HOOKS, PSDLossTerm
+from fire_plugin.psd import teacher_topk
+from fire_plugin.reward import REWARDS
+
+GT = [[float(i), 0.0] for i in range(1, 7)]
+EXACT = "<answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0)</answer>"
+OFF1 = "<answer>(1, 1), (2, 1), (3, 1), (4, 1), (5, 1), (6, 1)</answer>"   # msd 1 -> 0.5
+
+
+def test_reward_hook_batches_compute_score():
+    hook = REWARD_HOOKS.get("score_function")("trajectory")
+    out = hook([EXACT, OFF1, "garbage"], [GT, GT, GT])
+    assert out.scores.tolist() == [1.0, 0.5, 0.0]
+    assert out.valid.tolist() == [True, True, False]
+    assert out.extras["l2"][:2] == [0.0, 1.0] and math.isnan(out.extras["l2"][2])
+    with pytest.raises(KeyError, match="unknown reward 'nope'"):
+        REWARD_HOOKS.get("score_function")("nope")
+    with pytest.raises(ValueError, match="2 responses but 1"):
+        hook([EXACT, EXACT], [GT])
+
+
+def test_other_task_reward_plugs_in_by_name():
+    REWARDS.register("always_half", lambda ds, text, gt, info=None: {"score": 0.5, "valid": True})
+    out = REWARD_HOOKS.get("score_function")("always_half")(["x"], [GT])
+    assert out.scores.tolist() == [0.5]
+
+
+def test_advantage_hooks():
+    # group 0 all fail (0,0,0,0) with validity 1 (e.g. valid but far); group 1 mixed; group 2 perfect
+    rewards = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 1.0], [1.0, 1.0, 1.0, 1.0]])
+    valid = torch.ones(3, 4, dtype=torch.bool)
+    grpo = ADVANTAGES.get("grpo")()(rewards, valid)
+    fire = ADVANTAGES.get("fire_grpo")()(rewards, valid)
+    torch.testing.assert_close(grpo.advantages, fire.advantages)
+    # group 1: mean 0.5, population std 0.5 -> advantages +-0.5/(0.5+1e-6)
+    assert grpo.advantages[1, 1].item() == pytest.approx(0.5 / (0.5 + 1e-6))
+    assert grpo.routed.tolist() == [False, False, False]
+    # means [0, .5, 1] -> Q0.3 = 0.3; stds [0, .5, 0] -> Q0.3 = 0: only group 0 is routed
+    assert fire.routed.tolist() == [True, False, False]
+
+
+def test_psd_term_adds_lambda_times_psd_only_for_routed_tokens():
+    torch.manual_seed(0)
+    V, k = 17, 16
+    student = torch.randn(2, 3, V, requires_grad=True)       # B=2 responses, T=3 tokens
+    teacher = torch.randn(2, 3, V)
+    answer = torch.tensor([[False, True, True], [True, False, False]])
+    routed = torch.tensor([True, True])
+    ids, logp = teacher_topk(teacher[answer], k)
+    term = LOSS_TERMS.get("psd")(lam=0.1, beta=0.5, cap=10.0)   # cap off: plain JSD
+    policy = torch.tensor(2.0)
+    loss, metrics = term(policy, student[answer], {
+        "teacher_ids": ids, "teacher_logprobs": logp, "answer_mask": answer, "routed": routed,
+        "group_ids": torch.tensor([0, 0]), "psd_normalizer": 3, "any_routed": True})
+    # V = 17 with top-16 + residual is exact: the full-vocabulary JSD, averaged over 3 tokens
+    ps, pt = torch.softmax(student[answer], -1), torch.softmax(teacher[answer], -1)
+    m = 0.5 * ps + 0.5 * pt
+    jsd = 0.5 * (ps * (ps / m).log()).sum(-1) + 0.5 * (pt * (pt / m).log()).sum(-1)
+    assert metrics["psd_tokens"] == 3
+    assert loss.item() == pytest.approx(2.0 + 0.1 * jsd.mean().item(), rel=1e-5)
+    loss.backward()
+    assert student.grad[0, 0].abs().sum() == 0          # non-answer token: no PSD gradient
+
+
+def test_psd_term_with_nothing_routed_is_the_policy_loss_with_graph():
+    student = torch.randn(2, 0, 5, requires_grad=True).reshape(0, 5)
+    term = PSDLossTerm()
+    policy = torch.tensor(1.5, requires_grad=True)
+    loss, metrics = term(policy, student, {
+        "teacher_ids": torch.zeros(0, 16, dtype=torch.long), "teacher_logprobs": torch.zeros(0, 16),
+        "answer_mask": torch.zeros(2, 3, dtype=torch.bool), "routed": torch.tensor([False, False]),
+        "group_ids": torch.tensor([0, 1]), "psd_normalizer": 0, "any_routed": False})
+    assert loss.item() == 1.5 and metrics["psd_tokens"] == 0
+    loss.backward()
+    assert policy.grad.item() == 1.0
