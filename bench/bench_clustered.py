@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's fire_plugin
 
-from fire_plugin.bootstrap import draw_counts, scene_draws, scene_index
+from fire_plugin.bootstrap import scene_draws, scene_index
 from fire_plugin.metrics import MethodRecords, method_columns, persistent, tab_clustered
 
 # The paper's frozen detector (Sec. 3.3); router.FrozenDetector holds the same values.
