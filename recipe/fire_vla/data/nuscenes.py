@@ -1,0 +1,201 @@
+"""nuScenes loader from the raw JSON tables (no devkit needed).
+
+Expected layout (the standard download)::
+
+    DATAROOT/
+      samples/CAM_FRONT/*.jpg
+      v1.0-trainval/   (or v1.0-mini, ...)
+        scene.json sample.json sample_data.json ego_pose.json
+        calibrated_sensor.json sensor.json log.json
+
+Raw ``sample.json`` has no ``data`` field, so the CAM_FRONT key frame of each sample is found by
+joining ``sample_data`` (``is_key_frame``) with ``calibrated_sensor`` -> ``sensor.channel``. Each
+scene is walked along ``sample.next``. For key frame ``i`` with ego pose ``(R0, p0)`` (quaternion
+``w, x, y, z``) every other pose maps into the current ego frame as ``R0^T (p - p0)``, keeping x
+(forward) and y (left). Speed, acceleration and yaw rate come from backward differences of the
+key-frame poses only (no CAN bus, and never from the future). Samples with fewer than 6 future key
+frames are dropped and counted; scenes' first samples keep a shorter history.
+
+CLI: ``python -m recipe.fire_vla.data.nuscenes --dataroot D --version v1.0-trainval --out OUT``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+
+import numpy as np
+
+from .records import NUM_WAYPOINTS, DrivingSample, write_records
+
+TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")
+
+
+def load_tables(dataroot: str, version: str) -> dict[str, list[dict]]:
+    """The raw tables of ``dataroot/version`` as lists of rows."""
+    tables = {}
+    for name in TABLES:
+        path = os.path.join(dataroot, version, f"{name}.json")
+        if not os.path.isfile(path):
+            raise ValueError(f"nuScenes table not found: {path}")
+        with open(path, encoding="utf-8") as handle:
+            tables[name] = json.load(handle)
+    return tables
+
+
+def quaternion_to_rotation(q) -> np.ndarray:
+    """Rotation matrix of the unit quaternion ``(w, x, y, z)`` (nuScenes order)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def to_ego_frame(rotation: np.ndarray, origin: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``R0^T (p - p0)`` for world points ``[N, 3]``; returns ``[N, 2]`` (x forward, y left)."""
+    return ((np.asarray(points, dtype=np.float64) - origin) @ rotation)[:, :2]
+
+
+def _yaw(rotation: np.ndarray) -> float:
+    return math.atan2(rotation[1, 0], rotation[0, 0])
+
+
+def _camera_key_frames(tables: dict, channel: str) -> dict[str, dict]:
+    """sample token -> its key-frame ``sample_data`` row on ``channel``."""
+    channel_of_sensor = {row["token"]: row["channel"] for row in tables["sensor"]}
+    channel_of_calib = {row["token"]: channel_of_sensor.get(row["sensor_token"]) for row in tables["calibrated_sensor"]}
+    frames: dict[str, dict] = {}
+    for row in tables["sample_data"]:
+        if row.get("is_key_frame") and channel_of_calib.get(row["calibrated_sensor_token"]) == channel:
+            if row["sample_token"] in frames:
+                raise ValueError(f"nuScenes: sample {row['sample_token']} has two {channel} key frames")
+            frames[row["sample_token"]] = row
+    return frames
+
+
+def _walk(scene: dict, samples: dict) -> list[dict]:
+    chain, token = [], scene["first_sample_token"]
+    while token:
+        if token not in samples or len(chain) > len(samples):
+            raise ValueError(f"nuScenes: broken sample.next chain in scene {scene['name']} at {token!r}")
+        chain.append(samples[token])
+        token = samples[token]["next"]
+    return chain
+
+
+def _motion(poses: list[tuple], times: list[float], k: int) -> dict:
+    """Speed, acceleration, yaw rate at key frame ``k`` from frames ``k-2..k`` (whatever exists)."""
+    out = {}
+
+    def speed(j: int) -> float:
+        rot, pos = poses[j]
+        step = to_ego_frame(rot, pos, poses[j - 1][1][None])[0] * -1.0  # p_j - p_{j-1} in frame j
+        return math.copysign(float(np.hypot(*step)), step[0]) / (times[j] - times[j - 1])
+
+    if k >= 1:
+        out["v"] = speed(k)
+        turn = _yaw(poses[k][0]) - _yaw(poses[k - 1][0])
+        out["yaw_rate"] = math.remainder(turn, 2 * math.pi) / (times[k] - times[k - 1])
+    if k >= 2:
+        out["a"] = (out["v"] - speed(k - 1)) / (times[k] - times[k - 1])
+    return out
+
+
+def load_nuscenes(dataroot: str, version: str = "v1.0-trainval", channel: str = "CAM_FRONT",
+                  history_steps: int = 3) -> tuple[list[DrivingSample], dict]:
+    """Samples of every scene (sorted by scene name) and a report of what was kept and dropped."""
+    tables = load_tables(dataroot, version)
+    samples = {row["token"]: row for row in tables["sample"]}
+    poses = {row["token"]: row for row in tables["ego_pose"]}
+    locations = {row["token"]: row.get("location") for row in tables["log"]}
+    frames = _camera_key_frames(tables, channel)
+    report = {"version": version, "channel": channel, "scenes": 0, "key_frames": 0, "samples": 0,
+              "dropped_short_future": 0, "dropped_no_camera": 0, "dropped_missing_image": 0}
+    records: list[DrivingSample] = []
+    for scene in sorted(tables["scene"], key=lambda s: s["name"]):
+        chain = _walk(scene, samples)
+        report["scenes"] += 1
+        report["key_frames"] += len(chain)
+        with_camera = [s for s in chain if s["token"] in frames]
+        report["dropped_no_camera"] += len(chain) - len(with_camera)
+        data = [frames[s["token"]] for s in with_camera]
+        pose_rows = [poses[d["ego_pose_token"]] for d in data]
+        rt = [(quaternion_to_rotation(p["rotation"]), np.asarray(p["translation"], dtype=np.float64))
+              for p in pose_rows]
+        times = [d["timestamp"] / 1e6 for d in data]
+        for i, (sample, frame) in enumerate(zip(with_camera, data)):
+            if i + NUM_WAYPOINTS >= len(data):
+                report["dropped_short_future"] += 1
+                continue
+            image = os.path.join(dataroot, frame["filename"])
+            if not os.path.isfile(image):
+                report["dropped_missing_image"] += 1
+                continue
+            rot0, pos0 = rt[i]
+            past = range(max(0, i - history_steps), i + 1)
+            xy = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in past]))
+            history = [{"t": round(times[k] - times[i], 6), "x": float(x), "y": float(y), **_motion(rt, times, k)}
+                       for k, (x, y) in zip(past, xy)]
+            history[-1].update(x=0.0, y=0.0)
+            future = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in range(i + 1, i + 1 + NUM_WAYPOINTS)]))
+            meta = {"source": "nuscenes", "version": version, "scene_token": scene["token"],
+                    "location": locations.get(scene.get("log_token")), "timestamp": frame["timestamp"]}
+            records.append(DrivingSample(sample_id=sample["token"], scene_id=scene["name"], image=image,
+                                         history=history, future=future, meta=meta))
+    report["samples"] = len(records)
+    return records, report
+
+
+def scene_lists(path: str | None = None) -> dict[str, list[str]]:
+    """Scene-name lists by split: a JSON file ``{"train": [...], "val": [...], ...}``, or the
+    devkit's official lists (``nuscenes.utils.splits``) when ``nuscenes-devkit`` is installed."""
+    if path is not None:
+        with open(path, encoding="utf-8") as handle:
+            lists = json.load(handle)
+        if not isinstance(lists, dict) or not all(isinstance(v, list) for v in lists.values()):
+            raise ValueError(f"{path}: a scene list file maps split names to lists of scene names")
+        return {str(k): [str(s) for s in v] for k, v in lists.items()}
+    try:
+        from nuscenes.utils.splits import create_splits_scenes  # optional dependency
+    except ImportError:
+        raise ValueError("scene_lists: pass a scene list JSON file, or install nuscenes-devkit for the "
+                         "official lists") from None
+    return {str(k): list(v) for k, v in create_splits_scenes().items()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from .splits import PAPER_SPLIT_SIZES, make_splits
+
+    parser = argparse.ArgumentParser(description="Convert nuScenes CAM_FRONT key frames to FIRE-VLA records.")
+    parser.add_argument("--dataroot", required=True)
+    parser.add_argument("--version", default="v1.0-trainval")
+    parser.add_argument("--out", required=True, help="directory for records.jsonl and splits.json")
+    parser.add_argument("--scene-lists", default=None, help="JSON scene lists (default: nuscenes-devkit's)")
+    parser.add_argument("--eval-list", default="val", help="scene list used for evaluation")
+    parser.add_argument("--train-list", default="train", help="scene list for SFT / RL / calibration")
+    for key, value in PAPER_SPLIT_SIZES.items():
+        if key != "eval_scenes":
+            parser.add_argument("--" + key.replace("_", "-"), type=int, default=value)
+    args = parser.parse_args(argv)
+    records, report = load_nuscenes(args.dataroot, args.version)
+    lists = scene_lists(args.scene_lists)
+    for name in (args.eval_list, args.train_list):
+        if name not in lists:
+            raise ValueError(f"scene list {name!r} not found; available: {sorted(lists)}")
+    write_records(records, os.path.join(args.out, "records.jsonl"), root=args.dataroot)
+    manifest = make_splits(records, eval_scenes=lists[args.eval_list], train_scenes=lists[args.train_list],
+                           calib_scenes=args.calib_scenes, calib_samples=args.calib_samples,
+                           rl_prompts=args.rl_prompts, num_rounds=args.num_rounds, source_report=report)
+    manifest.save(os.path.join(args.out, "splits.json"))
+    summary = {"records": os.path.join(args.out, "records.jsonl"), "image_root": os.path.abspath(args.dataroot),
+               **manifest.summary()}
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

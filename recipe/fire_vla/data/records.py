@@ -1,0 +1,199 @@
+"""The driving record: one sample = front image + ego history + hidden future (DESIGN.md "Data record").
+
+Ego frame: origin at the current ego pose, x forward, y left, metres. ``future`` holds the ego's
+positions at +0.5, ..., +3.0 s (6 x [x, y]); ``history`` the past ego states, oldest first, ending
+with the current state at t = 0 (which is therefore at x = y = 0).
+
+On disk a dataset is a JSONL file (one record per line) plus image files; ``image`` in the JSONL is
+the image path relative to the dataset directory (``root``). In memory ``image`` is an absolute
+path or a ``PIL.Image`` (e.g. freshly rendered synthetic images before they are written).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+from PIL import Image
+
+NUM_WAYPOINTS = 6
+WAYPOINT_DT = 0.5  # seconds between future waypoints
+HISTORY_REQUIRED = ("t", "x", "y")
+HISTORY_OPTIONAL = ("v", "a", "yaw_rate", "steer")
+RECORD_FIELDS = ("sample_id", "scene_id", "image", "history", "future", "meta")
+
+
+class RecordError(ValueError):
+    """A dataset row is malformed; the message names the row and the field."""
+
+
+@dataclass
+class DrivingSample:
+    sample_id: str
+    scene_id: str
+    image: Any  # absolute path (str) or PIL.Image
+    history: list[dict]  # [{t, x, y, optional v, a, yaw_rate, steer}], oldest first, last at t=0
+    future: np.ndarray  # [6, 2] float64, ego frame
+    meta: dict = field(default_factory=dict)
+
+    def load_image(self) -> Image.Image:
+        """The front image as RGB (opened from disk when ``image`` is a path)."""
+        if isinstance(self.image, Image.Image):
+            return self.image.convert("RGB")
+        with Image.open(self.image) as img:
+            return img.convert("RGB")
+
+    @property
+    def current(self) -> dict:
+        """The current ego state (the history entry at t = 0)."""
+        return self.history[-1]
+
+
+def _where(source: str, row: int) -> str:
+    return f"{source}: row {row}"
+
+
+def _finite(value: Any, where: str, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RecordError(f"{where}: field {name!r} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise RecordError(f"{where}: field {name!r} is not finite ({value!r})")
+    return float(value)
+
+
+def validate_history(history: Any, where: str) -> list[dict]:
+    """Check the history list; return a clean copy (floats, known keys only)."""
+    if not isinstance(history, list) or not history:
+        raise RecordError(f"{where}: field 'history' must be a non-empty list of ego states")
+    clean = []
+    for k, state in enumerate(history):
+        name = f"history[{k}]"
+        if not isinstance(state, dict):
+            raise RecordError(f"{where}: field {name!r} must be an object, got {type(state).__name__}")
+        unknown = set(state) - set(HISTORY_REQUIRED) - set(HISTORY_OPTIONAL)
+        if unknown:
+            raise RecordError(f"{where}: field {name!r} has unknown keys {sorted(unknown)}")
+        entry = {}
+        for key in HISTORY_REQUIRED:
+            if key not in state:
+                raise RecordError(f"{where}: field '{name}.{key}' is missing")
+            entry[key] = _finite(state[key], where, f"{name}.{key}")
+        for key in HISTORY_OPTIONAL:
+            if state.get(key) is not None:
+                entry[key] = _finite(state[key], where, f"{name}.{key}")
+        clean.append(entry)
+    times = [s["t"] for s in clean]
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise RecordError(f"{where}: field 'history' times must increase strictly, got {times}")
+    last = clean[-1]
+    if abs(last["t"]) > 1e-6 or abs(last["x"]) > 1e-6 or abs(last["y"]) > 1e-6:
+        raise RecordError(f"{where}: field 'history' must end with the current state "
+                          f"t=0, x=0, y=0, got {last}")
+    return clean
+
+
+def validate_future(future: Any, where: str) -> np.ndarray:
+    """Check the future waypoints: exactly 6 finite [x, y] pairs."""
+    try:
+        arr = np.asarray(future, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RecordError(f"{where}: field 'future' must be {NUM_WAYPOINTS} [x, y] pairs") from None
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise RecordError(f"{where}: field 'future' must be a list of [x, y] pairs, got shape {arr.shape}")
+    if arr.shape[0] != NUM_WAYPOINTS:
+        raise RecordError(f"{where}: field 'future' must have {NUM_WAYPOINTS} waypoints, got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise RecordError(f"{where}: field 'future' contains non-finite values")
+    return arr
+
+
+def record_from_dict(row_data: Any, root: str, where: str) -> DrivingSample:
+    """Validate one JSON row and build the sample (``image`` becomes an absolute path)."""
+    if not isinstance(row_data, dict):
+        raise RecordError(f"{where}: a record must be a JSON object")
+    for key in RECORD_FIELDS:
+        if key not in row_data and key != "meta":
+            raise RecordError(f"{where}: field {key!r} is missing")
+    for key in ("sample_id", "scene_id", "image"):
+        if not isinstance(row_data[key], str) or not row_data[key]:
+            raise RecordError(f"{where}: field {key!r} must be a non-empty string")
+    image_path = os.path.join(root, row_data["image"])
+    if not os.path.isfile(image_path):
+        raise RecordError(f"{where}: field 'image': file not found: {image_path}")
+    meta = row_data.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise RecordError(f"{where}: field 'meta' must be an object")
+    return DrivingSample(
+        sample_id=row_data["sample_id"],
+        scene_id=row_data["scene_id"],
+        image=os.path.abspath(image_path),
+        history=validate_history(row_data["history"], where),
+        future=validate_future(row_data["future"], where),
+        meta=meta,
+    )
+
+
+def load_records(path_jsonl: str, root: str | None = None) -> list[DrivingSample]:
+    """Read and validate a JSONL dataset; ``root`` (default: the JSONL's directory) is the directory
+    image paths are relative to. Raises :class:`RecordError` naming the row (1-based line) and field."""
+    root = os.path.dirname(os.path.abspath(path_jsonl)) if root is None else root
+    records: list[DrivingSample] = []
+    seen: dict[str, int] = {}
+    with open(path_jsonl, encoding="utf-8") as handle:
+        for row, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            where = _where(path_jsonl, row)
+            try:
+                data = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise RecordError(f"{where}: invalid JSON ({err.msg})") from None
+            sample = record_from_dict(data, root, where)
+            if sample.sample_id in seen:
+                raise RecordError(f"{where}: field 'sample_id' {sample.sample_id!r} duplicates row "
+                                  f"{seen[sample.sample_id]}")
+            seen[sample.sample_id] = row
+            records.append(sample)
+    return records
+
+
+def _rounded(value: float) -> float:
+    # 6 decimals (micrometres) keep the JSONL small and byte-stable; "+ 0.0" drops the sign of -0.0.
+    return round(float(value), 6) + 0.0
+
+
+def record_to_dict(sample: DrivingSample, root: str, image_dir: str = "images") -> dict:
+    """The JSON row of a sample; a PIL image is saved as ``root/image_dir/<sample_id>.png``."""
+    if isinstance(sample.image, Image.Image):
+        rel = f"{image_dir}/{sample.sample_id}.png"
+        os.makedirs(os.path.join(root, image_dir), exist_ok=True)
+        sample.image.save(os.path.join(root, rel), format="PNG")
+    else:
+        rel = os.path.relpath(os.path.abspath(sample.image), os.path.abspath(root))
+        rel = rel.replace(os.sep, "/")
+    return {
+        "sample_id": sample.sample_id,
+        "scene_id": sample.scene_id,
+        "image": rel,
+        "history": [{k: _rounded(v) for k, v in state.items()} for state in sample.history],
+        "future": [[_rounded(x), _rounded(y)] for x, y in np.asarray(sample.future)],
+        "meta": sample.meta,
+    }
+
+
+def write_records(records: Iterable[DrivingSample], path_jsonl: str, root: str | None = None) -> int:
+    """Write samples as JSONL (image paths relative to ``root``, default the JSONL's directory);
+    returns the number written. Every row is validated so a bad sample never reaches disk silently."""
+    root = os.path.dirname(os.path.abspath(path_jsonl)) if root is None else root
+    os.makedirs(os.path.dirname(os.path.abspath(path_jsonl)), exist_ok=True)
+    count = 0
+    with open(path_jsonl, "w", encoding="utf-8") as handle:
+        for count, sample in enumerate(records, start=1):
+            row = record_to_dict(sample, root)
+            record_from_dict(json.loads(json.dumps(row)), root, f"{path_jsonl}: record {count}")
+            handle.write(json.dumps(row, sort_keys=True) + "\n")
+    return count

@@ -1,0 +1,242 @@
+"""Scene-disjoint splits as the paper describes them, written as a JSON manifest.
+
+* ``evaluation``: whole scenes (paper: 150 held-out nuScenes scenes, i.e. the official val list),
+  disjoint from every other split; all their samples, in record order.
+* ``calibration``: the frozen-detector calibration split (Sec. 3.2, App. C: 256 samples from 37
+  scenes, no sample or scene overlap with evaluation). Its scenes are also held out of SFT and RL:
+  the paper calls it a *validation* split, and calibrating on memorised training samples would
+  bias the SFT reward percentiles upwards. Samples are drawn round-robin over its shuffled scenes,
+  so every calibration scene contributes.
+* ``sft_train``: all samples of the remaining scenes.
+* ``rl_prompts``: App. B "Round schedule": ``np.random.default_rng(seed).choice(pool, 1200,
+  replace=False)`` with seed 42 over the RL pool (record order), then split *by position* into
+  ``num_rounds`` disjoint subsets of 600 (:func:`round_prompts`). By default the RL pool is the SFT
+  training samples (SFT and RL share scenes): the paper requires only that RL and SFT scenes are
+  disjoint from evaluation, and the pool then is every sample not held out. ``rl_scenes=n`` holds
+  ``n`` further scenes out for RL only, when RL prompts must be new to the SFT model.
+
+Other random choices use independent streams ``default_rng([seed, k])`` so that changing, e.g., the
+calibration size never changes the RL draw. Samples the loader dropped (fewer than 6 future key
+frames) are counted in ``source_report``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+SPLIT_NAMES = ("sft_train", "rl_prompts", "calibration", "evaluation")
+PAPER_SPLIT_SIZES = {"eval_scenes": 150, "calib_scenes": 37, "calib_samples": 256, "rl_prompts": 1200,
+                     "num_rounds": 2}
+
+
+class SplitError(ValueError):
+    """Splits overlap, or sizes do not fit the data."""
+
+
+@dataclass
+class SplitManifest:
+    seed: int
+    sizes: dict
+    splits: dict  # name -> {"scenes": sorted scene ids, "samples": ordered sample ids}
+    sample_scene: dict  # sample id -> scene id, for every sample in a split
+    rl_shares_sft_scenes: bool = True
+    source_report: dict = field(default_factory=dict)
+
+    def samples(self, name: str) -> list[str]:
+        return list(self.splits[name]["samples"])
+
+    def scenes(self, name: str) -> list[str]:
+        return list(self.splits[name]["scenes"])
+
+    def summary(self) -> dict:
+        out = {name: {"scenes": len(s["scenes"]), "samples": len(s["samples"])} for name, s in self.splits.items()}
+        out["rounds"] = [len(round_prompts(self, k, self.sizes["num_rounds"]))
+                         for k in range(1, self.sizes["num_rounds"] + 1)]
+        out["rl_shares_sft_scenes"] = self.rl_shares_sft_scenes
+        out["source_report"] = self.source_report
+        return out
+
+    def to_dict(self) -> dict:
+        data = {"seed": self.seed, "sizes": self.sizes, "rl_shares_sft_scenes": self.rl_shares_sft_scenes,
+                "source_report": self.source_report, "splits": self.splits,
+                "rounds": [round_prompts(self, k, self.sizes["num_rounds"])
+                           for k in range(1, self.sizes["num_rounds"] + 1)],
+                "sample_scene": self.sample_scene}
+        return data
+
+    def save(self, path: str) -> None:
+        check_splits(self)
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w", encoding="utf-8") as handle:
+            json.dump(self.to_dict(), handle, indent=1)
+            handle.write("\n")
+
+    @classmethod
+    def load(cls, path: str) -> "SplitManifest":
+        with open(path, encoding="utf-8") as handle:
+            data = json.load(handle)
+        manifest = cls(seed=data["seed"], sizes=data["sizes"], splits=data["splits"],
+                       sample_scene=data["sample_scene"], rl_shares_sft_scenes=data["rl_shares_sft_scenes"],
+                       source_report=data.get("source_report", {}))
+        check_splits(manifest)
+        return manifest
+
+
+def _ids(record: Any) -> tuple[str, str]:
+    if isinstance(record, (tuple, list)):
+        return str(record[0]), str(record[1])
+    return record.sample_id, record.scene_id
+
+
+def _pick_scenes(candidates: Sequence[str], count: int, rng: np.random.Generator, what: str) -> list[str]:
+    if count > len(candidates):
+        raise SplitError(f"make_splits: {what} needs {count} scenes, only {len(candidates)} available")
+    return sorted(rng.choice(np.asarray(candidates, dtype=object), count, replace=False).tolist()) if count else []
+
+
+def _round_robin(by_scene: dict, scenes: Sequence[str], count: int, rng: np.random.Generator) -> list[str]:
+    """``count`` samples taken one per scene in turn from the scenes' shuffled samples."""
+    queues = [list(rng.permutation(np.asarray(by_scene[s], dtype=object))) for s in scenes]
+    available = sum(len(q) for q in queues)
+    if count > available:
+        raise SplitError(f"make_splits: calibration needs {count} samples, its scenes have {available}")
+    picked: list[str] = []
+    while len(picked) < count:
+        for queue in queues:
+            if queue and len(picked) < count:
+                picked.append(str(queue.pop(0)))
+    return picked
+
+
+def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str] = 150, calib_scenes: int = 37,
+                calib_samples: int = 256, rl_prompts: int = 1200, num_rounds: int = 2,
+                train_scenes: Sequence[str] | None = None, rl_scenes: int | None = None, seed: int = 42,
+                source_report: dict | None = None) -> SplitManifest:
+    """Build the four splits (module doc). ``records`` are samples (``.sample_id``, ``.scene_id``)
+    or ``(sample_id, scene_id)`` pairs. ``eval_scenes``: a count drawn from all scenes, or explicit
+    scene ids (nuScenes: the official val list). ``train_scenes``: restrict the non-evaluation
+    splits to these scenes (nuScenes: the official train list); default: every other scene."""
+    by_scene: dict[str, list[str]] = {}
+    order: list[str] = []
+    sample_scene: dict[str, str] = {}
+    for record in records:
+        sample_id, scene_id = _ids(record)
+        if sample_id in sample_scene:
+            raise SplitError(f"make_splits: duplicate sample id {sample_id!r}")
+        sample_scene[sample_id] = scene_id
+        by_scene.setdefault(scene_id, []).append(sample_id)
+        order.append(sample_id)
+    all_scenes = sorted(by_scene)
+    if rl_prompts % num_rounds:
+        raise SplitError(f"make_splits: {rl_prompts} RL prompts do not split into {num_rounds} equal rounds")
+
+    if isinstance(eval_scenes, int):
+        evaluation = _pick_scenes(all_scenes, eval_scenes, np.random.default_rng([seed, 0]), "evaluation")
+    else:
+        evaluation = sorted(set(eval_scenes) & set(by_scene))
+        missing = sorted(set(eval_scenes) - set(by_scene))
+        if missing and not evaluation:
+            raise SplitError(f"make_splits: none of the evaluation scenes are in the records (e.g. {missing[:3]})")
+        # e.g. v1.0-mini holds 2 of the 150 official val scenes: keep the ones present, say so.
+        source_report = {**(source_report or {}), "eval_scenes_not_in_records": len(missing)}
+    held = set(evaluation)
+    if train_scenes is None:
+        pool = [s for s in all_scenes if s not in held]
+    else:
+        overlap = sorted(set(train_scenes) & held)
+        if overlap:
+            raise SplitError(f"make_splits: train scenes overlap evaluation scenes: {overlap[:5]}")
+        pool = sorted(set(train_scenes) & set(by_scene))
+
+    calibration = _pick_scenes(pool, calib_scenes, np.random.default_rng([seed, 1]), "calibration")
+    calib_ids = _round_robin(by_scene, calibration, calib_samples, np.random.default_rng([seed, 2]))
+    rest = [s for s in pool if s not in set(calibration)]
+    rl_only = _pick_scenes(rest, rl_scenes, np.random.default_rng([seed, 3]), "RL") if rl_scenes else []
+    sft = [s for s in rest if s not in set(rl_only)]
+
+    def in_order(scenes: Sequence[str]) -> list[str]:
+        wanted = set(scenes)
+        return [sid for sid in order if sample_scene[sid] in wanted]
+
+    sft_ids = in_order(sft)
+    rl_pool = in_order(rl_only) if rl_scenes else sft_ids
+    if rl_prompts > len(rl_pool):
+        raise SplitError(f"make_splits: {rl_prompts} RL prompts requested, the RL pool has {len(rl_pool)} samples")
+    # App. B: the frozen prompt set, sampled without replacement with the split seed (42).
+    rl_ids = np.random.default_rng(seed).choice(np.asarray(rl_pool, dtype=object), rl_prompts,
+                                                replace=False).tolist()
+    splits = {
+        "sft_train": {"scenes": sft, "samples": sft_ids},
+        "rl_prompts": {"scenes": sorted({sample_scene[s] for s in rl_ids}), "samples": rl_ids},
+        "calibration": {"scenes": calibration, "samples": calib_ids},
+        "evaluation": {"scenes": evaluation, "samples": in_order(evaluation)},
+    }
+    used = {sid for split in splits.values() for sid in split["samples"]}
+    sizes = {"eval_scenes": len(evaluation), "calib_scenes": calib_scenes, "calib_samples": calib_samples,
+             "rl_prompts": rl_prompts, "num_rounds": num_rounds, "rl_scenes": rl_scenes or 0}
+    manifest = SplitManifest(seed=seed, sizes=sizes, splits=splits,
+                             sample_scene={sid: sample_scene[sid] for sid in order if sid in used},
+                             rl_shares_sft_scenes=not rl_scenes, source_report=dict(source_report or {}))
+    check_splits(manifest)
+    return manifest
+
+
+def round_prompts(manifest: SplitManifest, round_index: int, num_rounds: int = 2) -> list[str]:
+    """The RL prompt ids of round ``round_index`` (1-based, as ``+round=1``): the frozen prompt list
+    split by position into ``num_rounds`` equal parts (``num_rounds=1``: the whole set, as GRPO
+    uses it). The trainer shuffles within the round with its own seeded sampler."""
+    prompts = manifest.splits["rl_prompts"]["samples"]
+    if num_rounds < 1 or len(prompts) % num_rounds:
+        raise SplitError(f"round_prompts: {len(prompts)} prompts do not split into {num_rounds} equal rounds")
+    if not 1 <= round_index <= num_rounds:
+        raise SplitError(f"round_prompts: round_index must be in 1..{num_rounds}, got {round_index}")
+    size = len(prompts) // num_rounds
+    return list(prompts[(round_index - 1) * size: round_index * size])
+
+
+def check_splits(manifest: SplitManifest) -> None:
+    """Raise :class:`SplitError` naming the first violation: duplicate samples (so the position-split
+    rounds are disjoint too), a sample outside its split's scenes, evaluation scenes or samples
+    shared with another split, calibration shared with SFT/RL, RL scenes shared with SFT when
+    ``rl_shares_sft_scenes`` is False, or sizes that differ from ``manifest.sizes``."""
+    splits, scene_of = manifest.splits, manifest.sample_scene
+    missing = [n for n in SPLIT_NAMES if n not in splits]
+    if missing:
+        raise SplitError(f"check_splits: manifest lacks splits {missing}")
+    for name in SPLIT_NAMES:
+        samples, scenes = splits[name]["samples"], set(splits[name]["scenes"])
+        if len(set(samples)) != len(samples):
+            raise SplitError(f"check_splits: split {name!r} lists a sample twice")
+        for sid in samples:
+            if scene_of.get(sid) not in scenes:
+                raise SplitError(f"check_splits: sample {sid!r} of split {name!r} is not in its scenes")
+    scenes = {n: set(splits[n]["scenes"]) for n in SPLIT_NAMES}
+    samples = {n: set(splits[n]["samples"]) for n in SPLIT_NAMES}
+    pairs = [("evaluation", "sft_train"), ("evaluation", "rl_prompts"), ("evaluation", "calibration"),
+             ("calibration", "sft_train"), ("calibration", "rl_prompts")]
+    if not manifest.rl_shares_sft_scenes:
+        pairs.append(("rl_prompts", "sft_train"))
+    for a, b in pairs:
+        shared = sorted(scenes[a] & scenes[b])
+        if shared:
+            raise SplitError(f"check_splits: splits {a!r} and {b!r} share scenes {shared[:5]}")
+        shared = sorted(samples[a] & samples[b])
+        if shared:
+            raise SplitError(f"check_splits: splits {a!r} and {b!r} share samples {shared[:5]}")
+    sizes = manifest.sizes
+    expected = {"rl_prompts": sizes["rl_prompts"], "calibration": sizes["calib_samples"]}
+    for name, count in expected.items():
+        if len(splits[name]["samples"]) != count:
+            raise SplitError(f"check_splits: split {name!r} has {len(splits[name]['samples'])} samples, "
+                             f"expected {count}")
+    if len(scenes["calibration"]) != sizes["calib_scenes"]:
+        raise SplitError(f"check_splits: calibration has {len(scenes['calibration'])} scenes, "
+                         f"expected {sizes['calib_scenes']}")
+    if sizes["rl_prompts"] % sizes["num_rounds"]:
+        raise SplitError(f"check_splits: {sizes['rl_prompts']} RL prompts do not split into "
+                         f"{sizes['num_rounds']} equal rounds")
