@@ -6,6 +6,8 @@
   read back from rendered pixels only (lane-marking columns at fixed rows, the stop line's and
   the obstacle's rows), never from ``meta``, so a gap between the two fits is information the
   image carries and the history does not.
+
+Meant for synthetic samples: the design matrix assumes every sample has the same history length.
 """
 
 from __future__ import annotations

@@ -1,0 +1,92 @@
+"""Record schema: JSONL round trip and one clear error (row + field) per bad input."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from recipe.fire_vla.data.records import DrivingSample, RecordError, load_records, write_records
+
+FUTURE = [[2.0, 0.0], [4.0, 0.0], [6.0, 0.1], [8.0, 0.3], [10.0, 0.6], [12.0, 1.0]]
+HISTORY = [{"t": -1.0, "x": -8.0, "y": 0.0, "v": 4.0}, {"t": -0.5, "x": -2.0, "y": 0.0},
+           {"t": 0.0, "x": 0.0, "y": 0.0, "v": 4.0, "a": 0.0, "yaw_rate": 0.01}]
+
+
+def _sample(sample_id="s0", image=None):
+    return DrivingSample(sample_id=sample_id, scene_id="scene-a", image=image or Image.new("RGB", (28, 28)),
+                         history=[dict(h) for h in HISTORY], future=np.array(FUTURE), meta={"k": 1})
+
+
+def _good_row(tmp_path, sample_id="s0"):
+    (tmp_path / "img.png").write_bytes(b"")  # existence is what the loader checks
+    return {"sample_id": sample_id, "scene_id": "scene-a", "image": "img.png", "history": HISTORY,
+            "future": FUTURE, "meta": {}}
+
+
+def _write_rows(tmp_path, rows):
+    path = tmp_path / "records.jsonl"
+    path.write_text("".join((r if isinstance(r, str) else json.dumps(r)) + "\n" for r in rows))
+    return str(path)
+
+
+def test_round_trip_writes_relative_image_paths(tmp_path):
+    count = write_records([_sample("s0"), _sample("s1")], str(tmp_path / "records.jsonl"))
+    assert count == 2
+    row = json.loads((tmp_path / "records.jsonl").read_text().splitlines()[1])
+    assert row["image"] == "images/s1.png"  # relative to the dataset dir
+    loaded = load_records(str(tmp_path / "records.jsonl"))
+    assert [r.sample_id for r in loaded] == ["s0", "s1"]
+    assert loaded[1].image == str(tmp_path / "images" / "s1.png")
+    np.testing.assert_array_equal(loaded[0].future, np.array(FUTURE))
+    assert loaded[0].history[1] == {"t": -0.5, "x": -2.0, "y": 0.0}  # optional fields stay absent
+    assert loaded[0].current["yaw_rate"] == 0.01
+    assert loaded[0].load_image().size == (28, 28)
+
+
+def test_negative_zero_is_written_as_zero(tmp_path):
+    sample = _sample()
+    sample.future = np.array(FUTURE) * [1.0, -1.0]  # -0.0 in the first two waypoints
+    write_records([sample], str(tmp_path / "records.jsonl"))
+    assert "-0.0" not in (tmp_path / "records.jsonl").read_text()
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("future", FUTURE[:5], "field 'future' must have 6 waypoints, got 5"),
+    ("future", [[1.0, 2.0, 3.0]] * 6, "field 'future' must be a list of [x, y] pairs"),
+    ("future", FUTURE[:5] + [[float("nan"), 0.0]], "field 'future' contains non-finite values"),
+    ("history", HISTORY[:2] + [{"t": 0.0, "x": float("inf"), "y": 0.0}], "field 'history[2].x' is not finite"),
+    ("history", HISTORY[:2], "must end with the current state t=0"),
+    ("history", [HISTORY[1], HISTORY[0], HISTORY[2]], "times must increase strictly"),
+    ("history", HISTORY[:2] + [{"t": 0.0, "x": 0.0}], "field 'history[2].y' is missing"),
+    ("history", HISTORY[:2] + [{"t": 0.0, "x": 0.0, "y": 0.0, "speed": 3}], "unknown keys ['speed']"),
+    ("image", "missing.png", "field 'image': file not found"),
+    ("scene_id", "", "field 'scene_id' must be a non-empty string"),
+])
+def test_bad_row_names_row_and_field(tmp_path, field, value, message):
+    bad = _good_row(tmp_path, "s1")
+    bad[field] = value
+    # json.dumps writes NaN/Infinity literals, which json.loads reads back: the loader must catch them.
+    path = _write_rows(tmp_path, [_good_row(tmp_path, "s0"), bad])
+    with pytest.raises(RecordError) as err:
+        load_records(path)
+    assert "row 2" in str(err.value)
+    assert message in str(err.value)
+
+
+def test_missing_field_duplicate_id_and_bad_json(tmp_path):
+    row = _good_row(tmp_path)
+    del row["future"]
+    with pytest.raises(RecordError, match=r"row 1: field 'future' is missing"):
+        load_records(_write_rows(tmp_path, [row]))
+    with pytest.raises(RecordError, match=r"row 2: field 'sample_id' 's0' duplicates row 1"):
+        load_records(_write_rows(tmp_path, [_good_row(tmp_path), _good_row(tmp_path)]))
+    with pytest.raises(RecordError, match=r"row 2: invalid JSON"):
+        load_records(_write_rows(tmp_path, [_good_row(tmp_path), "{not json"]))
+
+
+def test_write_refuses_a_bad_sample(tmp_path):
+    sample = _sample()
+    sample.future = np.array(FUTURE[:4])
+    with pytest.raises(RecordError, match=r"record 1: field 'future' must have 6 waypoints, got 4"):
+        write_records([sample], str(tmp_path / "records.jsonl"))
