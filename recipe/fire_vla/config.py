@@ -39,8 +39,7 @@ class DataConfig:
     root: str = ""                      # dataset dir; synthetic: generated under the run dir
     num_scenes: int = 40                # synthetic generator size
     samples_per_scene: int = 12
-    image_width: int = 112
-    image_height: int = 112
+    image_size: int = 112               # square, a multiple of 28 (patch 14 x merge 2)
     rl_prompts: int = 1200              # App. B: 1,200 prompts, seed 42
     calib_samples: int = 256            # Sec. 3.2: 256 samples from 37 scenes
     calib_scenes: int = 37

@@ -7,7 +7,7 @@ from typing import Sequence
 
 from ..sequences import Sampling
 from .actor import ActorWorker
-from .dist import free_port, init_ray
+from .dist import free_port, init_ray, resolve_device
 from .teacher import TeacherWorker
 
 
@@ -25,7 +25,7 @@ class WorkerGroup:
         import ray
 
         self.world_size = cfg["trainer"]["world_size"]
-        gpu = cfg["device"] == "cuda"
+        gpu = resolve_device(cfg["trainer"]["device"]) == "cuda"
         n_roles = self.world_size + (1 if teacher_path else 0)
         cfg = {**cfg, "threads_per_worker": max(1, (os.cpu_count() or 1) // n_roles)}
         init_ray(num_cpus=max(n_roles, os.cpu_count() or 1), object_store_mb=cfg["trainer"]["object_store_mb"])

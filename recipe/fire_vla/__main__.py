@@ -1,0 +1,43 @@
+"""Hydra entry: ``python -m recipe.fire_vla [stage=sft] [algorithm=grpo] [+round=k] key=value ...``.
+
+* ``stage=sft``                      the common initial checkpoint (run_dir/sft/model)
+* ``algorithm=grpo``                 the standard GRPO baseline (run_dir/grpo)
+* ``+round=k`` (algorithm=fire)      FIRE-VLA round k (run_dir/fire/round{k})
+"""
+
+from __future__ import annotations
+
+import json
+
+import hydra
+from omegaconf import DictConfig
+
+from .config import register_configs
+
+register_configs()
+
+
+def run(cfg: DictConfig) -> dict:
+    from .pipeline import RunLayout, as_dict, rl_job, run_sft_stage, write_resolved_config
+    from .trainer import Trainer
+
+    c = as_dict(cfg)
+    layout = RunLayout(c["run_dir"])
+    if c["stage"] == "sft":
+        write_resolved_config(c, layout.sft)
+        return run_sft_stage(c, layout)
+    if c["stage"] != "rl":
+        raise ValueError(f"stage: expected 'sft' or 'rl', got {c['stage']!r}")
+    job = rl_job(c, layout)
+    write_resolved_config(c, job.out_dir)
+    return Trainer(c, job).run()
+
+
+@hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)
+def main(cfg: DictConfig) -> None:
+    summary = run(cfg)
+    print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Run-directory conventions and the stages that feed the trainer: data, base model, SFT, jobs.
+
+Everything a run writes lives under ``run_dir``::
+
+    data/                 dataset (records.jsonl, images/) + splits.json  (synthetic: generated)
+    base_model/           tiny random Qwen2.5-VL (model.name=tiny) built offline
+    sft/model/            the common initial checkpoint (merged HF dir)
+    grpo/                 the GRPO baseline job (checkpoints/, model/, metrics.jsonl, done.json)
+    fire/round1/, ...     FIRE-VLA rounds; round k starts from fire/round{k-1}/model
+    eval/, report/        evaluation records and the report
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from .config import round_index
+from .data import prompts
+from .data.records import load_records
+from .data.splits import SplitManifest, make_splits, round_prompts
+from .trainer import Job
+
+
+class RunLayout:
+    def __init__(self, run_dir: str | Path):
+        self.root = Path(run_dir)
+
+    data = property(lambda self: self.root / "data")
+    base_model = property(lambda self: self.root / "base_model")
+    sft = property(lambda self: self.root / "sft")
+    grpo = property(lambda self: self.root / "grpo")
+    eval = property(lambda self: self.root / "eval")
+    report = property(lambda self: self.root / "report")
+
+    def fire_round(self, k: int) -> Path:
+        return self.root / "fire" / f"round{k}"
+
+    def merged(self, job_dir: Path) -> Path:
+        return job_dir / "model"
+
+
+def as_dict(cfg) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+
+
+def split_sizes(cfg: dict) -> dict:
+    d = cfg["data"]
+    return {"eval_scenes": d["eval_scenes"], "calib_scenes": d["calib_scenes"],
+            "calib_samples": d["calib_samples"], "rl_prompts": d["rl_prompts"], "num_rounds": cfg["rounds"]}
+
+
+def prepare_data(cfg: dict, layout: RunLayout):
+    """``(records by id, manifest)``; generates the synthetic dataset on first use."""
+    d = cfg["data"]
+    if d["name"] == "synthetic":
+        root = Path(d["root"]) if d["root"] else layout.data
+        if not (root / "records.jsonl").exists():
+            from .data.synthetic import SyntheticConfig, write_dataset
+
+            summary = write_dataset(str(root), d["num_scenes"], seed=cfg["trainer"]["seed"],
+                                    cfg=SyntheticConfig(samples_per_scene=d["samples_per_scene"],
+                                                        image_size=d["image_size"]),
+                                    split_sizes=split_sizes(cfg))
+            print(f"synthetic dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
+        records = load_records(str(root / "records.jsonl"), str(root))
+        manifest = SplitManifest.load(str(root / "splits.json"))
+    elif d["name"] == "nuscenes":
+        from .data.nuscenes import load_nuscenes
+
+        records, report = load_nuscenes(d["root"])
+        path = layout.data / "splits.json"
+        if path.exists():
+            manifest = SplitManifest.load(str(path))
+        else:
+            manifest = make_splits(records, seed=d["split_seed"], source_report=report, **split_sizes(cfg))
+            manifest.save(str(path))
+    else:
+        raise ValueError(f"data.name: expected 'synthetic' or 'nuscenes', got {d['name']!r}")
+    return {r.sample_id: r for r in records}, manifest
+
+
+def prepare_base_model(cfg: dict, layout: RunLayout, records: dict) -> str:
+    """HF dir of the model SFT starts from: the tiny random model, or ``model.path``."""
+    m = cfg["model"]
+    if m["name"] != "tiny":
+        if not m["path"]:
+            raise ValueError(f"model.path: required for model.name={m['name']} (a local HF directory)")
+        return m["path"]
+    if not (layout.base_model / "config.json").exists():
+        from .model import build_tiny_model
+
+        build_tiny_model(layout.base_model, prompts.text_corpus(records.values()), seed=m["seed"],
+                         vocab_size=m["tiny_vocab_size"], hidden=m["tiny_hidden"], layers=m["tiny_layers"],
+                         heads=m["tiny_heads"], kv_heads=m["tiny_kv_heads"], vision_depth=m["tiny_vision_depth"],
+                         vision_hidden=m["tiny_vision_hidden"], max_pixels=m["max_pixels"],
+                         min_pixels=m["min_pixels"])
+    return str(layout.base_model)
+
+
+def run_sft_stage(cfg: dict, layout: RunLayout) -> dict:
+    from .sft import run_sft
+
+    records, manifest = prepare_data(cfg, layout)
+    base = prepare_base_model(cfg, layout, records)
+    train = [records[i] for i in manifest.samples("sft_train")]
+    held_out = [records[i] for i in manifest.samples("calibration")]
+    return run_sft(cfg, base, layout.sft, train, held_out, prompts.student_context, prompts.sft_target)
+
+
+def _sft_model(cfg: dict, layout: RunLayout) -> str:
+    if cfg["model"]["path"] and cfg["model"]["name"] == "tiny":
+        return cfg["model"]["path"]
+    path = layout.merged(layout.sft)
+    if not (path / "config.json").exists():
+        raise FileNotFoundError(f"no SFT checkpoint at {path}: run `python -m recipe.fire_vla stage=sft "
+                                f"run_dir={layout.root}` first, or set model.path")
+    return str(path)
+
+
+def rl_job(cfg: dict, layout: RunLayout) -> Job:
+    """The GRPO baseline (all RL prompts, one shuffle) or FIRE-VLA round k (its prompt subset,
+    starting from round k-1's merged weights with a teacher frozen from the same weights)."""
+    records, manifest = prepare_data(cfg, layout)
+    alg = cfg["algorithm"]["name"]
+    seed = cfg["trainer"]["seed"]
+    if alg == "grpo":
+        if cfg.get("round"):
+            raise ValueError("algorithm=grpo runs continuously; drop `+round=` (App. B: one 150-update run)")
+        ids = manifest.samples("rl_prompts")
+        return Job("grpo", layout.grpo, [records[i] for i in ids], _sft_model(cfg, layout), None, seed,
+                   prompts.student_context, _teacher_builder, {"algorithm": "grpo"})
+    if alg != "fire":
+        raise ValueError(f"algorithm.name: expected 'fire' or 'grpo', got {alg!r}")
+    k = round_index(cfg) or 1
+    ids = round_prompts(manifest, k, cfg["rounds"])
+    if k == 1:
+        init = _sft_model(cfg, layout)
+    else:
+        init = cfg["model"]["path"] if cfg["model"]["name"] != "tiny" and cfg["model"]["path"] else \
+            str(layout.merged(layout.fire_round(k - 1)))
+        if not (Path(init) / "config.json").exists():
+            raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init}")
+    # Round-start teacher: the frozen copy of the same weights the student starts from.
+    return Job(f"fire/round{k}", layout.fire_round(k), [records[i] for i in ids], init, init, seed + k,
+               prompts.student_context, _teacher_builder, {"algorithm": "fire", "round": k})
+
+
+def _teacher_builder(student_messages, sample):
+    return prompts.teacher_context(sample, student_messages)
+
+
+def write_resolved_config(cfg: dict, out_dir: Path) -> None:
+    from .checkpoint import atomic_write_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out_dir / "config.json", cfg)
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
