@@ -1,0 +1,1 @@
+"""FIRE-VLA recipe."""

@@ -1,0 +1,444 @@
+"""Checkpoints: atomic writes, sharded training state, resume, and the merged HF export.
+
+Layout of one training checkpoint (`root/step_000004/`)::
+
+    dcp/            torch.distributed.checkpoint shards (each rank writes its own) + .metadata
+    scheduler.pt    LR scheduler state (rank 0)
+    extra.json      trainer state: update count, sampler position, metrics so far (rank 0)
+    rng/rank_00000.json   each rank's torch / numpy / python (/ cuda) RNG states
+    meta.json       written last: a directory without it is incomplete and ignored
+
+Every rank writes into the same staging directory `step_000004.tmp`; rank 0 renames it to the final
+name only after all shards are on disk, so a kill at any moment leaves either a complete checkpoint
+or no checkpoint of that step. Assumes all ranks see one shared filesystem.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import logging
+import os
+import random
+import re
+import shutil
+import time
+import warnings
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_state_dict,
+    set_state_dict,
+)
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+META_FILE = "meta.json"
+_STEP_DIR = re.compile(r"^step_(\d+)$")
+_LEFTOVER_DIR = re.compile(r"^step_\d+\.(tmp|old-\d+)$")  # staging / moved-aside dirs of a killed save
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """fsync a directory (or file) so that a rename inside it survives a power loss."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` so that readers see the old file or the whole new one, never a part."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> None:
+    atomic_write_bytes(path, text.encode(encoding))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Atomic JSON write; a non-JSON value fails before anything touches the disk."""
+    try:
+        text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=True)
+    except TypeError as e:
+        raise ValueError(f"atomic_write_json({path}): object is not JSON-serialisable: {e}") from e
+    atomic_write_text(path, text + "\n")
+
+
+def _fsync_tree(root: Path) -> None:
+    for dirpath, _dirnames, filenames in os.walk(root):
+        for name in filenames:
+            fsync_dir(os.path.join(dirpath, name))  # an O_RDONLY fsync works for files too
+        fsync_dir(dirpath)
+
+
+def _publish_dir(staging: Path, final: Path) -> None:
+    """fsync `staging` and rename it to `final`, replacing an existing `final`.
+
+    rename(2) cannot replace a non-empty directory, so an existing one is first moved aside and
+    deleted only after the new one is in place.
+    """
+    _fsync_tree(staging)
+    old = final.with_name(f"{final.name}.old-{os.getpid()}")
+    if final.exists():
+        os.replace(final, old)
+    os.replace(staging, final)
+    fsync_dir(final.parent)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+@contextlib.contextmanager
+def atomic_dir(final_dir: str | os.PathLike) -> Iterator[Path]:
+    """Yield a staging directory `<final_dir>.tmp-<pid>`; publish it as `final_dir` on success.
+
+    On an exception the staging directory is removed and an existing `final_dir` is left untouched.
+    """
+    final = Path(final_dir)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    try:
+        yield staging
+        _publish_dir(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+# --------------------------------------------------------------------------- RNG state
+
+
+def capture_rng_state() -> dict:
+    """This process's torch / numpy / python (and current CUDA device) RNG states, JSON-ready."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state().tolist(),
+        "numpy": {
+            "name": np_state[0],
+            "keys": np_state[1].tolist(),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": [py_version, list(py_internal), py_gauss],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state().tolist()
+    return state
+
+
+def restore_rng_state(state: Mapping) -> None:
+    """Inverse of `capture_rng_state`."""
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    n = state["numpy"]
+    np.random.set_state(
+        (n["name"], np.array(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
+    py_version, py_internal, py_gauss = state["python"]
+    random.setstate((py_version, tuple(py_internal), py_gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(torch.tensor(state["cuda"], dtype=torch.uint8))
+
+
+# --------------------------------------------------------------------------- sharded training state
+
+
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+def _barrier() -> None:
+    if _distributed():
+        dist.barrier()
+
+
+@contextlib.contextmanager
+def _single_process_quiet() -> Iterator[None]:
+    """DCP warns on every call without a process group; single-process use is intended here."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled")
+        yield
+
+
+def _rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]:
+    actual = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
+    if (rank is not None and rank != actual[0]) or (world_size is not None and world_size != actual[1]):
+        raise ValueError(f"rank/world_size {rank}/{world_size} disagree with the process group {actual}")
+    return actual
+
+
+def step_dir(root: str | os.PathLike, step: int) -> Path:
+    return Path(root) / f"step_{step:06d}"
+
+
+def is_complete(path: str | os.PathLike) -> bool:
+    """A checkpoint is complete exactly when its meta.json exists (written last)."""
+    return (Path(path) / META_FILE).is_file()
+
+
+def list_checkpoints(root: str | os.PathLike) -> list[tuple[int, Path]]:
+    """Complete checkpoints under `root` as (step, path), oldest first."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    found = []
+    for child in root.iterdir():
+        match = _STEP_DIR.match(child.name)
+        if match and child.is_dir() and is_complete(child):
+            found.append((int(match.group(1)), child))
+    return sorted(found)
+
+
+def latest_checkpoint(root: str | os.PathLike) -> Path | None:
+    """Newest complete checkpoint under `root`, or None."""
+    found = list_checkpoints(root)
+    return found[-1][1] if found else None
+
+
+def _prune(root: Path, step: int, keep: int | None) -> None:
+    """Rank 0, after publishing `step`: drop stale staging dirs, newer (abandoned) and surplus checkpoints.
+
+    A checkpoint with a step above the one just written belongs to a run that was abandoned (started
+    with resume='never' or from an older path); left in place, resume='auto' would pick it up later.
+    """
+    for child in root.iterdir():
+        if _LEFTOVER_DIR.match(child.name) or (_STEP_DIR.match(child.name) and not is_complete(child)):
+            shutil.rmtree(child, ignore_errors=True)
+    complete = list_checkpoints(root)
+    newer = [path for s, path in complete if s > step]
+    older = [path for s, path in complete if s <= step]
+    surplus = older[:-keep] if keep is not None else []
+    for path in newer + surplus:
+        shutil.rmtree(path)
+    if newer or surplus:
+        fsync_dir(root)
+
+
+def save_training_state(
+    root: str | os.PathLike,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    extra: Mapping | None = None,
+    rank: int | None = None,
+    world_size: int | None = None,
+    keep: int | None = 3,
+) -> Path:
+    """Write `root/step_{step:06d}` (collective: call on every rank). Returns the checkpoint path.
+
+    Model + optimizer go through `get_state_dict` + `dcp.save` (each rank writes its own FSDP2
+    shard; a plain module without a process group works too). `extra` must be JSON-serialisable
+    (rank 0's copy is written). `keep`: number of newest checkpoints kept (None keeps all).
+    """
+    if not isinstance(step, int) or step < 0:
+        raise ValueError(f"save_training_state: step must be an int >= 0, got {step!r}")
+    if keep is not None and keep < 1:
+        raise ValueError(f"save_training_state: keep must be >= 1 or None, got {keep!r}")
+    rank, world_size = _rank_and_world(rank, world_size)
+    root = Path(root)
+    final = step_dir(root, step)
+    staging = final.with_name(final.name + ".tmp")
+    try:  # every rank checks its copy, so a bad `extra` fails everywhere before any collective
+        extra_text = json.dumps(dict(extra or {}), indent=2, sort_keys=True)
+    except TypeError as e:
+        raise ValueError(f"save_training_state: extra is not JSON-serialisable: {e}") from e
+    if rank == 0:
+        root.mkdir(parents=True, exist_ok=True)
+        if staging.exists():  # left by a run killed while saving this step
+            shutil.rmtree(staging)
+        (staging / "rng").mkdir(parents=True)
+    _barrier()
+
+    model_sd, optim_sd = get_state_dict(model, optimizer)
+    with _single_process_quiet():
+        dcp.save({"model": model_sd, "optim": optim_sd}, checkpoint_id=staging / "dcp", no_dist=not _distributed())
+    atomic_write_json(staging / "rng" / f"rank_{rank:05d}.json", capture_rng_state())
+    _barrier()
+
+    if rank == 0:
+        buffer = io.BytesIO()
+        torch.save(scheduler.state_dict() if scheduler is not None else None, buffer)
+        atomic_write_bytes(staging / "scheduler.pt", buffer.getvalue())
+        atomic_write_text(staging / "extra.json", extra_text + "\n")
+        meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
+        atomic_write_json(staging / META_FILE, meta)
+        _publish_dir(staging, final)
+        _prune(root, step, keep)
+    _barrier()  # nobody returns before the checkpoint is published
+    return final
+
+
+def load_training_state(
+    path: str | os.PathLike,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    restore_rng: bool = True,
+) -> dict:
+    """Load a checkpoint written by `save_training_state` (collective). Returns its `extra` dict.
+
+    The model must be built (and sharded) the same way as when saving; DCP reshards when the world
+    size changed. This rank's RNG states are restored when the checkpoint has a file for this rank.
+    """
+    path = Path(path)
+    if not is_complete(path):
+        raise ValueError(f"load_training_state: {path} is not a complete checkpoint (no {META_FILE})")
+    meta = json.loads((path / META_FILE).read_text())
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"load_training_state: {path} has format {meta.get('format')}, expected {CHECKPOINT_FORMAT}")
+    rank, world_size = _rank_and_world(None, None)
+
+    model_sd, optim_sd = get_state_dict(model, optimizer)
+    state = {"model": model_sd, "optim": optim_sd}
+    with _single_process_quiet():
+        dcp.load(state, checkpoint_id=path / "dcp", no_dist=not _distributed())
+    set_state_dict(model, optimizer, model_state_dict=state["model"], optim_state_dict=state["optim"])
+
+    scheduler_state = torch.load(path / "scheduler.pt", weights_only=True)
+    if scheduler is not None and scheduler_state is not None:
+        scheduler.load_state_dict(scheduler_state)
+    rng_file = path / "rng" / f"rank_{rank:05d}.json"
+    if restore_rng and rng_file.is_file():
+        restore_rng_state(json.loads(rng_file.read_text()))
+    elif restore_rng:
+        log.warning("checkpoint %s has no RNG state for rank %d (saved with world size %s)", path, rank, meta["world_size"])
+    if meta["world_size"] != world_size:
+        log.warning("resuming %s saved with world size %s on world size %s", path, meta["world_size"], world_size)
+    return json.loads((path / "extra.json").read_text())
+
+
+def resolve_resume(root: str | os.PathLike, resume: str) -> Path | None:
+    """'auto' -> newest complete checkpoint under `root` (None if there is none); 'never' -> None;
+    anything else is a checkpoint path, which must be complete."""
+    if resume == "auto":
+        return latest_checkpoint(root)
+    if resume == "never":
+        return None
+    path = Path(resume)
+    if not is_complete(path):
+        raise ValueError(f"resume={resume!r}: not a complete checkpoint (missing {path / META_FILE})")
+    return path
+
+
+# --------------------------------------------------------------------------- merged HF export
+
+
+def full_model_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Unsharded model weights on CPU, on rank 0 only (other ranks get {}). Collective for FSDP2."""
+    options = StateDictOptions(full_state_dict=True, cpu_offload=True)
+    return get_model_state_dict(model, options=options)
+
+
+def _alias_tied_weights(model: torch.nn.Module, state_dict: dict[str, torch.Tensor]) -> None:
+    """Make tied weights share one tensor again (the full gather copies them apart), so that
+    `save_pretrained` writes each once; they must hold equal values."""
+    for target, source in (getattr(model, "all_tied_weights_keys", None) or {}).items():
+        if target in state_dict and source in state_dict:
+            if not torch.equal(state_dict[target], state_dict[source]):
+                raise ValueError(f"save_merged_hf: tied weights {target} and {source} differ")
+            state_dict[target] = state_dict[source]
+
+
+def save_merged_hf(
+    model: torch.nn.Module,
+    out_dir: str | os.PathLike,
+    config_source: Any = None,
+    processor: Any = None,
+    rank: int | None = None,
+) -> Path | None:
+    """Write a loadable HF directory (config, generation config, safetensors, processor files).
+
+    Collective for FSDP2 models (the full state dict is gathered); rank 0 writes `out_dir`
+    atomically. `config_source`: a `PretrainedConfig` or an HF directory whose config replaces
+    `model.config` in the export. Returns `out_dir` on rank 0, None elsewhere.
+    """
+    if not hasattr(model, "save_pretrained") or not hasattr(model, "config"):
+        raise ValueError(f"save_merged_hf: {type(model).__name__} is not a transformers PreTrainedModel")
+    rank, _world_size = _rank_and_world(rank, None)
+    state_dict = full_model_state_dict(model)
+    if rank == 0:
+        _alias_tied_weights(model, state_dict)
+        config = model.config
+        if config_source is not None:
+            from transformers import AutoConfig
+
+            config = config_source if not isinstance(config_source, (str, os.PathLike)) else AutoConfig.from_pretrained(config_source)
+        saved_config, model.config = model.config, config
+        try:
+            with atomic_dir(out_dir) as staging:
+                model.save_pretrained(staging, state_dict=state_dict)
+                if processor is not None:
+                    processor.save_pretrained(staging)
+        finally:
+            model.config = saved_config
+    _barrier()
+    return Path(out_dir) if rank == 0 else None
+
+
+# --------------------------------------------------------------------------- hashes
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def tensors_hash(tensors: Mapping[str, torch.Tensor]) -> str:
+    """sha256 over (name, dtype, shape, raw bytes) of each tensor, names sorted: independent of file
+    layout, sharding into files and metadata."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        header = f"{name}|{tensor.dtype}|{tuple(tensor.shape)}\n"
+        digest.update(header.encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def dir_weights_hash(directory: str | os.PathLike) -> str:
+    """`tensors_hash` of all tensors in the `*.safetensors` files of an HF directory."""
+    from safetensors.torch import load_file
+
+    files = sorted(Path(directory).glob("*.safetensors"))
+    if not files:
+        raise ValueError(f"dir_weights_hash: no *.safetensors files in {directory}")
+    tensors: dict[str, torch.Tensor] = {}
+    for file in files:
+        for name, tensor in load_file(file).items():
+            if name in tensors:
+                raise ValueError(f"dir_weights_hash: tensor {name} appears in two files of {directory}")
+            tensors[name] = tensor
+    return tensors_hash(tensors)

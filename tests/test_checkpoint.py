@@ -1,0 +1,364 @@
+"""Checkpoints: atomic writes, save/resume round trips (plain and FSDP2), merged HF export, hashes."""
+
+import hashlib
+import json
+import os
+import random
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import save_file
+
+from recipe.fire_vla import checkpoint as ckpt
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+def test_atomic_write_bytes_failed_replace_keeps_old_file(tmp_path, monkeypatch):
+    target = tmp_path / "state.bin"
+    ckpt.atomic_write_bytes(target, b"old")
+
+    def crash(src, dst):
+        raise OSError("simulated crash before rename")
+
+    monkeypatch.setattr(ckpt.os, "replace", crash)
+    with pytest.raises(OSError, match="simulated crash"):
+        ckpt.atomic_write_bytes(target, b"new and longer")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state.bin"]  # no temp file left
+
+
+def test_atomic_write_json_and_text(tmp_path):
+    ckpt.atomic_write_json(tmp_path / "a.json", {"b": 1, "a": [0.5]})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"a": [0.5], "b": 1}
+    with pytest.raises(ValueError, match="not JSON-serialisable"):
+        ckpt.atomic_write_json(tmp_path / "a.json", {"x": object()})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"a": [0.5], "b": 1}
+    ckpt.atomic_write_text(tmp_path / "t.txt", "héllo")
+    assert (tmp_path / "t.txt").read_bytes() == "héllo".encode()
+
+
+def test_atomic_dir_exception_keeps_old_dir(tmp_path):
+    final = tmp_path / "hf"
+    with ckpt.atomic_dir(final) as staging:
+        assert staging.name == f"hf.tmp-{os.getpid()}"
+        (staging / "w.txt").write_text("v1")
+    with pytest.raises(RuntimeError, match="mid-write"):
+        with ckpt.atomic_dir(final) as staging:
+            (staging / "w.txt").write_text("v2 partial")
+            raise RuntimeError("mid-write")
+    assert (final / "w.txt").read_text() == "v1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hf"]
+
+
+def test_atomic_dir_replaces_existing_dir(tmp_path):
+    final = tmp_path / "hf"
+    with ckpt.atomic_dir(final) as staging:
+        (staging / "old_only.txt").write_text("x")
+    with ckpt.atomic_dir(final) as staging:
+        (staging / "w.txt").write_text("v2")
+    assert sorted(p.name for p in final.iterdir()) == ["w.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hf"]
+
+
+# --------------------------------------------------------------------------- plain-module round trips
+
+
+def _make(seed):
+    torch.manual_seed(seed)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=1e-2)
+    # warm-up then decay, so that a wrong scheduler position changes the result
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / 3) * 0.9**s)
+    return model, optimizer, scheduler
+
+
+def _train_step(model, optimizer, scheduler):
+    # Data comes from the global RNGs, so a resume must also restore them to match exactly.
+    x = torch.randn(5, 4) * (1 + np.random.rand()) + random.random()
+    loss = (model(x) ** 2).mean()
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    scheduler.step()
+
+
+def _seed_all(seed):
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _params(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_round_trip_plain_module(tmp_path):
+    model, opt, sched = _make(0)
+    _seed_all(1)
+    for _ in range(3):
+        _train_step(model, opt, sched)
+    path = ckpt.save_training_state(tmp_path, 3, model, opt, sched, extra={"update": 3, "sampler": 15})
+    assert path == tmp_path / "step_000003" and ckpt.is_complete(path)
+    saved_params, saved_lr = _params(model), sched.get_last_lr()
+    saved_moments = {k: {n: t.clone() for n, t in s.items()} for k, s in opt.state_dict()["state"].items()}
+    _train_step(model, opt, sched)
+    reference = _params(model)
+
+    model2, opt2, sched2 = _make(123)  # different init: everything must come from the checkpoint
+    _seed_all(999)
+    extra = ckpt.load_training_state(path, model2, opt2, sched2)
+    assert extra == {"update": 3, "sampler": 15}
+    _assert_same(_params(model2), saved_params)
+    assert sched2.get_last_lr() == saved_lr and sched2.last_epoch == 3
+    state2 = opt2.state_dict()["state"]
+    for k, moments in saved_moments.items():
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(state2[k][name], moments[name]), (k, name)
+    _train_step(model2, opt2, sched2)
+    _assert_same(_params(model2), reference)
+
+
+def test_killed_run_resumes_from_last_complete_checkpoint(tmp_path):
+    model, opt, sched = _make(0)
+    _seed_all(1)
+    for step in range(1, 6):
+        _train_step(model, opt, sched)
+        if step % 2 == 0:
+            ckpt.save_training_state(tmp_path, step, model, opt, sched, extra={"update": step}, keep=None)
+    uninterrupted = _params(model)
+    # The kill hit while step 6 was being written: staging dir and a final-named dir without meta.json.
+    (tmp_path / "step_000006.tmp" / "dcp").mkdir(parents=True)
+    (tmp_path / "step_000006" / "dcp").mkdir(parents=True)
+    (tmp_path / "step_000004.old-123").mkdir()  # killed between the two renames of a replace
+    assert ckpt.latest_checkpoint(tmp_path) == tmp_path / "step_000004"
+    path = ckpt.resolve_resume(tmp_path, "auto")
+    assert path == tmp_path / "step_000004"
+
+    model2, opt2, sched2 = _make(7)
+    extra = ckpt.load_training_state(path, model2, opt2, sched2)
+    for _step in range(extra["update"] + 1, 6):
+        _train_step(model2, opt2, sched2)
+    _assert_same(_params(model2), uninterrupted)
+    # The next save of step 6 replaces the incomplete leftovers.
+    _train_step(model2, opt2, sched2)
+    ckpt.save_training_state(tmp_path, 6, model2, opt2, sched2, extra={"update": 6}, keep=None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000002", "step_000004", "step_000006"]
+    assert ckpt.latest_checkpoint(tmp_path) == tmp_path / "step_000006"
+
+
+def test_keep_prunes_oldest_and_abandoned_newer(tmp_path):
+    model, opt, sched = _make(0)
+    for step in (1, 2, 3):
+        ckpt.save_training_state(tmp_path, step, model, opt, sched, keep=2)
+    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [2, 3]
+    # A fresh run (resume='never') writing step 1 abandons the old run's later checkpoints.
+    ckpt.save_training_state(tmp_path, 1, model, opt, sched, keep=2)
+    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [1]
+
+
+def test_resolve_resume_and_bad_input(tmp_path):
+    assert ckpt.resolve_resume(tmp_path / "missing", "auto") is None
+    model, opt, sched = _make(0)
+    ckpt.save_training_state(tmp_path, 2, model, opt, sched)
+    assert ckpt.resolve_resume(tmp_path, "never") is None
+    assert ckpt.resolve_resume(tmp_path, str(tmp_path / "step_000002")) == tmp_path / "step_000002"
+    (tmp_path / "step_000009").mkdir()
+    with pytest.raises(ValueError, match="not a complete checkpoint"):
+        ckpt.resolve_resume(tmp_path, str(tmp_path / "step_000009"))
+    with pytest.raises(ValueError, match="not a complete checkpoint"):
+        ckpt.load_training_state(tmp_path / "step_000009", model, opt, sched)
+    with pytest.raises(ValueError, match="extra is not JSON"):
+        ckpt.save_training_state(tmp_path, 3, model, opt, sched, extra={"t": torch.zeros(1)})
+    with pytest.raises(ValueError, match="step must be"):
+        ckpt.save_training_state(tmp_path, -1, model, opt, sched)
+    with pytest.raises(ValueError, match="disagree"):
+        ckpt.save_training_state(tmp_path, 3, model, opt, sched, rank=1, world_size=2)
+    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [2]
+
+
+# --------------------------------------------------------------------------- hashes
+
+
+def test_tensors_hash_hand_computed_and_layout_independent(tmp_path):
+    a = torch.tensor([1, 2], dtype=torch.uint8)
+    b = torch.tensor([[7]], dtype=torch.uint8)
+    # sorted names a, b; each contributes "name|dtype|shape\n" then its raw bytes
+    expected = hashlib.sha256(b"a|torch.uint8|(2,)\n\x01\x02b|torch.uint8|(1, 1)\n\x07").hexdigest()
+    assert ckpt.tensors_hash({"b": b, "a": a}) == expected
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    one.mkdir(), two.mkdir()
+    save_file({"a": a, "b": b}, one / "model.safetensors")
+    save_file({"b": b}, two / "model-00001-of-00002.safetensors")
+    save_file({"a": a}, two / "model-00002-of-00002.safetensors", metadata={"format": "pt"})
+    assert ckpt.dir_weights_hash(one) == ckpt.dir_weights_hash(two) == expected
+    save_file({"a": a, "b": b + 1}, one / "model.safetensors")
+    assert ckpt.dir_weights_hash(one) != expected
+    assert ckpt.file_sha256(one / "model.safetensors") == hashlib.sha256((one / "model.safetensors").read_bytes()).hexdigest()
+    with pytest.raises(ValueError, match="no \\*.safetensors"):
+        ckpt.dir_weights_hash(tmp_path)
+
+
+# --------------------------------------------------------------------------- merged HF export
+
+
+def _tiny_qwen2(seed, tie):
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    config = Qwen2Config(
+        vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+        num_key_value_heads=2, max_position_embeddings=64, tie_word_embeddings=tie,
+    )
+    torch.manual_seed(seed)
+    return Qwen2ForCausalLM(config)
+
+
+def _tiny_tokenizer():
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {"<unk>": 0, "<pad>": 1, "go": 2, "left": 3}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    return PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>", pad_token="<pad>")
+
+
+def test_save_merged_hf_plain_model(tmp_path):
+    from transformers import PreTrainedTokenizerFast, Qwen2ForCausalLM
+
+    model = _tiny_qwen2(0, tie=False)
+    model.generation_config.do_sample = True
+    model.generation_config.temperature = 0.2
+    out = ckpt.save_merged_hf(model, tmp_path / "hf", processor=_tiny_tokenizer())
+    assert out == tmp_path / "hf"
+    loaded = Qwen2ForCausalLM.from_pretrained(out)
+    _assert_same(loaded.state_dict(), model.state_dict())
+    assert loaded.generation_config.temperature == 0.2
+    assert PreTrainedTokenizerFast.from_pretrained(out)("go left")["input_ids"] == [2, 3]
+    assert ckpt.dir_weights_hash(out) == ckpt.tensors_hash(model.state_dict())
+    with pytest.raises(ValueError, match="not a transformers PreTrainedModel"):
+        ckpt.save_merged_hf(torch.nn.Linear(2, 2), tmp_path / "bad")
+
+
+# --------------------------------------------------------------------------- FSDP2, two ranks
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _fsdp_mlp(seed):
+    from torch.distributed.fsdp import fully_shard
+
+    model, optimizer, _ = _make(seed)
+    for layer in (model[0], model[2]):
+        fully_shard(layer)
+    fully_shard(model)
+    # optimizer over the (now DTensor) sharded parameters
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=1e-2)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min(1.0, (s + 1) / 3) * 0.9**s)
+    return model, optimizer, scheduler
+
+
+def _full_state(model, optimizer):
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict
+
+    return get_state_dict(model, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+
+
+def _dist_worker(rank, world_size, port, phase, tmp):
+    import torch.distributed as dist
+    from torch.distributed.fsdp import fully_shard
+
+    from pathlib import Path
+
+    tmp = Path(tmp)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), GLOO_SOCKET_IFNAME="lo")
+    dist.init_process_group("gloo", rank=rank, world_size=world_size)
+    try:
+        if phase == "save":
+            model, opt, sched = _fsdp_mlp(0)
+            _seed_all(100 + rank)  # each rank draws its own data
+            for _ in range(2):
+                _train_step(model, opt, sched)
+            ckpt.save_training_state(tmp / "run", 2, model, opt, sched, extra={"update": 2}, rank=rank, world_size=world_size)
+            saved = _full_state(model, opt)
+            _train_step(model, opt, sched)
+            after = _full_state(model, opt)[0]
+            hf_model = _tiny_qwen2(0, tie=True)
+            for layer in hf_model.model.layers:
+                fully_shard(layer)
+            fully_shard(hf_model)
+            ckpt.save_merged_hf(hf_model, tmp / "hf", rank=rank)
+            hf_full = ckpt.full_model_state_dict(hf_model)
+            if rank == 0:
+                torch.save({"saved": saved, "after": after, "hf": hf_full}, tmp / "reference.pt")
+        else:
+            model, opt, sched = _fsdp_mlp(55)
+            _seed_all(7)
+            extra = ckpt.load_training_state(ckpt.latest_checkpoint(tmp / "run"), model, opt, sched)
+            assert extra == {"update": 2}
+            loaded = _full_state(model, opt)
+            _train_step(model, opt, sched)
+            after = _full_state(model, opt)[0]
+            if rank == 0:
+                torch.save({"loaded": loaded, "after": after}, tmp / "resumed.pt")
+    finally:
+        dist.barrier()  # tearing down gloo while the peer is still mid-collective aborts the process
+        dist.destroy_process_group()
+
+
+def _assert_nested_equal(a, b, where=""):
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _assert_nested_equal(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_nested_equal(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+@pytest.mark.dist
+def test_fsdp2_two_ranks_save_resume_and_merged_hf(tmp_path):
+    from transformers import Qwen2ForCausalLM
+
+    mp.spawn(_dist_worker, args=(2, _free_port(), "save", str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_dist_worker, args=(2, _free_port(), "load", str(tmp_path)), nprocs=2, join=True)
+    reference = torch.load(tmp_path / "reference.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed.pt", weights_only=True)
+    _assert_nested_equal(resumed["loaded"][0], reference["saved"][0], "model")
+    _assert_nested_equal(resumed["loaded"][1], reference["saved"][1], "optim")
+    _assert_nested_equal(resumed["after"], reference["after"], "after one more step")
+    assert sorted(p.name for p in (tmp_path / "run" / "step_000002" / "rng").iterdir()) == [
+        "rank_00000.json", "rank_00001.json",
+    ]
+
+    config = json.loads((tmp_path / "hf" / "config.json").read_text())
+    assert config["architectures"] == ["Qwen2ForCausalLM"] and config["tie_word_embeddings"] is True
+    loaded = Qwen2ForCausalLM.from_pretrained(tmp_path / "hf")
+    _assert_same(loaded.state_dict(), reference["hf"])
+    assert loaded.lm_head.weight.data_ptr() == loaded.model.embed_tokens.weight.data_ptr()  # still tied
+    from safetensors import safe_open
+
+    with safe_open(tmp_path / "hf" / "model.safetensors", "pt") as f:
+        assert "lm_head.weight" not in f.keys()  # tied weight written once
+    # so the directory's hash is that of the full state dict without the tied copy
+    untied = {k: v for k, v in reference["hf"].items() if k != "lm_head.weight"}
+    assert ckpt.dir_weights_hash(tmp_path / "hf") == ckpt.tensors_hash(untied)
