@@ -43,6 +43,16 @@ def _model_inputs(batch: dict) -> dict:
     return {k: batch[k] for k in keys if k in batch}
 
 
+VISION_TOKENS = ("<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>")
+
+
+def vision_token_ids(tokenizer) -> list[int]:
+    """Ids a response must never contain: a sampled <|image_pad|> would be read as an image
+    placeholder by the next forward (and break the image-token count)."""
+    ids = [tokenizer.convert_tokens_to_ids(t) for t in VISION_TOKENS]
+    return [i for i in ids if isinstance(i, int) and i != tokenizer.unk_token_id]
+
+
 @torch.no_grad()
 def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sampling,
              synced_gpus: bool = False) -> list[Response]:
@@ -59,7 +69,8 @@ def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sam
         **batch, max_new_tokens=sampling.max_new_tokens, do_sample=do_sample,
         temperature=sampling.temperature if do_sample else None, top_p=sampling.top_p if do_sample else None,
         top_k=0 if do_sample else None,   # HF's default top_k=50 would truncate the policy
-        eos_token_id=eos, pad_token_id=tok.pad_token_id, synced_gpus=synced_gpus)
+        eos_token_id=eos, pad_token_id=tok.pad_token_id, synced_gpus=synced_gpus,
+        suppress_tokens=vision_token_ids(tok) or None)
     prompt_len = batch["input_ids"].shape[1]
     responses = []
     for row in out[:, prompt_len:].tolist():

@@ -8,6 +8,7 @@ optimizer step. The three plugin hooks are chosen by name from config:
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import time
@@ -72,6 +73,12 @@ def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: 
     return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
 
 
+def build_hook(factory, **settings):
+    """Call a hook factory with the config settings its signature names (others are ignored)."""
+    params = inspect.signature(factory).parameters
+    return factory(**{k: v for k, v in settings.items() if k in params})
+
+
 def num_updates(cfg: dict, num_samples: int) -> int:
     per = cfg["trainer"]["prompts_per_update"]
     return cfg["trainer"]["updates"] or num_samples // per
@@ -86,10 +93,8 @@ class Trainer:
         self.updates = num_updates(cfg, len(job.samples))
         self.order = update_order(len(job.samples), self.P, self.updates, job.shuffle_seed)
         self.reward_hook = REWARD_HOOKS.get("score_function")(alg["reward"])
-        adv_cls = ADVANTAGES.get(alg["advantage"])
-        self.adv_hook = adv_cls(eps=alg["adv_eps"], quantile=alg["route_quantile"],
-                                min_valid=alg["route_min_valid"]) if alg["advantage"] != "grpo" \
-            else adv_cls(eps=alg["adv_eps"])
+        self.adv_hook = build_hook(ADVANTAGES.get(alg["advantage"]), eps=alg["adv_eps"],
+                                   quantile=alg["route_quantile"], min_valid=alg["route_min_valid"])
         self.uses_teacher = bool(alg["loss_terms"])
         if self.uses_teacher and job.teacher_path is None:
             raise ValueError(f"{job.name}: algorithm.loss_terms={alg['loss_terms']} needs a teacher checkpoint")

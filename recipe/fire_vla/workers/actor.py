@@ -59,6 +59,12 @@ class ActorWorker:
             max_pixels=cfg["model"]["max_pixels"], min_pixels=cfg["model"]["min_pixels"])
         model.config.use_cache = True
         self.model = shard_model(model, self.device, bf16)
+        # FSDP2 initialises lazily on the first *root* forward; generate() may call the vision
+        # tower first, which FSDP refuses. One tiny text-only root forward settles it.
+        with torch.no_grad():
+            one = torch.ones((1, 1), dtype=torch.long, device=self.device)
+            self.model(input_ids=one, attention_mask=one, use_cache=False)
+        self.model.reshard()   # the root keeps its params unsharded after a forward otherwise
         optim = cfg["optim"]
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=optim["lr"], betas=tuple(optim["betas"]),
                                            weight_decay=optim["weight_decay"])
@@ -78,6 +84,7 @@ class ActorWorker:
             seeded = Sampling(**{**sampling.__dict__, "seed": sampling.seed + 7919 * self.rank + start})
             out += generate(self.model, self.processor, messages[start:start + chunk], seeded,
                             synced_gpus=self.world_size > 1)
+        self.model.reshard()   # no-grad forwards leave the root unsharded; the optimizer needs its params
         return out
 
     # ---- update ----------------------------------------------------------------------------
@@ -133,8 +140,10 @@ class ActorWorker:
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         n_micro = max(1, math.ceil(len(items) / micro_batch_size))
-        out = {k: v / n_micro for k, v in sums.items() if k not in ("psd_loss", "psd_tokens")}
-        out.update(psd_loss=sums.get("psd_loss", 0.0), grad_norm=grad_norm, lr=lr,
+        # psd_loss is globally normalised, so micro-batch values add up; counts add up too
+        additive = ("psd_loss", "psd_tokens", "response_tokens")
+        out = {k: (v if k in additive else v / n_micro) for k, v in sums.items()}
+        out.update(grad_norm=grad_norm, lr=lr,
                    skipped_step=float(not math.isfinite(grad_norm)), update_s=time.perf_counter() - start)
         return out
 

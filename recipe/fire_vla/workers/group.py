@@ -63,8 +63,9 @@ class WorkerGroup:
         for key in ("clip_fraction", "approx_kl", "update_s"):
             if key in merged:
                 merged[key] = sum(r[key] for r in results) / len(results)
-        if "psd_loss" in merged:   # each rank's share of the globally normalised loss
-            merged["psd_loss"] = sum(r["psd_loss"] for r in results)
+        for key in ("psd_loss", "psd_tokens"):   # each rank's share of a global total
+            if key in merged:
+                merged[key] = sum(r[key] for r in results)
         return merged
 
     def save(self, root: str, step: int, extra: dict, keep: int) -> str:

@@ -1,0 +1,80 @@
+"""Shared fixtures for engine tests: a tiny model on a tiny fake driving task, and configs."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from PIL import Image
+
+from fire_plugin.privileged import student_messages, teacher_messages
+from fire_plugin.trajectory import format_answer
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@dataclass
+class FakeSample:
+    sample_id: str
+    scene_id: str
+    future: np.ndarray
+    image: object
+    meta: dict = field(default_factory=dict)
+
+
+def fake_samples(n: int, seed: int = 0) -> list[FakeSample]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        speed = rng.uniform(2, 8)
+        fut = np.stack([speed * 0.5 * np.arange(1, 7), rng.uniform(-0.5, 0.5) * np.arange(1, 7) ** 2 / 6], 1)
+        img = Image.new("RGB", (56, 56), (int(20 * speed), 90, 60))
+        out.append(FakeSample(f"s{i}", f"scene{i // 4}", fut.round(2), img))
+    return out
+
+
+def prompt_text(s: FakeSample) -> str:
+    return f"speed {s.future[0, 0] * 2:.2f} m/s. Plan six waypoints."
+
+
+def build_messages(s):
+    return student_messages(prompt_text(s), image=s.image)
+
+
+def build_teacher_messages(messages, s):
+    return teacher_messages(messages, s.future)
+
+
+def target(s) -> str:
+    return f"keep lane. {format_answer(s.future)}"
+
+
+def corpus(samples):
+    return [prompt_text(s) + " " + target(s) for s in samples] * 3
+
+
+def config(overrides=()) -> dict:
+    from recipe.fire_vla.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("fire_vla", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def build_tiny(out_dir, samples) -> str:
+    from recipe.fire_vla.model import build_tiny_model
+
+    return str(build_tiny_model(out_dir, corpus(samples), seed=0, vocab_size=512,
+                                max_pixels=56 * 56, min_pixels=28 * 28))
+
+
+def small_cfg(run_dir, extra=()) -> dict:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    return config([f"run_dir={run_dir}", "trainer.prompts_per_update=2", "algorithm.group_size=2",
+                   "trainer.micro_batch_size=2", "rollout.max_response_tokens=12", "optim.lr=1e-3",
+                   "model.max_pixels=3136", "model.min_pixels=784", *extra])

@@ -1,0 +1,149 @@
+"""The recipe engine: actor/teacher workers in-process, then the Ray-orchestrated loop."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
+from recipe.fire_vla import checkpoint
+from recipe.fire_vla.sft import target_ids
+from recipe.fire_vla.sequences import Response
+from recipe.fire_vla.trainer import Job, Trainer, update_order
+from recipe.fire_vla.workers.actor import ActorWorker, lr_lambda
+from recipe.fire_vla.workers.dist import free_port
+from recipe.fire_vla.workers.teacher import TeacherWorker
+
+from engine_utils import (build_messages, build_teacher_messages, build_tiny, fake_samples, small_cfg,
+                          target)
+
+
+class RouteAll(GRPOAdvantage):
+    """Test-only advantage stage that routes every group, so the PSD path always runs."""
+
+    def __call__(self, rewards, valid):
+        out = super().__call__(rewards, valid)
+        out.routed[:] = True
+        return out
+
+
+ADVANTAGES.register("route_all_test", RouteAll)
+
+
+def test_update_order_is_one_epoch_without_replacement():
+    order = update_order(12, 4, 3, seed=42)
+    assert sorted(order.ravel().tolist()) == list(range(12))
+    assert (order == update_order(12, 4, 3, seed=42)).all()
+    with pytest.raises(ValueError, match="exceeds"):
+        update_order(12, 4, 4, seed=0)
+
+
+def test_lr_schedule_warmup_then_constant():
+    f = lr_lambda(total_steps=40, warmup_ratio=0.05, schedule="constant")   # ceil(2.0) = 2 warm-up steps
+    assert [f(0), f(1), f(2), f(39)] == [0.5, 1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="schedule"):
+        lr_lambda(10, 0.1, "linear")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    samples = fake_samples(8)
+    return samples, build_tiny(tmp_path_factory.mktemp("tiny") / "model", samples)
+
+
+def _items(processor, samples, teacher, routed: bool):
+    """Hand-built update items: the SFT targets as 'responses' (so answer spans exist)."""
+    from recipe.fire_vla.model import response_offsets
+
+    tok = processor.tokenizer
+    items, msgs, resp, masks = [], [], [], []
+    for g, s in enumerate(samples):
+        ids = target_ids(tok, target(s))
+        text, offsets = response_offsets(tok, ids)
+        r = Response(ids, text, offsets, True)
+        msgs.append(build_messages(s))
+        resp.append(ids)
+        masks.append(r.answer_mask)
+        items.append({"messages": msgs[-1], "response_ids": ids, "advantage": 1.0 if g % 2 else -1.0,
+                      "answer_mask": r.answer_mask, "routed": routed, "group_id": g})
+    tops = teacher.topk([build_teacher_messages(m, s) for m, s in zip(msgs, samples)], resp, masks, 2)
+    for it, (ids, logp) in zip(items, tops):
+        assert ids.shape == (int(it["answer_mask"].sum()), 16) and logp.shape == ids.shape
+        it["teacher_ids"], it["teacher_logprobs"] = ids, logp
+    totals = {"response_tokens": sum(len(r) for r in resp),
+              "psd_tokens": sum(int(m.sum()) for m in masks) if routed else 0}
+    return items, totals
+
+
+def test_actor_update_with_psd_in_process(tiny, tmp_path):
+    samples, path = tiny
+    cfg = small_cfg(tmp_path, ["trainer.device=cpu"])
+    cfg["threads_per_worker"] = 1
+    actor = ActorWorker(cfg, 0, 1, free_port(), path, total_steps=3)
+    teacher = TeacherWorker(cfg, path)
+    before = {k: v.full_tensor().clone() for k, v in actor.model.state_dict().items()}
+    items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
+    metrics = actor.update(items, totals, micro_batch_size=2)
+    assert metrics["psd_tokens"] > 0 and metrics["psd_loss"] >= 0.0
+    # teacher == student at round start, but contexts differ (<priv>), so the JSD is not 0
+    assert metrics["psd_loss"] > 0.0
+    assert metrics["grad_norm"] > 0 and metrics["lr"] == pytest.approx(1e-3)
+    after = actor.model.state_dict()
+    assert any(not torch.equal(before[k], after[k].full_tensor()) for k in before)
+    # teacher stays frozen
+    assert all(not p.requires_grad for p in teacher.model.parameters())
+    # rollout with the actor's own (sharded) weights
+    from recipe.fire_vla.sequences import Sampling
+    out = actor.generate([build_messages(s) for s in samples[:2]], Sampling(max_new_tokens=6, seed=1), chunk=2)
+    assert len(out) == 2 and all(1 <= len(r.token_ids) <= 6 for r in out)
+    # checkpoint round trip of the sharded training state
+    ckpt = actor.save(str(tmp_path / "ckpt"), 1, {"update": 1, "totals": {}}, keep=2)
+    assert checkpoint.is_complete(ckpt)
+    assert actor.load(ckpt)["update"] == 1
+
+
+@pytest.fixture(autouse=True)
+def _no_process_group_leaks():
+    yield
+    import torch.distributed as dist
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _job(samples, path, out_dir, teacher=True):
+    return Job("fire/round1", out_dir, samples, path, path if teacher else None, 7,
+               build_messages, build_teacher_messages)
+
+
+def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
+    samples, path = tiny
+    cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=3", "trainer.save_every=1"])
+    # uninterrupted reference run
+    ref = Trainer(cfg, _job(samples, path, tmp_path / "ref")).run()
+    assert ref["updates"] == 3 and ref["rollouts"] == 3 * 2 * 2
+    assert ref["routed_groups"] == 6 and ref["teacher_weights_sha256"] == ref["init_weights_sha256"]
+    lines = [json.loads(l) for l in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["update"] for l in lines] == [0, 1, 2]
+    for key in ("reward_mean", "valid_fraction", "mean_l2", "routed_groups", "routed_responses", "psd_loss",
+                "clip_fraction", "grad_norm", "lr", "tokens_per_s"):
+        assert key in lines[0], key
+    assert list((tmp_path / "ref" / "tensorboard").iterdir())
+    merged = tmp_path / "ref" / "model"
+    assert ref["final_weights_sha256"] == checkpoint.dir_weights_hash(merged) != ref["init_weights_sha256"]
+
+    class Killed(Trainer):
+        def step(self, workers, step):
+            if step == 2:
+                raise KeyboardInterrupt("simulated kill")
+            return super().step(workers, step)
+
+    with pytest.raises(KeyboardInterrupt):
+        Killed(cfg, _job(samples, path, tmp_path / "run")).run()
+    assert checkpoint.latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_000002"
+    resumed = Trainer(cfg, _job(samples, path, tmp_path / "run")).run()
+    lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["update"] for l in lines] == [0, 1, 2]
+    # same seeds + restored weights, optimizer and scheduler: the resumed run ends where the reference did
+    assert resumed["final_weights_sha256"] == ref["final_weights_sha256"]
