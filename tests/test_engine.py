@@ -147,3 +147,17 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
     assert [l["update"] for l in lines] == [0, 1, 2]
     # same seeds + restored weights, optimizer and scheduler: the resumed run ends where the reference did
     assert resumed["final_weights_sha256"] == ref["final_weights_sha256"]
+
+
+def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
+    """world_size=2: FSDP2 over gloo in two Ray actors, synced generation, one optimizer step
+    per update; PSD and GRPO normalisers are global, so the routed-token counts add up."""
+    samples, path = tiny
+    cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=2",
+                               "trainer.world_size=2", "trainer.micro_batch_size=1", "trainer.save_every=0"])
+    out = Trainer(cfg, _job(samples, path, tmp_path / "w2")).run()
+    lines = [json.loads(l) for l in (tmp_path / "w2" / "metrics.jsonl").read_text().splitlines()]
+    assert len(lines) == 2 and out["rollouts"] == 8
+    assert all(l["routed_groups"] == 2 for l in lines)
+    assert (tmp_path / "w2" / "model" / "config.json").exists()
+    assert checkpoint.latest_checkpoint(tmp_path / "w2" / "checkpoints").name == "step_000002"
