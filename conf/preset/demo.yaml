@@ -11,6 +11,7 @@ data:
 optim:
   lr: 2.0e-5
 rollout:
-  max_response_tokens: 96
+  max_response_tokens: 128     # the SFT targets are ~100 tiny-tokenizer tokens
 sft:
   lr: 1.0e-3
+  epochs: 10

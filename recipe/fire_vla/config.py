@@ -139,6 +139,20 @@ def round_index(cfg) -> int:
     value = cfg.get("round", 0)
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"round: expected a positive integer (`+round=1`), got {value!r}")
-    if value > cfg.rounds:
-        raise ValueError(f"round: {value} exceeds rounds={cfg.rounds}")
+    if value > cfg["rounds"]:
+        raise ValueError(f"round: {value} exceeds rounds={cfg['rounds']}")
     return value
+
+
+def compose_config(overrides=()):
+    """The composed, validated config for ``overrides`` (Hydra's compose API, no job run dir)."""
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    register_configs()
+    conf_dir = str(Path(__file__).resolve().parents[2] / "conf")
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=conf_dir, version_base=None):
+        return compose("fire_vla", overrides=list(overrides))

@@ -90,7 +90,7 @@ def run_sft(cfg: dict, init_path: str, out_dir: Path, train: Sequence, held_out:
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)
-        log.write(json.dumps({"step": step, "loss": float(loss), "grad_norm": grad_norm,
+        log.write(json.dumps({"step": step, "loss": loss.item(), "grad_norm": grad_norm,
                               "lr": scheduler.get_last_lr()[0]}) + "\n")
     log.close()
     n_eval = min(len(held_out), sft["eval_samples"])
@@ -99,7 +99,7 @@ def run_sft(cfg: dict, init_path: str, out_dir: Path, train: Sequence, held_out:
                             temperature=cfg["rollout"]["eval_group_temperature"],
                             max_new_tokens=cfg["rollout"]["max_response_tokens"], seed=seed)
     checkpoint.save_merged_hf(model, out_dir / "model", processor=processor)
-    summary = {"steps": total, "train_samples": len(train), "final_loss": float(loss),
+    summary = {"steps": total, "train_samples": len(train), "final_loss": loss.item(),
                "seconds": time.perf_counter() - start, "held_out_t0.8": check,
                "weights_sha256": checkpoint.dir_weights_hash(out_dir / "model")}
     checkpoint.atomic_write_json(done_file, summary)

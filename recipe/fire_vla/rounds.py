@@ -1,0 +1,60 @@
+"""Round controller (paper Sec. 3.5, Eq. 9; App. B "Round schedule").
+
+``python -m recipe.fire_vla.rounds rounds=2 [key=value ...]`` launches
+``python -m recipe.fire_vla +round=k`` for k = 1..rounds as separate jobs, one after another:
+round k starts from round k-1's merged checkpoint with a teacher frozen from the same weights,
+a fresh optimizer and a fresh scheduler. A finished round (``done.json``) is skipped on re-run;
+an interrupted one resumes from its last checkpoint (``trainer.resume=auto``).
+Provenance of all rounds goes to ``run_dir/fire/rounds.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from .checkpoint import atomic_write_json
+from .config import compose_config
+from .pipeline import RunLayout
+
+
+def round_provenance(layout: RunLayout, rounds: int) -> dict:
+    """Per round: its ``done.json`` (weights hashes, prompt ids in order, routed counts)."""
+    per_round = []
+    for k in range(1, rounds + 1):
+        done = layout.fire_round(k) / "done.json"
+        per_round.append(json.loads(done.read_text()) if done.exists() else {"round": k, "finished": False})
+    finished = [r for r in per_round if r.get("finished", True)]
+    return {"rounds": per_round,
+            "total_updates": sum(r["updates"] for r in finished),
+            "total_rollouts": sum(r["rollouts"] for r in finished),
+            "routed_groups": [r.get("routed_groups") for r in per_round],
+            "routed_responses": [r.get("routed_responses") for r in per_round]}
+
+
+def run_rounds(overrides: list[str]) -> dict:
+    cfg = compose_config(overrides)        # validates every override before any job starts
+    layout = RunLayout(cfg.run_dir)
+    child_overrides = [o for o in overrides if not o.startswith(("rounds=", "algorithm="))]
+    for k in range(1, cfg.rounds + 1):
+        if (layout.fire_round(k) / "done.json").exists():
+            print(f"round {k}: finished, skipped")
+            continue
+        print(f"round {k}: launching", flush=True)
+        cmd = [sys.executable, "-m", "recipe.fire_vla", "algorithm=fire", f"rounds={cfg.rounds}",
+               f"+round={k}", *child_overrides]
+        subprocess.run(cmd, check=True)
+    provenance = round_provenance(layout, cfg.rounds)
+    atomic_write_json(layout.root / "fire" / "rounds.json", provenance)
+    return provenance
+
+
+def main(argv: list[str] | None = None) -> None:
+    provenance = run_rounds(list(sys.argv[1:] if argv is None else argv))
+    print(json.dumps({k: v for k, v in provenance.items() if k != "rounds"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

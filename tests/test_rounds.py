@@ -1,0 +1,101 @@
+"""Self-evolution rounds and the matched GRPO baseline, on the seconds-sized `preset=smoke` chain."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from recipe.fire_vla import checkpoint
+from recipe.fire_vla.data.splits import SplitManifest, round_prompts
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, **kw):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_USAGE_STATS_ENABLED": "0"}
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=True,
+                          capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    run = tmp_path_factory.mktemp("smoke")
+    common = ["preset=smoke", f"run_dir={run}"]
+    _run(["recipe.fire_vla", "stage=sft", *common])
+    _run(["recipe.fire_vla", "algorithm=grpo", *common])
+    _run(["recipe.fire_vla.rounds", "rounds=2", *common])
+    return run, common
+
+
+def _done(path: Path) -> dict:
+    return json.loads((path / "done.json").read_text())
+
+
+def test_rounds_chain_and_matched_baseline(chain):
+    run, _ = chain
+    sft_hash = checkpoint.dir_weights_hash(run / "sft" / "model")
+    grpo, r1, r2 = _done(run / "grpo"), _done(run / "fire" / "round1"), _done(run / "fire" / "round2")
+    # same initial checkpoint for both methods; round 1's teacher is that checkpoint
+    assert grpo["init_weights_sha256"] == r1["init_weights_sha256"] == sft_hash
+    assert grpo["teacher_weights_sha256"] is None and r1["teacher_weights_sha256"] == sft_hash
+    # round 2 starts from round 1's merged weights and its teacher equals them
+    assert r2["init_weights_sha256"] == r2["teacher_weights_sha256"] == r1["final_weights_sha256"]
+    assert r1["final_weights_sha256"] != sft_hash
+    # matched budgets: same update count and rollout count in total
+    assert grpo["updates"] == r1["updates"] + r2["updates"] == 4
+    assert grpo["rollouts"] == r1["rollouts"] + r2["rollouts"]
+    # disjoint round subsets, each prompt once per round; GRPO uses the union in its own order
+    manifest = SplitManifest.load(str(run / "data" / "splits.json"))
+    used1 = [p for row in r1["prompt_ids_in_order"] for p in row]
+    used2 = [p for row in r2["prompt_ids_in_order"] for p in row]
+    assert sorted(used1) == sorted(round_prompts(manifest, 1, 2)) and len(set(used1)) == len(used1)
+    assert sorted(used2) == sorted(round_prompts(manifest, 2, 2)) and not set(used1) & set(used2)
+    used_grpo = [p for row in grpo["prompt_ids_in_order"] for p in row]
+    assert sorted(used_grpo) == sorted(used1 + used2)
+    prov = json.loads((run / "fire" / "rounds.json").read_text())
+    assert prov["total_updates"] == 4 and len(prov["routed_groups"]) == 2
+
+
+def test_round_start_has_fresh_optimizer_and_scheduler(chain):
+    run, _ = chain
+    for k in (1, 2):
+        first = json.loads((run / "fire" / f"round{k}" / "metrics.jsonl").read_text().splitlines()[0])
+        # smoke: warm-up over both updates of a round, so a fresh scheduler starts at lr/2;
+        # one carried over from round 1 would be past warm-up (full lr)
+        assert first["update"] == 0 and first["lr"] == pytest.approx(0.5e-3)
+    # round 2's checkpoints are its own (no optimizer state carried from round 1's directory)
+    steps = [s for s, _ in checkpoint.list_checkpoints(run / "fire" / "round2" / "checkpoints")]
+    assert steps and max(steps) == 2
+
+
+def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
+    run, common = chain
+    # a fresh round 2 in a copy of the run: round 1 finished, round 2 killed mid-way
+    import shutil
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("round2", "rounds.json"))
+    overrides = ["preset=smoke", f"run_dir={copy}", "rounds=2"]
+    r1_mtime = (copy / "fire" / "round1" / "done.json").stat().st_mtime
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_USAGE_STATS_ENABLED": "0"}
+    proc = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla.rounds", *overrides], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    ckpts = copy / "fire" / "round2" / "checkpoints"
+    deadline = time.time() + 120
+    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert checkpoint.latest_checkpoint(ckpts) is not None
+    assert not (copy / "fire" / "round2" / "done.json").exists()
+    out = _run(["recipe.fire_vla.rounds", *overrides]).stdout
+    assert "round 1: finished, skipped" in out
+    assert (copy / "fire" / "round1" / "done.json").stat().st_mtime == r1_mtime
+    lines = [json.loads(l)["update"] for l in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()]
+    assert lines == [0, 1]
