@@ -1,0 +1,376 @@
+"""Evaluation runner (paper Sec. 4 "Evaluation protocol"): per-sample JSONL for one checkpoint.
+
+For every sample, in the given order, one low-temperature response (n=1, temperature 0.2) and
+G stochastic responses (G=4, temperature 0.8) are generated in-process with HF ``generate``.
+Sampling seeds depend only on ``(seed, batch index, mode)`` (:func:`derive_seed`), so every
+checkpoint evaluated with the same settings and ordered samples sees the same seeds.
+
+One JSON line per sample::
+
+    {"index", "sample_id", "scene_id", "gt": [[x, y] x T],
+     "single": CANDIDATE, "group": [CANDIDATE x G]}
+    CANDIDATE = {"text", "finished", "num_tokens", "waypoints": [[x, y] x T] | null,
+                 "valid", "reward", "l2": [e_t x T], "avg_l2"}
+
+Invalid candidates are kept: reward 0, ``waypoints`` null, and ``l2`` measured from the fallback
+trajectory (DESIGN.md "Conventions": all-zero waypoints, the ego stays put). Next to
+``<split>.jsonl`` the runner writes ``<split>.config.json`` (the exact settings) before
+generating and ``<split>.summary.json`` after. Completed batches go to ``<split>.jsonl.partial``
+(fsynced), so an interrupted run resumes at the next batch when its config is unchanged.
+
+CLI: ``python -m recipe.fire_vla.evaluate --run-dir RUN --split evaluation --name sft``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from fire_plugin.metrics import MethodRecords, apply_fallback
+from fire_plugin.reward import trajectory_reward
+from fire_plugin.trajectory import parse_waypoints
+
+MODES = ("single", "group")
+SCHEMA_VERSION = 1
+
+
+# --- small I/O helpers (atomic: a reader never sees a half-written file) ----------------------
+
+def atomic_write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` via a tmp file in the same directory, fsync, ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path, data) -> None:
+    atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
+
+
+def read_jsonl(path) -> list[dict]:
+    """Rows of a JSONL file; a malformed line raises ValueError naming file and line."""
+    rows = []
+    with open(path, encoding="utf-8") as fh:
+        for line_no, line in enumerate(fh, start=1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{path}: line {line_no}: invalid JSON ({exc.msg})") from None
+    return rows
+
+
+def sidecar(out_jsonl, kind: str) -> Path:
+    """``<dir>/<split>.<kind>.json`` next to ``<dir>/<split>.jsonl``."""
+    out = Path(out_jsonl)
+    return out.with_name(f"{out.stem}.{kind}.json")
+
+
+# --- scoring ---------------------------------------------------------------------------------
+
+def derive_seed(seed: int, batch_index: int, mode: str) -> int:
+    """The generation seed of one batch: a function of ``(seed, batch index, mode)`` only."""
+    if mode not in MODES:
+        raise ValueError(f"derive_seed: mode must be one of {MODES}, got {mode!r}")
+    return int(np.random.SeedSequence([int(seed), int(batch_index), MODES.index(mode)]).generate_state(1)[0])
+
+
+def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, finished: bool = True,
+                    num_tokens: int = 0) -> dict:
+    """The JSONL candidate record of one response (see module docstring)."""
+    gt = np.asarray(gt, dtype=np.float64)
+    pred = parse_waypoints(text, num_points=gt.shape[0], dim=gt.shape[1])
+    valid = pred is not None
+    used = pred if valid else fallback
+    l2 = np.linalg.norm(used - gt, axis=-1)
+    return {"text": text, "finished": bool(finished), "num_tokens": int(num_tokens),
+            "waypoints": pred.tolist() if valid else None, "valid": valid,
+            "reward": trajectory_reward(pred, gt), "l2": l2.tolist(), "avg_l2": float(l2.mean())}
+
+
+def _fallback_array(fallback, shape) -> np.ndarray:
+    if isinstance(fallback, str):
+        if fallback != "zeros":
+            raise ValueError(f"fallback: expected 'zeros' or a [T, D] list, got {fallback!r}")
+        return np.zeros(shape)
+    arr = np.asarray(fallback, dtype=np.float64)
+    if arr.shape != tuple(shape) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"fallback: expected a finite {tuple(shape)} trajectory, got shape {arr.shape}")
+    return arr
+
+
+# --- the runner ------------------------------------------------------------------------------
+
+def _sample_ids_digest(samples) -> str:
+    return hashlib.sha256("\n".join(s.sample_id for s in samples).encode()).hexdigest()
+
+
+def _resume_rows(partial: Path, samples, batch_size: int) -> list[str]:
+    """Lines of whole completed batches in ``partial`` that match the expected samples."""
+    if not partial.exists():
+        return []
+    lines = []
+    for line in partial.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            break  # a line cut by an interruption: redo its batch
+        if len(lines) >= len(samples) or row.get("sample_id") != samples[len(lines)].sample_id:
+            return []
+        lines.append(line)
+    keep = len(lines) if len(lines) == len(samples) else len(lines) // batch_size * batch_size
+    return lines[:keep]
+
+
+def _device(device):
+    import torch
+
+    if device in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *, single_temperature: float = 0.2,
+                        group_temperature: float = 0.8, group_size: int = 4, max_new_tokens: int,
+                        seed: int = 0, batch_size: int = 8, max_pixels: int | None = None,
+                        min_pixels: int | None = None, config: dict | None = None, top_p: float = 1.0,
+                        fallback="zeros", device=None, dtype=None, split: str = "",
+                        prompt_builder: Callable | None = None, resume: bool = True,
+                        progress: bool = False) -> dict:
+    """Generate and score single-sample and G-sample responses for ``samples``; write the JSONL.
+
+    ``samples`` are :class:`~recipe.fire_vla.data.DrivingSample` (``future`` = ground truth) in
+    the evaluation order; ``batch_size`` samples share one generate call per mode (the group call
+    holds ``batch_size * group_size`` responses). ``config`` (e.g. the resolved run config) is
+    stored in the config sidecar. Returns the summary (also written as ``<split>.summary.json``).
+    """
+    import torch
+    import transformers
+
+    from .data.prompts import student_context
+    from .model import load_model_and_processor
+    from .sequences import Sampling, generate
+
+    if not samples:
+        raise ValueError("evaluate_checkpoint: no samples")
+    if group_size < 1 or batch_size < 1 or max_new_tokens < 1:
+        raise ValueError(f"evaluate_checkpoint: group_size, batch_size, max_new_tokens must be >= 1, "
+                         f"got {group_size}, {batch_size}, {max_new_tokens}")
+    build = prompt_builder or student_context
+    gt_shape = np.asarray(samples[0].future).shape
+    fill = _fallback_array(fallback, gt_shape)
+    out = Path(out_jsonl)
+    settings = {
+        "schema_version": SCHEMA_VERSION, "model_path": os.path.abspath(os.fspath(model_path)),
+        "split": split, "num_samples": len(samples), "sample_ids_sha256": _sample_ids_digest(samples),
+        "single": {"n": 1, "temperature": single_temperature, "top_p": top_p, "max_new_tokens": max_new_tokens},
+        "group": {"n": group_size, "temperature": group_temperature, "top_p": top_p,
+                  "max_new_tokens": max_new_tokens},
+        "seed": seed, "seed_rule": "SeedSequence([seed, batch_index, mode 0=single/1=group]).generate_state(1)[0]",
+        "batch_size": batch_size, "max_pixels": max_pixels, "min_pixels": min_pixels,
+        "fallback": fallback if isinstance(fallback, str) else fill.tolist(),
+        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "dtype": str(dtype),
+        "config": config or {},
+    }
+    started = time.perf_counter()
+    dev = _device(device)
+    model, processor = load_model_and_processor(model_path, dtype=dtype, device=dev,
+                                                max_pixels=max_pixels, min_pixels=min_pixels)
+    model.eval()
+    # The checkpoint's generation defaults (e.g. a repetition penalty) also shape the samples.
+    settings["generation_config"] = json.loads(model.generation_config.to_json_string(use_diff=False))
+    config_path, partial = sidecar(out, "config"), out.with_name(out.name + ".partial")
+    same_run = config_path.exists() and json.loads(config_path.read_text()).get("settings") == settings
+    done = _resume_rows(partial, samples, batch_size) if resume and same_run else []
+    atomic_write_json(config_path, {"settings": settings, "versions": {
+        "torch": torch.__version__, "transformers": transformers.__version__}})
+    atomic_write_text(partial, "".join(line + "\n" for line in done))
+    n_batches = -(-len(samples) // batch_size)
+    batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
+    with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
+        for b in batches:
+            batch = samples[b * batch_size:(b + 1) * batch_size]
+            messages = [build(s) for s in batch]
+            single = generate(model, processor, messages, Sampling(
+                single_temperature, top_p, max_new_tokens, derive_seed(seed, b, "single")))
+            group = generate(model, processor, [m for m in messages for _ in range(group_size)], Sampling(
+                group_temperature, top_p, max_new_tokens, derive_seed(seed, b, "group")))
+            lines = []
+            for i, sample in enumerate(batch):
+                gt = np.asarray(sample.future, dtype=np.float64)
+                cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids))
+                         for r in [single[i], *group[i * group_size:(i + 1) * group_size]]]
+                lines.append(json.dumps({"index": b * batch_size + i, "sample_id": sample.sample_id,
+                                         "scene_id": sample.scene_id, "gt": gt.tolist(),
+                                         "single": cands[0], "group": cands[1:]}))
+            fh.write("".join(line + "\n" for line in lines))
+            fh.flush()
+            os.fsync(fh.fileno())
+            if progress:
+                print(f"eval {out.name}: batch {b + 1}/{batches.stop}", flush=True)
+    os.replace(partial, out)
+    summary = summarize(read_jsonl(out))
+    summary.update(seconds=round(time.perf_counter() - started, 3), resumed_samples=len(done),
+                   jsonl=str(out), config=str(config_path), device=str(dev))
+    atomic_write_json(sidecar(out, "summary"), summary)
+    return summary
+
+
+def summarize(rows: Sequence[dict]) -> dict:
+    """Headline numbers of a JSONL: means, invalid counts (every candidate counted)."""
+    single = [r["single"] for r in rows]
+    group = [c for r in rows for c in r["group"]]
+    return {"samples": len(rows),
+            "single": {"reward": float(np.mean([c["reward"] for c in single])),
+                       "avg_l2": float(np.mean([c["avg_l2"] for c in single])),
+                       "invalid": sum(not c["valid"] for c in single), "candidates": len(single)},
+            "group": {"reward": float(np.mean([np.mean([c["reward"] for c in r["group"]]) for r in rows])),
+                      "avg_l2": float(np.mean([np.mean([c["avg_l2"] for c in r["group"]]) for r in rows])),
+                      "invalid": sum(not c["valid"] for c in group), "candidates": len(group)}}
+
+
+# --- reading records back for the metrics ----------------------------------------------------
+
+@dataclass(frozen=True)
+class EvalRecords(MethodRecords):
+    """:class:`MethodRecords` plus the single response's ``reward_single[S, 1]`` and ``valid_single[S, 1]``."""
+
+    reward_single: np.ndarray
+    valid_single: np.ndarray
+
+
+def _waypoints(cand: dict, where: str):
+    if not isinstance(cand, dict) or "waypoints" not in cand or "reward" not in cand:
+        raise ValueError(f"{where}: a candidate needs 'waypoints' and 'reward'")
+    return None if cand["waypoints"] is None or not cand.get("valid", True) else np.asarray(cand["waypoints"], float)
+
+
+def load_eval_records(path, fallback=None):
+    """``(ids, scene_ids, gt[S, T, D], EvalRecords)`` from an eval JSONL, fallback applied.
+
+    ``fallback`` defaults to the one in the ``<split>.config.json`` sidecar (else "zeros").
+    An invalid candidate's reward is 0 whatever the line says.
+    """
+    rows = read_jsonl(path)
+    if not rows:
+        raise ValueError(f"{path}: no records")
+    if fallback is None:
+        cfg = sidecar(path, "config")
+        fallback = json.loads(cfg.read_text())["settings"]["fallback"] if cfg.exists() else "zeros"
+    ids, scenes, gt, single, group = [], [], [], [], []
+    for n, row in enumerate(rows, start=1):
+        where = f"{path}: line {n}"
+        for key in ("sample_id", "scene_id", "gt", "single", "group"):
+            if key not in row:
+                raise ValueError(f"{where}: field {key!r} is missing")
+        if len(row["group"]) != len(rows[0]["group"]) or not row["group"]:
+            raise ValueError(f"{where}: {len(row['group'])} group candidates, line 1 has {len(rows[0]['group'])}")
+        ids.append(row["sample_id"])
+        scenes.append(row["scene_id"])
+        gt.append(row["gt"])
+        single.append([_waypoints(row["single"], where)])
+        group.append([_waypoints(c, where) for c in row["group"]])
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{path}: duplicate sample ids")
+    gt = np.asarray(gt, dtype=np.float64)
+    if gt.ndim != 3:
+        raise ValueError(f"{path}: 'gt' must be [T, D] waypoints on every line")
+    T, D = gt.shape[1:]
+    fill = fallback if isinstance(fallback, str) else np.asarray(fallback, dtype=np.float64)
+    pred_single, valid_single = apply_fallback(single, fill, num_points=T, dim=D)
+    pred, valid = apply_fallback(group, fill, num_points=T, dim=D)
+    reward = np.where(valid, [[c["reward"] for c in r["group"]] for r in rows], 0.0)
+    reward_single = np.where(valid_single, [[r["single"]["reward"]] for r in rows], 0.0)
+    return ids, scenes, gt, EvalRecords(pred_single=pred_single, pred=pred, reward=reward, valid=valid,
+                                        reward_single=reward_single, valid_single=valid_single)
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+def default_model(run_dir: Path, name: str) -> Path:
+    """The checkpoint a method name refers to in the run layout (fire = the last round)."""
+    if name == "fire":
+        rounds = sorted((run_dir / "fire").glob("round*/model"), key=lambda p: int(p.parent.name[5:] or 0))
+        if not rounds:
+            raise FileNotFoundError(f"no FIRE-VLA round model under {run_dir / 'fire'}; pass --model")
+        return rounds[-1]
+    return run_dir / name / "model"
+
+
+def _run_config(run_dir: Path) -> dict:
+    """The resolved run config (written by the SFT stage), or {} when absent."""
+    path = run_dir / "sft" / "config.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def main(argv=None) -> dict:
+    from .data.records import load_records
+    from .data.splits import SplitManifest
+
+    p = argparse.ArgumentParser(description="Evaluate one checkpoint on one split (per-sample JSONL).")
+    p.add_argument("--run-dir", required=True, type=Path)
+    p.add_argument("--name", required=True, help="method name, e.g. sft | grpo | fire")
+    p.add_argument("--model", type=Path, help="HF model dir (default: from the run layout and --name)")
+    p.add_argument("--split", default="evaluation")
+    p.add_argument("--data-dir", type=Path, help="dir with records.jsonl + splits.json (default RUN/data)")
+    p.add_argument("--single-temperature", type=float)
+    p.add_argument("--group-temperature", type=float)
+    p.add_argument("--group-size", type=int)
+    p.add_argument("--max-new-tokens", type=int)
+    p.add_argument("--max-pixels", type=int)
+    p.add_argument("--min-pixels", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--limit", type=int, default=0, help="first N samples only (smoke runs)")
+    p.add_argument("--device", default="auto")
+    args = p.parse_args(argv)
+    cfg = _run_config(args.run_dir)
+    rollout, model_cfg = cfg.get("rollout", {}), cfg.get("model", {})
+
+    def pick(flag, key, section, default):
+        return flag if flag is not None else section.get(key, default)
+
+    data_dir = args.data_dir or args.run_dir / "data"
+    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), str(data_dir))}
+    manifest = SplitManifest.load(str(data_dir / "splits.json"))
+    if args.split not in manifest.splits:
+        raise ValueError(f"--split: {args.split!r} not in {sorted(manifest.splits)}")
+    ids = manifest.samples(args.split)
+    samples = [records[i] for i in (ids[:args.limit] if args.limit else ids)]
+    summary = evaluate_checkpoint(
+        args.model or default_model(args.run_dir, args.name), samples,
+        args.run_dir / "eval" / args.name / f"{args.split}.jsonl",
+        single_temperature=pick(args.single_temperature, "eval_single_temperature", rollout, 0.2),
+        group_temperature=pick(args.group_temperature, "eval_group_temperature", rollout, 0.8),
+        group_size=pick(args.group_size, "eval_group_size", rollout, 4),
+        max_new_tokens=pick(args.max_new_tokens, "max_response_tokens", rollout, 384),
+        top_p=rollout.get("top_p", 1.0), seed=args.seed, batch_size=args.batch_size,
+        max_pixels=pick(args.max_pixels, "max_pixels", model_cfg, None),
+        min_pixels=pick(args.min_pixels, "min_pixels", model_cfg, None),
+        config={"run_dir": str(args.run_dir), "name": args.name, "limit": args.limit},
+        device=args.device, split=args.split, progress=True)
+    print(json.dumps(summary, indent=1))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

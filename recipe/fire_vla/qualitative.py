@@ -1,0 +1,174 @@
+"""Qualitative selection protocol (paper Appendix "Qualitative Selection Protocol") and the BEV panel.
+
+Four categories are fixed before rendering, each with a numeric criterion on the paired
+sample-level G statistics (group mean and population std of candidate Avg. L2, frozen-detector
+flags) and a ranking score; ``names = (reference, baseline, method)`` (SFT, GRPO, FIRE-VLA):
+
+(a) RL-induced degradation: baseline mean L2 much higher than the reference, method near it;
+(b) persistent failure: the frozen detector flags the baseline and not the method;
+(c) non-catastrophic stochastic instability: every candidate of every method under the normal
+    cap, a large baseline within-sample std that the method at least halves, lower method mean;
+(d) counterexample: the baseline clearly better than the method.
+
+Common filter (normal scale, all candidates drawable): every candidate of every method is valid
+and its Avg. L2 is at most ``cap``. Categories are filled in the order (a)-(d), each taking its
+best-scoring sample from a scene not used yet (ties: the earlier sample). The paper's manual
+audit of roadway direction vs. ground-truth turn and image quality is not automated here; a
+category without an eligible sample is reported as such and gets no panel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib.figure import Figure
+from PIL import Image
+
+from .report_tables import ReportData
+
+
+@dataclass(frozen=True)
+class QualitativeCriteria:
+    cap: float = 10.0             # m; normal-scale cap on every candidate Avg. L2
+    degrade_min: float = 0.5      # (a) baseline - reference >= max(degrade_min, degrade_ratio * reference)
+    degrade_ratio: float = 0.5
+    near: float = 0.25            # (a) |method - reference| <= near * (baseline - reference)
+    std_min: float = 0.25         # (c) baseline within-sample std >= std_min
+    std_factor: float = 2.0       # (c) baseline std >= std_factor * method std
+    counter_min: float = 0.25     # (d) method - baseline >= max(counter_min, counter_ratio * baseline)
+    counter_ratio: float = 0.25
+
+    def describe(self) -> dict[str, str]:
+        return {
+            "a": f"baseline mean L2 - reference mean L2 >= max({self.degrade_min:g} m, "
+                 f"{self.degrade_ratio:g} x reference) and |method - reference| <= {self.near:g} x that "
+                 "gap; ranked by the gap minus |method - reference|",
+            "b": "frozen detector positive for the baseline and negative for the method; ranked by "
+                 "baseline mean L2 - method mean L2",
+            "c": f"all candidates < {self.cap:g} m, baseline within-sample std >= {self.std_min:g} m and "
+                 f">= {self.std_factor:g} x the method's, method mean L2 below the baseline's; ranked by "
+                 "the std reduction",
+            "d": f"method mean L2 - baseline mean L2 >= max({self.counter_min:g} m, {self.counter_ratio:g} x "
+                 "baseline); ranked by that difference",
+        }
+
+
+CATEGORIES = {"a": "RL-induced degradation", "b": "Persistent failure",
+              "c": "Non-catastrophic stochastic instability", "d": "Counterexample"}
+
+
+@dataclass
+class Selection:
+    key: str
+    title: str
+    criterion: str
+    eligible: int                 # samples meeting the criterion (before the distinct-scene rule)
+    index: int | None = None
+    sample_id: str | None = None
+    scene_id: str | None = None
+    score: float | None = None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _per_sample(data: ReportData) -> dict:
+    out = {}
+    for name in data.names:
+        cand = data.cand_l2(name)
+        out[name] = {"mean": cand.mean(1), "std": cand.std(1), "max": cand.max(1),
+                     "valid": data.records[name].valid.all(1), "persistent": data.persistent(name)}
+    return out
+
+
+def select_qualitative(data: ReportData, criteria: QualitativeCriteria = QualitativeCriteria()) -> list[Selection]:
+    """One :class:`Selection` per category (``index`` None when no sample qualifies)."""
+    ref, base, meth = data.names
+    s = _per_sample(data)
+    c = criteria
+    r, b, m = s[ref], s[base], s[meth]
+    worst = np.max([s[n]["max"] for n in data.names], axis=0)
+    ok = np.all([s[n]["valid"] for n in data.names], axis=0) & (worst <= c.cap)
+    gap, near = b["mean"] - r["mean"], np.abs(m["mean"] - r["mean"])
+    rules = {
+        "a": (ok & (gap >= np.maximum(c.degrade_min, c.degrade_ratio * r["mean"])) & (near <= c.near * gap),
+              gap - near),
+        "b": (ok & b["persistent"] & ~m["persistent"], b["mean"] - m["mean"]),
+        "c": (ok & (worst < c.cap) & (b["std"] >= c.std_min) & (b["std"] >= c.std_factor * m["std"])
+              & (m["mean"] < b["mean"]), b["std"] - m["std"]),
+        "d": (ok & (m["mean"] - b["mean"] >= np.maximum(c.counter_min, c.counter_ratio * b["mean"])),
+              m["mean"] - b["mean"]),
+    }
+    text, used, picks = c.describe(), set(), []
+    for key, (eligible, score) in rules.items():
+        sel = Selection(key, CATEGORIES[key], text[key], int(eligible.sum()))
+        order = sorted(np.flatnonzero(eligible), key=lambda i: (-score[i], i))
+        for i in order:
+            if data.scenes[i] not in used:
+                used.add(data.scenes[i])
+                sel.index, sel.sample_id, sel.scene_id, sel.score = int(i), data.ids[i], data.scenes[i], float(score[i])
+                break
+        picks.append(sel)
+    return picks
+
+
+COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+def _extent(points: np.ndarray, pad: float = 0.12) -> tuple[float, float, float]:
+    """Centre (x, y) and half-width of a square box around ``points[..., 2]``."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    half = max(float((hi - lo).max()) / 2 * (1 + pad), 1.0)
+    centre = (lo + hi) / 2
+    return float(centre[0]), float(centre[1]), half
+
+
+def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_png) -> bool:
+    """Rows = selected categories: front view + one BEV axes per method (ground truth and all G
+    candidates), one square extent shared by the row. BEV: x forward (up), y left (drawn to the
+    left). Returns False (and writes nothing) when no category has a sample."""
+    rows = [sel for sel in selections if sel.index is not None]
+    if not rows:
+        return False
+    stats = _per_sample(data)
+    n_cols = 1 + len(data.names)
+    fig = Figure(figsize=(3.3 * n_cols, 3.4 * len(rows)))
+    axes = fig.subplots(len(rows), n_cols, squeeze=False)
+    for row, sel in zip(axes, rows):
+        i = sel.index
+        path = images.get(sel.sample_id)
+        if path is not None:
+            with Image.open(path) as im:
+                row[0].imshow(np.asarray(im.convert("RGB")))
+        else:
+            row[0].text(0.5, 0.5, "front image unavailable", ha="center", va="center")
+        row[0].set_axis_off()
+        row[0].set_title(f"({sel.key}) {sel.title}\n{sel.sample_id} [{sel.scene_id}]", fontsize=8)
+        gt = data.gt[i]
+        pts = [np.zeros((1, 2)), gt] + [data.records[n].pred[i].reshape(-1, 2) for n in data.names]
+        cx, cy, half = _extent(np.concatenate(pts))
+        for ax, name in zip(row[1:], data.names):
+            rec, st = data.records[name], stats[name]
+            ax.plot(np.r_[0.0, gt[:, 1]], np.r_[0.0, gt[:, 0]], "k-o", lw=2.2, ms=3, label="ground truth", zorder=3)
+            for g in range(rec.pred.shape[1]):
+                if rec.valid[i, g]:
+                    p = rec.pred[i, g]
+                    ax.plot(np.r_[0.0, p[:, 1]], np.r_[0.0, p[:, 0]], "-", marker=".", lw=1.2, ms=4,
+                            color=COLORS[g % len(COLORS)], label=f"candidate {g + 1}", zorder=2)
+            ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)
+            flags = ", persistent" if st["persistent"][i] else ""
+            invalid = int((~rec.valid[i]).sum())
+            flags += f", {invalid} invalid" if invalid else ""
+            ax.set_title(f"{name}\nmean {st['mean'][i]:.2f} m, std {st['std'][i]:.2f} m{flags}", fontsize=8)
+            ax.set_xlim(cy + half, cy - half)  # y left: larger y drawn further left
+            ax.set_ylim(cx - half, cx + half)
+            ax.set_aspect("equal")
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=7)
+            ax.set_xlabel("y (m, left +)", fontsize=7)
+            ax.set_ylabel("x (m, forward)", fontsize=7)
+    axes[0][1].legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    return True

@@ -1,0 +1,313 @@
+"""The evaluation report: paper tables + figures from the per-sample records of three methods.
+
+Inputs: the evaluation-split JSONLs of the reference (SFT), the baseline (GRPO) and the method
+(FIRE-VLA) written by :mod:`recipe.fire_vla.evaluate`, the frozen detector JSON written by
+:mod:`recipe.fire_vla.calibrate` (loaded unchanged), and the dataset records (front images).
+Outputs under ``out_dir``: ``report.md``, ``report.html`` (figures embedded as base64 PNG),
+``figures/*.png`` and ``tables.json`` (every table, formatted and raw).
+
+CLI: ``python -m recipe.fire_vla.report --run-dir RUN`` (RUN/eval/{sft,grpo,fire}/evaluation.jsonl,
+RUN/eval/detector.json, RUN/data/records.jsonl -> RUN/report/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from fire_plugin.router import FrozenDetector
+
+from . import report_tables as RT
+from .calibrate import check_evaluation_against, load_detector
+from .evaluate import atomic_write_json, atomic_write_text, load_eval_records, sidecar
+from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
+
+DEFAULT_NAMES = ("Common SFT", "Standard GRPO", "FIRE-VLA")
+RUN_KEYS = ("sft", "grpo", "fire")
+# Settings that must agree across methods (identical sampling for every checkpoint).
+SHARED_SETTINGS = ("single", "group", "seed", "seed_rule", "batch_size", "max_pixels", "min_pixels",
+                   "fallback", "sample_ids_sha256", "prompt_builder")
+
+
+def _settings(path) -> dict | None:
+    cfg = sidecar(path, "config")
+    return json.loads(cfg.read_text())["settings"] if cfg.exists() else None
+
+
+def load_report_data(paths: dict, detector, threshold: float = 10.0) -> tuple[RT.ReportData, dict]:
+    """Load ``{name: jsonl}`` (ordered reference, baseline, method), check that they hold the same
+    ordered samples, ground truth and sampling settings; returns ``(data, settings by name)``."""
+    if len(paths) != 3:
+        raise ValueError(f"report: expected 3 methods (reference, baseline, method), got {list(paths)}")
+    loaded, settings = {}, {}
+    for name, path in paths.items():
+        if not Path(path).exists():
+            raise FileNotFoundError(f"report: no eval records for {name!r} at {path} "
+                                    "(run python -m recipe.fire_vla.evaluate first)")
+        loaded[name] = load_eval_records(path)
+        settings[name] = _settings(path)
+    first = next(iter(paths))
+    ids, scenes, gt, _ = loaded[first]
+    for name, (ids_n, scenes_n, gt_n, rec) in loaded.items():
+        if ids_n != ids or scenes_n != scenes:
+            raise ValueError(f"report: {name!r} does not hold the same ordered samples as {first!r}")
+        if not np.array_equal(gt_n, gt):
+            raise ValueError(f"report: {name!r} has different ground truth from {first!r}")
+        if rec.pred.shape != loaded[first][3].pred.shape:
+            raise ValueError(f"report: {name!r} candidates {rec.pred.shape} != {loaded[first][3].pred.shape}")
+    known = {n: s for n, s in settings.items() if s is not None}
+    for name, s in known.items():
+        ref = known[next(iter(known))]
+        diff = [k for k in SHARED_SETTINGS if s.get(k) != ref.get(k)]
+        if diff:
+            raise ValueError(f"report: {name!r} was evaluated with different settings ({', '.join(diff)})")
+    det = detector if isinstance(detector, FrozenDetector) else FrozenDetector.load(detector)
+    data = RT.ReportData(ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold)
+    return data, settings
+
+
+def error_distribution_figure(data: RT.ReportData, out_png, floor: float = 1e-2) -> None:
+    """Candidate Avg. L2 per method: log-binned histogram (log counts) and survival on log-log axes."""
+    fig = Figure(figsize=(10, 3.8))
+    hist_ax, surv_ax = fig.subplots(1, 2)
+    values = {n: np.maximum(data.cand_l2(n).ravel(), floor) for n in data.names}
+    top = max(float(max(v.max() for v in values.values())), 10 * floor)
+    bins = np.logspace(np.log10(floor), np.log10(top * 1.05), 60)
+    for name, v in values.items():
+        hist_ax.hist(v, bins=bins, histtype="step", lw=1.5, label=name)
+        v = np.sort(v)
+        surv_ax.step(v, 1.0 - np.arange(v.size) / v.size, where="pre", lw=1.5, label=name)  # P(V >= x)
+    for ax in (hist_ax, surv_ax):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.axvline(data.threshold, color="grey", ls="--", lw=1)
+        ax.set_xlabel(f"candidate Avg. L2 (m, log; values below {floor:g} shown at {floor:g})")
+        ax.grid(alpha=0.3, which="both")
+    hist_ax.set_ylabel("candidates")
+    surv_ax.set_ylabel("P(Avg. L2 >= x)")
+    hist_ax.set_title(f"Candidate errors (all S x G={data.group_size})", fontsize=9)
+    surv_ax.set_title(f"Tail: survival function (dashed: {data.threshold:g} m)", fontsize=9)
+    hist_ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+
+
+def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int) -> list[str]:
+    """The metric conventions, stated for the reader (DESIGN.md "Metric conventions")."""
+    g, t = data.group_size, data.threshold
+    return [
+        "Errors are Euclidean distances in metres in the ego frame (x forward, y left) between a predicted "
+        "waypoint and the true one; waypoints are 0.5 s apart.",
+        "Avg. L2 of a trajectory averages that distance over all its waypoints. L2@1s, L2@2s and L2@3s are "
+        "the distance at the 1.0 s, 2.0 s and 3.0 s waypoint itself (the paper's convention); the columns "
+        "marked 'cum.' instead average all waypoints up to that horizon (the ST-P3/VAD convention).",
+        "Reward is Eq. 1, 1 / (1 + mean squared waypoint distance); an invalid answer earns 0.",
+        "Single-sample: the one n=1 low-temperature response (sampled, so not deterministic). "
+        f"G={g}: each per-candidate metric is averaged over the sample's {g} candidates first, then over samples.",
+        f"Median and P90/P95/P99 pool all S x {g} candidate Avg. L2 values (numpy's linear interpolation). "
+        "CVaR_a is the mean of the candidate values at or above their linear a-quantile. Worst-of-G takes "
+        "each sample's largest candidate Avg. L2; the within-sample (intra) std is the population std "
+        f"(ddof 0) of the sample's candidates; both are averaged over samples. Any >{t:g}m is the share of "
+        f"samples with at least one candidate above {t:g} m. A winsorized mean clips each candidate at the cap "
+        "before averaging.",
+        "Reward/L2 correlations use one point per sample (mean reward vs. minus mean Avg. L2 over its "
+        "candidates); Spearman ranks ties by their average rank.",
+        "Persistent: the frozen detector marks a sample when its G reward mean and population std are both "
+        "at or below the frozen thresholds and at least the minimum fraction of its candidates is valid. "
+        f"Recovery: a sample marked for {data.names[0]} that the same detector no longer marks.",
+        f"Paired comparisons ({data.names[2]} minus {data.names[1]}) use a scene-clustered bootstrap: "
+        f"{n_boot} replicates (seed {seed}) draw scenes with replacement and keep every sample of a drawn "
+        "scene (with multiplicity); both methods are recomputed on the same draw; the interval is the 2.5/97.5 "
+        "linear percentile; an interval touching 0 is Inconclusive.",
+        "Validity: an answer counts only with one closed <answer> span holding exactly the expected number of "
+        "finite (x, y) pairs. Invalid answers are never dropped: they score reward 0 and enter every L2 "
+        f"statistic through the fallback trajectory, {fallback_text}. The invalid rate is in tab:validity.",
+    ]
+
+
+def _fallback_text(settings: dict) -> str:
+    fb = next((s["fallback"] for s in settings.values() if s), "zeros")
+    return "all-zero waypoints (the ego stays put)" if fb == "zeros" else f"the fixed trajectory {fb}"
+
+
+def _detector_text(d: FrozenDetector, info: dict, source: str) -> str:
+    where = source
+    if info:
+        where += (f", calibrated on {info.get('samples')} samples ({info.get('eligible_samples')} with enough "
+                  f"valid candidates) from {len(info.get('calibration_scenes', []))} scenes")
+    return (f"Thresholds mean_max = {d.mean_max:.10f}, std_max = {d.std_max:.10f}, min_valid = {d.min_valid:g}, "
+            f"loaded unchanged from {where}. The same thresholds apply to every method and are never "
+            "recalibrated. " + ("The evaluation records share no scene with the calibration records (checked)."
+                                if info.get("calibration_scenes") else
+                                "Calibration scenes not recorded with the detector: disjointness not checked here."))
+
+
+def _md_table(t: RT.Table) -> str:
+    lines = [f"**{t.label}** — {t.title}", "", "| " + " | ".join(t.header) + " |",
+             "|" + "---|" * len(t.header)]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in t.rows]
+    return "\n".join(lines + [""] + [f"_{n}_" for n in t.notes])
+
+
+def _html_table(t: RT.Table) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in t.header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in t.rows)
+    notes = "".join(f"<p class='note'>{html.escape(n)}</p>" for n in t.notes)
+    return (f"<table><caption><b>{html.escape(t.label)}</b> — {html.escape(t.title)}</caption>"
+            f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>{notes}")
+
+
+def render(blocks: list) -> tuple[str, str]:
+    """Markdown and HTML from blocks ``(kind, ...)``: h, p, ul, table, img (path, caption)."""
+    md, page = [], []
+    for kind, *args in blocks:
+        if kind == "h":
+            md.append(f"{'#' * args[1]} {args[0]}")
+            page.append(f"<h{args[1]}>{html.escape(args[0])}</h{args[1]}>")
+        elif kind == "p":
+            md.append(args[0])
+            page.append(f"<p>{html.escape(args[0])}</p>")
+        elif kind == "ul":
+            md.append("\n".join(f"- {item}" for item in args[0]))
+            page.append("<ul>" + "".join(f"<li>{html.escape(i)}</li>" for i in args[0]) + "</ul>")
+        elif kind == "table":
+            md.append(_md_table(args[0]))
+            page.append(_html_table(args[0]))
+        elif kind == "img":
+            path, caption = Path(args[0]), args[1]
+            md.append(f"![{caption}](figures/{path.name})\n\n_{caption}_")
+            data = base64.b64encode(path.read_bytes()).decode("ascii")
+            page.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(caption)}'>"
+                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;"
+             "margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child,"
+             "th:first-child{text-align:left}caption{text-align:left;padding:4px}img{max-width:100%}"
+             ".note{font-size:90%;color:#555}")
+    doc = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>FIRE-VLA evaluation report</title>"
+           f"<style>{style}</style></head><body>{''.join(page)}</body></html>\n")
+    return "\n\n".join(md) + "\n", doc
+
+
+def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, out_dir=None,
+                 names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = 10000, seed: int = 0,
+                 threshold: float = 10.0, criteria: QualitativeCriteria = QualitativeCriteria()) -> dict:
+    """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
+
+    ``sft``/``grpo``/``fire`` are the eval JSONLs of the reference, baseline and method (named by
+    ``names``); each defaults to ``run_dir/eval/<key>/<split>.jsonl``. ``detector`` (JSON path or a
+    FrozenDetector) defaults to ``run_dir/eval/detector.json``; ``records`` (dataset JSONL, for the
+    front images) to ``run_dir/data/records.jsonl``; ``out_dir`` to ``run_dir/report``.
+    """
+    run = Path(run_dir) if run_dir is not None else None
+    given = dict(zip(RUN_KEYS, (sft, grpo, fire)))
+    if run is None and (None in given.values() or detector is None or out_dir is None):
+        raise ValueError("write_report: pass run_dir, or sft, grpo, fire, detector and out_dir")
+    paths = {n: Path(given[k] or run / "eval" / k / f"{split}.jsonl") for n, k in zip(names, RUN_KEYS)}
+    detector = detector if detector is not None else run / "eval" / "detector.json"
+    out = Path(out_dir or run / "report")
+    if records is None and run is not None and (run / "data" / "records.jsonl").exists():
+        records = run / "data" / "records.jsonl"
+    det_info, detector_source = {}, "the FrozenDetector passed in"
+    if not isinstance(detector, FrozenDetector):
+        detector_source = str(detector)
+        if not Path(detector).exists():
+            raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
+                                    "recipe.fire_vla.calibrate first)")
+        detector, det_info = load_detector(detector)
+    data, settings = load_report_data(paths, detector, threshold)
+    check_evaluation_against(det_info, data.scenes)
+    images = {}
+    if records is not None:
+        from .data.records import load_records
+
+        images = {r.sample_id: r.image for r in load_records(str(records))}
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+
+    fallback_text = _fallback_text(settings)
+    nominal, stochastic, full = RT.nominal_and_stochastic(data)
+    clustered, winsor = RT.clustered(data, n_boot, seed)
+    tail, dist = RT.robustness(data)
+    tables = [nominal, stochastic, full, clustered, tail, dist, winsor, RT.correlations(data),
+              RT.recovery(data), RT.validity(data, fallback_text)]
+    selections = select_qualitative(data, criteria)
+    dist_png, bev_png = figures / "candidate_errors.png", figures / "qualitative_bev.png"
+    error_distribution_figure(data, dist_png)
+    has_bev = bev_figure(data, selections, images, bev_png)
+    if not has_bev and bev_png.exists():
+        bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
+
+    d = data.detector
+    s0 = next((s for s in settings.values() if s), None)
+    sampling = ("Sampling: single n=1 at temperature {single[temperature]}, G={group[n]} at temperature "
+                "{group[temperature]}, top_p {group[top_p]}, at most {group[max_new_tokens]} new tokens, "
+                "seed {seed}, batch size {batch_size}; identical for every method.".format(**s0)
+                if s0 else "Sampling settings: no config sidecars found next to the records.")
+    blocks = [("h", "FIRE-VLA evaluation report", 1),
+              ("p", f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
+                    f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. " + sampling),
+              ("ul", [f"{n}: {p}" for n, p in paths.items()]),
+              ("h", "Metric conventions", 2), ("ul", conventions(data, fallback_text, n_boot, seed)),
+              ("h", "Frozen persistent-failure detector", 2),
+              ("p", _detector_text(data.detector, det_info, detector_source)),
+              ("h", "Validity and fallback", 2),
+              ("p", f"Invalid answers are kept and counted; their L2 uses {fallback_text}."),
+              ("table", tables[-1]), ("h", "Planning results", 2), ("table", nominal), ("table", stochastic),
+              ("table", full), ("h", "Paired comparisons", 2), ("table", clustered), ("table", winsor),
+              ("h", "Severe tail", 2), ("table", tail), ("table", dist),
+              ("h", "Reward/L2 correlation and recovery", 2), ("table", tables[7]), ("table", tables[8]),
+              ("h", "Figures", 2), ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
+              ("h", "Qualitative panel", 2),
+              ("p", "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
+                    f"records; common filter: every candidate of every method valid and at most {criteria.cap:g} m; "
+                    "distinct scenes; all G candidates shown, no candidate selection. The paper's manual roadway "
+                    "audit is not automated."),
+              ("ul", [f"({s.key}) {s.title} [{s.criterion}]: " +
+                      (f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
+                       if s.index is not None else "no eligible sample (no panel)") for s in selections])]
+    if has_bev:
+        blocks.append(("img", bev_png, "Front view and BEV (ground truth black, all G candidates coloured), "
+                       "one shared extent per row."))
+    md, page = render(blocks)
+    result = {"markdown": out / "report.md", "html": out / "report.html", "tables": out / "tables.json",
+              "figures": [dist_png] + ([bev_png] if has_bev else [])}
+    atomic_write_text(result["markdown"], md)
+    atomic_write_text(result["html"], page)
+    atomic_write_json(result["tables"], {
+        "tables": {t.label: t.to_dict() for t in tables}, "qualitative": [s.to_dict() for s in selections],
+        "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
+        "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed})
+    return result
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description="Write the FIRE-VLA evaluation report (Markdown + HTML).")
+    p.add_argument("--run-dir", type=Path)
+    for key in RUN_KEYS:
+        p.add_argument(f"--{key}", type=Path, help=f"eval JSONL (default RUN/eval/{key}/<split>.jsonl)")
+    p.add_argument("--detector", type=Path)
+    p.add_argument("--records", type=Path, help="dataset records.jsonl for the front images")
+    p.add_argument("--out", type=Path)
+    p.add_argument("--split", default="evaluation")
+    p.add_argument("--names", default=",".join(DEFAULT_NAMES), help="reference,baseline,method")
+    p.add_argument("--n-boot", type=int, default=10000)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    names = tuple(n.strip() for n in args.names.split(","))
+    if len(names) != 3 or len(set(names)) != 3:
+        p.error("--names: three distinct names, reference,baseline,method")
+    result = write_report(args.run_dir, sft=args.sft, grpo=args.grpo, fire=args.fire, detector=args.detector,
+                          records=args.records, out_dir=args.out, names=names, split=args.split,
+                          n_boot=args.n_boot, seed=args.seed)
+    print(json.dumps({k: str(v) for k, v in result.items()}, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()

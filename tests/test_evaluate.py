@@ -1,0 +1,241 @@
+"""Eval runner (per-sample JSONL, determinism, resume, fallback) and detector calibration."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fire_plugin.router import FrozenDetector
+from recipe.fire_vla import calibrate as C
+from recipe.fire_vla import evaluate as E
+from recipe.fire_vla.data import prompts
+from recipe.fire_vla.data.records import write_records
+from recipe.fire_vla.data.splits import SplitManifest
+from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes, scene_samples
+from recipe.fire_vla.model import build_tiny_model
+
+GT = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]])
+CANDIDATE_KEYS = {"text", "finished", "num_tokens", "waypoints", "valid", "reward", "l2", "avg_l2"}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    samples = generate_scenes(2, seed=0, cfg=SyntheticConfig(samples_per_scene=3, image_size=56))
+    path = build_tiny_model(tmp_path_factory.mktemp("tiny") / "m", prompts.text_corpus(samples),
+                            vocab_size=512, max_pixels=56 * 56, min_pixels=28 * 28)
+    return path, samples
+
+
+def _run(tiny, out, samples=None, **kw):
+    path, all_samples = tiny
+    kw = {"max_new_tokens": 6, "batch_size": 4, "seed": 0, **kw}
+    return E.evaluate_checkpoint(path, all_samples if samples is None else samples, out, **kw)
+
+
+# --- scoring one response (hand-computed) ---------------------------------------------------
+
+def test_score_candidate_valid_invalid_truncated():
+    text = "ok <answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 3)</answer>"
+    c = E.score_candidate(text, GT, np.zeros((6, 2)), finished=True, num_tokens=7)
+    assert set(c) == CANDIDATE_KEYS and c["valid"] and c["num_tokens"] == 7
+    assert c["l2"] == [0, 0, 0, 0, 0, 3.0]
+    assert c["avg_l2"] == pytest.approx(0.5)            # 3 / 6
+    assert c["reward"] == pytest.approx(0.4)            # 1 / (1 + 9/6)
+    for bad in ("<answer>(1, 0), (2, 0)</answer>",        # 2 pairs, not 6
+                "<answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0)"):  # truncated: no closing tag
+        c = E.score_candidate(bad, GT, np.zeros((6, 2)), finished=False)
+        # kept: reward 0, no waypoints, L2 from the all-zero fallback = |gt_t| = 1..6, mean 3.5
+        assert not c["valid"] and c["waypoints"] is None and c["reward"] == 0.0
+        assert c["l2"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and c["avg_l2"] == pytest.approx(3.5)
+    # an explicit fallback trajectory (all at x=1): errors 0..5, mean 2.5
+    c = E.score_candidate("no answer", GT, np.tile([1.0, 0.0], (6, 1)))
+    assert c["avg_l2"] == pytest.approx(2.5)
+
+
+def test_derive_seed_depends_on_seed_batch_mode_only():
+    s = E.derive_seed(0, 0, "single")
+    assert s == E.derive_seed(0, 0, "single")
+    assert len({s, E.derive_seed(0, 0, "group"), E.derive_seed(0, 1, "single"), E.derive_seed(1, 0, "single")}) == 4
+    with pytest.raises(ValueError):
+        E.derive_seed(0, 0, "beam")
+
+
+# --- the runner on the tiny model -----------------------------------------------------------
+
+def test_jsonl_schema_fallback_and_determinism(tiny, tmp_path):
+    _, samples = tiny
+    summary = _run(tiny, tmp_path / "a" / "evaluation.jsonl", split="evaluation")
+    rows = E.read_jsonl(tmp_path / "a" / "evaluation.jsonl")
+    assert [r["sample_id"] for r in rows] == [s.sample_id for s in samples]   # same ordered samples
+    assert [r["index"] for r in rows] == list(range(6))
+    n_invalid = 0
+    for row, sample in zip(rows, samples):
+        assert row["scene_id"] == sample.scene_id and np.allclose(row["gt"], sample.future)
+        assert len(row["group"]) == 4
+        for c in [row["single"], *row["group"]]:
+            assert set(c) == CANDIDATE_KEYS and len(c["l2"]) == 6 and 1 <= c["num_tokens"] <= 6
+            if not c["valid"]:   # a random model: (almost) every answer is invalid, and none is dropped
+                n_invalid += 1
+                assert c["waypoints"] is None and c["reward"] == 0.0
+                np.testing.assert_allclose(c["l2"], np.linalg.norm(sample.future, axis=-1))  # zero fallback
+    assert n_invalid > 0
+    assert summary["samples"] == 6 and summary["group"]["candidates"] == 24
+    assert summary["single"]["invalid"] + summary["group"]["invalid"] == n_invalid
+    settings = json.loads((tmp_path / "a" / "evaluation.config.json").read_text())["settings"]
+    assert settings["single"] == {"n": 1, "temperature": 0.2, "top_p": 1.0, "max_new_tokens": 6}
+    assert settings["group"]["n"] == 4 and settings["group"]["temperature"] == 0.8
+    assert settings["fallback"] == "zeros" and settings["batch_size"] == 4
+    assert (tmp_path / "a" / "evaluation.summary.json").exists()
+    # the same checkpoint, samples and seed give byte-identical records; another seed does not
+    _run(tiny, tmp_path / "b" / "evaluation.jsonl", split="evaluation")
+    first = (tmp_path / "a" / "evaluation.jsonl").read_bytes()
+    assert (tmp_path / "b" / "evaluation.jsonl").read_bytes() == first
+    _run(tiny, tmp_path / "c" / "evaluation.jsonl", samples[:4], split="evaluation", seed=1)
+    texts = lambda rows: [[c["text"] for c in [r["single"], *r["group"]]] for r in rows]  # noqa: E731
+    assert texts(E.read_jsonl(tmp_path / "c" / "evaluation.jsonl")) != texts(rows[:4])
+    # resume: an interrupted run kept batch 0 (4 samples) and half a line; rerun finishes identically
+    out = tmp_path / "b" / "evaluation.jsonl"
+    lines = first.decode().splitlines(keepends=True)
+    (tmp_path / "b" / "evaluation.jsonl.partial").write_text("".join(lines[:4]) + lines[4][:30])
+    out.unlink()
+    summary = _run(tiny, out, split="evaluation")
+    assert summary["resumed_samples"] == 4 and out.read_bytes() == first
+    assert not (tmp_path / "b" / "evaluation.jsonl.partial").exists()
+
+
+def test_evaluate_bad_input(tiny, tmp_path):
+    with pytest.raises(ValueError, match="no samples"):
+        E.evaluate_checkpoint(tiny[0], [], tmp_path / "x.jsonl", max_new_tokens=4)
+    with pytest.raises(ValueError, match="fallback"):
+        E.evaluate_checkpoint(tiny[0], tiny[1], tmp_path / "x.jsonl", max_new_tokens=4, fallback="last")
+
+
+def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
+    path, samples = tiny
+    run = tmp_path / "run"
+    third = scene_samples(2, 0, SyntheticConfig(samples_per_scene=3, image_size=56))
+    write_records(samples + third, str(run / "data" / "records.jsonl"))
+    ids = lambda ss: [s.sample_id for s in ss]  # noqa: E731
+    scene_of = {s.sample_id: s.scene_id for s in samples + third}
+    SplitManifest(seed=42, sizes={"eval_scenes": 1, "calib_scenes": 1, "calib_samples": 3, "rl_prompts": 2,
+                                  "num_rounds": 1},
+                  splits={"evaluation": {"scenes": ["scene-0000"], "samples": ids(samples[:3])},
+                          "calibration": {"scenes": ["scene-0001"], "samples": ids(samples[3:])},
+                          "sft_train": {"scenes": ["scene-0002"], "samples": ids(third)},
+                          "rl_prompts": {"scenes": ["scene-0002"], "samples": ids(third[:2])}},
+                  sample_scene=scene_of).save(str(run / "data" / "splits.json"))
+    E.main(["--run-dir", str(run), "--name", "sft", "--model", str(path), "--limit", "2",
+            "--batch-size", "2", "--max-new-tokens", "3"])
+    rows = E.read_jsonl(run / "eval" / "sft" / "evaluation.jsonl")
+    assert [r["sample_id"] for r in rows] == ids(samples[:2])
+    settings = json.loads((run / "eval" / "sft" / "evaluation.config.json").read_text())["settings"]
+    assert settings["group"]["n"] == 4 and settings["single"]["max_new_tokens"] == 3
+    # --model omitted: the run layout decides; fire = the last round (round10 after round2)
+    for k in (1, 2, 10):
+        (run / "fire" / f"round{k}" / "model").mkdir(parents=True)
+    assert E.default_model(run, "fire") == run / "fire" / "round10" / "model"
+    assert E.default_model(run, "grpo") == run / "grpo" / "model"
+
+
+# --- reading records back -------------------------------------------------------------------
+
+def _cand(waypoints, reward, valid=True):
+    return {"text": "", "finished": True, "num_tokens": 1, "waypoints": waypoints, "valid": valid,
+            "reward": reward, "l2": [0.0] * 6, "avg_l2": 0.0}
+
+
+def _write_rows(path, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_load_eval_records_applies_fallback(tmp_path):
+    good = (GT + [0.0, 1.0]).tolist()
+    rows = [{"index": 0, "sample_id": "s0", "scene_id": "A", "gt": GT.tolist(), "single": _cand(good, 0.5),
+             # the line claims reward 0.7 for an invalid candidate: it must count as 0
+             "group": [_cand(good, 0.5), _cand(None, 0.7, valid=False)]},
+            {"index": 1, "sample_id": "s1", "scene_id": "B", "gt": GT.tolist(),
+             "single": _cand(None, 0.0, valid=False), "group": [_cand(good, 0.5), _cand(good, 0.5)]}]
+    _write_rows(tmp_path / "e.jsonl", rows)
+    ids, scenes, gt, rec = E.load_eval_records(tmp_path / "e.jsonl")
+    assert ids == ["s0", "s1"] and scenes == ["A", "B"] and gt.shape == (2, 6, 2)
+    assert rec.pred.shape == (2, 2, 6, 2) and rec.pred_single.shape == (2, 1, 6, 2)
+    assert rec.valid.tolist() == [[True, False], [True, True]]
+    assert rec.reward.tolist() == [[0.5, 0.0], [0.5, 0.5]]
+    assert rec.valid_single.tolist() == [[True], [False]] and rec.reward_single.tolist() == [[0.5], [0.0]]
+    np.testing.assert_array_equal(rec.pred[0, 1], np.zeros((6, 2)))      # fallback: ego stays put
+    np.testing.assert_array_equal(rec.pred[0, 0], GT + [0.0, 1.0])
+    rows[1].pop("gt")
+    _write_rows(tmp_path / "bad.jsonl", rows)
+    with pytest.raises(ValueError, match="line 2: field 'gt' is missing"):
+        E.load_eval_records(tmp_path / "bad.jsonl")
+
+
+# --- calibration ----------------------------------------------------------------------------
+
+# G=4 rewards of 5 calibration samples; None = invalid (reward 0).
+CALIB = {"c0": [0.2, 0.2, 0.2, 0.2],          # mean 0.2, std 0
+         "c1": [0.4, 0.6, 0.4, 0.6],          # mean 0.5, std 0.1
+         "c2": [0.7, 0.9, 0.7, 0.9],          # mean 0.8, std 0.1
+         "c3": [0.9, None, None, None],       # valid 0.25 < 0.5: not eligible
+         "c4": [1.0, 0.6, 1.0, 0.6]}          # mean 0.8, std 0.2
+SCENE = {"c0": "K1", "c1": "K1", "c2": "K2", "c3": "K2", "c4": "K3"}
+
+
+def _calib_file(path, ids=CALIB):
+    rows = []
+    for i, sid in enumerate(ids):
+        group = [_cand(None, 0.0, False) if r is None else _cand(GT.tolist(), r) for r in CALIB[sid]]
+        rows.append({"index": i, "sample_id": sid, "scene_id": SCENE[sid], "gt": GT.tolist(),
+                     "single": group[0], "group": group})
+    _write_rows(path, rows)
+    return path
+
+
+def _manifest(eval_scenes=("E1",), eval_samples=("e0",), calib_samples=tuple(CALIB)):
+    scene_of = {**SCENE, **{s: eval_scenes[0] for s in eval_samples}, "t0": "T1", "t1": "T1"}
+    calib_scenes = sorted({SCENE[s] for s in calib_samples})
+    splits = {"sft_train": {"scenes": ["T1"], "samples": ["t0", "t1"]},
+              "rl_prompts": {"scenes": ["T1"], "samples": ["t0", "t1"]},
+              "calibration": {"scenes": calib_scenes, "samples": list(calib_samples)},
+              "evaluation": {"scenes": list(eval_scenes), "samples": list(eval_samples)}}
+    sizes = {"eval_scenes": len(eval_scenes), "calib_scenes": len(calib_scenes),
+             "calib_samples": len(calib_samples), "rl_prompts": 2, "num_rounds": 1}
+    return SplitManifest(seed=42, sizes=sizes, splits=splits, sample_scene=scene_of)
+
+
+def test_calibrate_detector_hand_computed(tmp_path):
+    out = tmp_path / "eval" / "detector.json"
+    result = C.calibrate_detector(_calib_file(tmp_path / "cal.jsonl"), _manifest(), out)
+    # eligible c0, c1, c2, c4: means sorted [0.2, 0.5, 0.8, 0.8], linear q=0.3 at position 0.9:
+    # 0.2 + 0.9 * 0.3 = 0.47; stds sorted [0, 0.1, 0.1, 0.2]: 0 + 0.9 * 0.1 = 0.09
+    det = FrozenDetector.load(out)
+    assert det.mean_max == pytest.approx(0.47) and det.std_max == pytest.approx(0.09) and det.min_valid == 0.5
+    assert result["samples"] == 5 and result["eligible_samples"] == 4 and result["group_size"] == 4
+    assert result["calibration_scenes"] == ["K1", "K2", "K3"]
+    assert result["flagged_on_calibration"] == 1   # only c0 (c3: mean 0.225 but validity 0.25)
+    assert json.loads(out.read_text())["mean_max"] == det.mean_max   # read back unchanged
+
+
+def test_calibrate_refuses_overlap(tmp_path):
+    cal = _calib_file(tmp_path / "cal.jsonl")
+    out = tmp_path / "detector.json"
+    with pytest.raises(C.CalibrationOverlapError, match="scenes in both calibration and evaluation: 'K2'"):
+        C.calibrate_detector(cal, _manifest(eval_scenes=("K2",)), out)
+    with pytest.raises(C.CalibrationOverlapError, match="samples in both"):
+        C.calibrate_detector(cal, _manifest(eval_samples=("c1",)), out)
+    # records outside the calibration split (here c4 is missing from it)
+    with pytest.raises(C.CalibrationOverlapError, match="not in the calibration split: 'c4'"):
+        C.calibrate_detector(cal, _manifest(calib_samples=("c0", "c1", "c2", "c3")), out)
+    assert not out.exists()
+    with pytest.raises(C.CalibrationOverlapError, match="from calibration scenes: 'K1'"):
+        C.check_evaluation_against({"calibration_scenes": ["K1"]}, ["E1", "K1"])
+
+
+def test_calibrate_cli(tmp_path):
+    run = tmp_path / "run"
+    _calib_file(run / "eval" / "sft" / "calibration.jsonl")
+    _manifest().save(str(run / "data" / "splits.json"))
+    result = C.main(["--run-dir", str(run)])
+    assert result["mean_max"] == pytest.approx(0.47)
+    assert FrozenDetector.load(run / "eval" / "detector.json").std_max == pytest.approx(0.09)

@@ -1,0 +1,186 @@
+"""Report on hand-made records: tables with hand-computed rows, qualitative selection, figures.
+
+Records: 12 samples in 4 scenes (A: s00-s02, B: s03-s05, C: s06-s08, D: s09-s11), G=4, ground
+truth on a straight line ``gt_t = (2t, 0)``, t = 1..6. Every candidate is the ground truth shifted
+sideways by an offset ``o``, so each waypoint error is ``|o|``, its Avg. L2 is ``|o|`` and its
+reward is ``1 / (1 + o^2)``. ``None`` is an invalid answer (fallback: all-zero waypoints, so its
+errors are ``|gt_t| = 2, 4, ..., 12`` and its Avg. L2 is 7).
+"""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from fire_plugin.router import FrozenDetector
+from recipe.fire_vla import report as R
+from recipe.fire_vla.calibrate import CalibrationOverlapError
+from recipe.fire_vla.data.records import DrivingSample, write_records
+from recipe.fire_vla.qualitative import QualitativeCriteria
+
+GT = np.stack([2.0 * np.arange(1, 7), np.zeros(6)], axis=-1)
+IDS = [f"s{i:02d}" for i in range(12)]
+SCENES = [c for c in "ABCD" for _ in range(3)]
+NAMES = ("Common SFT", "Standard GRPO", "FIRE-VLA")
+
+# group offsets per method (default 0.5 m everywhere)
+GROUP = {
+    "sft": {3: [1.5] * 4, 4: [1.5] * 4},                                  # SFT-persistent: s03, s04
+    "grpo": {0: [2.0] * 4,                                              # (a) degradation vs SFT 0.5
+             3: [1.5] * 4,                                              # (b) persistent under GRPO
+             6: [0.2, 0.2, 3.0, 3.0],                                   # (c) large within-sample std
+             10: [0.5, 0.5, 0.5, 30.0]},                                # a catastrophic candidate (> 10 m)
+    "fire": {0: [0.6] * 4, 4: [1.5] * 4,
+             6: [0.4, 0.6, 0.4, 0.6],
+             9: [1.2] * 4,                                              # (d) GRPO clearly better
+             11: [0.5, 0.5, 0.5, None]},                                # one invalid candidate
+}
+SINGLE = {"sft": 0.2, "grpo": 0.3, "fire": 0.4}      # single-sample offsets; GRPO's s00 answer invalid
+DETECTOR = FrozenDetector(0.5, 0.05, 0.5)             # persistent: reward mean <= 0.5, std <= 0.05
+
+
+def _cand(offset):
+    if offset is None:
+        return {"text": "no answer", "finished": False, "num_tokens": 3, "waypoints": None, "valid": False,
+                "reward": 0.0, "l2": np.linalg.norm(GT, axis=-1).tolist(), "avg_l2": 7.0}
+    return {"text": "<answer>...</answer>", "finished": True, "num_tokens": 9,
+            "waypoints": (GT + [0.0, offset]).tolist(), "valid": True, "reward": 1.0 / (1.0 + offset ** 2),
+            "l2": [abs(offset)] * 6, "avg_l2": abs(offset)}
+
+
+def _write_method(path, key, order=None):
+    rows = []
+    for i in (order or range(12)):
+        single = None if (key == "grpo" and i == 0) else SINGLE[key]
+        rows.append({"index": i, "sample_id": IDS[i], "scene_id": SCENES[i], "gt": GT.tolist(),
+                     "single": _cand(single), "group": [_cand(o) for o in GROUP[key].get(i, [0.5] * 4)]})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run")
+    for key in ("sft", "grpo", "fire"):
+        _write_method(root / "eval" / key / "evaluation.jsonl", key)
+    info = {**DETECTOR.to_dict(), "calibration_scenes": ["Z1", "Z2"], "samples": 8, "eligible_samples": 8}
+    (root / "eval" / "detector.json").write_text(json.dumps(info))
+    history = [{"t": -0.5, "x": -1.0, "y": 0.0}, {"t": 0.0, "x": 0.0, "y": 0.0}]
+    samples = [DrivingSample(sid, scene, Image.new("RGB", (56, 56), (20 * i, 90, 160)), history, GT)
+               for i, (sid, scene) in enumerate(zip(IDS, SCENES))]
+    write_records(samples, str(root / "data" / "records.jsonl"))
+    result = R.write_report(root, n_boot=200, seed=0)
+    return root, result
+
+
+def _row(md: str, start: str) -> str:
+    return next(line for line in md.splitlines() if line.startswith(start))
+
+
+def test_report_files_and_every_table(run):
+    root, result = run
+    md = result["markdown"].read_text()
+    for label in ("tab:nominal", "tab:stochastic", "tab:all_models", "tab:clustered", "tab:robustness",
+                  "tab:distribution", "tab:winsorized", "tab:correlation", "tab:recovery", "tab:validity"):
+        assert f"**{label}**" in md, label
+    for text in ("Metric conventions", "all-zero waypoints (the ego stays put)", "mean_max = 0.5000000000",
+                 "never recalibrated", "(checked)", "cum. L2@1s", "200 replicates"):
+        assert text in md, text
+    page = result["html"].read_text()
+    assert page.count("data:image/png;base64,") == 2 and "<table>" in page
+    assert {p.name for p in result["figures"]} == {"candidate_errors.png", "qualitative_bev.png"}
+    for png in result["figures"]:
+        with Image.open(png) as im:
+            assert im.size[0] > 500
+    tables = json.loads(result["tables"].read_text())["tables"]
+    assert tables["tab:clustered"]["values"][0]["metric"] == "Single-sample Avg. L2"
+
+
+def test_hand_computed_rows(run):
+    md = run[1]["markdown"].read_text()
+    # GRPO single-sample: 11 answers 0.3 m off + s00 invalid -> fallback errors |gt_t| = 2, 4, ..., 12.
+    #   reward  = 11 / 1.09 / 12                 = 0.8410
+    #   L2@1s   = (11 * 0.3 + 4) / 12   (t=1.0 s waypoint, gt 4 m)  = 0.6083
+    #   L2@2s   = (3.3 + 8) / 12                 = 0.9417
+    #   L2@3s   = (3.3 + 12) / 12                = 1.2750
+    #   Avg. L2 = (3.3 + 7) / 12                 = 0.8583
+    assert "| Standard GRPO | 0.8410 | 0.6083 | 0.9417 | 1.2750 | 0.8583 | 1/12 (8.33%) |" in md
+    # FIRE single-sample: every answer 0.4 m off -> reward 1 / 1.16 = 0.8621, all L2 0.4
+    assert "| FIRE-VLA | 0.8621 | 0.4000 | 0.4000 | 0.4000 | 0.4000 | 0/12 (0.00%) |" in md
+    # G=4 (tab:stochastic). Avg. L2: FIRE = (8 * 0.5 + 0.6 + 1.5 + 1.2 + (1.5 + 7) / 4) / 12 = 0.7854
+    #                                 GRPO = (8 * 0.5 + 2 + 1.5 + 1.6 + 31.5 / 4) / 12 = 1.4146
+    # GRPO reward = (8 * 0.8 + 0.2 + 1/3.25 + (2/1.04 + 2/10)/4 + (3 * 0.8 + 1/901)/4) / 12 = 0.6699
+    # persistent (mean <= 0.5, std <= 0.05, valid >= 0.5): GRPO s00 (r 0.2), s03 (r 1/3.25);
+    # FIRE s04, s09 (r 1/2.44); any > 10 m: GRPO s10; invalid G candidates: FIRE 1 of 48
+    assert "| Standard GRPO | 0.6699 | 1.4146 | 2/12 (16.67%) | 1/12 (8.33%) | 0/48 (0.00%) |" in md
+    assert _row(md, "| G=4 | FIRE-VLA |").split(" | ")[2:4] == ["0.7043", "0.7854"]
+    # (tab:all_models) FIRE L2@1s: s11's invalid candidate is 4 m off at 1 s -> (1.5 + 4) / 4 = 1.375;
+    # (8 * 0.5 + 0.6 + 1.5 + 1.2 + 1.375) / 12 = 0.7229
+    assert _row(md, "| G=4 | FIRE-VLA |").split(" | ")[4] == "0.7229"
+    # paired delta FIRE - GRPO of G=4 Avg. L2: 0.785417 - 1.414583 = -0.6292
+    assert _row(md, "| G=4 Avg. L2 |").split(" | ")[1] == "-0.6292"
+    # rate rows in pp: any > 10 m 0 - 1/12 = -8.33 pp; persistent 2/12 - 2/12 = +0.00 pp
+    assert _row(md, "| Any >10m rate |").split(" | ")[1] == "-8.33 pp"
+    assert _row(md, "| Current persistent rate |").split(" | ")[1] == "+0.00 pp"
+    # recovery of the SFT-persistent set {s03, s04}: GRPO recovers s04, FIRE recovers s03
+    assert "| Standard GRPO | 2/12 (16.67%) | 1/2 (50.00%) | 1/2 (50.00%) |" in md
+    # tab:robustness, GRPO's 48 sorted candidate Avg. L2: ..., 2 (x4), 3, 3, 30.
+    #   P95 at position 0.95 * 47 = 44.65: 2 + 0.65 * (3 - 2) = 2.65 -> CVaR95 = mean(3, 3, 30) = 12
+    #   P99 at 46.53: 3 + 0.53 * 27 = 17.31 -> CVaR99 = 30
+    #   worst-of-4 = (8 * 0.5 + 2 + 1.5 + 3 + 30) / 12 = 3.375
+    #   intra-std = (std(0.2, 0.2, 3, 3) = 1.4 + std(0.5, 0.5, 0.5, 30) = 12.7739) / 12 = 1.1812
+    assert "| Standard GRPO | 12.0000 | 30.0000 | 3.3750 | 1.1812 | 1/12 (8.33%) |" in md
+    assert "| Standard GRPO | 48 | 1.4146 | 0.5000 | 2.0000 | 2.6500 | 17.3100 |" in md
+
+
+def test_qualitative_protocol_picks_and_distinct_scenes(run):
+    picks = json.loads(run[1]["tables"].read_text())["qualitative"]
+    # (a) s00 (gap 1.5, FIRE 0.1 from SFT; s06 also qualifies with a lower score 1.1),
+    # (b) s03 (GRPO persistent, FIRE not; s00 scores higher but its scene A is taken),
+    # (c) s06 (std 1.4 -> 0.1), (d) s04 scores 1.0 but scene B is taken -> s09 (FIRE 1.2 vs 0.5)
+    assert [(p["key"], p["sample_id"]) for p in picks] == [("a", "s00"), ("b", "s03"), ("c", "s06"), ("d", "s09")]
+    assert [p["score"] for p in picks] == pytest.approx([1.4, 1.0, 1.3, 0.7])
+
+
+def test_missing_category_is_reported_without_panel(run, tmp_path):
+    root, _ = run
+    result = R.write_report(root, out_dir=tmp_path / "rep", n_boot=50,
+                            criteria=QualitativeCriteria(std_min=100.0))
+    md = result["markdown"].read_text()
+    assert "(c) Non-catastrophic stochastic instability" in md
+    assert "no eligible sample (no panel)" in _row(md, "- (c)")
+    picks = json.loads(result["tables"].read_text())["qualitative"]
+    assert picks[2]["index"] is None and picks[3]["sample_id"] == "s09"
+
+
+def test_report_refuses_misaligned_or_overlapping_inputs(run, tmp_path):
+    root, _ = run
+    shuffled = _write_method(tmp_path / "fire.jsonl", "fire", order=[1, 0, *range(2, 12)])
+    with pytest.raises(ValueError, match="same ordered samples"):
+        R.main(["--run-dir", str(root), "--fire", str(shuffled), "--out", str(tmp_path / "x"), "--n-boot", "10"])
+    bad = tmp_path / "detector.json"
+    bad.write_text(json.dumps({**DETECTOR.to_dict(), "calibration_scenes": ["B"]}))
+    with pytest.raises(CalibrationOverlapError, match="'B'"):
+        R.write_report(root, detector=bad, out_dir=tmp_path / "x", n_boot=10)
+    with pytest.raises(FileNotFoundError, match="calibrate"):
+        R.write_report(root, detector=tmp_path / "none.json", out_dir=tmp_path / "x", n_boot=10)
+
+
+def test_sampling_settings_must_match(run, tmp_path):
+    root, _ = run
+    settings = {"single": {"n": 1, "temperature": 0.2, "top_p": 1.0, "max_new_tokens": 16},
+                "group": {"n": 4, "temperature": 0.8, "top_p": 1.0, "max_new_tokens": 16},
+                "seed": 0, "seed_rule": "r", "batch_size": 8, "max_pixels": None, "min_pixels": None,
+                "fallback": "zeros", "sample_ids_sha256": "h", "prompt_builder": "p"}
+    paths = {}
+    for key in ("sft", "grpo", "fire"):
+        paths[key] = _write_method(tmp_path / key / "evaluation.jsonl", key)
+        (tmp_path / key / "evaluation.config.json").write_text(json.dumps({"settings": settings}))
+    result = R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "ok", n_boot=10)
+    assert "G=4 at temperature 0.8" in result["markdown"].read_text()
+    hotter = {**settings, "group": {**settings["group"], "temperature": 1.0}}
+    (tmp_path / "fire" / "evaluation.config.json").write_text(json.dumps({"settings": hotter}))
+    with pytest.raises(ValueError, match="different settings \\(group\\)"):
+        R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "bad", n_boot=10)
