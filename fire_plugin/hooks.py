@@ -138,16 +138,32 @@ class PSDLossTerm:
                              f"and {batch['teacher_ids'].shape[0]} teacher rows")
         token_div = answer_logits.new_zeros(mask.shape)
         if n:
-            p_s, p_t = compact_from_topk(answer_logits, batch["teacher_ids"], batch["teacher_logprobs"])
-            div = capped_jsd(p_s, p_t, beta=self.beta, cap=self.cap)
+            div = self.token_divergence(answer_logits, batch["teacher_ids"], batch["teacher_logprobs"])
             token_div = token_div.masked_scatter(mask, div.to(token_div.dtype))
         else:
             # keep the student graph attached so every rank runs the same backward
             token_div = token_div + answer_logits.sum() * 0.0
+        return self.aggregate(policy_loss, token_div, batch)
+
+    def token_divergence(self, answer_logits: torch.Tensor, teacher_ids: torch.Tensor,
+                         teacher_logprobs: torch.Tensor) -> torch.Tensor:
+        """Eq. 6 per token: capped JSD ``[n]`` between the student rows and the teacher's top-k."""
+        p_s, p_t = compact_from_topk(answer_logits, teacher_ids, teacher_logprobs)
+        return capped_jsd(p_s, p_t, beta=self.beta, cap=self.cap)
+
+    def aggregate(self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: Mapping[str, Any],
+                  scale: float = 1.0) -> tuple[torch.Tensor, dict]:
+        """Eq. 7-8 from per-token divergences ``token_div [B, T]`` (zero off the routed answer mask).
+
+        ``scale`` multiplies the PSD term before Eq. 8; a host whose optimiser averages
+        gradients over DP ranks passes the DP size so the sum over ranks stays Eq. 7.
+        """
+        mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None].to(batch["answer_mask"].device)
         psd = psd_loss(token_div, batch["answer_mask"], batch["group_ids"], batch["routed"],
                        normalizer=batch["psd_normalizer"])
-        loss = hybrid_loss(policy_loss, psd, lam=self.lam, any_routed=bool(batch["any_routed"]))
-        capped = float((token_div[mask] >= self.cap).float().mean()) if n else 0.0
+        loss = hybrid_loss(policy_loss, psd * scale, lam=self.lam, any_routed=bool(batch["any_routed"]))
+        n = int(mask.sum())
+        capped = float((token_div.detach()[mask] >= self.cap).float().mean()) if n else 0.0
         return loss, {"psd_loss": float(psd.detach()), "psd_tokens": n, "psd_capped_fraction": capped}
 
 

@@ -1,0 +1,119 @@
+# FIRE-VLA on verl 0.9.1 (docs/verl.md). One file = one round; see the README for the round loop.
+#   python -m verl.trainer.main_ppo --config-path=$PWD/conf/verl --config-name=fire_vla \
+#     data.train_files=... actor_rollout_ref.model.path=<merged round k-1> trainer.experiment_name=round<k>
+# Paper defaults (Sec. 4, App. B); everything not set here is verl's default.
+
+hydra:
+  searchpath:
+    - pkg://verl.trainer.config
+
+defaults:
+  - ppo_trainer
+  - _self_
+
+data:
+  # verl RLHFDataset parquet: prompt (chat messages with <image>), images, data_source,
+  # reward_model.ground_truth = the 6 future waypoints (JSON list), extra_info
+  train_files: ???
+  val_files: ???
+  train_batch_size: 8
+  max_prompt_length: 3072
+  max_response_length: 384
+  image_key: images
+  filter_overlong_prompts: true
+  truncation: error
+
+actor_rollout_ref:
+  model:
+    # round 1: the SFT checkpoint; round k: the merged round k-1 checkpoint
+    path: ???
+    use_remove_padding: true
+    # the FIRE loss needs the logits (fused kernels never materialise them)
+    use_fused_kernels: false
+  actor:
+    strategy: fsdp2
+    # one actor minibatch per step (the paper's global batch of 8 prompts): D_B is per step
+    ppo_mini_batch_size: 8
+    ppo_micro_batch_size_per_gpu: 4
+    ppo_epochs: 1
+    clip_ratio: 0.2
+    loss_agg_mode: token-mean
+    use_kl_loss: false
+    entropy_coeff: 0
+    grad_clip: 1.0
+    ulysses_sequence_parallel_size: 1
+    optim:
+      lr: 5.0e-7
+      weight_decay: 0.01
+      lr_warmup_steps_ratio: 0.05
+      clip_grad: 1.0
+  rollout:
+    name: vllm
+    n: 4
+    temperature: 1.0
+    top_p: 1.0
+    prompt_length: 3072
+    response_length: 384
+    log_prob_micro_batch_size_per_gpu: 4
+    tensor_model_parallel_size: 1
+    val_kwargs:
+      n: 4
+      do_sample: true
+      temperature: 0.2
+    agent:
+      # agent-loop workers whose teacher scoring sees <priv> future </priv> (Eq. 5)
+      agent_loop_manager_class: recipe.fire_vla.verl_host.FireAgentLoopManager
+
+algorithm:
+  adv_estimator: fire_grpo
+  norm_adv_by_std_in_grpo: true
+  use_kl_in_reward: false
+  fire:
+    quantile: 0.3
+    min_valid: 0.5
+    eps: 1.0e-6
+    lam: 0.1
+    beta: 0.5
+    cap: 0.05
+    decimals: 2
+    turn_end_token: "<|im_end|>"
+
+reward:
+  custom_reward_function:
+    path: pkg://fire_plugin.integrations.verl
+    name: compute_score
+
+distillation:
+  enabled: true
+  # GPUs of the teacher pool (frozen teacher = the round's initial checkpoint)
+  n_gpus_per_node: 1
+  nnodes: 1
+  distillation_loss:
+    loss_mode: fire_psd
+    topk: 16
+    use_task_rewards: true
+    use_policy_gradient: false
+    loss_max_clamp: null
+    log_prob_min_clamp: null
+  teacher_models:
+    teacher_model:
+      model_path: ${actor_rollout_ref.model.path}
+      inference:
+        tensor_model_parallel_size: 1
+        # the student prompt plus up to 128 tokens of <priv> future </priv>
+        prompt_length: 3200
+        response_length: ${actor_rollout_ref.rollout.response_length}
+
+trainer:
+  use_v1: true
+  v1:
+    trainer_mode: fire_sync
+  project_name: fire_vla
+  experiment_name: round1
+  total_training_steps: 75
+  save_freq: 75
+  test_freq: -1
+  val_before_train: false
+  n_gpus_per_node: 4
+  nnodes: 1
+  logger: [console]

@@ -1,0 +1,159 @@
+"""FIRE-VLA in verl's v1 trainer: the trainer mode ``fire_sync`` and the privileged teacher.
+
+Loaded through the ``verl.plugins`` entry point ``fire_vla_host`` (it needs verl's v1 trainer,
+hence TransferQueue; without it only this entry point fails and ``fire_vla`` still registers).
+Composition only; the math lives in :mod:`fire_plugin.integrations.verl`.
+
+* :class:`FireTrainer` (``trainer.v1.trainer_mode=fire_sync``) installs
+  :class:`~fire_plugin.integrations.verl.FireActorLoss` on the actor with ``set_loss_fn`` and,
+  before each actor update, puts the answer-token masks into the batch and D_B (Eq. 7) into the
+  update's extra info.
+* :class:`FireAgentLoopManager` (``actor_rollout_ref.rollout.agent.agent_loop_manager_class``)
+  runs agent-loop workers whose teacher scoring sees the privileged context (Eq. 5).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import ray
+import torch
+import transfer_queue as tq
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from verl.trainer.ppo.v1.agent_loop_tq import AgentLoopManagerTQ, AgentLoopWorkerTQ
+from verl.trainer.ppo.v1.trainer_base import TRAINER_REGISTRY, register_trainer
+from verl.trainer.ppo.v1.trainer_sync import PPOTrainerSync
+from verl.utils.config import omega_conf_to_dataclass
+
+from fire_plugin.integrations.verl import (ANSWER_MASK_FIELD, ESTIMATOR, NORMALIZER_KEY, PSD_LOSS_MODE, ROUTE_FIELD,
+                                           FireActorLoss, FireSettings, align_teacher_to_student,
+                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt,
+                                           routed_answer_tokens)
+from fire_plugin.trajectory import answer_span, answer_token_mask
+
+TRAINER_MODE = "fire_sync"
+MANAGER_CLASS = f"{__name__}.FireAgentLoopManager"
+
+
+def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Tensor]:
+    """Bool ``[R_i]`` per response: tokens inside the answer span (paper App. B rules)."""
+    from .model import response_offsets  # lazy: .model imports transformers
+
+    masks = []
+    for ids in responses:
+        text, offsets = response_offsets(tokenizer, list(ids))
+        masks.append(answer_token_mask(offsets, answer_span(text)))
+    return masks
+
+
+def check_fire_config(config) -> None:
+    """One ValueError listing every setting FIRE-VLA needs in a verl config."""
+    def get(key, default=None):
+        return OmegaConf.select(config, key, default=default)
+
+    need = {
+        "algorithm.adv_estimator": ESTIMATOR,
+        "algorithm.use_kl_in_reward": False,
+        "distillation.enabled": True,
+        "distillation.distillation_loss.loss_mode": PSD_LOSS_MODE,
+        "distillation.distillation_loss.use_task_rewards": True,
+        "trainer.v1.trainer_mode": TRAINER_MODE,
+        "actor_rollout_ref.rollout.agent.agent_loop_manager_class": MANAGER_CLASS,
+        "actor_rollout_ref.model.use_fused_kernels": False,
+        "actor_rollout_ref.actor.ulysses_sequence_parallel_size": 1,
+    }
+    problems = [f"{key}={get(key)!r} (need {want!r})" for key, want in need.items() if get(key) != want]
+    if get("critic.enable"):
+        problems.append("critic.enable=True (GRPO has no critic; fire_grpo uses `returns` for the route)")
+    mini, batch = get("actor_rollout_ref.actor.ppo_mini_batch_size"), get("data.train_batch_size")
+    if mini != batch:
+        # D_B is counted over the step's batch, so the actor minibatch must be that batch
+        problems.append(f"actor_rollout_ref.actor.ppo_mini_batch_size={mini!r} (need data.train_batch_size={batch!r})")
+    if problems:
+        raise ValueError("FIRE-VLA verl config: " + "; ".join(problems))
+
+
+class FireTrainer(PPOTrainerSync):
+    """verl's synchronous PPO trainer with the FIRE actor loss and the Eq. 7 normaliser."""
+
+    def on_init_end(self):
+        check_fire_config(self.config)
+        super().on_init_end()
+        settings = FireSettings.from_config(self.config.algorithm)
+        actor_config = omega_conf_to_dataclass(self.config.actor_rollout_ref.actor)
+        self.actor_rollout_wg.set_loss_fn(FireActorLoss(actor_config, lam=settings.lam, beta=settings.beta,
+                                                        cap=settings.cap))
+
+    def _update_actor(self, batch, metrics: dict):
+        data = tq.kv_batch_get(keys=batch.keys, partition_id=batch.partition_id,
+                               select_fields=["responses", ROUTE_FIELD])
+        responses = [row.tolist() for row in data["responses"].unbind()]
+        routed = [bool((row > 0.5).any()) for row in data[ROUTE_FIELD].unbind()]
+        masks = answer_masks(self.tokenizer, responses)
+        normalizer = routed_answer_tokens(masks, routed)
+        nested = torch.nested.as_nested_tensor([mask.to(torch.int64) for mask in masks], layout=torch.jagged)
+        tq.kv_batch_put(keys=batch.keys, partition_id=batch.partition_id,
+                        fields=TensorDict({ANSWER_MASK_FIELD: nested}, batch_size=len(batch)))
+        batch.extra_info[NORMALIZER_KEY] = normalizer
+        metrics["fire/routed_fraction"] = sum(routed) / max(len(routed), 1)
+        metrics["fire/psd_tokens"] = normalizer
+        return super()._update_actor(batch, metrics)
+
+
+if TRAINER_MODE not in TRAINER_REGISTRY:
+    register_trainer(TRAINER_MODE)(FireTrainer)
+
+
+def ground_truth_of(sample: dict) -> Any:
+    """The future trajectory of a verl sample: ``reward_model.ground_truth`` (what the reward sees)."""
+    reward_model = sample.get("reward_model")
+    if not isinstance(reward_model, dict) or "ground_truth" not in reward_model:
+        raise ValueError("privileged teacher: the sample has no reward_model.ground_truth (the future waypoints)")
+    return reward_model["ground_truth"]
+
+
+def teacher_prompt_ids(tokenizer, prompt_ids: Sequence[int], sample: dict, settings: FireSettings) -> list[int]:
+    """Student prompt + ``<priv>`` future (Eq. 5) as token ids, after the student-side leak guard."""
+    from .model import privileged_token_ids
+
+    prompt_ids = [int(t) for t in prompt_ids]
+    raw_prompt = sample.get("raw_prompt")
+    check_student_prompt(tokenizer.decode(prompt_ids, skip_special_tokens=False), raw_prompt, prompt_ids,
+                         privileged_token_ids(tokenizer))
+    text = privileged_insert_text(raw_prompt, ground_truth_of(sample), settings.decimals)
+    turn_end = tokenizer.convert_tokens_to_ids(settings.turn_end_token)
+    if not isinstance(turn_end, int) or tokenizer.convert_ids_to_tokens(turn_end) != settings.turn_end_token:
+        raise ValueError(f"algorithm.fire.turn_end_token {settings.turn_end_token!r} is not a token of this tokenizer")
+    return privileged_teacher_prompt(prompt_ids, tokenizer.encode(text, add_special_tokens=False), turn_end)
+
+
+class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
+    """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``."""
+
+    async def _compute_teacher_logprobs(self, output, prompt_ids, response_ids, validate, sample_kwargs=None):
+        if not self.distillation_enabled or validate:
+            return
+        sample = sample_kwargs or {}
+        teacher_prompt = teacher_prompt_ids(self.tokenizer, prompt_ids, sample,
+                                            FireSettings.from_config(self.config.algorithm))
+        routing_key = sample.get(self.teacher_key)
+        routing_key = routing_key.item() if hasattr(routing_key, "item") else routing_key
+        ids, logprobs = await self.teacher_server_manager.compute_teacher_logprobs_single(
+            sequence_ids=teacher_prompt + [int(t) for t in response_ids],
+            multi_modal_data=output.multi_modal_data,
+            mm_processor_kwargs=output.mm_processor_kwargs,
+            mm_processor_output=getattr(output, "mm_processor_output", None),
+            routing_key=routing_key,
+        )
+        ids, logprobs = align_teacher_to_student(ids, logprobs, len(prompt_ids), len(teacher_prompt))
+        output.extra_fields["teacher_ids"] = ids
+        output.extra_fields["teacher_logprobs"] = logprobs
+
+
+class FireAgentLoopManager(AgentLoopManagerTQ):
+    """verl's TransferQueue agent-loop manager, running :class:`FireAgentLoopWorker` actors."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.agent_loop_workers_class = ray.remote(FireAgentLoopWorker)
