@@ -3,7 +3,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.fire-vla-installed
 
-.PHONY: setup test demo clean
+.PHONY: setup test test-verl demo clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -19,5 +19,19 @@ setup: $(STAMP)
 test: setup
 	$(PY) -m pytest -q
 
+# verl 0.9.1 integration tests (docs/verl.md) in their own venv: verl pins transformers<5.11,
+# which would downgrade the main venv. About 2.5 min to build on 2 CPUs, 15 s to test.
+VERL_VENV  ?= .venv-verl
+VERL_STAMP := $(VERL_VENV)/.fire-vla-verl-installed
+
+$(VERL_STAMP): pyproject.toml
+	test -x $(VERL_VENV)/bin/python || python3 -m venv $(VERL_VENV)
+	$(VERL_VENV)/bin/python -c "import torch" 2>/dev/null || $(VERL_VENV)/bin/python -m pip install torch==2.13.0
+	$(VERL_VENV)/bin/python -m pip install -e '.[verl,test]'
+	touch $(VERL_STAMP)
+
+test-verl: $(VERL_STAMP)
+	$(VERL_VENV)/bin/python -m pytest -q tests/test_verl_integration.py
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(VERL_VENV) runs

@@ -278,7 +278,8 @@ class FireActorLoss:
         if not isinstance(temperature, torch.Tensor):
             return float(temperature)
         starts, lengths = _response_layout(data)
-        sample_of_row = torch.bucketize(rows.cpu(), starts + lengths + 1, right=True)
+        sequence_ends = (starts + lengths + 1).cpu()
+        sample_of_row = torch.bucketize(rows.cpu(), sequence_ends, right=True)
         return temperature.to(logits.device, torch.float32)[sample_of_row.to(logits.device)][:, None]
 
     def loss(self, model_output: dict, data, dp_group=None) -> tuple[torch.Tensor, dict]:

@@ -62,8 +62,13 @@ def check_fire_config(config) -> None:
         "actor_rollout_ref.rollout.agent.agent_loop_manager_class": MANAGER_CLASS,
         "actor_rollout_ref.model.use_fused_kernels": False,
         "actor_rollout_ref.actor.ulysses_sequence_parallel_size": 1,
+        "actor_rollout_ref.actor.fsdp_config.ulysses_sequence_parallel_size": 1,
     }
     problems = [f"{key}={get(key)!r} (need {want!r})" for key, want in need.items() if get(key) != want]
+    if get("actor_rollout_ref.actor.strategy") not in ("fsdp", "fsdp2"):
+        # Megatron hands the logits processor vocab-sharded logits; Eq. 6 needs the full softmax
+        problems.append(f"actor_rollout_ref.actor.strategy={get('actor_rollout_ref.actor.strategy')!r} "
+                        "(need fsdp or fsdp2)")
     if get("critic.enable"):
         problems.append("critic.enable=True (GRPO has no critic; fire_grpo uses `returns` for the route)")
     mini, batch = get("actor_rollout_ref.actor.ppo_mini_batch_size"), get("data.train_batch_size")
