@@ -58,12 +58,20 @@ def shard_model(model, device: str, bf16: bool):
     return model
 
 
-def init_ray(num_cpus: int, object_store_mb: int = 256) -> None:
-    """Local Ray with the settings that work on these machines (DESIGN.md)."""
+def init_ray(num_cpus: int, object_store_mb: int = 256) -> bool:
+    """Local Ray with the settings that work on these machines (DESIGN.md).
+
+    Returns True when this call started Ray (the caller then shuts it down). An already
+    running Ray must have room for ``num_cpus`` actors, or actors would wait forever.
+    """
     import ray
 
     if ray.is_initialized():
-        return
+        have = ray.cluster_resources().get("CPU", 0)
+        if have < num_cpus:
+            raise RuntimeError(f"the running Ray cluster has {have:g} CPUs but this job needs {num_cpus} "
+                               "actor slots; call ray.shutdown() first or start Ray with more CPUs")
+        return False
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")   # Ray's socket paths must stay short
@@ -74,3 +82,4 @@ def init_ray(num_cpus: int, object_store_mb: int = 256) -> None:
              object_store_memory=object_store_mb * 1024 * 1024, log_to_driver=True,
              runtime_env={"env_vars": {"GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1",
                                        "RAY_AUTH_MODE": "disabled", "PYTHONPATH": pythonpath}})
+    return True

@@ -28,7 +28,8 @@ class WorkerGroup:
         gpu = resolve_device(cfg["trainer"]["device"]) == "cuda"
         n_roles = self.world_size + (1 if teacher_path else 0)
         cfg = {**cfg, "threads_per_worker": max(1, (os.cpu_count() or 1) // n_roles)}
-        init_ray(num_cpus=max(n_roles, os.cpu_count() or 1), object_store_mb=cfg["trainer"]["object_store_mb"])
+        self.owns_ray = init_ray(num_cpus=max(n_roles, os.cpu_count() or 1),
+                                 object_store_mb=cfg["trainer"]["object_store_mb"])
         port = free_port()
         actor_cls = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0)(ActorWorker)
         self.actors = [actor_cls.remote(cfg, rank, self.world_size, port, model_path, total_steps)
@@ -88,3 +89,5 @@ class WorkerGroup:
 
         for handle in self.actors + ([self.teacher] if self.teacher else []):
             ray.kill(handle)
+        if self.owns_ray:
+            ray.shutdown()
