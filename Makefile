@@ -19,6 +19,11 @@ setup: $(STAMP)
 test: setup
 	$(PY) -m pytest -q
 
+# The main job: synthetic scenes + tiny offline model, SFT -> GRPO / FIRE-VLA rounds -> report.
+# Extra Hydra overrides: make demo ARGS="run_dir=runs/other preset=demo".
+demo: setup
+	$(PY) -m recipe.fire_vla.demo $(ARGS)
+
 # verl 0.9.1 integration tests (docs/verl.md) in their own venv: verl pins transformers<5.11,
 # which would downgrade the main venv. About 2.5 min to build on 2 CPUs, 15 s to test.
 VERL_VENV  ?= .venv-verl

@@ -8,10 +8,16 @@ data:
   calib_samples: 32
   calib_scenes: 4
   eval_scenes: 8
+model:
+  # h128/2 layers tops out near 80% format-valid answers after SFT; this size reaches > 90%
+  tiny_hidden: 192
+  tiny_layers: 4
+  tiny_heads: 6
+  tiny_kv_heads: 2
 optim:
   lr: 2.0e-5
 rollout:
   max_response_tokens: 128     # the SFT targets are ~100 tiny-tokenizer tokens
 sft:
   lr: 1.0e-3
-  epochs: 10
+  epochs: 20

@@ -36,7 +36,8 @@ class ModelConfig:
 @dataclass
 class DataConfig:
     name: str = "synthetic"
-    root: str = ""                      # dataset dir; synthetic: generated under the run dir
+    root: str = ""                      # dataset dir (records.jsonl + splits.json); synthetic: generated
+    image_root: str = ""                # where record image paths are relative to (default: root)
     num_scenes: int = 40                # synthetic generator size
     samples_per_scene: int = 12
     image_size: int = 112               # square, a multiple of 28 (patch 14 x merge 2)

@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from .config import round_index
 from .data import prompts
 from .data.records import load_records
-from .data.splits import SplitManifest, make_splits, round_prompts
+from .data.splits import SplitManifest, round_prompts
 from .trainer import Job
 
 
@@ -53,32 +53,28 @@ def split_sizes(cfg: dict) -> dict:
 
 
 def prepare_data(cfg: dict, layout: RunLayout):
-    """``(records by id, manifest)``; generates the synthetic dataset on first use."""
+    """``(records by id, manifest)`` from a dataset dir (records.jsonl + splits.json).
+
+    ``data.name=synthetic`` generates the dataset under the run dir on first use;
+    ``data.name=nuscenes`` reads the dir written by ``python -m recipe.fire_vla.data.nuscenes``
+    (``data.root``) with images under the nuScenes dataroot (``data.image_root``).
+    """
     d = cfg["data"]
-    if d["name"] == "synthetic":
-        root = Path(d["root"]) if d["root"] else layout.data
-        if not (root / "records.jsonl").exists():
-            from .data.synthetic import SyntheticConfig, write_dataset
+    root = Path(d["root"]) if d["root"] else layout.data
+    if not (root / "records.jsonl").exists():
+        if d["name"] != "synthetic":
+            raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
+                                    "`python -m recipe.fire_vla.data.nuscenes --dataroot D --out DIR` "
+                                    "and set data.root=DIR data.image_root=D")
+        from .data.synthetic import SyntheticConfig, write_dataset
 
-            summary = write_dataset(str(root), d["num_scenes"], seed=cfg["trainer"]["seed"],
-                                    cfg=SyntheticConfig(samples_per_scene=d["samples_per_scene"],
-                                                        image_size=d["image_size"]),
-                                    split_sizes=split_sizes(cfg))
-            print(f"synthetic dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
-        records = load_records(str(root / "records.jsonl"), str(root))
-        manifest = SplitManifest.load(str(root / "splits.json"))
-    elif d["name"] == "nuscenes":
-        from .data.nuscenes import load_nuscenes
-
-        records, report = load_nuscenes(d["root"])
-        path = layout.data / "splits.json"
-        if path.exists():
-            manifest = SplitManifest.load(str(path))
-        else:
-            manifest = make_splits(records, seed=d["split_seed"], source_report=report, **split_sizes(cfg))
-            manifest.save(str(path))
-    else:
-        raise ValueError(f"data.name: expected 'synthetic' or 'nuscenes', got {d['name']!r}")
+        summary = write_dataset(str(root), d["num_scenes"], seed=cfg["trainer"]["seed"],
+                                cfg=SyntheticConfig(samples_per_scene=d["samples_per_scene"],
+                                                    image_size=d["image_size"]),
+                                split_sizes=split_sizes(cfg))
+        print(f"synthetic dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
+    records = load_records(str(root / "records.jsonl"), d["image_root"] or str(root))
+    manifest = SplitManifest.load(str(root / "splits.json"))
     return {r.sample_id: r for r in records}, manifest
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any, Sequence
 
 import torch
@@ -49,6 +50,9 @@ def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.lon
 
 class ActorWorker:
     def __init__(self, cfg: dict, rank: int, world_size: int, port: int, model_path: str, total_steps: int):
+        # FSDP2 warns on every forward that the root returns a view (the logits_to_keep slice);
+        # nothing here modifies model outputs in place, so the warning carries no information.
+        warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
         self.device = resolve_device(cfg["trainer"]["device"])
         torch.set_num_threads(max(1, cfg["threads_per_worker"]))
@@ -86,6 +90,11 @@ class ActorWorker:
                             synced_gpus=self.world_size > 1)
         self.model.reshard()   # no-grad forwards leave the root unsharded; the optimizer needs its params
         return out
+
+    def generate_timed(self, messages, sampling: Sampling, chunk: int) -> tuple[list, float]:
+        start = time.perf_counter()
+        out = self.generate(messages, sampling, chunk)
+        return out, time.perf_counter() - start
 
     # ---- update ----------------------------------------------------------------------------
 
@@ -132,6 +141,7 @@ class ActorWorker:
             loss.backward()
             for key, value in metrics.items():
                 sums[key] = sums.get(key, 0.0) + float(value)
+        fwd_bwd = time.perf_counter() - start
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg["optim"]["grad_clip"])
         grad_norm = float(grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm)
         lr = self.scheduler.get_last_lr()[0]
@@ -143,8 +153,9 @@ class ActorWorker:
         # psd_loss is globally normalised, so micro-batch values add up; counts add up too
         additive = ("psd_loss", "psd_tokens", "response_tokens")
         out = {k: (v if k in additive else v / n_micro) for k, v in sums.items()}
-        out.update(grad_norm=grad_norm, lr=lr,
-                   skipped_step=float(not math.isfinite(grad_norm)), update_s=time.perf_counter() - start)
+        out.update(grad_norm=grad_norm, lr=lr, skipped_step=float(not math.isfinite(grad_norm)),
+                   actor_fwd_bwd_s=fwd_bwd, actor_optimizer_s=time.perf_counter() - start - fwd_bwd,
+                   update_s=time.perf_counter() - start)
         return out
 
     # ---- checkpoints -----------------------------------------------------------------------

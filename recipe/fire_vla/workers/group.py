@@ -25,6 +25,7 @@ class WorkerGroup:
         import ray
 
         self.world_size = cfg["trainer"]["world_size"]
+        self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
         gpu = resolve_device(cfg["trainer"]["device"]) == "cuda"
         n_roles = self.world_size + (1 if teacher_path else 0)
         cfg = {**cfg, "threads_per_worker": max(1, (os.cpu_count() or 1) // n_roles)}
@@ -45,15 +46,19 @@ class WorkerGroup:
         import ray
 
         shards = _split(messages, self.world_size)
-        parts = ray.get([a.generate.remote(s, sampling, chunk) for a, s in zip(self.actors, shards)])
-        return [r for part in parts for r in part]
+        parts = ray.get([a.generate_timed.remote(s, sampling, chunk) for a, s in zip(self.actors, shards)])
+        self.last_times["worker_generate_s"] = max(seconds for _, seconds in parts)
+        return [r for part, _ in parts for r in part]
 
     def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int) -> list:
         import ray
 
         if self.teacher is None:
             raise RuntimeError("teacher_topk called without a teacher (algorithm=grpo)")
-        return ray.get(self.teacher.topk.remote(teacher_messages, responses, answer_masks, micro_batch_size))
+        out, seconds = ray.get(self.teacher.topk_timed.remote(teacher_messages, responses, answer_masks,
+                                                              micro_batch_size))
+        self.last_times["worker_teacher_s"] = seconds
+        return out
 
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
         import ray
@@ -61,7 +66,11 @@ class WorkerGroup:
         shards = _split(items, self.world_size)
         results = ray.get([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)])
         merged = dict(results[0])
-        for key in ("clip_fraction", "approx_kl", "update_s"):
+        for key in ("actor_fwd_bwd_s", "actor_optimizer_s", "update_s"):   # ranks run in parallel
+            merged[key] = max(r[key] for r in results)
+        merged.update(self.last_times)
+        self.last_times = {}
+        for key in ("clip_fraction", "approx_kl"):
             if key in merged:
                 merged[key] = sum(r[key] for r in results) / len(results)
         for key in ("psd_loss", "psd_tokens"):   # each rank's share of a global total

@@ -7,6 +7,7 @@ vocabulary distribution exists for one micro-batch at a time and never leaves th
 
 from __future__ import annotations
 
+import time
 from typing import Sequence
 
 import torch
@@ -45,6 +46,11 @@ class TeacherWorker:
                 out.append((ids.cpu(), logp.cpu()))
             del logits
         return out
+
+    def topk_timed(self, *args) -> tuple[list, float]:
+        start = time.perf_counter()
+        out = self.topk(*args)
+        return out, time.perf_counter() - start
 
     def weights_path(self) -> str:
         return self.model_path

@@ -1,0 +1,51 @@
+"""The main job end to end (``make demo``): data -> tiny model -> SFT -> GRPO baseline and
+FIRE-VLA rounds -> evaluation (single-sample and G=4) -> frozen detector -> report.
+
+``python -m recipe.fire_vla.demo [key=value ...]`` passes the Hydra overrides to every training
+job (e.g. ``preset=paper model=qwen2_5_vl_3b model.path=...``). Every stage is its own process,
+as at scale, and is skipped when its output is complete, so a re-run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .config import compose_config
+
+
+def _stage(title: str, args: list[str]) -> None:
+    print(f"\n=== {title}: python -m {' '.join(args)}", flush=True)
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", *args], check=True)
+    print(f"=== {title}: done in {time.perf_counter() - start:.0f} s", flush=True)
+
+
+def run_demo(overrides: list[str]) -> Path:
+    cfg = compose_config(overrides)
+    run = Path(cfg.run_dir)
+    _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
+    _stage("standard GRPO baseline", ["recipe.fire_vla", "algorithm=grpo", *overrides])
+    _stage(f"FIRE-VLA, {cfg.rounds} self-evolution rounds", ["recipe.fire_vla.rounds", *overrides])
+    evals = [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]
+    for name, split in evals:
+        if not (run / "eval" / name / f"{split}.summary.json").exists():
+            _stage(f"evaluate {name} on {split}",
+                   ["recipe.fire_vla.evaluate", "--run-dir", str(run), "--name", name, "--split", split])
+        if split == "calibration" and not (run / "eval" / "detector.json").exists():
+            _stage("calibrate the frozen detector on SFT G=4 records",
+                   ["recipe.fire_vla.calibrate", "--run-dir", str(run)])
+    _stage("report", ["recipe.fire_vla.report", "--run-dir", str(run)])
+    report = run / "report" / "report.md"
+    print(f"\nreport: {report} (and report.html)")
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_demo(list(sys.argv[1:] if argv is None else argv))
+
+
+if __name__ == "__main__":
+    main()
