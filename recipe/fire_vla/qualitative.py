@@ -150,12 +150,14 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
         cx, cy, half = _extent(np.concatenate(pts))
         for ax, name in zip(row[1:], data.names):
             rec, st = data.records[name], stats[name]
-            ax.plot(np.r_[0.0, gt[:, 1]], np.r_[0.0, gt[:, 0]], "k-o", lw=2.2, ms=3, label="ground truth", zorder=3)
+            # ground truth under the candidates: on a straight road they run along the same line
+            ax.plot(np.r_[0.0, gt[:, 1]], np.r_[0.0, gt[:, 0]], "k-o", lw=2.2, ms=3, alpha=0.6,
+                    label="ground truth", zorder=2)
             for g in range(rec.pred.shape[1]):
                 if rec.valid[i, g]:
                     p = rec.pred[i, g]
-                    ax.plot(np.r_[0.0, p[:, 1]], np.r_[0.0, p[:, 0]], "-", marker=".", lw=1.2, ms=4,
-                            color=COLORS[g % len(COLORS)], label=f"candidate {g + 1}", zorder=2)
+                    ax.plot(np.r_[0.0, p[:, 1]], np.r_[0.0, p[:, 0]], "-", marker="o", lw=1.2, ms=3,
+                            color=COLORS[g % len(COLORS)], label=f"candidate {g + 1}", zorder=3)
             ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)
             flags = ", persistent" if st["persistent"][i] else ""
             invalid = int((~rec.valid[i]).sum())
