@@ -81,7 +81,9 @@ class OptimConfig:
 
 @dataclass
 class RolloutConfig:
-    backend: str = "hf"                 # hf | vllm
+    backend: str = "hf"                 # hf | vllm (docs/vllm.md; trainer.world_size=1 only)
+    gpu_memory_utilization: float = 0.4  # vllm: GPU share for its weights + KV cache (the actor keeps the rest)
+    enforce_eager: bool = False         # vllm: skip CUDA graphs / compilation (faster start, slower decode)
     temperature: float = 1.0            # training rollouts
     top_p: float = 1.0
     max_response_tokens: int = 384

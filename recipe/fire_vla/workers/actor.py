@@ -4,6 +4,10 @@ Rollout runs on the actor's current (sharded) weights, the colocated "hybrid eng
 so generation never needs a weight sync. The update takes a list of per-response items,
 computes the GRPO loss for every response and the PSD term for routed ones (via the
 plugin's actor-loss hook), and takes one optimizer step per call (one global batch).
+
+With ``rollout.backend=vllm`` (one rank only, docs/vllm.md) a vLLM engine in this process
+samples instead; the actor's full state dict is pushed into it before the first rollout after
+each weight change (optimizer step, checkpoint load).
 """
 
 from __future__ import annotations
@@ -40,6 +44,20 @@ def lr_lambda(total_steps: int, warmup_ratio: float, schedule: str):
     return factor
 
 
+def rollout_backend(cfg: dict, world_size: int) -> str:
+    backend = cfg.get("rollout", {}).get("backend", "hf")
+    if backend not in ("hf", "vllm"):
+        raise ValueError(f"rollout.backend: expected 'hf' or 'vllm', got {backend!r}")
+    if backend == "vllm":
+        if world_size != 1:
+            raise ValueError(f"rollout.backend=vllm supports trainer.world_size=1 only (got {world_size}): "
+                             "the weight push is in-process, from one rank; use rollout.backend=hf")
+        from ..rollout_vllm import require_vllm
+
+        require_vllm()
+    return backend
+
+
 def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.long) -> torch.Tensor:
     out = torch.full((len(items), width), fill, dtype=dtype)
     for i, item in enumerate(items):
@@ -54,6 +72,8 @@ class ActorWorker:
         # nothing here modifies model outputs in place, so the warning carries no information.
         warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
+        self.backend = rollout_backend(cfg, world_size)   # checked before any heavy set-up
+        self.model_path, self.vllm, self.vllm_stale = model_path, None, True
         self.device = resolve_device(cfg["trainer"]["device"])
         torch.set_num_threads(max(1, cfg["threads_per_worker"]))
         init_process_group(rank, world_size, port, self.device)
@@ -82,6 +102,8 @@ class ActorWorker:
 
     def generate(self, messages: Sequence[Sequence[dict]], sampling: Sampling, chunk: int) -> list:
         """Responses for this rank's prompts, ``chunk`` at a time (same count on every rank)."""
+        if self.backend == "vllm":
+            return self._generate_vllm(messages, sampling)
         self.model.eval()
         out = []
         for start in range(0, len(messages), chunk):
@@ -90,6 +112,23 @@ class ActorWorker:
                             synced_gpus=self.world_size > 1)
         self.model.reshard()   # no-grad forwards leave the root unsharded; the optimizer needs its params
         return out
+
+    def _generate_vllm(self, messages, sampling: Sampling) -> list:
+        """vLLM takes the whole batch at once (``chunk`` does not apply)."""
+        from ..rollout_vllm import VLLMRollout
+
+        if self.vllm is None:
+            cfg, roll = self.cfg, self.cfg["rollout"]
+            self.vllm = VLLMRollout(
+                self.model_path, gpu_memory_utilization=roll["gpu_memory_utilization"],
+                max_model_len=cfg["data"]["max_prompt_tokens"] + roll["max_response_tokens"],
+                seed=cfg["trainer"]["seed"], max_pixels=cfg["model"]["max_pixels"],
+                min_pixels=cfg["model"]["min_pixels"], dtype="bfloat16" if self.device == "cuda" else "float32",
+                enforce_eager=roll["enforce_eager"])
+        if self.vllm_stale:
+            self.vllm.sync_weights(checkpoint.full_model_state_dict(self.model).items())
+            self.vllm_stale = False
+        return self.vllm.generate(self.processor, messages, sampling)
 
     def generate_timed(self, messages, sampling: Sampling, chunk: int) -> tuple[list, float]:
         start = time.perf_counter()
@@ -147,6 +186,7 @@ class ActorWorker:
         lr = self.scheduler.get_last_lr()[0]
         if math.isfinite(grad_norm):
             self.optimizer.step()
+            self.vllm_stale = True
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         n_micro = max(1, math.ceil(len(items) / micro_batch_size))
@@ -165,6 +205,7 @@ class ActorWorker:
                                                   extra, rank=self.rank, world_size=self.world_size, keep=keep))
 
     def load(self, path: str) -> dict:
+        self.vllm_stale = True
         return checkpoint.load_training_state(path, self.model, self.optimizer, self.scheduler)
 
     def save_merged(self, out_dir: str) -> str:

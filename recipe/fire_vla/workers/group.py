@@ -6,7 +6,7 @@ import os
 from typing import Sequence
 
 from ..sequences import Sampling
-from .actor import ActorWorker
+from .actor import ActorWorker, rollout_backend
 from .dist import free_port, init_ray, resolve_device
 from .teacher import TeacherWorker
 
@@ -25,6 +25,7 @@ class WorkerGroup:
         import ray
 
         self.world_size = cfg["trainer"]["world_size"]
+        rollout_backend(cfg, self.world_size)   # fail here, not inside a Ray actor
         self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
         gpu = resolve_device(cfg["trainer"]["device"]) == "cuda"
         n_roles = self.world_size + (1 if teacher_path else 0)
