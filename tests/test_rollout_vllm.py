@@ -298,6 +298,7 @@ def test_actor_pushes_weights_before_the_first_rollout_and_after_each_step(tiny,
     engine_params = [n.replace("model.language_model.", "language_model.model.").replace("model.visual.", "visual.")
                      for n in actor_names]
     monkeypatch.setitem(sys.modules, "vllm", fake_vllm_module(params=engine_params))
+    monkeypatch.setenv("VLLM_ENABLE_V1_MULTIPROCESSING", "1")            # restored after the test
     actor = ActorWorker(_actor_cfg(tmp_path), 0, 1, free_port(), path, total_steps=2)
     assert sys.modules["vllm"].engines == []                              # created lazily, at the first rollout
     messages = [build_messages(s) for s in samples[:2]]
