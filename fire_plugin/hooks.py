@@ -7,7 +7,7 @@ A host (our recipe, verl, any GRPO loop) composes FIRE-VLA from three injection 
 3. actor-loss term  GRPO policy loss + the routed PSD term (Eq. 6-8).
 
 Each kind has a registry of factories, so config selects implementations by name
-(``algorithm.reward=trajectory``, ``algorithm.advantage=fire_grpo``, ``algorithm.loss_terms=[psd]``).
+(``task.reward=trajectory``, ``algorithm.advantage=fire_grpo``, ``algorithm.loss_terms=[psd]``).
 Another task registers its own reward and keeps the rest.
 """
 

@@ -317,8 +317,10 @@ def method_columns(records: MethodRecords, gt: np.ndarray, reference_persistent:
     return cols
 
 
-def clustered_rows(group_size: int = 4, caps: Sequence[float] = ()) -> dict[str, Statistic]:
-    """The 13 rows of tab:clustered (plus optional winsorized means) as bootstrap statistics."""
+def clustered_rows(group_size: int = 4, caps: Sequence[float] = (),
+                   threshold: float = 10.0) -> dict[str, Statistic]:
+    """The 13 rows of tab:clustered (plus optional winsorized means) as bootstrap statistics;
+    ``threshold`` (m) names the severe-error rate row (``Any >10m rate`` at the paper's 10 m)."""
     g = group_size
     rows: dict[str, Statistic] = {
         "Single-sample Avg. L2": SampleMean("single_avg_l2"),
@@ -331,7 +333,7 @@ def clustered_rows(group_size: int = 4, caps: Sequence[float] = ()) -> dict[str,
         "Candidate CVaR99": CandidateCVaR("cand_avg_l2", 0.99),
         f"Worst-of-{g} mean": SampleMean("worst"),
         "Within-sample std": SampleMean("within_std"),
-        "Any >10m rate": SampleMean("any_above"),
+        f"Any >{threshold:g}m rate": SampleMean("any_above"),
         "Current persistent rate": SampleMean("persistent"),
         "Reference recovery rate": SampleRatio("recovered", "reference", better="higher"),
     }
@@ -347,7 +349,7 @@ def tab_clustered(method: MethodRecords, baseline: MethodRecords, gt: np.ndarray
                   threshold: float = 10.0) -> dict[str, BootstrapResult]:
     """tab:clustered: every row's paired delta (method - baseline), percentile CI and verdict.
 
-    Rates (any>10m, persistent, recovery) are fractions; the report prints them in pp.
+    Rates (any>threshold, persistent, recovery) are fractions; the report prints them in pp.
     ``reference_persistent`` is the frozen detector applied to the reference (SFT) model.
     """
     if np.shape(method.pred) != np.shape(baseline.pred):
@@ -355,6 +357,6 @@ def tab_clustered(method: MethodRecords, baseline: MethodRecords, gt: np.ndarray
     kw = dict(mean_max=mean_max, std_max=std_max, min_valid=min_valid, threshold=threshold, caps=caps)
     cols_m = method_columns(method, gt, reference_persistent, **kw)
     cols_b = method_columns(baseline, gt, reference_persistent, **kw)
-    rows = clustered_rows(np.shape(method.pred)[1], caps)
+    rows = clustered_rows(np.shape(method.pred)[1], caps, threshold)
     return clustered_paired_bootstrap(rows, cols_m, cols_b, scene_ids, n_boot=n_boot, seed=seed,
                                       names=names)

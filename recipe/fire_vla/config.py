@@ -47,14 +47,28 @@ class DataConfig:
     eval_scenes: int = 150
     eval_samples: int = 0               # 0 = every sample of the evaluation scenes
     split_seed: int = 42
-    num_points: int = 6
     max_prompt_tokens: int = 3072
+
+
+@dataclass
+class TaskConfig:
+    """The VLA task (``task=driving`` | ``task=reaching``, conf/task/): what the answer is and how
+    it is scored and reported. ``name`` picks the task's code in ``recipe.fire_vla.tasks.TASKS``
+    (dataset, prompts); everything downstream of the answer text reads only these settings."""
+    name: str = "driving"
+    reward: str = "trajectory"          # name in fire_plugin.reward.REWARDS (the reward hook's score function)
+    num_points: int = 6                 # waypoints per answer
+    dim: int = 2                        # coordinates per waypoint
+    # metric name -> waypoint index: L2@<name> is the error AT that waypoint (driving: {1s: 1, 2s: 3,
+    # 3s: 5}). Empty here because Hydra merges dicts key by key: each conf/task/*.yaml sets its own.
+    horizons: dict = field(default_factory=dict)
+    severe_threshold: float = 10.0      # "Any > X m" severe-error rate; also scales the qualitative criteria
+    winsor_caps: list = field(default_factory=lambda: [3.0, 5.0, 10.0, 20.0])  # App. E caps (m)
 
 
 @dataclass
 class AlgorithmConfig:
     name: str = "fire"                  # fire | grpo
-    reward: str = "trajectory"          # name in fire_plugin.reward.REWARDS
     advantage: str = "fire_grpo"        # name in fire_plugin.hooks.ADVANTAGES
     loss_terms: list = field(default_factory=lambda: ["psd"])
     group_size: int = 4                 # G
@@ -118,6 +132,7 @@ class SFTConfig:
 class FireVLAConfig:
     run_dir: str = "runs/default"
     stage: str = "rl"                   # rl | sft
+    task: TaskConfig = field(default_factory=TaskConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     algorithm: AlgorithmConfig = field(default_factory=AlgorithmConfig)

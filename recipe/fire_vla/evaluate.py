@@ -7,11 +7,13 @@ checkpoint evaluated with the same settings and ordered samples sees the same se
 
 One JSON line per sample::
 
-    {"index", "sample_id", "scene_id", "gt": [[x, y] x T],
+    {"index", "sample_id", "scene_id", "gt": [[x, y, ...] x T],
      "single": CANDIDATE, "group": [CANDIDATE x G]}
-    CANDIDATE = {"text", "finished", "num_tokens", "waypoints": [[x, y] x T] | null,
+    CANDIDATE = {"text", "finished", "num_tokens", "waypoints": [[x, y, ...] x T] | null,
                  "valid", "reward", "l2": [e_t x T], "avg_l2"}
 
+The answer shape (T points of D coordinates) is the ground truth's; the reward is the task's
+score function by name (``task.reward`` in ``fire_plugin.reward.REWARDS``, driving: Eq. 1).
 Invalid candidates are kept: reward 0, ``waypoints`` null, and ``l2`` measured from the fallback
 trajectory (DESIGN.md "Conventions": all-zero waypoints, the ego stays put). Next to
 ``<split>.jsonl`` the runner writes ``<split>.config.json`` (the exact settings) before
@@ -36,7 +38,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from fire_plugin.metrics import MethodRecords, apply_fallback
-from fire_plugin.reward import trajectory_reward
+from fire_plugin.reward import REWARDS, compute_score
 from fire_plugin.trajectory import parse_waypoints
 
 MODES = ("single", "group")
@@ -95,16 +97,18 @@ def derive_seed(seed: int, batch_index: int, mode: str) -> int:
 
 
 def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, finished: bool = True,
-                    num_tokens: int = 0) -> dict:
-    """The JSONL candidate record of one response (see module docstring)."""
+                    num_tokens: int = 0, score_fn: Callable = compute_score) -> dict:
+    """The JSONL candidate record of one response (see module docstring); ``score_fn`` is the
+    task's reward (verl's ``compute_score`` signature), valid only when the answer also parses."""
     gt = np.asarray(gt, dtype=np.float64)
     pred = parse_waypoints(text, num_points=gt.shape[0], dim=gt.shape[1])
-    valid = pred is not None
+    scored = score_fn("eval", text, gt.tolist())
+    valid = pred is not None and bool(scored["valid"])
     used = pred if valid else fallback
     l2 = np.linalg.norm(used - gt, axis=-1)
     return {"text": text, "finished": bool(finished), "num_tokens": int(num_tokens),
             "waypoints": pred.tolist() if valid else None, "valid": valid,
-            "reward": trajectory_reward(pred, gt), "l2": l2.tolist(), "avg_l2": float(l2.mean())}
+            "reward": float(scored["score"]) if valid else 0.0, "l2": l2.tolist(), "avg_l2": float(l2.mean())}
 
 
 def _fallback_array(fallback, shape) -> np.ndarray:
@@ -154,18 +158,20 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *, single_temp
                         seed: int = 0, batch_size: int = 8, max_pixels: int | None = None,
                         min_pixels: int | None = None, config: dict | None = None, top_p: float = 1.0,
                         fallback="zeros", device=None, dtype=None, split: str = "",
-                        prompt_builder: Callable | None = None, resume: bool = True,
-                        progress: bool = False) -> dict:
+                        prompt_builder: Callable | None = None, reward: str = "trajectory",
+                        resume: bool = True, progress: bool = False) -> dict:
     """Generate and score single-sample and G-sample responses for ``samples``; write the JSONL.
 
-    ``samples`` are :class:`~recipe.fire_vla.data.DrivingSample` (``future`` = ground truth) in
-    the evaluation order; ``batch_size`` samples share one generate call per mode (the group call
+    ``samples`` are task records (``future`` = ground truth) in the evaluation order;
+    ``prompt_builder`` is the task's student context (default: driving's) and ``reward`` its
+    score function's name in ``REWARDS``; ``batch_size`` samples share one generate call per mode (the group call
     holds ``batch_size * group_size`` responses). ``config`` (e.g. the resolved run config) is
     stored in the config sidecar. Returns the summary (also written as ``<split>.summary.json``).
     """
     import torch
     import transformers
 
+    from . import tasks  # noqa: F401  (registers every task's reward by name)
     from .data.prompts import student_context
     from .model import load_model_and_processor
     from .sequences import Sampling, generate
@@ -176,6 +182,7 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *, single_temp
         raise ValueError(f"evaluate_checkpoint: group_size, batch_size, max_new_tokens must be >= 1, "
                          f"got {group_size}, {batch_size}, {max_new_tokens}")
     build = prompt_builder or student_context
+    score_fn = REWARDS.get(reward)
     gt_shape = np.asarray(samples[0].future).shape
     fill = _fallback_array(fallback, gt_shape)
     out = Path(out_jsonl)
@@ -188,7 +195,7 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *, single_temp
         "seed": seed, "seed_rule": "SeedSequence([seed, batch_index, mode 0=single/1=group]).generate_state(1)[0]",
         "batch_size": batch_size, "max_pixels": max_pixels, "min_pixels": min_pixels,
         "fallback": fallback if isinstance(fallback, str) else fill.tolist(),
-        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "dtype": str(dtype),
+        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "reward": reward, "dtype": str(dtype),
         "config": config or {},
     }
     started = time.perf_counter()
@@ -217,7 +224,7 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *, single_temp
             lines = []
             for i, sample in enumerate(batch):
                 gt = np.asarray(sample.future, dtype=np.float64)
-                cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids))
+                cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids), score_fn)
                          for r in [single[i], *group[i * group_size:(i + 1) * group_size]]]
                 lines.append(json.dumps({"index": b * batch_size + i, "sample_id": sample.sample_id,
                                          "scene_id": sample.scene_id, "gt": gt.tolist(),
@@ -325,6 +332,7 @@ def _run_config(run_dir: Path) -> dict:
 def main(argv=None) -> dict:
     from .data.records import load_records
     from .data.splits import SplitManifest
+    from .tasks import task_of_run
 
     p = argparse.ArgumentParser(description="Evaluate one checkpoint on one split (per-sample JSONL).")
     p.add_argument("--run-dir", required=True, type=Path)
@@ -345,12 +353,13 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     cfg = _run_config(args.run_dir)
     rollout, model_cfg = cfg.get("rollout", {}), cfg.get("model", {})
+    task = task_of_run(args.run_dir)
 
     def pick(flag, key, section, default):
         return flag if flag is not None else section.get(key, default)
 
     data_dir = args.data_dir or args.run_dir / "data"
-    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), str(data_dir))}
+    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), str(data_dir), task.schema)}
     manifest = SplitManifest.load(str(data_dir / "splits.json"))
     if args.split not in manifest.splits:
         raise ValueError(f"--split: {args.split!r} not in {sorted(manifest.splits)}")
@@ -367,7 +376,8 @@ def main(argv=None) -> dict:
         max_pixels=pick(args.max_pixels, "max_pixels", model_cfg, None),
         min_pixels=pick(args.min_pixels, "min_pixels", model_cfg, None),
         config={"run_dir": str(args.run_dir), "name": args.name, "limit": args.limit},
-        device=args.device, split=args.split, progress=True)
+        device=args.device, split=args.split, prompt_builder=task.student_context,
+        reward=task.settings["reward"], progress=True)
     print(json.dumps(summary, indent=1))
     return summary
 

@@ -13,14 +13,15 @@ Everything a run writes lives under ``run_dir``::
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from .config import round_index
-from .data import prompts
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
+from .tasks import Task, make_task
 from .trainer import Job
 
 
@@ -52,28 +53,28 @@ def split_sizes(cfg: dict) -> dict:
             "calib_samples": d["calib_samples"], "rl_prompts": d["rl_prompts"], "num_rounds": cfg["rounds"]}
 
 
+def task_of(cfg: dict) -> Task:
+    """The run's task (``task=...``): its dataset, prompts and answer settings."""
+    return make_task(cfg["task"])
+
+
 def prepare_data(cfg: dict, layout: RunLayout):
     """``(records by id, manifest)`` from a dataset dir (records.jsonl + splits.json).
 
-    ``data.name=synthetic`` generates the dataset under the run dir on first use;
+    ``data.name=synthetic`` generates the task's synthetic dataset under the run dir on first use;
     ``data.name=nuscenes`` reads the dir written by ``python -m recipe.fire_vla.data.nuscenes``
     (``data.root``) with images under the nuScenes dataroot (``data.image_root``).
     """
-    d = cfg["data"]
+    d, task = cfg["data"], task_of(cfg)
     root = Path(d["root"]) if d["root"] else layout.data
     if not (root / "records.jsonl").exists():
         if d["name"] != "synthetic":
             raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
                                     "`python -m recipe.fire_vla.data.nuscenes --dataroot D --out DIR` "
                                     "and set data.root=DIR data.image_root=D")
-        from .data.synthetic import SyntheticConfig, write_dataset
-
-        summary = write_dataset(str(root), d["num_scenes"], seed=cfg["trainer"]["seed"],
-                                cfg=SyntheticConfig(samples_per_scene=d["samples_per_scene"],
-                                                    image_size=d["image_size"]),
-                                split_sizes=split_sizes(cfg))
-        print(f"synthetic dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
-    records = load_records(str(root / "records.jsonl"), d["image_root"] or str(root))
+        summary = task.write_synthetic(cfg, str(root))
+        print(f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
+    records = load_records(str(root / "records.jsonl"), d["image_root"] or str(root), schema=task.schema)
     manifest = SplitManifest.load(str(root / "splits.json"))
     return {r.sample_id: r for r in records}, manifest
 
@@ -88,7 +89,7 @@ def prepare_base_model(cfg: dict, layout: RunLayout, records: dict) -> str:
     if not (layout.base_model / "config.json").exists():
         from .model import build_tiny_model
 
-        build_tiny_model(layout.base_model, prompts.text_corpus(records.values()), seed=m["seed"],
+        build_tiny_model(layout.base_model, task_of(cfg).text_corpus(records.values()), seed=m["seed"],
                          vocab_size=m["tiny_vocab_size"], hidden=m["tiny_hidden"], layers=m["tiny_layers"],
                          heads=m["tiny_heads"], kv_heads=m["tiny_kv_heads"], vision_depth=m["tiny_vision_depth"],
                          vision_hidden=m["tiny_vision_hidden"], max_pixels=m["max_pixels"],
@@ -103,7 +104,8 @@ def run_sft_stage(cfg: dict, layout: RunLayout) -> dict:
     base = prepare_base_model(cfg, layout, records)
     train = [records[i] for i in manifest.samples("sft_train")]
     held_out = [records[i] for i in manifest.samples("calibration")]
-    return run_sft(cfg, base, layout.sft, train, held_out, prompts.student_context, prompts.sft_target)
+    task = task_of(cfg)
+    return run_sft(cfg, base, layout.sft, train, held_out, task.student_context, task.sft_target)
 
 
 def _sft_model(cfg: dict, layout: RunLayout) -> str:
@@ -120,6 +122,8 @@ def rl_job(cfg: dict, layout: RunLayout) -> Job:
     """The GRPO baseline (all RL prompts, one shuffle) or FIRE-VLA round k (its prompt subset,
     starting from round k-1's merged weights with a teacher frozen from the same weights)."""
     records, manifest = prepare_data(cfg, layout)
+    task = task_of(cfg)
+    teacher = partial(_teacher_builder, task.teacher_context)
     alg = cfg["algorithm"]["name"]
     seed = cfg["trainer"]["seed"]
     if alg == "grpo":
@@ -127,7 +131,7 @@ def rl_job(cfg: dict, layout: RunLayout) -> Job:
             raise ValueError("algorithm=grpo runs continuously; drop `+round=` (App. B: one 150-update run)")
         ids = manifest.samples("rl_prompts")
         return Job("grpo", layout.grpo, [records[i] for i in ids], _sft_model(cfg, layout), None, seed,
-                   prompts.student_context, _teacher_builder, {"algorithm": "grpo"})
+                   task.student_context, teacher, {"algorithm": "grpo", "task": task.name})
     if alg != "fire":
         raise ValueError(f"algorithm.name: expected 'fire' or 'grpo', got {alg!r}")
     k = round_index(cfg) or 1
@@ -141,11 +145,11 @@ def rl_job(cfg: dict, layout: RunLayout) -> Job:
             raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init}")
     # Round-start teacher: the frozen copy of the same weights the student starts from.
     return Job(f"fire/round{k}", layout.fire_round(k), [records[i] for i in ids], init, init, seed + k,
-               prompts.student_context, _teacher_builder, {"algorithm": "fire", "round": k})
+               task.student_context, teacher, {"algorithm": "fire", "round": k, "task": task.name})
 
 
-def _teacher_builder(student_messages, sample):
-    return prompts.teacher_context(sample, student_messages)
+def _teacher_builder(teacher_context, student_messages, sample):
+    return teacher_context(sample, student_messages)
 
 
 def write_resolved_config(cfg: dict, out_dir: Path) -> None:

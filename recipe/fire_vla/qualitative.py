@@ -19,7 +19,7 @@ category without an eligible sample is reported as such and gets no panel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -38,6 +38,12 @@ class QualitativeCriteria:
     std_factor: float = 2.0       # (c) baseline std >= std_factor * method std
     counter_min: float = 0.25     # (d) method - baseline >= max(counter_min, counter_ratio * baseline)
     counter_ratio: float = 0.25
+
+    def scaled(self, factor: float) -> "QualitativeCriteria":
+        """The same criteria with every length (m) times ``factor`` (ratios unchanged), for a task
+        whose errors live on another scale (reaching: 0.01, errors of centimetres)."""
+        return replace(self, cap=self.cap * factor, degrade_min=self.degrade_min * factor,
+                       std_min=self.std_min * factor, counter_min=self.counter_min * factor)
 
     def describe(self) -> dict[str, str]:
         return {
@@ -145,8 +151,8 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
             row[0].text(0.5, 0.5, "front image unavailable", ha="center", va="center")
         row[0].set_axis_off()
         row[0].set_title(f"({sel.key}) {sel.title}\n{sel.sample_id} [{sel.scene_id}]", fontsize=8)
-        gt = data.gt[i]
-        pts = [np.zeros((1, 2)), gt] + [data.records[n].pred[i].reshape(-1, 2) for n in data.names]
+        gt = data.gt[i][:, :2]  # top-down: x, y of any-dimensional waypoints
+        pts = [np.zeros((1, 2)), gt] + [data.records[n].pred[i][..., :2].reshape(-1, 2) for n in data.names]
         cx, cy, half = _extent(np.concatenate(pts))
         for ax, name in zip(row[1:], data.names):
             rec, st = data.records[name], stats[name]
@@ -155,7 +161,7 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
                     label="ground truth", zorder=2)
             for g in range(rec.pred.shape[1]):
                 if rec.valid[i, g]:
-                    p = rec.pred[i, g]
+                    p = rec.pred[i, g][:, :2]
                     ax.plot(np.r_[0.0, p[:, 1]], np.r_[0.0, p[:, 0]], "-", marker="o", lw=1.2, ms=3,
                             color=COLORS[g % len(COLORS)], label=f"candidate {g + 1}", zorder=3)
             ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)

@@ -3,6 +3,8 @@
 Inputs: the evaluation-split JSONLs of the reference (SFT), the baseline (GRPO) and the method
 (FIRE-VLA) written by :mod:`recipe.fire_vla.evaluate`, the frozen detector JSON written by
 :mod:`recipe.fire_vla.calibrate` (loaded unchanged), and the dataset records (front images).
+The task (``RUN/sft/config.json``; driving when absent) gives the metric horizons, the severe-error
+threshold, the winsorizing caps and the wording of the coordinates and the reward.
 Outputs under ``out_dir``: ``report.md``, ``report.html`` (figures embedded as base64 PNG),
 ``figures/*.png`` and ``tables.json`` (every table, formatted and raw).
 
@@ -27,12 +29,13 @@ from . import report_tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .evaluate import atomic_write_json, atomic_write_text, load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
+from .tasks import Task, make_task, task_of_run
 
 DEFAULT_NAMES = ("Common SFT", "Standard GRPO", "FIRE-VLA")
 RUN_KEYS = ("sft", "grpo", "fire")
 # Settings that must agree across methods (identical sampling for every checkpoint).
 SHARED_SETTINGS = ("single", "group", "seed", "seed_rule", "batch_size", "max_pixels", "min_pixels",
-                   "fallback", "sample_ids_sha256", "prompt_builder")
+                   "fallback", "sample_ids_sha256", "prompt_builder", "reward")
 
 
 def _settings(path) -> dict | None:
@@ -40,9 +43,11 @@ def _settings(path) -> dict | None:
     return json.loads(cfg.read_text())["settings"] if cfg.exists() else None
 
 
-def load_report_data(paths: dict, detector, threshold: float = 10.0) -> tuple[RT.ReportData, dict]:
+def load_report_data(paths: dict, detector, threshold: float = 10.0, horizons: dict | None = None,
+                     caps=None) -> tuple[RT.ReportData, dict]:
     """Load ``{name: jsonl}`` (ordered reference, baseline, method), check that they hold the same
-    ordered samples, ground truth and sampling settings; returns ``(data, settings by name)``."""
+    ordered samples, ground truth and sampling settings; returns ``(data, settings by name)``.
+    ``horizons`` and ``caps`` default to driving's (metrics.DEFAULT_HORIZONS, WINSOR_CAPS)."""
     if len(paths) != 3:
         raise ValueError(f"report: expected 3 methods (reference, baseline, method), got {list(paths)}")
     loaded, settings = {}, {}
@@ -68,12 +73,16 @@ def load_report_data(paths: dict, detector, threshold: float = 10.0) -> tuple[RT
         if diff:
             raise ValueError(f"report: {name!r} was evaluated with different settings ({', '.join(diff)})")
     det = detector if isinstance(detector, FrozenDetector) else FrozenDetector.load(detector)
-    data = RT.ReportData(ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold)
+    data = RT.ReportData(ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold,
+                         **({"horizons": dict(horizons)} if horizons else {}),
+                         **({"caps": tuple(caps)} if caps is not None else {}))
     return data, settings
 
 
-def error_distribution_figure(data: RT.ReportData, out_png, floor: float = 1e-2) -> None:
-    """Candidate Avg. L2 per method: log-binned histogram (log counts) and survival on log-log axes."""
+def error_distribution_figure(data: RT.ReportData, out_png, floor: float | None = None) -> None:
+    """Candidate Avg. L2 per method: log-binned histogram (log counts) and survival on log-log axes;
+    errors below ``floor`` (default: the severe threshold / 1000, 1 cm for driving) are shown at it."""
+    floor = data.threshold / 1000.0 if floor is None else floor
     fig = Figure(figsize=(10, 3.8))
     hist_ax, surv_ax = fig.subplots(1, 2)
     values = {n: np.maximum(data.cand_l2(n).ravel(), floor) for n in data.names}
@@ -98,16 +107,16 @@ def error_distribution_figure(data: RT.ReportData, out_png, floor: float = 1e-2)
     fig.savefig(out_png, dpi=110)
 
 
-def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int) -> list[str]:
+def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int, task: Task | None = None) -> list[str]:
     """The metric conventions, stated for the reader (DESIGN.md "Metric conventions")."""
-    g, t = data.group_size, data.threshold
+    g, t, task = data.group_size, data.threshold, task or make_task()
+    at = ", ".join(f"L2@{h} (waypoint {k + 1})" for h, k in data.horizons.items())
     return [
-        "Errors are Euclidean distances in metres in the ego frame (x forward, y left) between a predicted "
-        "waypoint and the true one; waypoints are 0.5 s apart.",
-        "Avg. L2 of a trajectory averages that distance over all its waypoints. L2@1s, L2@2s and L2@3s are "
-        "the distance at the 1.0 s, 2.0 s and 3.0 s waypoint itself (the paper's convention); the columns "
-        "marked 'cum.' instead average all waypoints up to that horizon (the ST-P3/VAD convention).",
-        "Reward is Eq. 1, 1 / (1 + mean squared waypoint distance); an invalid answer earns 0.",
+        task.frame_text,
+        f"Avg. L2 of a trajectory averages that distance over all its waypoints. {at}: the distance at that "
+        "waypoint itself (the paper's convention); the columns marked 'cum.' instead average all waypoints up "
+        "to that horizon (the ST-P3/VAD convention).",
+        task.reward_text,
         "Single-sample: the one n=1 low-temperature response (sampled, so not deterministic). "
         f"G={g}: each per-candidate metric is averaged over the sample's {g} candidates first, then over samples.",
         f"Median and P90/P95/P99 pool all S x {g} candidate Avg. L2 values (numpy's linear interpolation). "
@@ -126,14 +135,14 @@ def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int)
         "scene (with multiplicity); both methods are recomputed on the same draw; the interval is the 2.5/97.5 "
         "linear percentile; an interval touching 0 is Inconclusive.",
         "Validity: an answer counts only with one closed <answer> span holding exactly the expected number of "
-        "finite (x, y) pairs. Invalid answers are never dropped: they score reward 0 and enter every L2 "
+        f"finite {task.point_text}. Invalid answers are never dropped: they score reward 0 and enter every L2 "
         f"statistic through the fallback trajectory, {fallback_text}. The invalid rate is in tab:validity.",
     ]
 
 
-def _fallback_text(settings: dict) -> str:
+def _fallback_text(settings: dict, agent: str = "ego") -> str:
     fb = next((s["fallback"] for s in settings.values() if s), "zeros")
-    return "all-zero waypoints (the ego stays put)" if fb == "zeros" else f"the fixed trajectory {fb}"
+    return f"all-zero waypoints (the {agent} stays put)" if fb == "zeros" else f"the fixed trajectory {fb}"
 
 
 def _detector_text(d: FrozenDetector, info: dict, source: str) -> str:
@@ -196,13 +205,16 @@ def render(blocks: list) -> tuple[str, str]:
 
 def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, out_dir=None,
                  names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = 10000, seed: int = 0,
-                 threshold: float = 10.0, criteria: QualitativeCriteria = QualitativeCriteria()) -> dict:
+                 threshold: float | None = None, criteria: QualitativeCriteria | None = None,
+                 task: Task | None = None) -> dict:
     """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
 
     ``sft``/``grpo``/``fire`` are the eval JSONLs of the reference, baseline and method (named by
     ``names``); each defaults to ``run_dir/eval/<key>/<split>.jsonl``. ``detector`` (JSON path or a
     FrozenDetector) defaults to ``run_dir/eval/detector.json``; ``records`` (dataset JSONL, for the
     front images) to ``run_dir/data/records.jsonl``; ``out_dir`` to ``run_dir/report``.
+    ``task`` defaults to the run's (driving without a run dir); ``threshold`` to its severe-error
+    threshold and ``criteria`` to the qualitative criteria scaled by ``threshold / 10 m``.
     """
     run = Path(run_dir) if run_dir is not None else None
     given = dict(zip(RUN_KEYS, (sft, grpo, fire)))
@@ -220,17 +232,20 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
             raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
                                     "recipe.fire_vla.calibrate first)")
         detector, det_info = load_detector(detector)
-    data, settings = load_report_data(paths, detector, threshold)
+    task = task or (task_of_run(run) if run is not None else make_task())
+    threshold = task.settings["severe_threshold"] if threshold is None else threshold
+    criteria = QualitativeCriteria().scaled(threshold / 10.0) if criteria is None else criteria
+    data, settings = load_report_data(paths, detector, threshold, task.horizons, task.settings["winsor_caps"])
     check_evaluation_against(det_info, data.scenes)
     images = {}
     if records is not None:
         from .data.records import load_records
 
-        images = {r.sample_id: r.image for r in load_records(str(records))}
+        images = {r.sample_id: r.image for r in load_records(str(records), schema=task.schema)}
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
 
-    fallback_text = _fallback_text(settings)
+    fallback_text = _fallback_text(settings, task.agent)
     nominal, stochastic, full = RT.nominal_and_stochastic(data)
     clustered, winsor = RT.clustered(data, n_boot, seed)
     tail, dist = RT.robustness(data)
@@ -253,7 +268,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
               ("p", f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
                     f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. " + sampling),
               ("ul", [f"{n}: {p}" for n, p in paths.items()]),
-              ("h", "Metric conventions", 2), ("ul", conventions(data, fallback_text, n_boot, seed)),
+              ("h", "Metric conventions", 2), ("ul", conventions(data, fallback_text, n_boot, seed, task)),
               ("h", "Frozen persistent-failure detector", 2),
               ("p", _detector_text(data.detector, det_info, detector_source)),
               ("h", "Validity and fallback", 2),
@@ -272,8 +287,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
                       (f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
                        if s.index is not None else "no eligible sample (no panel)") for s in selections])]
     if has_bev:
-        blocks.append(("img", bev_png, "Front view and BEV (ground truth black, all G candidates coloured), "
-                       "one shared extent per row."))
+        blocks.append(("img", bev_png, "Input image and top-down view, x forward up, y left (ground truth "
+                       "black, all G candidates coloured), one shared extent per row."))
     md, page = render(blocks)
     result = {"markdown": out / "report.md", "html": out / "report.html", "tables": out / "tables.json",
               "figures": [dist_png] + ([bev_png] if has_bev else [])}

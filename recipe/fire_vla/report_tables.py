@@ -33,7 +33,10 @@ class Table:
 
 @dataclass
 class ReportData:
-    """Three methods' records on the same ordered samples: ``names = (reference, baseline, method)``."""
+    """Three methods' records on the same ordered samples: ``names = (reference, baseline, method)``.
+
+    ``threshold`` (severe error, m), ``horizons`` (L2@<name> -> waypoint index) and ``caps``
+    (winsorizing, m) are the task's settings; the defaults are driving's."""
 
     ids: list[str]
     scenes: list[str]
@@ -42,6 +45,8 @@ class ReportData:
     names: tuple[str, str, str]
     detector: FrozenDetector
     threshold: float = 10.0
+    horizons: dict = field(default_factory=lambda: dict(M.DEFAULT_HORIZONS))
+    caps: tuple = M.WINSOR_CAPS
 
     @property
     def size(self) -> int:
@@ -73,48 +78,51 @@ def pp(x: float, signed: bool = True) -> str:
 
 def nominal_and_stochastic(data: ReportData) -> tuple[Table, Table, Table]:
     """tab:nominal (single-sample), tab:stochastic (G) and tab:all_models (both + cumulative L2)."""
-    g, S = data.group_size, data.size
+    g, S, hs = data.group_size, data.size, list(data.horizons)
+    at, cum = [f"L2@{h}" for h in hs], [f"cum. L2@{h}" for h in hs]
     nominal = Table("tab:nominal", "Single-sample low-temperature results (n=1). Lower is better for L2.",
-                    ["Method", "Reward", "L2@1s", "L2@2s", "L2@3s", "Avg. L2", "Invalid"], [])
+                    ["Method", "Reward", *at, "Avg. L2", "Invalid"], [])
     stochastic = Table("tab:stochastic", f"G={g} stochastic evaluation; candidate metrics averaged within "
                        "sample, then across samples.",
                        ["Method", "Reward", "Avg. L2", "Persistent", f"Any >{data.threshold:g}m", "Invalid"], [])
     full = Table("tab:all_models", "Complete results. L2@ks = error AT the k-second waypoint (paper); "
                  "cum. = mean error over waypoints up to k s (ST-P3/VAD convention).",
-                 ["Mode", "Method", "Reward", "Avg. L2", "L2@1s", "L2@2s", "L2@3s",
-                  "cum. L2@1s", "cum. L2@2s", "cum. L2@3s"], [])
+                 ["Mode", "Method", "Reward", "Avg. L2", *at, *cum], [])
     rows_g = []
     for name in data.names:
         r = data.records[name]
-        single = M.l2_metrics(M.waypoint_errors(r.pred_single, data.gt))
+        single = M.l2_metrics(M.waypoint_errors(r.pred_single, data.gt), data.horizons)
         single["reward"] = float(r.reward_single.mean())
-        grp = M.l2_metrics(M.waypoint_errors(r.pred, data.gt))
+        grp = M.l2_metrics(M.waypoint_errors(r.pred, data.gt), data.horizons)
         grp["reward"] = float(r.reward.mean(axis=1).mean())
         k_pers = int(data.persistent(name).sum())
         k_any = int(M.any_above(data.cand_l2(name), data.threshold).sum())
         inv_s, inv_g = int((~r.valid_single).sum()), int((~r.valid).sum())
-        nominal.rows.append([name, f4(single["reward"]), f4(single["l2@1s"]), f4(single["l2@2s"]),
-                             f4(single["l2@3s"]), f4(single["avg_l2"]), rate(inv_s, S)])
+        nominal.rows.append([name, f4(single["reward"]), *[f4(single[f"l2@{h}"]) for h in hs],
+                             f4(single["avg_l2"]), rate(inv_s, S)])
         nominal.values.append({"method": name, **single, "invalid": inv_s})
         stochastic.rows.append([name, f4(grp["reward"]), f4(grp["avg_l2"]), rate(k_pers, S),
                                 rate(k_any, S), rate(inv_g, S * g)])
         stochastic.values.append({"method": name, **grp, "persistent": k_pers, "any_above": k_any,
                                   "invalid": inv_g})
         for mode, m, rows in (("single-sample", single, full.rows), (f"G={g}", grp, rows_g)):
-            rows.append([mode, name, f4(m["reward"]), f4(m["avg_l2"]), f4(m["l2@1s"]), f4(m["l2@2s"]),
-                         f4(m["l2@3s"]), f4(m["l2_cum@1s"]), f4(m["l2_cum@2s"]), f4(m["l2_cum@3s"])])
+            rows.append([mode, name, f4(m["reward"]), f4(m["avg_l2"]), *[f4(m[f"l2@{h}"]) for h in hs],
+                         *[f4(m[f"l2_cum@{h}"]) for h in hs]])
     full.rows += rows_g
     full.values = nominal.values + stochastic.values
     return nominal, stochastic, full
 
 
-RATE_ROWS = ("Any >10m rate", "Current persistent rate", "Reference recovery rate")
+def rate_rows(threshold: float) -> tuple[str, ...]:
+    """The tab:clustered rows that are rates (printed in percentage points)."""
+    return (f"Any >{threshold:g}m rate", "Current persistent rate", "Reference recovery rate")
 
 
-def clustered(data: ReportData, n_boot: int, seed: int, caps=M.WINSOR_CAPS) -> tuple[Table, Table]:
+def clustered(data: ReportData, n_boot: int, seed: int, caps=None) -> tuple[Table, Table]:
     """tab:clustered (method - baseline, scene-clustered paired bootstrap) and App. E winsorized."""
     ref, base, meth = data.names
     d = data.detector
+    caps = data.caps if caps is None else caps
     results = M.tab_clustered(data.records[meth], data.records[base], data.gt, data.scenes,
                               data.persistent(ref), mean_max=d.mean_max, std_max=d.std_max,
                               min_valid=d.min_valid, n_boot=n_boot, seed=seed, names=(meth, base),
@@ -126,7 +134,7 @@ def clustered(data: ReportData, n_boot: int, seed: int, caps=M.WINSOR_CAPS) -> t
                    f"the cap, then averaged): {meth} minus {base}, same bootstrap.",
                    ["Cap", "Δ", "95% CI", "Interpretation", base, meth], [])
     for name, res in results.items():
-        is_rate = name in RATE_ROWS
+        is_rate = name in rate_rows(data.threshold)
         if is_rate:
             cells = [f"{pp(res.delta)} pp", f"[{pp(res.ci_low)}, {pp(res.ci_high)}] pp",
                      f"{pp(res.baseline_value, False)}%", f"{pp(res.method_value, False)}%"]
@@ -163,7 +171,7 @@ def robustness(data: ReportData) -> tuple[Table, Table]:
                  ["Method", "Candidates", "Mean", "Median", "P90", "P95", "P99"], [])
     for name in data.names:
         cand = data.cand_l2(name)
-        s = M.distribution_summary(cand, threshold=data.threshold)
+        s = M.distribution_summary(cand, threshold=data.threshold, caps=data.caps)
         k_any = int(M.any_above(cand, data.threshold).sum())
         tail.rows.append([name, f4(s["cvar95"]), f4(s["cvar99"]), f4(s["worst_of_g"]), f4(s["within_std"]),
                           rate(k_any, data.size)])

@@ -1,4 +1,4 @@
-"""SFT stage: teaches the format (reasoning + six-waypoint answer) and writes the common initial
+"""SFT stage: teaches the format (reasoning + waypoint answer) and writes the common initial
 checkpoint that GRPO and FIRE-VLA both start from (paper Sec. 4.1).
 
 Single process on purpose: it is a plain supervised loop over a small split. Run it with
@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fire_plugin.reward import compute_score
+from fire_plugin.reward import REWARDS, compute_score
 
-from . import checkpoint
+from . import checkpoint, tasks  # noqa: F401  (tasks: registers every task's reward by name)
 from .model import load_model_and_processor
 from .sequences import Sampling, generate, response_logits, teacher_forced_batch
 
@@ -40,15 +40,15 @@ def sft_loss(model, processor, messages: Sequence, targets: Sequence[list[int]])
 
 @torch.no_grad()
 def format_validity(model, processor, messages: Sequence, futures: Sequence, temperature: float,
-                    max_new_tokens: int, seed: int, batch_size: int = 8) -> dict:
-    """Fraction of format-valid answers and mean reward of sampled responses."""
+                    max_new_tokens: int, seed: int, batch_size: int = 8, score_fn: Callable = compute_score) -> dict:
+    """Fraction of format-valid answers and mean reward (``score_fn``, verl's signature) of sampled responses."""
     model.eval()
     scores, valid = [], []
     for lo in range(0, len(messages), batch_size):
         sampling = Sampling(temperature=temperature, max_new_tokens=max_new_tokens, seed=seed + lo)
         for resp, fut in zip(generate(model, processor, messages[lo:lo + batch_size], sampling),
                              futures[lo:lo + batch_size]):
-            out = compute_score("sft-eval", resp.text, np.asarray(fut).tolist())
+            out = score_fn("sft-eval", resp.text, np.asarray(fut).tolist())
             scores.append(out["score"])
             valid.append(out["valid"])
     return {"valid_fraction": float(np.mean(valid)), "reward_mean": float(np.mean(scores)), "n": len(valid)}
@@ -97,7 +97,8 @@ def run_sft(cfg: dict, init_path: str, out_dir: Path, train: Sequence, held_out:
     check = format_validity(model, processor, [build_messages(s) for s in held_out[:n_eval]],
                             [s.future for s in held_out[:n_eval]],
                             temperature=cfg["rollout"]["eval_group_temperature"],
-                            max_new_tokens=cfg["rollout"]["max_response_tokens"], seed=seed)
+                            max_new_tokens=cfg["rollout"]["max_response_tokens"], seed=seed,
+                            score_fn=REWARDS.get(cfg["task"]["reward"]))
     checkpoint.save_merged_hf(model, out_dir / "model", processor=processor)
     summary = {"steps": total, "train_samples": len(train), "final_loss": loss.item(),
                "seconds": time.perf_counter() - start, "held_out_t0.8": check,

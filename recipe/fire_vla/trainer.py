@@ -2,8 +2,11 @@
 
 One update = one global batch of ``prompts_per_update`` prompts x G responses and one
 optimizer step. The three plugin hooks are chosen by name from config:
-``algorithm.reward`` (reward hook), ``algorithm.advantage`` (advantage stage: ``grpo`` or
-``fire_grpo`` with the Eq. 4 route) and ``algorithm.loss_terms`` (``[psd]`` adds Eq. 8's term).
+``task.reward`` (the reward hook's score function: ``trajectory``, ``reaching_3d``, ...),
+``algorithm.advantage`` (advantage stage: ``grpo`` or ``fire_grpo`` with the Eq. 4 route) and
+``algorithm.loss_terms`` (``[psd]`` adds Eq. 8's term). The loop never looks inside a sample
+beyond ``sample_id`` and ``future`` (the ground truth handed to the reward); the job's message
+builders come from the task.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from tqdm import tqdm
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.privileged import assert_no_leak
 
-from . import checkpoint
+from . import checkpoint, tasks  # noqa: F401  (tasks: registers every task's reward by name)
 from .sequences import Sampling
 
 
@@ -31,7 +34,7 @@ class Job:
     """What one training launch does: which prompts, from which weights, with which teacher."""
     name: str                     # "grpo" or "fire/round1", ...
     out_dir: Path
-    samples: list                 # prompt samples (DrivingSample-like: .sample_id, .future, ...)
+    samples: list                 # prompt samples (.sample_id, .future = ground truth [T, D], ...)
     init_path: str                # round-start weights (HF dir)
     teacher_path: str | None      # frozen round-start copy; None for GRPO
     shuffle_seed: int
@@ -92,7 +95,7 @@ class Trainer:
         self.P = cfg["trainer"]["prompts_per_update"]
         self.updates = num_updates(cfg, len(job.samples))
         self.order = update_order(len(job.samples), self.P, self.updates, job.shuffle_seed)
-        self.reward_hook = REWARD_HOOKS.get("score_function")(alg["reward"])
+        self.reward_hook = REWARD_HOOKS.get("score_function")(cfg["task"]["reward"])
         self.adv_hook = build_hook(ADVANTAGES.get(alg["advantage"]), eps=alg["adv_eps"],
                                    quantile=alg["route_quantile"], min_valid=alg["route_min_valid"])
         self.uses_teacher = bool(alg["loss_terms"])
@@ -198,7 +201,8 @@ class Trainer:
             workers.save_merged(str(final))
         finally:
             workers.shutdown()
-        summary = {"job": self.job.name, "updates": self.updates, "prompts": len(self.job.samples),
+        summary = {"job": self.job.name, "reward": self.cfg["task"]["reward"], "updates": self.updates,
+                   "prompts": len(self.job.samples),
                    "rollouts": self.updates * self.P * self.G, **totals,
                    "init_weights_sha256": checkpoint.dir_weights_hash(self.job.init_path),
                    "teacher_weights_sha256": checkpoint.dir_weights_hash(self.job.teacher_path)

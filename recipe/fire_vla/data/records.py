@@ -1,8 +1,10 @@
-"""The driving record: one sample = front image + ego history + hidden future (DESIGN.md "Data record").
+"""The sample record: one sample = image + history + hidden future (DESIGN.md "Data record").
 
-Ego frame: origin at the current ego pose, x forward, y left, metres. ``future`` holds the ego's
-positions at +0.5, ..., +3.0 s (6 x [x, y]); ``history`` the past ego states, oldest first, ending
-with the current state at t = 0 (which is therefore at x = y = 0).
+Driving (the default :data:`DRIVING_SCHEMA`): ego frame, origin at the current ego pose, x forward,
+y left, metres. ``future`` holds the ego's positions at +0.5, ..., +3.0 s (6 x [x, y]); ``history``
+the past ego states, oldest first, ending with the current state at t = 0 (which is therefore at
+x = y = 0). Another task describes its rows with its own :class:`RecordSchema` (future shape,
+history keys) and shares the loader, the writer and :class:`DrivingSample` (alias :data:`Sample`).
 
 On disk a dataset is a JSONL file (one record per line) plus image files; ``image`` in the JSONL is
 the image path relative to the dataset directory (``root``). In memory ``image`` is an absolute
@@ -22,7 +24,6 @@ from PIL import Image
 
 NUM_WAYPOINTS = 6
 WAYPOINT_DT = 0.5  # seconds between future waypoints
-HISTORY_REQUIRED = ("t", "x", "y")
 HISTORY_OPTIONAL = ("v", "a", "yaw_rate", "steer")
 RECORD_FIELDS = ("sample_id", "scene_id", "image", "history", "future", "meta")
 
@@ -31,13 +32,39 @@ class RecordError(ValueError):
     """A dataset row is malformed; the message names the row and the field."""
 
 
+@dataclass(frozen=True)
+class RecordSchema:
+    """What one task's rows hold: ``future`` is ``[num_points, len(coords)]``; every history state
+    has ``t`` + ``coords`` (+ any of ``optional``) and the last one is the origin at t = 0."""
+    num_points: int = NUM_WAYPOINTS
+    coords: tuple[str, ...] = ("x", "y")
+    optional: tuple[str, ...] = HISTORY_OPTIONAL
+
+    @property
+    def dim(self) -> int:
+        return len(self.coords)
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        return ("t", *self.coords)
+
+    @property
+    def point_name(self) -> str:
+        """``[x, y] pairs`` / ``[x, y, z] points``, for messages."""
+        return f"[{', '.join(self.coords)}] " + ("pairs" if self.dim == 2 else "points")
+
+
+#: The driving rows (6 x [x, y] futures, ego states with optional v, a, yaw_rate, steer).
+DRIVING_SCHEMA = RecordSchema()
+
+
 @dataclass
 class DrivingSample:
     sample_id: str
     scene_id: str
     image: Any  # absolute path (str) or PIL.Image
     history: list[dict]  # [{t, x, y, optional v, a, yaw_rate, steer}], oldest first, last at t=0
-    future: np.ndarray  # [6, 2] float64, ego frame
+    future: np.ndarray  # [num_points, dim] float64 (driving: [6, 2], ego frame)
     meta: dict = field(default_factory=dict)
 
     def load_image(self) -> Image.Image:
@@ -53,6 +80,10 @@ class DrivingSample:
         return self.history[-1]
 
 
+#: The record type every task shares (the name says where it started).
+Sample = DrivingSample
+
+
 def _where(source: str, row: int) -> str:
     return f"{source}: row {row}"
 
@@ -65,7 +96,7 @@ def _finite(value: Any, where: str, name: str) -> float:
     return float(value)
 
 
-def validate_history(history: Any, where: str) -> list[dict]:
+def validate_history(history: Any, where: str, schema: RecordSchema = DRIVING_SCHEMA) -> list[dict]:
     """Check the history list; return a clean copy (floats, known keys only)."""
     if not isinstance(history, list) or not history:
         raise RecordError(f"{where}: field 'history' must be a non-empty list of ego states")
@@ -74,15 +105,15 @@ def validate_history(history: Any, where: str) -> list[dict]:
         name = f"history[{k}]"
         if not isinstance(state, dict):
             raise RecordError(f"{where}: field {name!r} must be an object, got {type(state).__name__}")
-        unknown = set(state) - set(HISTORY_REQUIRED) - set(HISTORY_OPTIONAL)
+        unknown = set(state) - set(schema.required) - set(schema.optional)
         if unknown:
             raise RecordError(f"{where}: field {name!r} has unknown keys {sorted(unknown)}")
         entry = {}
-        for key in HISTORY_REQUIRED:
+        for key in schema.required:
             if key not in state:
                 raise RecordError(f"{where}: field '{name}.{key}' is missing")
             entry[key] = _finite(state[key], where, f"{name}.{key}")
-        for key in HISTORY_OPTIONAL:
+        for key in schema.optional:
             if state.get(key) is not None:
                 entry[key] = _finite(state[key], where, f"{name}.{key}")
         clean.append(entry)
@@ -90,28 +121,28 @@ def validate_history(history: Any, where: str) -> list[dict]:
     if any(b <= a for a, b in zip(times, times[1:])):
         raise RecordError(f"{where}: field 'history' times must increase strictly, got {times}")
     last = clean[-1]
-    if abs(last["t"]) > 1e-6 or abs(last["x"]) > 1e-6 or abs(last["y"]) > 1e-6:
-        raise RecordError(f"{where}: field 'history' must end with the current state "
-                          f"t=0, x=0, y=0, got {last}")
+    if any(abs(last[key]) > 1e-6 for key in schema.required):
+        origin = ", ".join(f"{key}=0" for key in schema.required)
+        raise RecordError(f"{where}: field 'history' must end with the current state {origin}, got {last}")
     return clean
 
 
-def validate_future(future: Any, where: str) -> np.ndarray:
-    """Check the future waypoints: exactly 6 finite [x, y] pairs."""
+def validate_future(future: Any, where: str, schema: RecordSchema = DRIVING_SCHEMA) -> np.ndarray:
+    """Check the future waypoints: exactly ``schema.num_points`` finite points (driving: 6 [x, y] pairs)."""
     try:
         arr = np.asarray(future, dtype=np.float64)
     except (TypeError, ValueError):
-        raise RecordError(f"{where}: field 'future' must be {NUM_WAYPOINTS} [x, y] pairs") from None
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise RecordError(f"{where}: field 'future' must be a list of [x, y] pairs, got shape {arr.shape}")
-    if arr.shape[0] != NUM_WAYPOINTS:
-        raise RecordError(f"{where}: field 'future' must have {NUM_WAYPOINTS} waypoints, got {arr.shape[0]}")
+        raise RecordError(f"{where}: field 'future' must be {schema.num_points} {schema.point_name}") from None
+    if arr.ndim != 2 or arr.shape[1] != schema.dim:
+        raise RecordError(f"{where}: field 'future' must be a list of {schema.point_name}, got shape {arr.shape}")
+    if arr.shape[0] != schema.num_points:
+        raise RecordError(f"{where}: field 'future' must have {schema.num_points} waypoints, got {arr.shape[0]}")
     if not np.all(np.isfinite(arr)):
         raise RecordError(f"{where}: field 'future' contains non-finite values")
     return arr
 
 
-def record_from_dict(row_data: Any, root: str, where: str) -> DrivingSample:
+def record_from_dict(row_data: Any, root: str, where: str, schema: RecordSchema = DRIVING_SCHEMA) -> DrivingSample:
     """Validate one JSON row and build the sample (``image`` becomes an absolute path)."""
     if not isinstance(row_data, dict):
         raise RecordError(f"{where}: a record must be a JSON object")
@@ -131,13 +162,14 @@ def record_from_dict(row_data: Any, root: str, where: str) -> DrivingSample:
         sample_id=row_data["sample_id"],
         scene_id=row_data["scene_id"],
         image=os.path.abspath(image_path),
-        history=validate_history(row_data["history"], where),
-        future=validate_future(row_data["future"], where),
+        history=validate_history(row_data["history"], where, schema),
+        future=validate_future(row_data["future"], where, schema),
         meta=meta,
     )
 
 
-def load_records(path_jsonl: str, root: str | None = None) -> list[DrivingSample]:
+def load_records(path_jsonl: str, root: str | None = None,
+                 schema: RecordSchema = DRIVING_SCHEMA) -> list[DrivingSample]:
     """Read and validate a JSONL dataset; ``root`` (default: the JSONL's directory) is the directory
     image paths are relative to. Raises :class:`RecordError` naming the row (1-based line) and field."""
     root = os.path.dirname(os.path.abspath(path_jsonl)) if root is None else root
@@ -152,7 +184,7 @@ def load_records(path_jsonl: str, root: str | None = None) -> list[DrivingSample
                 data = json.loads(line)
             except json.JSONDecodeError as err:
                 raise RecordError(f"{where}: invalid JSON ({err.msg})") from None
-            sample = record_from_dict(data, root, where)
+            sample = record_from_dict(data, root, where, schema)
             if sample.sample_id in seen:
                 raise RecordError(f"{where}: field 'sample_id' {sample.sample_id!r} duplicates row "
                                   f"{seen[sample.sample_id]}")
@@ -180,12 +212,13 @@ def record_to_dict(sample: DrivingSample, root: str, image_dir: str = "images") 
         "scene_id": sample.scene_id,
         "image": rel,
         "history": [{k: _rounded(v) for k, v in state.items()} for state in sample.history],
-        "future": [[_rounded(x), _rounded(y)] for x, y in np.asarray(sample.future)],
+        "future": [[_rounded(v) for v in point] for point in np.asarray(sample.future)],
         "meta": sample.meta,
     }
 
 
-def write_records(records: Iterable[DrivingSample], path_jsonl: str, root: str | None = None) -> int:
+def write_records(records: Iterable[DrivingSample], path_jsonl: str, root: str | None = None,
+                  schema: RecordSchema = DRIVING_SCHEMA) -> int:
     """Write samples as JSONL (image paths relative to ``root``, default the JSONL's directory);
     returns the number written. Every row is validated so a bad sample never reaches disk silently."""
     root = os.path.dirname(os.path.abspath(path_jsonl)) if root is None else root
@@ -194,6 +227,6 @@ def write_records(records: Iterable[DrivingSample], path_jsonl: str, root: str |
     with open(path_jsonl, "w", encoding="utf-8") as handle:
         for count, sample in enumerate(records, start=1):
             row = record_to_dict(sample, root)
-            record_from_dict(json.loads(json.dumps(row)), root, f"{path_jsonl}: record {count}")
+            record_from_dict(json.loads(json.dumps(row)), root, f"{path_jsonl}: record {count}", schema)
             handle.write(json.dumps(row, sort_keys=True) + "\n")
     return count

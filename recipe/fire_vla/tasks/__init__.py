@@ -1,0 +1,94 @@
+"""VLA tasks: what the recipe needs to know about one task, selected by ``task=<name>``.
+
+A task is the code that turns its samples into model inputs and targets (dataset generator, record
+schema, student/teacher prompts, SFT target, tokenizer corpus, report wording) plus the settings in
+``conf/task/<name>.yaml`` (answer shape, reward name, metric horizons, report scale). Everything
+after the answer text -- reward hook, router, PSD, losses, rounds, evaluation statistics, report --
+is shared and reads only those settings. A task plugs in by registering a factory in :data:`TASKS`
+and, if it scores answers its own way, a reward in ``fire_plugin.reward.REWARDS``; nothing in the
+plugin or the trainer names a task.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from fire_plugin.registry import Registry
+
+from ..config import TaskConfig
+from ..data.records import RecordSchema
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task's code and settings (``settings`` = the resolved ``task`` config section)."""
+
+    settings: dict
+    schema: RecordSchema                                  # record rows: future [num_points, dim], history keys
+    write_synthetic: Callable[[dict, str], dict]          # (run config, out dir) -> summary; writes
+                                                          # records.jsonl + images/ + splits.json
+    student_context: Callable[[Any], list]                # sample -> chat messages c^S (Eq. 5)
+    teacher_context: Callable[[Any, list], list]          # (sample, student messages) -> c^T (Eq. 5)
+    sft_target: Callable[[Any], str]                      # sample -> reasoning + <answer>...</answer>
+    text_corpus: Callable[[Iterable[Any]], Iterable[str]]  # samples -> texts for the tiny tokenizer
+    # report wording
+    frame_text: str                                       # what the coordinates are, the waypoint spacing
+    reward_text: str                                      # what the reward is
+    agent: str = "ego"                                    # who "stays put" under the all-zero fallback
+
+    @property
+    def name(self) -> str:
+        return self.settings["name"]
+
+    @property
+    def num_points(self) -> int:
+        return self.settings["num_points"]
+
+    @property
+    def dim(self) -> int:
+        return self.settings["dim"]
+
+    @property
+    def horizons(self) -> dict[str, int]:
+        return dict(self.settings["horizons"])
+
+    @property
+    def point_text(self) -> str:
+        """``(x, y) pairs`` / ``(x, y, z) points``: the answer's tuples, for the report."""
+        return f"({', '.join(self.schema.coords)}) " + ("pairs" if self.dim == 2 else "points")
+
+
+#: Task factories by name: ``factory(settings: dict) -> Task``; a factory refuses settings its data
+#: cannot meet (e.g. a point count its records do not have) with one ValueError.
+TASKS: Registry[Callable[[dict], Task]] = Registry("task")
+
+
+def make_task(settings: Mapping | None = None) -> Task:
+    """The task for a ``task`` config section (missing keys: the driving defaults of TaskConfig)."""
+    full = {**asdict(TaskConfig()), **dict(settings or {})}
+    task = TASKS.get(full["name"])(full)
+    if (task.schema.num_points, task.schema.dim) != (task.num_points, task.dim):
+        raise ValueError(f"task {task.name!r}: records hold {task.schema.num_points} x {task.schema.dim} "
+                         f"waypoints but task.num_points={task.num_points}, task.dim={task.dim}")
+    if not task.horizons:
+        raise ValueError(f"task.horizons: task {task.name!r} names no metric horizon")
+    for name, index in task.horizons.items():
+        if not 0 <= int(index) < task.num_points:
+            raise ValueError(f"task.horizons: {name!r} is waypoint index {index}, outside "
+                             f"0..{task.num_points - 1}")
+    return task
+
+
+def task_of_run(run_dir) -> Task:
+    """The task a run was trained on: its resolved SFT config (``RUN/sft/config.json``); a run dir
+    without one (records made by hand) is the default driving task."""
+    path = Path(run_dir) / "sft" / "config.json"
+    settings = json.loads(path.read_text()).get("task", {}) if path.exists() else {}
+    return make_task(settings)
+
+
+# The built-in tasks register themselves (and their rewards) on import.
+from . import driving, reaching  # noqa: E402,F401
