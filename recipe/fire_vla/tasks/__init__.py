@@ -11,6 +11,7 @@ plugin or the trainer names a task.
 
 from __future__ import annotations
 
+import importlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -66,10 +67,23 @@ class Task:
 TASKS: Registry[Callable[[dict], Task]] = Registry("task")
 
 
+def _factory(name: str) -> Callable[[dict], Task]:
+    """``TASKS[name]``; a name not registered yet is looked for as module ``recipe.fire_vla.tasks.<name>``
+    (which registers itself on import), so a new task is one new file plus its conf/task yaml."""
+    if name not in TASKS:
+        module = f"{__name__}.{name}"
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+    return TASKS.get(name)
+
+
 def make_task(settings: Mapping | None = None) -> Task:
     """The task for a ``task`` config section (missing keys: the driving defaults of TaskConfig)."""
     full = {**asdict(TaskConfig()), **dict(settings or {})}
-    task = TASKS.get(full["name"])(full)
+    task = _factory(full["name"])(full)
     if (task.schema.num_points, task.schema.dim) != (task.num_points, task.dim):
         raise ValueError(f"task {task.name!r}: records hold {task.schema.num_points} x {task.schema.dim} "
                          f"waypoints but task.num_points={task.num_points}, task.dim={task.dim}")

@@ -1,0 +1,73 @@
+"""The second task end to end on the seconds-sized `preset=smoke`: SFT -> one FIRE-VLA round ->
+evaluation -> report, through the same entry points a user runs (`task=reaching`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fire_plugin.router import FrozenDetector
+from recipe.fire_vla import evaluate as E
+from recipe.fire_vla import report as R
+from recipe.fire_vla.tasks.reaching import reaching_score
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_USAGE_STATS_ENABLED": "0"}
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=True,
+                          capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("reaching")
+    common = ["task=reaching", "preset=smoke", f"run_dir={run}"]
+    _run(["recipe.fire_vla", "stage=sft", *common])
+    _run(["recipe.fire_vla", "+round=1", *common])
+    for name in ("sft", "fire"):
+        E.main(["--run-dir", str(run), "--name", name, "--split", "evaluation"])
+    return run
+
+
+def test_round_trains_on_reaching_records_with_the_reaching_reward(run):
+    records = [json.loads(line) for line in (run / "data" / "records.jsonl").read_text().splitlines()]
+    assert all(np.shape(r["future"]) == (8, 3) and set(r["history"][0]) == {"t", "x", "y", "z"} for r in records)
+    done = json.loads((run / "fire" / "round1" / "done.json").read_text())
+    assert done["reward"] == "reaching_3d" and done["task"] == "reaching" and done["round"] == 1
+    assert done["init_weights_sha256"] == done["teacher_weights_sha256"] != done["final_weights_sha256"]
+    assert done["updates"] == 2 and all(p.startswith("table-") for row in done["prompt_ids_in_order"] for p in row)
+
+
+def test_evaluation_scores_with_the_reaching_reward(run):
+    settings = json.loads((run / "eval" / "fire" / "evaluation.config.json").read_text())["settings"]
+    assert settings["reward"] == "reaching_3d"
+    assert settings["prompt_builder"] == "recipe.fire_vla.tasks.reaching.student_context"
+    rows = E.read_jsonl(run / "eval" / "fire" / "evaluation.jsonl")
+    assert rows and all(np.shape(r["gt"]) == (8, 3) for r in rows)
+    for r in rows:
+        for c in [r["single"], *r["group"]]:
+            expected = reaching_score("eval", c["text"], r["gt"])
+            assert c["reward"] == expected["score"] and c["valid"] == expected["valid"]
+            assert len(c["l2"]) == 8
+
+
+def test_report_uses_the_task_horizons_and_scale(run, tmp_path):
+    # a smoke model answers nothing valid, so no detector can be calibrated: pass one; the
+    # baseline column reuses the SFT records (the chain ran no GRPO job)
+    result = R.write_report(run, grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
+                            detector=FrozenDetector(0.5, 0.05, 0.5), n_boot=20,
+                            names=("Common SFT", "SFT again", "FIRE-VLA"))
+    md = result["markdown"].read_text()
+    assert "| Method | Reward | L2@0.5s | L2@1s | L2@2s | Avg. L2 | Invalid |" in md
+    assert "| Any >0.1m rate |" in md and "end-effector waypoint" in md and "reaching_3d" in md
+    assert "(x, y, z) points" in md and "the end effector stays put" in md
+    tables = json.loads(result["tables"].read_text())["tables"]
+    assert [r[0] for r in tables["tab:winsorized"]["rows"]] == ["0.02m", "0.05m", "0.1m", "0.2m", "none"]
