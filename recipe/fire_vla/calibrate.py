@@ -22,7 +22,8 @@ from fire_plugin.groups import group_stats
 from fire_plugin.router import FrozenDetector
 
 from .data.splits import SplitManifest
-from .evaluate import atomic_write_json, load_eval_records
+from .checkpoint import atomic_write_json
+from .evaluate import load_eval_records
 
 
 class CalibrationOverlapError(ValueError):

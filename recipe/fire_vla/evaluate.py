@@ -29,7 +29,6 @@ import argparse
 import hashlib
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,31 +40,10 @@ from fire_plugin.metrics import MethodRecords, apply_fallback
 from fire_plugin.reward import REWARDS, compute_score
 from fire_plugin.trajectory import parse_waypoints
 
+from .checkpoint import atomic_write_json, atomic_write_text
+
 MODES = ("single", "group")
 SCHEMA_VERSION = 1
-
-
-# --- small I/O helpers (atomic: a reader never sees a half-written file) ----------------------
-
-def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` via a tmp file in the same directory, fsync, ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path, data) -> None:
-    atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
 def read_jsonl(path) -> list[dict]:

@@ -113,8 +113,10 @@ def _sft_model(cfg: dict, layout: RunLayout) -> str:
         return cfg["model"]["path"]
     path = layout.merged(layout.sft)
     if not (path / "config.json").exists():
-        raise FileNotFoundError(f"no SFT checkpoint at {path}: run `python -m recipe.fire_vla stage=sft "
-                                f"run_dir={layout.root}` first, or set model.path")
+        # Both methods start from this one checkpoint; make it on first use (as `stage=sft` does).
+        print(f"no SFT checkpoint at {path}: running the SFT stage first", flush=True)
+        write_resolved_config(cfg, layout.sft)
+        run_sft_stage(cfg, layout)
     return str(path)
 
 

@@ -27,7 +27,8 @@ from fire_plugin.router import FrozenDetector
 
 from . import report_tables as RT
 from .calibrate import check_evaluation_against, load_detector
-from .evaluate import atomic_write_json, atomic_write_text, load_eval_records, sidecar
+from .checkpoint import atomic_write_json, atomic_write_text
+from .evaluate import load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
 from .tasks import Task, make_task, task_of_run
 
