@@ -30,8 +30,9 @@ def _run(args):
 def run(tmp_path_factory):
     run = tmp_path_factory.mktemp("reaching")
     common = ["task=reaching", "preset=smoke", f"run_dir={run}"]
-    _run(["recipe.fire_vla", "stage=sft", *common])
-    _run(["recipe.fire_vla", "+round=1", *common])
+    # the one command on an empty run dir: round 1 makes its SFT start checkpoint first
+    out = _run(["recipe.fire_vla", "+round=1", *common]).stdout
+    assert "running the SFT stage first" in out and (run / "sft" / "done.json").exists()
     for name in ("sft", "fire"):
         E.main(["--run-dir", str(run), "--name", name, "--split", "evaluation"])
     return run
