@@ -195,39 +195,37 @@ class SampleRatio(Statistic):
             return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
+class _CandidateStatistic(Statistic):
+    """Shared set-up of statistics over the multiset of all candidates of a ``[S, G]`` column
+    (the sorted values are prepared once per column and reused by every such statistic)."""
+
+    def cache_key(self):
+        return ("candidates", self.key)
+
+    def prepare(self, data, inverse, n_scenes):
+        col = _column(data, self.key, inverse, 2)
+        return RepeatedValues(col, np.repeat(inverse, col.shape[1]), n_scenes)
+
+
 @dataclass
-class CandidateQuantile(Statistic):
+class CandidateQuantile(_CandidateStatistic):
     """Linear ``q``-quantile over all candidates of a ``[S, G]`` column."""
 
     key: str
     q: float
     better: str = "lower"
 
-    def cache_key(self):
-        return ("candidates", self.key)
-
-    def prepare(self, data, inverse, n_scenes):
-        col = _column(data, self.key, inverse, 2)
-        return RepeatedValues(col, np.repeat(inverse, col.shape[1]), n_scenes)
-
     def evaluate(self, prepared, counts):
         return prepared.quantile(counts, self.q)
 
 
 @dataclass
-class CandidateCVaR(Statistic):
+class CandidateCVaR(_CandidateStatistic):
     """CVaR_alpha over all candidates of a ``[S, G]`` column (mean of values >= the quantile)."""
 
     key: str
     alpha: float
     better: str = "lower"
-
-    def cache_key(self):
-        return ("candidates", self.key)
-
-    def prepare(self, data, inverse, n_scenes):
-        col = _column(data, self.key, inverse, 2)
-        return RepeatedValues(col, np.repeat(inverse, col.shape[1]), n_scenes)
 
     def evaluate(self, prepared, counts):
         return prepared.cvar(counts, self.alpha)

@@ -25,7 +25,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from fire_plugin.privileged import privileged_text, student_messages, teacher_messages
-from fire_plugin.reward import REWARDS, as_waypoints
+from fire_plugin.reward import REWARDS, as_waypoints, trajectory_reward
 from fire_plugin.trajectory import format_answer, parse_waypoints
 
 from ..data.records import RecordSchema, Sample, write_records
@@ -51,15 +51,9 @@ def reaching_reward(pred: np.ndarray | None, gt: np.ndarray, tolerance: float = 
     Eq. 1's form with distances measured in tolerances, so that a 5 cm miss costs what a 1 m miss
     costs in driving (a table is small); ``pred=None`` or non-finite values score 0.
     """
-    gt = np.asarray(gt, dtype=np.float64)
-    if pred is None:
-        return 0.0
-    pred = np.asarray(pred, dtype=np.float64)
-    if pred.shape != gt.shape:
-        raise ValueError(f"reaching_reward: pred shape {pred.shape} != gt shape {gt.shape}")
-    if not np.all(np.isfinite(pred)):
-        return 0.0
-    return 1.0 / (1.0 + float(np.mean(np.sum((pred - gt) ** 2, axis=-1))) / tolerance ** 2)
+    # Eq. 1 itself (the plugin's trajectory_reward) on coordinates measured in tolerances.
+    gt = np.asarray(gt, dtype=np.float64) / tolerance
+    return trajectory_reward(None if pred is None else np.asarray(pred, dtype=np.float64) / tolerance, gt)
 
 
 def reaching_score(data_source: str, solution_str: str, ground_truth: Any, extra_info: dict | None = None,
