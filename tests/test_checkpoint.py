@@ -4,7 +4,7 @@ import hashlib
 import json
 import os
 import random
-import socket
+import sys
 
 import numpy as np
 import pytest
@@ -253,12 +253,6 @@ def test_save_merged_hf_plain_model(tmp_path):
 # --------------------------------------------------------------------------- FSDP2, two ranks
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _fsdp_mlp(seed):
     from torch.distributed.fsdp import fully_shard
 
@@ -278,15 +272,30 @@ def _full_state(model, optimizer):
     return get_state_dict(model, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
-def _dist_worker(rank, world_size, port, phase, tmp):
+def _dist_worker(rank, world_size, phase, tmp):
+    """One rank of a phase; on success it leaves without interpreter teardown.
+
+    At interpreter finalisation gloo's C++ threads can still be joinable and abort the
+    process ("terminate called without an active exception": seen once in CI, rank 0 of the
+    load phase; pytorch/pytorch#179291 describes the class). The results are on disk by then,
+    so the success path exits directly; a failure still raises and spawn reports it.
+    """
+    _dist_phase(rank, world_size, phase, tmp)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+def _dist_phase(rank, world_size, phase, tmp):
     import torch.distributed as dist
     from torch.distributed.fsdp import fully_shard
 
     from pathlib import Path
 
     tmp = Path(tmp)
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), GLOO_SOCKET_IFNAME="lo")
-    dist.init_process_group("gloo", rank=rank, world_size=world_size)
+    # a file rendezvous: no TCP store server thread on rank 0, no port to race for
+    rendezvous = tmp / f"rendezvous_{phase}"
+    dist.init_process_group("gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world_size)
     try:
         if phase == "save":
             model, opt, sched = _fsdp_mlp(0)
@@ -339,8 +348,8 @@ def _assert_nested_equal(a, b, where=""):
 def test_fsdp2_two_ranks_save_resume_and_merged_hf(tmp_path):
     from transformers import Qwen2ForCausalLM
 
-    mp.spawn(_dist_worker, args=(2, _free_port(), "save", str(tmp_path)), nprocs=2, join=True)
-    mp.spawn(_dist_worker, args=(2, _free_port(), "load", str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_dist_worker, args=(2, "save", str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_dist_worker, args=(2, "load", str(tmp_path)), nprocs=2, join=True)
     reference = torch.load(tmp_path / "reference.pt", weights_only=True)
     resumed = torch.load(tmp_path / "resumed.pt", weights_only=True)
     _assert_nested_equal(resumed["loaded"][0], reference["saved"][0], "model")
