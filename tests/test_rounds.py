@@ -63,6 +63,21 @@ def test_rounds_chain_and_matched_baseline(chain):
     assert prov["total_updates"] == 4 and len(prov["routed_groups"]) == 2
 
 
+def test_sft_is_reproducible_from_the_same_inputs(chain, tmp_path):
+    """Same data, base model and seed -> bit-identical SFT weights. (Same machine and thread
+    count: torch's CPU kernels reduce in a thread-count-dependent order, so OMP_NUM_THREADS=1
+    vs 2 gives different, equally valid weights.)"""
+    import shutil
+
+    run, _ = chain
+    again = tmp_path / "again"
+    for part in ("data", "base_model"):
+        shutil.copytree(run / part, again / part)
+    _run(["recipe.fire_vla", "stage=sft", "preset=smoke", f"run_dir={again}"])
+    assert _done(again / "sft")["weights_sha256"] == _done(run / "sft")["weights_sha256"]
+    assert checkpoint.dir_weights_hash(again / "sft" / "model") == checkpoint.dir_weights_hash(run / "sft" / "model")
+
+
 def test_round_start_has_fresh_optimizer_and_scheduler(chain):
     run, _ = chain
     for k in (1, 2):
