@@ -110,24 +110,33 @@ def test_evaluate_bad_input(tiny, tmp_path):
         E.evaluate_checkpoint(tiny[0], tiny[1], tmp_path / "x.jsonl", max_new_tokens=4, fallback="last")
 
 
-def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
-    path, samples = tiny
-    run = tmp_path / "run"
+def _ids(samples):
+    return [s.sample_id for s in samples]
+
+
+def _write_dataset(samples, data_dir, image_root=None):
+    """records.jsonl + splits.json of scenes 0-2 (evaluation, calibration, SFT/RL) in ``data_dir``;
+    images under ``image_root`` (default ``data_dir``), as the nuScenes converter lays them out."""
     third = scene_samples(2, 0, SyntheticConfig(samples_per_scene=3, image_size=56))
-    write_records(samples + third, str(run / "data" / "records.jsonl"))
-    ids = lambda ss: [s.sample_id for s in ss]  # noqa: E731
+    write_records(samples + third, str(data_dir / "records.jsonl"), None if image_root is None else str(image_root))
     scene_of = {s.sample_id: s.scene_id for s in samples + third}
     SplitManifest(seed=42, sizes={"eval_scenes": 1, "calib_scenes": 1, "calib_samples": 3, "rl_prompts": 2,
                                   "num_rounds": 1},
-                  splits={"evaluation": {"scenes": ["scene-0000"], "samples": ids(samples[:3])},
-                          "calibration": {"scenes": ["scene-0001"], "samples": ids(samples[3:])},
-                          "sft_train": {"scenes": ["scene-0002"], "samples": ids(third)},
-                          "rl_prompts": {"scenes": ["scene-0002"], "samples": ids(third[:2])}},
-                  sample_scene=scene_of).save(str(run / "data" / "splits.json"))
+                  splits={"evaluation": {"scenes": ["scene-0000"], "samples": _ids(samples[:3])},
+                          "calibration": {"scenes": ["scene-0001"], "samples": _ids(samples[3:])},
+                          "sft_train": {"scenes": ["scene-0002"], "samples": _ids(third)},
+                          "rl_prompts": {"scenes": ["scene-0002"], "samples": _ids(third[:2])}},
+                  sample_scene=scene_of).save(str(data_dir / "splits.json"))
+
+
+def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
+    path, samples = tiny
+    run = tmp_path / "run"
+    _write_dataset(samples, run / "data")
     E.main(["--run-dir", str(run), "--name", "sft", "--model", str(path), "--limit", "2",
             "--batch-size", "2", "--max-new-tokens", "3"])
     rows = E.read_jsonl(run / "eval" / "sft" / "evaluation.jsonl")
-    assert [r["sample_id"] for r in rows] == ids(samples[:2])
+    assert [r["sample_id"] for r in rows] == _ids(samples[:2])
     settings = json.loads((run / "eval" / "sft" / "evaluation.config.json").read_text())["settings"]
     assert settings["group"]["n"] == 4 and settings["single"]["max_new_tokens"] == 3
     # --model omitted: the run layout decides; fire = the last round (round10 after round2)
@@ -135,6 +144,32 @@ def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
         (run / "fire" / f"round{k}" / "model").mkdir(parents=True)
     assert E.default_model(run, "fire") == run / "fire" / "round10" / "model"
     assert E.default_model(run, "grpo") == run / "grpo" / "model"
+
+
+def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):
+    """A nuScenes-style run: records + splits outside the run dir, images under another root;
+    the run's data.root / data.image_root (RUN/sft/config.json) locate them without flags."""
+    path, samples = tiny
+    run, dataset, dataroot = tmp_path / "run", tmp_path / "converted", tmp_path / "dataroot"
+    _write_dataset(samples, dataset, image_root=dataroot)
+    assert not (dataset / "images").exists() and (dataroot / "images").is_dir()
+    (run / "sft").mkdir(parents=True)
+    (run / "sft" / "config.json").write_text(json.dumps(
+        {"data": {"name": "nuscenes", "root": str(dataset), "image_root": str(dataroot)}}))
+    assert E.run_dataset(run) == (dataset, str(dataroot))
+    assert E.run_dataset(run, data_dir=tmp_path / "d", image_root="/i") == (tmp_path / "d", "/i")
+    assert E.run_dataset(tmp_path / "plain") == (tmp_path / "plain" / "data", str(tmp_path / "plain" / "data"))
+    E.main(["--run-dir", str(run), "--name", "sft", "--model", str(path), "--split", "calibration",
+            "--batch-size", "3", "--max-new-tokens", "3"])
+    rows = E.read_jsonl(run / "eval" / "sft" / "calibration.jsonl")
+    assert [r["sample_id"] for r in rows] == _ids(samples[3:])
+    # the random tiny model answers nothing valid: give the candidates valid answers to calibrate on
+    for i, row in enumerate(rows):
+        for j, cand in enumerate(row["group"]):
+            cand.update(valid=True, waypoints=row["gt"], reward=0.1 * (i + 1) + 0.01 * j)
+    _write_rows(run / "eval" / "sft" / "calibration.jsonl", rows)
+    result = C.main(["--run-dir", str(run)])   # its overlap check reads the external splits.json
+    assert result["samples"] == 3 and result["calibration_scenes"] == ["scene-0001"]
 
 
 # --- reading records back -------------------------------------------------------------------

@@ -8,6 +8,7 @@ errors are ``|gt_t| = 2, 4, ..., 12`` and its Avg. L2 is 7).
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,37 @@ def test_missing_category_is_reported_without_panel(run, tmp_path):
     assert "no eligible sample (no panel)" in _row(md, "- (c)")
     picks = json.loads(result["tables"].read_text())["qualitative"]
     assert picks[2]["index"] is None and picks[3]["sample_id"] == "s09"
+
+
+def test_front_images_come_from_the_runs_dataset(run, tmp_path, monkeypatch):
+    """A nuScenes-style run keeps records outside the run dir and images under the dataroot
+    (data.root / data.image_root in RUN/sft/config.json); the BEV panel must still get them."""
+    import shutil
+
+    root, _ = run
+    other = tmp_path / "run"
+    shutil.copytree(root / "eval", other / "eval")
+    dataset, dataroot = tmp_path / "converted", tmp_path / "dataroot"
+    samples = [DrivingSample(sid, scene, Image.new("RGB", (56, 56), (9, 9, 9)),
+                             [{"t": 0.0, "x": 0.0, "y": 0.0}], GT) for sid, scene in zip(IDS, SCENES)]
+    write_records(samples, str(dataset / "records.jsonl"), str(dataroot))
+    (other / "sft").mkdir()
+    (other / "sft" / "config.json").write_text(json.dumps({"data": {"root": str(dataset), "image_root": str(dataroot)}}))
+    seen = {}
+
+    def spy(data, selections, images, out_png):
+        seen.update(images)
+        return False
+
+    monkeypatch.setattr(R, "bev_figure", spy)
+    R.write_report(other, n_boot=10)
+    assert sorted(seen) == IDS and all(Path(seen[i]).parent == dataroot / "images" for i in IDS)
+    # checkpoints trained elsewhere: no run config, the dataset named on the command line
+    (other / "sft" / "config.json").unlink()
+    seen.clear()
+    R.main(["--run-dir", str(other), "--records", str(dataset / "records.jsonl"), "--image-root", str(dataroot),
+            "--n-boot", "10"])
+    assert sorted(seen) == IDS and all(Path(seen[i]).parent == dataroot / "images" for i in IDS)
 
 
 def test_report_refuses_misaligned_or_overlapping_inputs(run, tmp_path):

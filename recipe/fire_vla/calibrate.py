@@ -23,7 +23,7 @@ from fire_plugin.router import FrozenDetector
 
 from .data.splits import SplitManifest
 from .checkpoint import atomic_write_json
-from .evaluate import load_eval_records
+from .evaluate import load_eval_records, run_dataset
 
 
 class CalibrationOverlapError(ValueError):
@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
     p.add_argument("--run-dir", type=Path)
     p.add_argument("--records", type=Path, help="SFT G=4 eval JSONL on the calibration split "
                    "(default RUN/eval/sft/calibration.jsonl)")
-    p.add_argument("--splits", type=Path, help="splits.json (default RUN/data/splits.json)")
+    p.add_argument("--splits", type=Path, help="splits.json (default: the run's dataset, RUN/data)")
     p.add_argument("--out", type=Path, help="detector JSON (default RUN/eval/detector.json)")
     p.add_argument("--quantile", type=float, default=0.3)
     p.add_argument("--min-valid", type=float, default=0.5)
@@ -117,7 +117,7 @@ def main(argv=None) -> dict:
         p.error("pass --run-dir, or all of --records, --splits and --out")
     run = args.run_dir or Path(".")
     result = calibrate_detector(args.records or run / "eval" / "sft" / "calibration.jsonl",
-                                args.splits or run / "data" / "splits.json",
+                                args.splits or run_dataset(run)[0] / "splits.json",
                                 args.out or run / "eval" / "detector.json",
                                 quantile=args.quantile, min_valid=args.min_valid)
     print(json.dumps({k: v for k, v in result.items() if k != "calibration_scenes"}, indent=1))

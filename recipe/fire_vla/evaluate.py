@@ -303,8 +303,21 @@ def default_model(run_dir: Path, name: str) -> Path:
 
 def _run_config(run_dir: Path) -> dict:
     """The resolved run config (written by the SFT stage), or {} when absent."""
-    path = run_dir / "sft" / "config.json"
+    path = Path(run_dir) / "sft" / "config.json"
     return json.loads(path.read_text()) if path.exists() else {}
+
+
+def run_dataset(run_dir, data_dir=None, image_root=None) -> tuple[Path, str]:
+    """``(dataset dir, image root)`` a run was trained on; each given argument wins on its own.
+
+    Defaults: the run's ``data.root`` / ``data.image_root`` from ``RUN/sft/config.json`` (a
+    nuScenes run keeps its records outside the run dir and its images under the dataroot; a
+    relative ``data.root`` is relative to the working directory, as in training), else
+    ``RUN/data`` with images relative to the dataset dir.
+    """
+    data_cfg = _run_config(run_dir).get("data", {})
+    root = Path(data_dir or data_cfg.get("root") or Path(run_dir) / "data")
+    return root, str(image_root or data_cfg.get("image_root") or root)
 
 
 def main(argv=None) -> dict:
@@ -317,7 +330,10 @@ def main(argv=None) -> dict:
     p.add_argument("--name", required=True, help="method name, e.g. sft | grpo | fire")
     p.add_argument("--model", type=Path, help="HF model dir (default: from the run layout and --name)")
     p.add_argument("--split", default="evaluation")
-    p.add_argument("--data-dir", type=Path, help="dir with records.jsonl + splits.json (default RUN/data)")
+    p.add_argument("--data-dir", type=Path, help="dir with records.jsonl + splits.json "
+                   "(default: the run's data.root, else RUN/data)")
+    p.add_argument("--image-root", type=Path, help="dir the records' image paths are relative to "
+                   "(default: the run's data.image_root, else the data dir)")
     p.add_argument("--single-temperature", type=float)
     p.add_argument("--group-temperature", type=float)
     p.add_argument("--group-size", type=int)
@@ -336,8 +352,8 @@ def main(argv=None) -> dict:
     def pick(flag, key, section, default):
         return flag if flag is not None else section.get(key, default)
 
-    data_dir = args.data_dir or args.run_dir / "data"
-    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), str(data_dir), task.schema)}
+    data_dir, image_root = run_dataset(args.run_dir, args.data_dir, args.image_root)
+    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), image_root, task.schema)}
     manifest = SplitManifest.load(str(data_dir / "splits.json"))
     if args.split not in manifest.splits:
         raise ValueError(f"--split: {args.split!r} not in {sorted(manifest.splits)}")

@@ -28,7 +28,7 @@ from fire_plugin.router import FrozenDetector
 from . import report_tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .checkpoint import atomic_write_json, atomic_write_text
-from .evaluate import load_eval_records, sidecar
+from .evaluate import load_eval_records, run_dataset, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
 from .tasks import Task, make_task, task_of_run
 
@@ -204,8 +204,8 @@ def render(blocks: list) -> tuple[str, str]:
     return "\n\n".join(md) + "\n", doc
 
 
-def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, out_dir=None,
-                 names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = 10000, seed: int = 0,
+def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, image_root=None,
+                 out_dir=None, names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = 10000, seed: int = 0,
                  threshold: float | None = None, criteria: QualitativeCriteria | None = None,
                  task: Task | None = None) -> dict:
     """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
@@ -213,7 +213,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     ``sft``/``grpo``/``fire`` are the eval JSONLs of the reference, baseline and method (named by
     ``names``); each defaults to ``run_dir/eval/<key>/<split>.jsonl``. ``detector`` (JSON path or a
     FrozenDetector) defaults to ``run_dir/eval/detector.json``; ``records`` (dataset JSONL, for the
-    front images) to ``run_dir/data/records.jsonl``; ``out_dir`` to ``run_dir/report``.
+    front images) and ``image_root`` to the run's dataset (:func:`evaluate.run_dataset`: its
+    ``data.root``/``data.image_root``, else ``run_dir/data``); ``out_dir`` to ``run_dir/report``.
     ``task`` defaults to the run's (driving without a run dir); ``threshold`` to its severe-error
     threshold and ``criteria`` to the qualitative criteria scaled by ``threshold / 10 m``.
     """
@@ -224,8 +225,9 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     paths = {n: Path(given[k] or run / "eval" / k / f"{split}.jsonl") for n, k in zip(names, RUN_KEYS)}
     detector = detector if detector is not None else run / "eval" / "detector.json"
     out = Path(out_dir or run / "report")
-    if records is None and run is not None and (run / "data" / "records.jsonl").exists():
-        records = run / "data" / "records.jsonl"
+    if records is None and run is not None:
+        data_dir, image_root = run_dataset(run, image_root=image_root)
+        records = data_dir / "records.jsonl" if (data_dir / "records.jsonl").exists() else None
     det_info, detector_source = {}, "the FrozenDetector passed in"
     if not isinstance(detector, FrozenDetector):
         detector_source = str(detector)
@@ -242,7 +244,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     if records is not None:
         from .data.records import load_records
 
-        images = {r.sample_id: r.image for r in load_records(str(records), schema=task.schema)}
+        images = {r.sample_id: r.image for r in load_records(
+            str(records), str(image_root) if image_root else None, schema=task.schema)}
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
 
@@ -308,7 +311,9 @@ def main(argv=None) -> dict:
     for key in RUN_KEYS:
         p.add_argument(f"--{key}", type=Path, help=f"eval JSONL (default RUN/eval/{key}/<split>.jsonl)")
     p.add_argument("--detector", type=Path)
-    p.add_argument("--records", type=Path, help="dataset records.jsonl for the front images")
+    p.add_argument("--records", type=Path, help="dataset records.jsonl for the front images "
+                   "(default: the run's dataset)")
+    p.add_argument("--image-root", type=Path, help="dir the records' image paths are relative to")
     p.add_argument("--out", type=Path)
     p.add_argument("--split", default="evaluation")
     p.add_argument("--names", default=",".join(DEFAULT_NAMES), help="reference,baseline,method")
@@ -319,8 +324,8 @@ def main(argv=None) -> dict:
     if len(names) != 3 or len(set(names)) != 3:
         p.error("--names: three distinct names, reference,baseline,method")
     result = write_report(args.run_dir, sft=args.sft, grpo=args.grpo, fire=args.fire, detector=args.detector,
-                          records=args.records, out_dir=args.out, names=names, split=args.split,
-                          n_boot=args.n_boot, seed=args.seed)
+                          records=args.records, image_root=args.image_root, out_dir=args.out, names=names,
+                          split=args.split, n_boot=args.n_boot, seed=args.seed)
     print(json.dumps({k: str(v) for k, v in result.items()}, indent=1))
     return result
 
