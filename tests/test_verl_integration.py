@@ -99,6 +99,32 @@ def test_custom_reward_function_through_verls_reward_manager():
     assert results[0]["reward_extra_info"] == core_compute_score("fire_vla", OFF_BY_ONE, GT)
 
 
+def test_second_task_reward_through_verls_reward_manager():
+    """The reaching task's reward plugs into verl by path and name, as the README says."""
+    from recipe.fire_vla.model import build_tokenizer
+    from recipe.fire_vla.tasks.reaching import reaching_score
+    from verl.trainer.ppo.reward import load_reward_manager
+
+    gt = [[0.3, 0.1, 0.2]] * 8
+    miss = format_answer([[0.35, 0.1, 0.2]] * 8)   # 5 cm (one tolerance) off everywhere -> r = 1/2
+    tok = build_tokenizer([miss, "no answer here"], vocab_size=300)
+    cfg = OmegaConf.create({"reward": {"custom_reward_function": {"path": "pkg://recipe.fire_vla.tasks.reaching",
+                                                                  "name": "reaching_score"},
+                                       "reward_manager": {"source": "register", "name": "naive"}}})
+    manager = load_reward_manager(cfg, tok)
+    response = torch.tensor([tok.encode(miss, add_special_tokens=False)])
+    prompt = torch.tensor([[1, 2]])
+    data = DataProto.from_dict(
+        tensors={"prompts": prompt, "responses": response,
+                 "attention_mask": torch.ones(1, prompt.shape[1] + response.shape[1], dtype=torch.long)},
+        non_tensors={"data_source": np.array(["reaching"], dtype=object),
+                     "reward_model": np.array([{"ground_truth": json.dumps(gt)}], dtype=object)})
+    result = manager.loop.run_until_complete(manager.run_single(data))
+    assert result["reward_score"] == pytest.approx(0.5)
+    assert result["reward_extra_info"]["l2"] == pytest.approx(0.05)
+    assert result["reward_extra_info"] == reaching_score("reaching", miss, gt)
+
+
 # ---- advantage + route (Eq. 2-4) ---------------------------------------------------------
 
 def _reward_batch(scores, uids, response_len=3):
