@@ -114,3 +114,53 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
     assert (copy / "fire" / "round1" / "done.json").stat().st_mtime == r1_mtime
     lines = [json.loads(l)["update"] for l in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()]
     assert lines == [0, 1]
+
+
+def _job(overrides):
+    from recipe.fire_vla.config import compose_config
+    from recipe.fire_vla.pipeline import RunLayout, as_dict, rl_job
+
+    cfg = as_dict(compose_config(overrides))
+    return rl_job(cfg, RunLayout(cfg["run_dir"]))
+
+
+def test_rl_jobs_start_from_the_run_convention_not_the_base_model(chain, tmp_path):
+    """model.path is what SFT starts from; a real-model run's round 2 must still start from round
+    1's merged weights (the controller passes the same overrides to every round)."""
+    run, common = chain
+    real = [*common, "model=qwen2_5_vl_3b", f"model.path={tmp_path / 'base'}"]
+    round2 = _job([*real, "algorithm=fire", "+round=2"])
+    assert round2.init_path == round2.teacher_path == str(run / "fire" / "round1" / "model")
+    assert _job([*real, "algorithm=grpo"]).init_path == str(run / "sft" / "model")
+    # init_checkpoint names one job's start (an SFT checkpoint made elsewhere, say); it must be an HF dir
+    start = run / "fire" / "round2" / "model"
+    for args in (["algorithm=grpo"], ["algorithm=fire", "+round=1"], ["algorithm=fire", "+round=2"]):
+        job = _job([*real, *args, f"init_checkpoint={start}"])
+        assert job.init_path == str(start) and job.teacher_path in (None, str(start))
+    with pytest.raises(FileNotFoundError, match="init_checkpoint: no HF model directory"):
+        _job([*common, "algorithm=grpo", f"init_checkpoint={tmp_path}"])
+
+
+def test_controller_passes_init_checkpoint_to_round_one_only():
+    from recipe.fire_vla.rounds import round_command
+
+    user = ["preset=smoke", "rounds=2", "algorithm=grpo", "init_checkpoint=/ckpt/sft", "optim.lr=1e-6"]
+    first, second = round_command(1, 2, user), round_command(2, 2, user)
+    assert first[-4:] == ["+round=1", "preset=smoke", "init_checkpoint=/ckpt/sft", "optim.lr=1e-6"]
+    assert second[-3:] == ["+round=2", "preset=smoke", "optim.lr=1e-6"]
+    assert first[3:5] == second[3:5] == ["algorithm=fire", "rounds=2"]
+
+
+def test_run_config_falls_back_to_the_first_rl_job(tmp_path):
+    from recipe.fire_vla.config import compose_config, run_config
+    from recipe.fire_vla.pipeline import as_dict
+    from recipe.fire_vla.tasks import task_of_run
+
+    assert run_config(tmp_path) == {} and task_of_run(tmp_path).name == "driving"
+    (tmp_path / "fire" / "round1").mkdir(parents=True)
+    reaching = as_dict(compose_config(["task=reaching"]))["task"]
+    (tmp_path / "fire" / "round1" / "config.json").write_text(json.dumps({"task": reaching, "n": 1}))
+    assert run_config(tmp_path)["n"] == 1 and task_of_run(tmp_path).name == "reaching"
+    (tmp_path / "grpo").mkdir()
+    (tmp_path / "grpo" / "config.json").write_text(json.dumps({"n": 2}))
+    assert run_config(tmp_path)["n"] == 2

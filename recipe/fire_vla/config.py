@@ -16,8 +16,8 @@ from hydra.core.config_store import ConfigStore
 @dataclass
 class ModelConfig:
     name: str = "tiny"
-    # HF directory of the policy. Empty for `tiny`: built (offline, random) under the run dir.
-    # Round k > 1 replaces it with round k-1's merged checkpoint (see recipe.fire_vla.rounds).
+    # HF directory SFT starts from (the base model). Empty for `tiny`: built (offline, random)
+    # under the run dir. RL jobs start from `init_checkpoint` or the run dir's convention instead.
     path: str = ""
     dtype: str = "auto"                 # auto = bf16 on GPU, fp32 on CPU
     max_pixels: int = 196_608           # App. B: images contain at most 196,608 pixels
@@ -146,6 +146,25 @@ class FireVLAConfig:
     # key `round` (it is deliberately absent here: Hydra's `+` only appends absent keys, and a
     # config group cannot have numeric option names). Read it with `round_index(cfg)`.
     rounds: int = 2
+    # HF directory this RL job starts from (FIRE-VLA's teacher is frozen from it too), e.g. an SFT
+    # checkpoint made elsewhere. Empty: the run dir's convention, RUN/sft/model for GRPO and round 1
+    # (made by the SFT stage if missing) and round k-1's merged RUN/fire/round{k-1}/model for round k.
+    # The round controller passes it to round 1 only.
+    init_checkpoint: str = ""
+
+
+def run_config(run_dir) -> dict:
+    """The resolved config a run's jobs were launched with (``{}`` when none is there): the SFT
+    stage's, else the GRPO job's, else round 1's (a run started from ``init_checkpoint`` has no
+    SFT stage). Evaluation, calibration and the report read the task and dataset from it."""
+    import json
+    from pathlib import Path
+
+    for job in ("sft", "grpo", "fire/round1"):
+        path = Path(run_dir) / job / "config.json"
+        if path.exists():
+            return json.loads(path.read_text())
+    return {}
 
 
 def register_configs() -> None:

@@ -41,6 +41,7 @@ from fire_plugin.reward import REWARDS, compute_score
 from fire_plugin.trajectory import parse_waypoints
 
 from .checkpoint import atomic_write_json, atomic_write_text
+from .config import run_config
 
 MODES = ("single", "group")
 SCHEMA_VERSION = 1
@@ -301,21 +302,15 @@ def default_model(run_dir: Path, name: str) -> Path:
     return run_dir / name / "model"
 
 
-def _run_config(run_dir: Path) -> dict:
-    """The resolved run config (written by the SFT stage), or {} when absent."""
-    path = Path(run_dir) / "sft" / "config.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
 def run_dataset(run_dir, data_dir=None, image_root=None) -> tuple[Path, str]:
     """``(dataset dir, image root)`` a run was trained on; each given argument wins on its own.
 
-    Defaults: the run's ``data.root`` / ``data.image_root`` from ``RUN/sft/config.json`` (a
+    Defaults: the run's ``data.root`` / ``data.image_root`` (:func:`config.run_config`; a
     nuScenes run keeps its records outside the run dir and its images under the dataroot; a
     relative ``data.root`` is relative to the working directory, as in training), else
     ``RUN/data`` with images relative to the dataset dir.
     """
-    data_cfg = _run_config(run_dir).get("data", {})
+    data_cfg = run_config(run_dir).get("data", {})
     root = Path(data_dir or data_cfg.get("root") or Path(run_dir) / "data")
     return root, str(image_root or data_cfg.get("image_root") or root)
 
@@ -345,7 +340,7 @@ def main(argv=None) -> dict:
     p.add_argument("--limit", type=int, default=0, help="first N samples only (smoke runs)")
     p.add_argument("--device", default="auto")
     args = p.parse_args(argv)
-    cfg = _run_config(args.run_dir)
+    cfg = run_config(args.run_dir)
     rollout, model_cfg = cfg.get("rollout", {}), cfg.get("model", {})
     task = task_of_run(args.run_dir)
 

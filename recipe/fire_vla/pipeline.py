@@ -80,12 +80,12 @@ def prepare_data(cfg: dict, layout: RunLayout):
 
 
 def prepare_base_model(cfg: dict, layout: RunLayout, records: dict) -> str:
-    """HF dir of the model SFT starts from: the tiny random model, or ``model.path``."""
+    """HF dir of the model SFT starts from: ``model.path``, or the tiny random model built here."""
     m = cfg["model"]
-    if m["name"] != "tiny":
-        if not m["path"]:
-            raise ValueError(f"model.path: required for model.name={m['name']} (a local HF directory)")
+    if m["path"]:
         return m["path"]
+    if m["name"] != "tiny":
+        raise ValueError(f"model.path: required for model.name={m['name']} (a local HF directory)")
     if not (layout.base_model / "config.json").exists():
         from .model import build_tiny_model
 
@@ -108,9 +108,17 @@ def run_sft_stage(cfg: dict, layout: RunLayout) -> dict:
     return run_sft(cfg, base, layout.sft, train, held_out, task.student_context, task.sft_target)
 
 
+def _start_checkpoint(cfg: dict, default: Path) -> str:
+    """``init_checkpoint`` when given (it must be an HF directory), else the run dir's ``default``."""
+    given = cfg["init_checkpoint"]
+    if given and not (Path(given) / "config.json").exists():
+        raise FileNotFoundError(f"init_checkpoint: no HF model directory (config.json) at {given}")
+    return given or str(default)
+
+
 def _sft_model(cfg: dict, layout: RunLayout) -> str:
-    if cfg["model"]["path"] and cfg["model"]["name"] == "tiny":
-        return cfg["model"]["path"]
+    if cfg["init_checkpoint"]:
+        return _start_checkpoint(cfg, layout.merged(layout.sft))
     path = layout.merged(layout.sft)
     if not (path / "config.json").exists():
         # Both methods start from this one checkpoint; make it on first use (as `stage=sft` does).
@@ -141,10 +149,10 @@ def rl_job(cfg: dict, layout: RunLayout) -> Job:
     if k == 1:
         init = _sft_model(cfg, layout)
     else:
-        init = cfg["model"]["path"] if cfg["model"]["name"] != "tiny" and cfg["model"]["path"] else \
-            str(layout.merged(layout.fire_round(k - 1)))
+        init = _start_checkpoint(cfg, layout.merged(layout.fire_round(k - 1)))
         if not (Path(init) / "config.json").exists():
-            raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init}")
+            raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
+                                    f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)")
     # Round-start teacher: the frozen copy of the same weights the student starts from.
     return Job(f"fire/round{k}", layout.fire_round(k), [records[i] for i in ids], init, init, seed + k,
                task.student_context, teacher, {"algorithm": "fire", "round": k, "task": task.name})

@@ -34,18 +34,23 @@ def round_provenance(layout: RunLayout, rounds: int) -> dict:
             "routed_responses": [r.get("routed_responses") for r in per_round]}
 
 
+def round_command(k: int, rounds: int, overrides: list[str]) -> list[str]:
+    """The job launch of round ``k``. ``init_checkpoint`` names where round 1 starts; later rounds
+    start from the previous round's merged checkpoint, so they never get it."""
+    skip = ("rounds=", "algorithm=") + (("init_checkpoint=",) if k > 1 else ())
+    child = [o for o in overrides if not o.lstrip("+~").startswith(skip)]
+    return [sys.executable, "-m", "recipe.fire_vla", "algorithm=fire", f"rounds={rounds}", f"+round={k}", *child]
+
+
 def run_rounds(overrides: list[str]) -> dict:
     cfg = compose_config(overrides)        # validates every override before any job starts
     layout = RunLayout(cfg.run_dir)
-    child_overrides = [o for o in overrides if not o.startswith(("rounds=", "algorithm="))]
     for k in range(1, cfg.rounds + 1):
         if (layout.fire_round(k) / "done.json").exists():
             print(f"round {k}: finished, skipped")
             continue
         print(f"round {k}: launching", flush=True)
-        cmd = [sys.executable, "-m", "recipe.fire_vla", "algorithm=fire", f"rounds={cfg.rounds}",
-               f"+round={k}", *child_overrides]
-        subprocess.run(cmd, check=True)
+        subprocess.run(round_command(k, cfg.rounds, overrides), check=True)
     provenance = round_provenance(layout, cfg.rounds)
     atomic_write_json(layout.root / "fire" / "rounds.json", provenance)
     return provenance

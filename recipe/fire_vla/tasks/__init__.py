@@ -12,14 +12,12 @@ plugin or the trainer names a task.
 from __future__ import annotations
 
 import importlib
-import json
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 from fire_plugin.registry import Registry
 
-from ..config import TaskConfig
+from ..config import TaskConfig, run_config
 from ..data.records import RecordSchema
 
 
@@ -97,11 +95,9 @@ def make_task(settings: Mapping | None = None) -> Task:
 
 
 def task_of_run(run_dir) -> Task:
-    """The task a run was trained on: its resolved SFT config (``RUN/sft/config.json``); a run dir
+    """The task a run was trained on (its resolved config, :func:`config.run_config`); a run dir
     without one (records made by hand) is the default driving task."""
-    path = Path(run_dir) / "sft" / "config.json"
-    settings = json.loads(path.read_text()).get("task", {}) if path.exists() else {}
-    return make_task(settings)
+    return make_task(run_config(run_dir).get("task", {}))
 
 
 # The built-in tasks register themselves (and their rewards) on import.

@@ -58,11 +58,12 @@ def shard_model(model, device: str, bf16: bool):
     return model
 
 
-def init_ray(num_cpus: int, object_store_mb: int = 256) -> bool:
+def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = None) -> bool:
     """Local Ray with the settings that work on these machines (DESIGN.md).
 
     Returns True when this call started Ray (the caller then shuts it down). An already
     running Ray must have room for ``num_cpus`` actors, or actors would wait forever.
+    ``num_gpus`` None lets Ray detect the GPUs.
     """
     import ray
 
@@ -78,8 +79,39 @@ def init_ray(num_cpus: int, object_store_mb: int = 256) -> bool:
     # Workers import the recipe from the same checkout as the driver, installed or not.
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     pythonpath = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
-    ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=temp,
+    ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _temp_dir=temp,
              object_store_memory=object_store_mb * 1024 * 1024, log_to_driver=True,
              runtime_env={"env_vars": {"GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1",
                                        "RAY_AUTH_MODE": "disabled", "PYTHONPATH": pythonpath}})
     return True
+
+
+def place_roles(world_size: int, with_teacher: bool, gpu: bool, timeout_s: float = 120.0):
+    """Ray options for the actor ranks and the teacher: ``(placement group, [actor opts], teacher opts)``.
+
+    One placement-group bundle per actor rank, each with its own GPU on CUDA (NCCL needs a
+    distinct device per rank). The teacher joins rank 0's bundle and shares its GPU, half each:
+    requesting a GPU of its own would leave it unschedulable when every GPU holds a rank.
+    Raises one clear error when the cluster cannot hold the bundles.
+    """
+    import ray
+    from ray.util.placement_group import placement_group, remove_placement_group
+    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+    bundles = [{"CPU": 2 if (with_teacher and rank == 0) else 1, **({"GPU": 1} if gpu else {})}
+               for rank in range(world_size)]
+    group = placement_group(bundles, strategy="PACK")
+    ready, _ = ray.wait([group.ready()], timeout=timeout_s)
+    if not ready:
+        remove_placement_group(group)
+        need = f"{world_size} GPU(s)" if gpu else f"{sum(b['CPU'] for b in bundles)} CPUs"
+        raise RuntimeError(f"trainer.world_size={world_size}{' + teacher' if with_teacher else ''} needs {need}; "
+                           f"the Ray cluster has {ray.cluster_resources()}")
+
+    def options(bundle: int, gpus: float) -> dict:
+        strategy = PlacementGroupSchedulingStrategy(group, placement_group_bundle_index=bundle)
+        return {"num_cpus": 1, "num_gpus": gpus if gpu else 0, "scheduling_strategy": strategy}
+
+    shared = 0.5 if with_teacher else 1.0
+    actors = [options(rank, shared if rank == 0 else 1.0) for rank in range(world_size)]
+    return group, actors, (options(0, 0.5) if with_teacher else None)

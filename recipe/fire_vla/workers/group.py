@@ -7,7 +7,7 @@ from typing import Sequence
 
 from ..sequences import Sampling
 from .actor import ActorWorker, rollout_backend
-from .dist import free_port, init_ray, resolve_device
+from .dist import free_port, init_ray, place_roles, resolve_device
 from .teacher import TeacherWorker
 
 
@@ -33,14 +33,13 @@ class WorkerGroup:
         self.owns_ray = init_ray(num_cpus=max(n_roles, os.cpu_count() or 1),
                                  object_store_mb=cfg["trainer"]["object_store_mb"])
         port = free_port()
-        actor_cls = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0)(ActorWorker)
-        self.actors = [actor_cls.remote(cfg, rank, self.world_size, port, model_path, total_steps)
-                       for rank in range(self.world_size)]
+        self.placement, actor_opts, teacher_opts = place_roles(self.world_size, bool(teacher_path), gpu)
+        actor_cls = ray.remote(ActorWorker)
+        self.actors = [actor_cls.options(**opts).remote(cfg, rank, self.world_size, port, model_path, total_steps)
+                       for rank, opts in enumerate(actor_opts)]
         self.teacher = None
-        if teacher_path:
-            # On one GPU the teacher shares the device with the actor; on several it gets its own.
-            teacher_cls = ray.remote(num_cpus=1, num_gpus=(0.5 if gpu else 0))(TeacherWorker)
-            self.teacher = teacher_cls.remote(cfg, teacher_path)
+        if teacher_path:   # on rank 0's GPU (place_roles)
+            self.teacher = ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path)
         ray.get([a.ping.remote() for a in self.actors])
 
     def generate(self, messages: Sequence, sampling: Sampling, chunk: int) -> list:
@@ -97,7 +96,10 @@ class WorkerGroup:
     def shutdown(self) -> None:
         import ray
 
+        from ray.util.placement_group import remove_placement_group
+
         for handle in self.actors + ([self.teacher] if self.teacher else []):
             ray.kill(handle)
+        remove_placement_group(self.placement)
         if self.owns_ray:
             ray.shutdown()
