@@ -75,24 +75,31 @@ def test_example_config_composes_and_passes_the_fire_checks():
 
 # ---- reward (Eq. 1) ------------------------------------------------------------------------
 
-def test_custom_reward_function_through_verls_reward_manager():
+def _verl_scores(path, name, texts, gt, data_source):
+    """Each text scored by verl's naive reward manager with the custom reward ``path``/``name``."""
     from recipe.fire_vla.model import build_tokenizer
     from verl.trainer.ppo.reward import load_reward_manager
-    tok = build_tokenizer([OFF_BY_ONE, "no answer here"], vocab_size=300)
-    cfg = OmegaConf.create({"reward": {"custom_reward_function": {"path": "pkg://fire_plugin.integrations.verl",
-                                                                  "name": "compute_score"},
+
+    tok = build_tokenizer(list(texts), vocab_size=300)
+    cfg = OmegaConf.create({"reward": {"custom_reward_function": {"path": path, "name": name},
                                        "reward_manager": {"source": "register", "name": "naive"}}})
     manager = load_reward_manager(cfg, tok)
     results = []
-    for text in (OFF_BY_ONE, "no answer here"):
+    for text in texts:
         response = torch.tensor([tok.encode(text, add_special_tokens=False)])
         prompt = torch.tensor([[1, 2]])
         data = DataProto.from_dict(
             tensors={"prompts": prompt, "responses": response,
                      "attention_mask": torch.ones(1, prompt.shape[1] + response.shape[1], dtype=torch.long)},
-            non_tensors={"data_source": np.array(["fire_vla"], dtype=object),
-                         "reward_model": np.array([{"ground_truth": json.dumps(GT)}], dtype=object)})
+            non_tensors={"data_source": np.array([data_source], dtype=object),
+                         "reward_model": np.array([{"ground_truth": json.dumps(gt)}], dtype=object)})
         results.append(manager.loop.run_until_complete(manager.run_single(data)))
+    return results
+
+
+def test_custom_reward_function_through_verls_reward_manager():
+    results = _verl_scores("pkg://fire_plugin.integrations.verl", "compute_score",
+                           (OFF_BY_ONE, "no answer here"), GT, "fire_vla")
     assert results[0]["reward_score"] == pytest.approx(0.5)            # 1 / (1 + 1)
     assert results[0]["reward_extra_info"]["valid"] is True and results[0]["reward_extra_info"]["l2"] == 1.0
     assert results[1]["reward_score"] == 0.0 and results[1]["reward_extra_info"]["valid"] is False
@@ -101,28 +108,16 @@ def test_custom_reward_function_through_verls_reward_manager():
 
 def test_second_task_reward_through_verls_reward_manager():
     """The reaching task's reward plugs into verl by path and name, as the README says."""
-    from recipe.fire_vla.model import build_tokenizer
     from recipe.fire_vla.tasks.reaching import reaching_score
-    from verl.trainer.ppo.reward import load_reward_manager
 
     gt = [[0.3, 0.1, 0.2]] * 8
     miss = format_answer([[0.35, 0.1, 0.2]] * 8)   # 5 cm (one tolerance) off everywhere -> r = 1/2
-    tok = build_tokenizer([miss, "no answer here"], vocab_size=300)
-    cfg = OmegaConf.create({"reward": {"custom_reward_function": {"path": "pkg://recipe.fire_vla.tasks.reaching",
-                                                                  "name": "reaching_score"},
-                                       "reward_manager": {"source": "register", "name": "naive"}}})
-    manager = load_reward_manager(cfg, tok)
-    response = torch.tensor([tok.encode(miss, add_special_tokens=False)])
-    prompt = torch.tensor([[1, 2]])
-    data = DataProto.from_dict(
-        tensors={"prompts": prompt, "responses": response,
-                 "attention_mask": torch.ones(1, prompt.shape[1] + response.shape[1], dtype=torch.long)},
-        non_tensors={"data_source": np.array(["reaching"], dtype=object),
-                     "reward_model": np.array([{"ground_truth": json.dumps(gt)}], dtype=object)})
-    result = manager.loop.run_until_complete(manager.run_single(data))
+    result, driving_answer = _verl_scores("pkg://recipe.fire_vla.tasks.reaching", "reaching_score",
+                                          (miss, OFF_BY_ONE), gt, "reaching")
     assert result["reward_score"] == pytest.approx(0.5)
     assert result["reward_extra_info"]["l2"] == pytest.approx(0.05)
     assert result["reward_extra_info"] == reaching_score("reaching", miss, gt)
+    assert driving_answer["reward_score"] == 0.0     # six 2-D pairs are not eight 3-D points
 
 
 # ---- advantage + route (Eq. 2-4) ---------------------------------------------------------
