@@ -108,17 +108,18 @@ def run_sft_stage(cfg: dict, layout: RunLayout) -> dict:
     return run_sft(cfg, base, layout.sft, train, held_out, task.student_context, task.sft_target)
 
 
-def _start_checkpoint(cfg: dict, default: Path) -> str:
-    """``init_checkpoint`` when given (it must be an HF directory), else the run dir's ``default``."""
+def _given_start(cfg: dict) -> str | None:
+    """``init_checkpoint`` (it must be an HF directory), or None to follow the run dir's convention."""
     given = cfg["init_checkpoint"]
     if given and not (Path(given) / "config.json").exists():
         raise FileNotFoundError(f"init_checkpoint: no HF model directory (config.json) at {given}")
-    return given or str(default)
+    return given or None
 
 
 def _sft_model(cfg: dict, layout: RunLayout) -> str:
-    if cfg["init_checkpoint"]:
-        return _start_checkpoint(cfg, layout.merged(layout.sft))
+    given = _given_start(cfg)
+    if given:
+        return given
     path = layout.merged(layout.sft)
     if not (path / "config.json").exists():
         # Both methods start from this one checkpoint; make it on first use (as `stage=sft` does).
@@ -149,7 +150,7 @@ def rl_job(cfg: dict, layout: RunLayout) -> Job:
     if k == 1:
         init = _sft_model(cfg, layout)
     else:
-        init = _start_checkpoint(cfg, layout.merged(layout.fire_round(k - 1)))
+        init = _given_start(cfg) or str(layout.merged(layout.fire_round(k - 1)))
         if not (Path(init) / "config.json").exists():
             raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
                                     f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)")
