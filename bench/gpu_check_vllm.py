@@ -1,16 +1,20 @@
 """GPU check of the vLLM rollout backend (run by bench/gpu_check_vllm.sh; needs vLLM and a GPU).
 
-Two parts, each in its own process (two vLLM engines in one process would share its global
+Three parts, each in its own process (two vLLM engines in one process would share its global
 distributed state):
 
-``--part engine``  a tiny Qwen2.5-VL (head size 64) in fp32: HF greedy vs vLLM greedy on the
-    same prompts with images (token ids equal), then random changes to the HF weights,
-    ``sync_weights``, and greedy again (equal again, and different from before), the pushed
-    lm_head read back from vLLM, and temperature-1 samples of one prompt (not all equal, no
-    vision token).
+``--part engine``  a tiny Qwen2.5-VL (head size 64) in fp32, eager: HF greedy vs vLLM greedy on
+    the same prompts with images, one of them resized by the processors (token ids equal), then
+    random changes to the HF weights, ``sync_weights`` (vLLM's ``reload_weights``), and greedy
+    again (equal again, and different from before), the pushed lm_head read back from vLLM, and
+    temperature-1 samples of one prompt (not all equal, no vision token).
+``--part graphs``  the same model in bf16 with vLLM's default compiled/CUDA-graph path
+    (``enforce_eager=False``, the config default): vLLM's log-probs of its own greedy tokens vs
+    the HF model's in bf16 (mean and max gap within bf16 bounds), the first greedy token equal
+    on every prompt, and a push that changes the greedy tokens.
 ``--part actor``   the ActorWorker wiring in bf16 on one GPU (``rollout.backend=vllm``): rollout,
-    one optimizer step, rollout again; the weights vLLM holds equal the actor's, and the
-    greedy responses changed.
+    one optimizer step with the engine asleep, rollout again; the weights vLLM holds equal the
+    actor's, and the greedy responses changed.
 
 Each check prints ``PASS name`` or ``FAIL name: detail``; timings print as ``TIME name seconds``.
 The exit status is the number of failed checks.
@@ -56,10 +60,12 @@ def timed(name: str):
 
 
 def prompts(n: int = 4) -> list:
+    """``n`` prompts with textured images; the last one is 150x90, which the processors resize."""
     rng = np.random.default_rng(0)
     out = []
     for i in range(n):
-        image = Image.fromarray(rng.integers(0, 256, (56, 56, 3), dtype=np.uint8))
+        size = (90, 150) if i == n - 1 else (56, 56)
+        image = Image.fromarray(rng.integers(0, 256, (*size, 3), dtype=np.uint8))
         out.append(student_messages(f"speed {2.0 + i:.1f} m/s. Plan six waypoints.", image=image))
     return out
 
@@ -125,6 +131,50 @@ def part_engine(root: Path, tokens: int) -> None:
     check("no vision token sampled", not any(banned & set(r.token_ids) for r in sampled + vl + vl2))
 
 
+# bf16 log-prob gaps between two correct implementations (different kernels and summation orders)
+BF16_MEAN_GAP, BF16_MAX_GAP = 0.05, 0.5
+
+
+def part_graphs(root: Path, tokens: int) -> None:
+    from vllm import SamplingParams
+
+    from recipe.fire_vla.engine.model import generation_eos_ids
+    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout, to_sampling_params_kwargs, to_vllm_requests
+    from recipe.fire_vla.engine.sequences import grouped_response_logits, token_logprobs
+
+    path = build(root)
+    model, processor = load_model_and_processor(path, dtype=torch.bfloat16, device="cuda")
+    messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)
+    with timed("vllm_init_bf16_compiled"):
+        rollout = VLLMRollout(path, gpu_memory_utilization=0.25, max_model_len=1024, seed=0, dtype="bfloat16",
+                              enforce_eager=False, **PIXELS)
+    tokenizer = processor.tokenizer
+    kwargs = to_sampling_params_kwargs(greedy, generation_eos_ids(tokenizer), vision_token_ids(tokenizer))
+    with timed("vllm_generate_bf16_compiled"):
+        outputs = rollout.llm.generate(to_vllm_requests(processor, messages),
+                                       [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False)
+    completions = [o.outputs[0] for o in outputs]
+    sampled = [list(c.token_ids) for c in completions]
+    theirs = [torch.tensor([step[t].logprob for step, t in zip(c.logprobs, c.token_ids)]) for c in completions]
+    with torch.no_grad():
+        logits, padded, _ = grouped_response_logits(model, processor, messages, sampled)
+    ours = token_logprobs(logits, padded, 1.0, banned_ids=vision_token_ids(tokenizer)).cpu()
+    gaps = torch.cat([(ours[i, :len(t)] - t).abs() for i, t in enumerate(theirs)])
+    check(f"bf16 compiled: vLLM log-probs of its greedy tokens within HF bf16's (mean < {BF16_MEAN_GAP}, "
+          f"max < {BF16_MAX_GAP})", gaps.mean() < BF16_MEAN_GAP and gaps.max() < BF16_MAX_GAP,
+          f"mean {gaps.mean():.3g} max {gaps.max():.3g}")
+    hf = generate(model, processor, messages, greedy)
+    check("bf16 compiled: first greedy token equal on every prompt",
+          all(a.token_ids[:1] == b[:1] for a, b in zip(hf, sampled)), f"{[a.token_ids[:3] for a in hf]} vs {sampled}")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    with timed("sync_weights_bf16_compiled"):
+        rollout.sync_weights(model.state_dict().items())
+    after = rollout.generate(processor, messages, greedy)
+    check("bf16 compiled: the push changed the greedy tokens", any(a.token_ids != b for a, b in zip(after, sampled)))
+
+
 def part_actor(root: Path, tokens: int) -> None:
     from recipe.fire_vla.config import as_config, compose_config
     from recipe.fire_vla.engine.sft import target_ids
@@ -152,6 +202,7 @@ def part_actor(root: Path, tokens: int) -> None:
     with timed("actor_update"):
         metrics = actor.update(items, {"response_tokens": 4 * len(ids), "psd_tokens": 0}, micro_batch_size=4)
     check("actor update took a step", metrics["skipped_step"] == 0.0 and actor.vllm_stale, f"{metrics}")
+    check("the engine slept through the update (CUDA sleep mode)", actor.vllm.asleep, "vLLM stayed awake")
     with timed("actor_second_rollout (sync + generate)"):
         after = actor.generate(messages, greedy, chunk=2)
     full = {k: v.full_tensor() if hasattr(v, "full_tensor") else v for k, v in actor.model.state_dict().items()}
@@ -167,9 +218,12 @@ def part_actor(root: Path, tokens: int) -> None:
     print(f"INFO bf16 greedy, HF (FSDP) vs vLLM equal for {sum(agree)}/4 prompts (bf16 ties may differ)", flush=True)
 
 
+PARTS = {"engine": part_engine, "graphs": part_graphs, "actor": part_actor}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--part", choices=("engine", "actor"), required=True)
+    parser.add_argument("--part", choices=tuple(PARTS), required=True)
     parser.add_argument("--dir", default=os.environ.get("TMPDIR", "/tmp") + "/gpu_check_vllm")
     parser.add_argument("--tokens", type=int, default=24)
     args = parser.parse_args()
@@ -181,7 +235,7 @@ def main() -> int:
     root = Path(args.dir) / args.part
     root.mkdir(parents=True, exist_ok=True)
     with timed(f"part_{args.part}"):
-        (part_engine if args.part == "engine" else part_actor)(root, args.tokens)
+        PARTS[args.part](root, args.tokens)
     print(f"{'PASS' if not FAILED else 'FAIL'} part {args.part}: {len(FAILED)} failed {FAILED}", flush=True)
     return len(FAILED)
 

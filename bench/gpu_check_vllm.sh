@@ -3,7 +3,7 @@
 # repo root, with its system python (torch 2.11.0 there: vLLM 0.26.0's pin).
 #
 #   bash bench/gpu_check_vllm.sh stage   copy the carried .whl/vllm_parts/part_* to /tmp/vllm_parts
-#   bash bench/gpu_check_vllm.sh run     install vLLM if needed, then both check parts (~4-6 min)
+#   bash bench/gpu_check_vllm.sh run     install vLLM if needed, then the three check parts (< 10 min)
 #
 # The GPU machine reaches no package registry, and one call carries at most 64 MiB, so vLLM
 # travels in parts made here by bench/stage_vllm_wheels.sh: one `stage` call per part (carry
@@ -56,12 +56,14 @@ fi
 "$PY" -c "import vllm; from vllm import LLM, SamplingParams; print('INFO vllm', vllm.__version__)" \
     || { echo "FAIL import: vllm does not import (a missing dependency is named above)"; exit 1; }
 
+# One device call runs at most 600 s: install (~60 s) + the parts' limits stay under it.
+declare -A LIMIT=([engine]=140 [graphs]=200 [actor]=160)
 fails=0
-for part in engine actor; do
+for part in engine graphs actor; do
     t0=$(date +%s)
-    timeout 300 "$PY" bench/gpu_check_vllm.py --part "$part"
+    timeout "${LIMIT[$part]}" "$PY" bench/gpu_check_vllm.py --part "$part"
     rc=$?
-    (( rc == 124 )) && echo "FAIL part $part: timed out after 300 s"
+    (( rc == 124 )) && echo "FAIL part $part: timed out after ${LIMIT[$part]} s"
     (( rc != 0 )) && fails=$((fails + 1))
     echo "TIME part_${part}_process $(( $(date +%s) - t0 ))"
 done

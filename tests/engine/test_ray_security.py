@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import ipaddress
 import os
-import re
 import socket
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
+
+from listening import assert_loopback_or_documented, readme_components, watch_job
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -113,110 +113,14 @@ def test_the_users_own_driver_joins_with_ray_address(private_cluster):
     assert "CONNECTED 1.0" in result.stdout
 
 
-# --------------------------------------------------------------------------- listening sockets
-
-def _descendants(root: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            children.setdefault(ppid, []).append(int(entry))
-    out, todo = set(), [root]
-    while todo:
-        pid = todo.pop()
-        out.add(pid)
-        todo.extend(children.get(pid, []))
-    return out
-
-
-def _listening_inodes() -> dict[str, ipaddress._BaseAddress]:
-    """inode -> bound address of every listening TCP socket (/proc/net/tcp and tcp6)."""
-    out = {}
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        for line in Path(table).read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] != "0A":   # TCP_LISTEN
-                continue
-            raw = bytes.fromhex(fields[1].split(":")[0])
-            # The kernel prints the address as host-order 32-bit words.
-            packed = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
-            out[fields[9]] = ipaddress.ip_address(packed)
-    return out
-
-
-def _is_loopback(address) -> bool:
-    mapped = getattr(address, "ipv4_mapped", None)
-    return address.is_loopback or bool(mapped and mapped.is_loopback)
-
-
-def component(comm: str, is_driver: bool) -> str:
-    """The README's name for the process that owns a socket."""
-    if is_driver:
-        return "driver"
-    if comm in ("gcs_server", "raylet"):
-        return comm
-    if comm.startswith("ray::RuntimeEnv"):
-        return "runtime-env agent"
-    if comm.startswith("ray::"):
-        return "worker"
-    return comm
-
-
-def _sockets_of(pids: set[int], driver: int) -> set[tuple[str, str, bool]]:
-    """(component, address, loopback) of each listening socket the processes hold."""
-    inodes = _listening_inodes()
-    out = set()
-    for pid in pids:
-        try:
-            comm = Path(f"/proc/{pid}/comm").read_text().strip()
-            fds = os.listdir(f"/proc/{pid}/fd")
-        except OSError:
-            continue
-        for fd in fds:
-            try:
-                link = os.readlink(f"/proc/{pid}/fd/{fd}")
-            except OSError:
-                continue
-            match = re.fullmatch(r"socket:\[(\d+)\]", link)
-            if match and match.group(1) in inodes:
-                address = inodes[match.group(1)]
-                out.add((component(comm, pid == driver), str(address), _is_loopback(address)))
-    return out
-
-
-def readme_components() -> dict[str, str]:
-    """component -> where it listens, from the README's "Ray and security" table."""
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Ray and security", 1)[1].split("\n## ", 1)[0]
-    rows = re.findall(r"^\| `([^`]+)` \| [^|]+ \| ([^|]+) \|$", section, flags=re.M)
-    return {name: where.strip() for name, where in rows}
-
-
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
 def test_a_smoke_jobs_listening_sockets_are_loopback_or_named_in_readme(tmp_path):
-    documented = readme_components()
-    assert {"driver", "gcs_server", "raylet", "worker", "runtime-env agent"} <= set(documented)
+    assert {"driver", "gcs_server", "raylet", "worker", "runtime-env agent"} <= set(readme_components())
     cmd = [sys.executable, "-m", "recipe.fire_vla", "preset=smoke", "algorithm=grpo", "trainer.updates=1",
            f"run_dir={tmp_path / 'run'}"]
-    job = subprocess.Popen(cmd, cwd=ROOT, env=clean_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                           text=True)
-    seen: set = set()
-    while job.poll() is None:
-        seen |= _sockets_of(_descendants(job.pid), job.pid)
-        time.sleep(0.2)
-    log = job.stdout.read()
-    assert job.returncode == 0, log[-3000:]
-    names = {name for name, _, _ in seen}
-    assert {"gcs_server", "raylet", "worker"} <= names, f"Ray's servers were not observed: {seen}"
-    undocumented = names - set(documented)
-    assert not undocumented, f"listening components missing from the README table: {undocumented}"
-    exposed = {(name, address) for name, address, loopback in seen
-               if not loopback and documented[name] == "127.0.0.1"}
-    assert not exposed, f"listening beyond loopback, README says loopback: {exposed}"
+    returncode, log, seen = watch_job(cmd, clean_env())
+    assert returncode == 0, log[-3000:]
+    assert_loopback_or_documented(seen)
 
 
 def test_ci_and_make_export_no_ray_variables():

@@ -46,6 +46,7 @@ from torch.distributed.checkpoint.state_dict import (
 
 from ..files import (atomic_dir, atomic_write_bytes, atomic_write_json, atomic_write_text, fsync_dir, publish_dir,
                      read_json)
+from .model import save_processor
 
 log = logging.getLogger(__name__)
 
@@ -371,7 +372,7 @@ def save_merged_hf(
             with atomic_dir(out_dir) as staging:
                 model.save_pretrained(staging, state_dict=state_dict)
                 if processor is not None:
-                    processor.save_pretrained(staging)
+                    save_processor(processor, staging)
         finally:
             model.config = saved_config
     _barrier()

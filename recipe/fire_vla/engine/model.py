@@ -3,13 +3,16 @@ chat inputs under the leak guard, and response token offsets.
 
 Nothing here downloads: every load is ``local_files_only=True``. The stock
 ``Qwen2_5_VLProcessor`` needs torchvision for its video processor and ``AutoProcessor`` then
-silently returns only the tokenizer (docs/design.md, "Facts measured"), so both kinds of directory
-load through :class:`ImageOnlyQwen2_5_VLProcessor` (no video part, PIL image processor).
+silently returns only the tokenizer (docs/design.md, "Facts measured"), so the project loads every
+directory through :class:`ImageOnlyQwen2_5_VLProcessor` (no video part, PIL image processor),
+picked here by name, never through the class a directory saves. What it writes is the stock
+layout (:func:`save_processor`), so ``AutoProcessor``, vLLM and verl read it as Qwen2.5-VL.
 """
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any, Sequence
 
 import torch
@@ -22,6 +25,8 @@ from transformers import (
 )
 
 from fire_plugin.privileged import PRIV_MARKERS, PrivilegedLeakError, assert_no_leak
+
+from ..files import atomic_write_json, read_json
 
 # Qwen2.5-VL's special tokens, in its order. The vision ones must be single tokens: the
 # processor expands <|image_pad|> and the model finds image positions by its id.
@@ -64,6 +69,41 @@ class ImageOnlyQwen2_5_VLProcessor(Qwen2_5_VLProcessor):
 
     def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
         super().__init__(image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
+
+
+# The names a stock Qwen2.5-VL directory carries; AutoProcessor (and so vLLM and verl) builds the
+# processor from them, and the stock processor refuses a directory without a video processor.
+STANDARD_PROCESSOR_CLASS = "Qwen2_5_VLProcessor"
+STANDARD_VIDEO_PROCESSOR = "Qwen2VLVideoProcessor"
+
+
+def save_processor(processor, out_dir) -> None:
+    """Save ``processor`` as a stock Qwen2.5-VL processor directory.
+
+    ``save_pretrained`` writes the class it was called on (``ImageOnlyQwen2_5_VLProcessor``),
+    which no other tool knows, and no video part. Both config files then name
+    ``Qwen2_5_VLProcessor``, and ``processor_config.json`` gains the video processor entry the
+    stock class needs, with the image processor's patch, merge, pixel and normalisation settings
+    (video is never used here; the entry exists so that the stock class loads). Anything else
+    (a text model's tokenizer) is saved as it is.
+    """
+    out = Path(out_dir)
+    processor.save_pretrained(out)
+    if not isinstance(processor, Qwen2_5_VLProcessor):
+        return
+    config = read_json(out / "processor_config.json")
+    image = config.get("image_processor")
+    if not isinstance(image, dict):
+        raise ValueError(f"save_processor: {out / 'processor_config.json'} has no image_processor entry")
+    video = {k: v for k, v in image.items() if k != "image_processor_type"}
+    config.setdefault("video_processor", {**video, "video_processor_type": STANDARD_VIDEO_PROCESSOR})
+    config["processor_class"] = STANDARD_PROCESSOR_CLASS
+    atomic_write_json(out / "processor_config.json", config)
+    tokenizer_config = out / "tokenizer_config.json"
+    if tokenizer_config.is_file():
+        config = read_json(tokenizer_config)
+        config["processor_class"] = STANDARD_PROCESSOR_CLASS
+        atomic_write_json(tokenizer_config, config)
 
 
 def load_tokenizer(path):

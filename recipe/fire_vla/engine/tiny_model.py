@@ -15,7 +15,7 @@ from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLF
 from fire_plugin.privileged import PRIV_MARKERS
 from fire_plugin.trajectory import CLOSE_TAG, OPEN_TAG
 
-from .model import CHAT_TEMPLATE, QWEN_SPECIAL_TOKENS, ImageOnlyQwen2_5_VLProcessor
+from .model import CHAT_TEMPLATE, QWEN_SPECIAL_TOKENS, ImageOnlyQwen2_5_VLProcessor, save_processor
 
 # Single, non-special tokens in the tiny tokenizer: decode keeps them (skip_special_tokens only
 # drops special ones) and the leak guard can check <priv>/</priv> by id.
@@ -138,5 +138,5 @@ def build_tiny_model(out_dir, corpus: Iterable[str], seed: int = 0, vocab_size: 
         chat_template=CHAT_TEMPLATE)
     out.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(out, safe_serialization=True)
-    processor.save_pretrained(out)
+    save_processor(processor, out)
     return (out, model, processor) if return_objects else out

@@ -7,7 +7,8 @@ plugin's actor-loss hook), and takes one optimizer step per call (one global bat
 
 With ``rollout.backend=vllm`` (one rank only, docs/vllm.md) a vLLM engine in this process
 samples instead; the actor's full state dict is pushed into it before the first rollout after
-each weight change (optimizer step, checkpoint load).
+each weight change (optimizer step, checkpoint load). On GPUs the engine sleeps during the
+update (its weights and KV cache freed) and wakes with the next push.
 """
 
 from __future__ import annotations
@@ -196,6 +197,10 @@ class ActorWorker:
         return loss * self.world_size, metrics
 
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
+        # the colocated engine gives its GPU memory to the update (where vLLM can sleep) and gets
+        # the weights back with the next push
+        if self.vllm is not None and self.vllm.sleep():
+            self.vllm_stale = True
         self.model.train()
         start = time.perf_counter()
         sums: dict[str, float] = {}
@@ -233,6 +238,17 @@ class ActorWorker:
 
     def save_merged(self, out_dir: str) -> str:
         return str(checkpoint.save_merged_hf(self.model, out_dir, processor=self.processor, rank=self.rank))
+
+    def close(self) -> None:
+        """Shut the vLLM engine down, then this rank's process group (vLLM's shutdown may already
+        have destroyed it: the two share the process's torch.distributed world)."""
+        import torch.distributed as dist
+
+        if self.vllm is not None:
+            self.vllm.close()
+            self.vllm = None
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
     def ping(self) -> int:
         return self.rank

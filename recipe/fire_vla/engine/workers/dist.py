@@ -42,13 +42,18 @@ def init_process_group(rank: int, world_size: int, rendezvous: str, device: str)
 def shard_model(model, device: str, bf16: bool):
     """FSDP2: vision blocks, the vision tower, each decoder layer, then the root.
 
-    The vision tower must be its own unit, or ``generate()`` mixes Tensors and DTensors.
+    The vision tower must be its own unit, or ``generate()`` mixes Tensors and DTensors. Under
+    bf16 the blocks and layers compute in bf16, and the root (embeddings, final norm, lm_head:
+    what no child unit holds) stays in fp32, so the logits, and with them the log-probs, the PPO
+    ratio and PSD, are fp32: bf16 logits are off by up to 0.06 at |logit| 16-32. The root also
+    holds tied embeddings (Qwen2.5-VL-3B), which a separate lm_head unit could not.
     """
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
-    kwargs = {}
+    kwargs, root = {}, {}
     if bf16:
         kwargs["mp_policy"] = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+        root["mp_policy"] = MixedPrecisionPolicy(param_dtype=torch.float32, reduce_dtype=torch.float32)
     visual = getattr(model, "visual", None) or getattr(model.model, "visual", None)
     language = getattr(model, "language_model", None) or getattr(model.model, "language_model", None)
     for block in visual.blocks:
@@ -56,7 +61,7 @@ def shard_model(model, device: str, bf16: bool):
     fully_shard(visual, **kwargs)
     for layer in language.layers:
         fully_shard(layer, **kwargs)
-    fully_shard(model, **kwargs)
+    fully_shard(model, **root)
     return model
 
 

@@ -7,6 +7,7 @@ import shutil
 from typing import Sequence
 
 from ...config import JobConfig
+from ..memory import check_job_memory
 from ..sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
 from .dist import init_ray, place_roles, rendezvous_file, resolve_device
@@ -45,9 +46,12 @@ class WorkerGroup:
 
     def __init__(self, cfg: JobConfig, model_path: str, total_steps: int, teacher_path: str | None):
         self.world_size = cfg.trainer.world_size
-        rollout_backend(cfg.rollout, self.world_size)   # fail here, not inside a Ray actor
+        self.backend = rollout_backend(cfg.rollout, self.world_size)   # fail here, not inside a Ray actor
         self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
         gpu = resolve_device(cfg.trainer.device) == "cuda"
+        if gpu:   # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
+            check_job_memory(model_path, self.world_size, bool(teacher_path), cfg.rollout.backend,
+                             cfg.rollout.gpu_memory_utilization)
         n_roles = self.world_size + (1 if teacher_path else 0)
         # torch threads: the ranks run together and share the cores; the teacher runs alone, between
         # rollout and update, so it takes them all (a static split left half the machine idle).
@@ -120,6 +124,11 @@ class WorkerGroup:
 
         from ray.util.placement_group import remove_placement_group
 
+        if self.backend == "vllm":   # the engine's own shutdown, before its process goes
+            try:
+                ray.get([a.close.remote() for a in self.actors], timeout=60)
+            except Exception:   # a dead or stuck rank: ray.kill below ends it all the same
+                pass
         for handle in self.actors + ([self.teacher] if self.teacher else []):
             ray.kill(handle)
         remove_placement_group(self.placement)
