@@ -3,7 +3,7 @@
 # main_ppo command on one GPU, the tiny model and the synthetic parquet; passes when verl's
 # metrics show routed answer tokens in the PSD term (actor/fire_psd_tokens > 0) in a step.
 #
-#   bash bench/gpu_check_verl.sh        (from the repo root, on the GPU machine; ~5-10 min)
+#   bash bench/gpu_check_verl.sh        (from the repo root, on the GPU machine; < 10 min)
 #
 # Needs verl 0.9.1 with its vLLM extra (vllm, TransferQueue, qwen_vl_utils) importable by $PY;
 # where pip reaches a registry: pip install 'verl[vllm]==0.9.1'. Writes to ${OUT:-/tmp}/gpu_check_verl.
@@ -32,22 +32,29 @@ t0=$(date +%s)
 prep=$("$PY" bench/gpu_check_verl_prep.py --out "$WORK/prep" --device cuda | tail -1) || fail "prep: dataset/model"
 echo "INFO prep $prep"
 echo "TIME prep $(( $(date +%s) - t0 ))"
+# verl treats the model as vision-language only when its own processor loader finds the stock class
+"$PY" -c "import sys; from verl.utils import hf_processor; from transformers import Qwen2_5_VLProcessor
+p = hf_processor(sys.argv[1]); assert type(p) is Qwen2_5_VLProcessor, type(p); print('PASS hf_processor', type(p).__name__)" \
+    "$WORK/prep/model" || fail "processor: verl's hf_processor did not load a Qwen2_5_VLProcessor from the model dir"
 
-ray stop --force >/dev/null 2>&1
-CUDA_VISIBLE_DEVICES=0,0 ray start --head --num-gpus=2 --num-cpus="$(nproc)" --disable-usage-stats >/dev/null \
-    || fail "ray: could not start a head node with 2 GPU slots on device 0"
 metrics=$WORK/metrics.jsonl
 rm -f "$metrics"
+ray stop --force >/dev/null 2>&1
+# verl's file logger runs in the TaskRunner, a Ray worker: it sees the environment of the node that
+# `ray start` made, not main_ppo's, so the logger path goes to `ray start`.
+VERL_FILE_LOGGER_PATH=$metrics CUDA_VISIBLE_DEVICES=0,0 ray start --head --num-gpus=2 --num-cpus="$(nproc)" \
+    --disable-usage-stats >/dev/null || fail "ray: could not start a head node with 2 GPU slots on device 0"
 t0=$(date +%s)
 mapfile -t overrides < <(grep -v '^\s*#' bench/gpu_check_verl.overrides | grep -v '^\s*$')
-VERL_FILE_LOGGER_PATH=$metrics timeout 1200 "$PY" -m verl.trainer.main_ppo --config-path="$PWD/conf/verl" \
+# one device call runs at most 600 s: prep and Ray's start take about a minute
+VERL_FILE_LOGGER_PATH=$metrics timeout 480 "$PY" -m verl.trainer.main_ppo --config-path="$PWD/conf/verl" \
     --config-name=fire_vla data.train_files="$WORK/prep/parquet/train.parquet" \
     data.val_files="$WORK/prep/parquet/val.parquet" actor_rollout_ref.model.path="$WORK/prep/model" \
     trainer.default_local_dir="$WORK/ckpt" "${overrides[@]}"
 rc=$?
 echo "TIME main_ppo $(( $(date +%s) - t0 ))"
 ray stop --force >/dev/null 2>&1
-(( rc == 124 )) && fail "main_ppo: timed out after 1200 s"
+(( rc == 124 )) && fail "main_ppo: timed out after 480 s"
 (( rc == 0 )) || fail "main_ppo: exit $rc (the error is above)"
 
 "$PY" - "$metrics" <<'PYEOF' || fail "metrics: no step with actor/fire_psd_tokens > 0"

@@ -31,6 +31,9 @@ actor_rollout_ref:
   model:
     # round 1: the SFT checkpoint; round k: the merged round k-1 checkpoint
     path: ???
+    # GPUs: remove-padding with verl's default flash_attention_2, which needs flash-attn (FireTrainer
+    # names it at start when missing). The CPU tests run use_remove_padding=false with
+    # ++actor_rollout_ref.model.override_config.attn_implementation=sdpa.
     use_remove_padding: true
     # the FIRE loss needs the logits (fused kernels never materialise them)
     use_fused_kernels: false

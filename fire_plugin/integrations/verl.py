@@ -10,7 +10,7 @@ verl user selects everything by config:
               distillation-loss registry only for its settings (teacher top-k requests); the term
               itself is :class:`FireActorLoss`, verl's ``ppo_loss`` wrapped with Eq. 6-8 and
               installed with the actor's ``set_loss_fn`` (see docs/verl.md for why);
-* teacher     :func:`privileged_teacher_prompt` / :func:`align_teacher_to_student` build the
+* teacher     :func:`privileged_teacher_prompt_text` / :func:`align_teacher_to_student` build the
               privileged teacher sequence for verl's teacher scoring (used by recipe.fire_vla.hosts.verl).
 
 How the route reaches the actor: verl keeps only an estimator's two outputs, ``advantages`` and
@@ -344,6 +344,13 @@ def privileged_insert_text(raw_prompt: Any, future: Any, decimals: int = 2) -> s
     return separator + privileged_text(as_waypoints(future, "ground_truth"), decimals)
 
 
+def _last_turn_end(prompt_ids: Sequence[int], turn_end_id: int) -> int:
+    ends = [i for i, t in enumerate(prompt_ids) if int(t) == int(turn_end_id)]
+    if not ends:
+        raise ValueError(f"privileged_teacher_prompt: the student prompt has no turn-end token {turn_end_id}")
+    return ends[-1]
+
+
 def privileged_teacher_prompt(prompt_ids: Sequence[int], privileged_ids: Sequence[int],
                               turn_end_id: int) -> list[int]:
     """Teacher prompt ids: the student prompt with ``privileged_ids`` spliced in just before the
@@ -351,11 +358,24 @@ def privileged_teacher_prompt(prompt_ids: Sequence[int], privileged_ids: Sequenc
     prompt = [int(t) for t in prompt_ids]
     if not privileged_ids:
         raise ValueError("privileged_teacher_prompt: privileged_ids is empty")
-    ends = [i for i, t in enumerate(prompt) if t == int(turn_end_id)]
-    if not ends:
-        raise ValueError(f"privileged_teacher_prompt: the student prompt has no turn-end token {turn_end_id}")
-    at = ends[-1]
+    at = _last_turn_end(prompt, turn_end_id)
     return prompt[:at] + [int(t) for t in privileged_ids] + prompt[at:]
+
+
+def privileged_teacher_prompt_text(tokenizer, prompt_ids: Sequence[int], privileged_text: str,
+                                   turn_end_id: int) -> list[int]:
+    """:func:`privileged_teacher_prompt` with the join tokenized as one text: the student prompt
+    up to its last turn end is decoded, ``privileged_text`` appended and the two encoded together,
+    then the rest of the ids follow. A BPE merges across the join (Qwen's merges make the
+    prompt's final "." and "<priv>"'s "<" one token), so these are the ids of the teacher
+    messages tokenized in one piece, as the recipe tokenizes them. ``tokenizer``: anything with
+    Hugging Face's ``encode``/``decode``."""
+    if not privileged_text:
+        raise ValueError("privileged_teacher_prompt_text: privileged_text is empty")
+    prompt = [int(t) for t in prompt_ids]
+    at = _last_turn_end(prompt, turn_end_id)
+    head = tokenizer.decode(prompt[:at], skip_special_tokens=False, clean_up_tokenization_spaces=False)
+    return [int(t) for t in tokenizer.encode(head + privileged_text, add_special_tokens=False)] + prompt[at:]
 
 
 def align_teacher_to_student(teacher_ids: torch.Tensor, teacher_logprobs: torch.Tensor,

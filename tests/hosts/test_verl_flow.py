@@ -250,6 +250,7 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
              "reward_model": {"style": "rule", "ground_truth": "[[1, 0], [2, 0], [3, 0], [4, 0], [5, 0], [6, 0]]"},
              "extra_info": {"index": i}} for i in range(2)]
     to_verl.write_parquet(rows, tmp_path / "leak.parquet")
+    train_files = trainer.config.data.train_files
     trainer.config.data.train_files = str(tmp_path / "leak.parquet")
     trainer._init_dataloader()
     refills = []
@@ -259,6 +260,36 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
             trainer.step({}, {})
         assert refills == []
     finally:
+        listed = (tq.kv_list("train") or {}).get("train", {})
+        if listed:
+            tq.kv_clear(keys=list(listed), partition_id="train")
+        trainer.config.data.train_files = train_files   # the next test draws the real prompts again
+        trainer._init_dataloader()
+        trainer.replay_buffer.refill_fn = trainer._add_prompts_to_generate
+
+
+def test_a_rollout_error_stops_the_step_with_the_original_error(verl_step):
+    """One aborted generate request (as a vLLM server error would be) leaves its group short of
+    a response; verl would mark the group failed and train without it. The step raises the
+    original error instead."""
+    trainer = verl_step
+    server = trainer.agent_loop_manager.worker.llm_client   # the CPU stand-in of verl's vLLM server
+    calls = []
+    original = server.generate
+
+    async def aborted_once(request_id, **kwargs):
+        calls.append(request_id)
+        if len(calls) == 1:
+            raise ConnectionResetError("vLLM server aborted the request")
+        return await original(request_id, **kwargs)
+
+    server.generate = aborted_once
+    try:
+        with pytest.raises(RuntimeError, match=r"rollout failed for 1 prompt group.*ConnectionResetError: "
+                                               r"vLLM server aborted the request"):
+            trainer.step({}, {})
+    finally:
+        server.generate = original
         listed = (tq.kv_list("train") or {}).get("train", {})
         if listed:
             tq.kv_clear(keys=list(listed), partition_id="train")

@@ -73,6 +73,25 @@ def test_example_config_composes_and_passes_the_fire_checks():
         check_fire_config(cfg)
 
 
+def test_a_missing_flash_attn_is_named_at_start():
+    from hydra import compose, initialize_config_dir
+    pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
+    from recipe.fire_vla.hosts.verl import check_attention
+    with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
+        shipped = compose("fire_vla", overrides=["data.train_files=t.parquet", "data.val_files=v.parquet",
+                                                 "actor_rollout_ref.model.path=/ckpt/round0"])
+        cpu = compose("fire_vla", overrides=["data.train_files=t.parquet", "data.val_files=v.parquet",
+                                             "actor_rollout_ref.model.path=/ckpt/round0",
+                                             "actor_rollout_ref.model.use_remove_padding=false",
+                                             "++actor_rollout_ref.model.override_config.attn_implementation=sdpa"])
+    # the shipped config (GPUs): remove-padding with verl's default flash_attention_2
+    with pytest.raises(ValueError, match=r"use_remove_padding=true and attn_implementation=flash_attention_2 "
+                                         r"need flash-attn, which is not installed: pip install flash-attn"):
+        check_attention(shipped, flash_attn_installed=False)
+    check_attention(shipped, flash_attn_installed=True)
+    check_attention(cpu, flash_attn_installed=False)      # sdpa without remove-padding: the tested CPU path
+
+
 def test_gpu_count_is_checked_before_anything_starts():
     from hydra import compose, initialize_config_dir
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")

@@ -33,7 +33,7 @@ from verl.utils.config import omega_conf_to_dataclass
 
 from fire_plugin.integrations.verl import (ANSWER_MASK_FIELD, ESTIMATOR, NORMALIZER_KEY, PSD_LOSS_MODE, ROUTE_FIELD,
                                            FireActorLoss, FireSettings, align_teacher_to_student,
-                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt,
+                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt_text,
                                            routed_answer_tokens)
 from fire_plugin.privileged import PrivilegedLeakError, forbidden_content
 from fire_plugin.reward import as_waypoints
@@ -41,8 +41,9 @@ from fire_plugin.trajectory import answer_span, answer_token_mask
 
 TRAINER_MODE = "fire_sync"
 MANAGER_CLASS = f"{__name__}.FireAgentLoopManager"
-# Tag the agent-loop worker puts on a prompt group whose privileged teacher input failed.
-TEACHER_ERROR_TAG = "fire_teacher_error"
+# Each rollout's error, tagged on its uid in TransferQueue: (error type, message, where)
+ROLLOUT_ERROR_TAG = "fire_rollout_error"
+TEACHER_INPUT = "privileged teacher input"
 
 
 def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Tensor]:
@@ -93,6 +94,28 @@ def check_fire_config(config) -> None:
         raise ValueError("FIRE-VLA verl config: " + "; ".join(problems))
 
 
+FLASH_ATTN_HINT = ("pip install flash-attn --no-build-isolation (verl's GPU install brings it), or run with "
+                   "actor_rollout_ref.model.use_remove_padding=false "
+                   "++actor_rollout_ref.model.override_config.attn_implementation=sdpa (what the CPU tests run)")
+
+
+def check_attention(config, flash_attn_installed: bool | None = None) -> None:
+    """One ValueError, at start, when the config's attention needs flash-attn and it is missing:
+    verl's default ``attn_implementation`` is ``flash_attention_2`` (verl/workers/config/model.py),
+    and remove-padding on Qwen2-VL needs flash-attn's varlen kernel."""
+    if flash_attn_installed is None:
+        import importlib.util
+
+        flash_attn_installed = importlib.util.find_spec("flash_attn") is not None
+    model = "actor_rollout_ref.model"
+    attention = OmegaConf.select(config, f"{model}.override_config.attn_implementation", default="flash_attention_2")
+    remove_padding = bool(OmegaConf.select(config, f"{model}.use_remove_padding", default=False))
+    needs = [f"{model}.use_remove_padding=true"] * remove_padding + \
+        [f"attn_implementation={attention}"] * (attention == "flash_attention_2")
+    if needs and not flash_attn_installed:
+        raise ValueError(f"{' and '.join(needs)} need flash-attn, which is not installed: {FLASH_ATTN_HINT}")
+
+
 def required_gpus(config) -> tuple[int, str]:
     """GPUs the config's resource pools ask for, and how they add up (verl creates one pool per
     role: ``trainer`` for actor + rollout, ``distillation`` for the teacher, an optional reward pool)."""
@@ -121,12 +144,15 @@ def check_gpu_count(config, available: float | None = None) -> None:
 
 
 class FireReplayBuffer(ReplayBuffer):
-    """verl's synchronous replay buffer, stopping the step on a failed privileged teacher input.
+    """verl's synchronous replay buffer, stopping the step on a failed rollout with its error.
 
     verl's agent loop catches every error of a rollout, marks the group ``failure`` and goes on
-    (verl/trainer/ppo/v1/agent_loop_tq.py, ``_run_prompt``); the sync buffer then trains without
-    that group and the async one draws new prompts. A leak or a missing future is a data error
-    that would recur on every prompt, so it ends the run with the worker's message.
+    (verl/trainer/ppo/v1/agent_loop_tq.py, ``_run_prompt``). A FIRE step needs every group whole
+    (the router ranks groups against the batch, and a group short of responses would surface later
+    as an unrelated advantage error), so a failed rollout ends the step with the worker's original
+    error: a leak or a missing future as itself (a data error that would recur on every prompt),
+    anything else (a teacher-server error, an aborted request, a reward exception) as a
+    RuntimeError naming the original type and message.
     """
 
     def _sync_metadata_from_transfer_queue(self):
@@ -135,12 +161,17 @@ class FireReplayBuffer(ReplayBuffer):
         if not failed:
             return
         tags = (tq.kv_list("train") or {}).get("train", {})
-        errors = {uid: tags[uid][TEACHER_ERROR_TAG] for uid in sorted(failed) if TEACHER_ERROR_TAG in tags.get(uid, {})}
-        if errors:
-            uid, (kind, message) = next(iter(errors.items()))
+        errors = {uid: tags[uid][ROLLOUT_ERROR_TAG] for uid in sorted(failed) if ROLLOUT_ERROR_TAG in tags.get(uid, {})}
+        if not errors:
+            return
+        teacher = {uid: error for uid, error in errors.items() if error[2] == TEACHER_INPUT}
+        if teacher:
+            uid, (kind, message, _) = next(iter(teacher.items()))
             error = PrivilegedLeakError if kind == PrivilegedLeakError.__name__ else ValueError
-            raise error(f"privileged teacher input failed for {len(errors)} prompt group(s), e.g. uid {uid}: "
+            raise error(f"privileged teacher input failed for {len(teacher)} prompt group(s), e.g. uid {uid}: "
                         f"{message}")
+        uid, (kind, message, _) = next(iter(errors.items()))
+        raise RuntimeError(f"rollout failed for {len(errors)} prompt group(s), e.g. uid {uid}: {kind}: {message}")
 
 
 class FireTrainer(PPOTrainerSync):
@@ -148,6 +179,7 @@ class FireTrainer(PPOTrainerSync):
 
     def __init__(self, config):
         check_fire_config(config)
+        check_attention(config)
         check_gpu_count(config)
         super().__init__(config)
 
@@ -216,11 +248,21 @@ def teacher_prompt_ids(tokenizer, prompt_ids: Sequence[int], sample: dict, setti
     turn_end = tokenizer.convert_tokens_to_ids(settings.turn_end_token)
     if not isinstance(turn_end, int) or tokenizer.convert_ids_to_tokens(turn_end) != settings.turn_end_token:
         raise ValueError(f"algorithm.fire.turn_end_token {settings.turn_end_token!r} is not a token of this tokenizer")
-    return privileged_teacher_prompt(prompt_ids, tokenizer.encode(text, add_special_tokens=False), turn_end)
+    return privileged_teacher_prompt_text(tokenizer, prompt_ids, text, turn_end)
 
 
 class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
-    """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``."""
+    """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``, and which
+    tags each rollout's error on its uid (:class:`FireReplayBuffer` stops the step with it)."""
+
+    async def _run_agent_loop(self, sampling_params, trajectory, *args, **kwargs):
+        try:
+            return await super()._run_agent_loop(sampling_params, trajectory, *args, **kwargs)
+        except Exception as error:
+            where = getattr(error, "fire_where", "rollout")
+            await tq.async_kv_put(key=kwargs["uid"], partition_id="val" if trajectory.get("validate") else "train",
+                                  tag={ROLLOUT_ERROR_TAG: (type(error).__name__, str(error), where)})
+            raise
 
     async def _compute_teacher_logprobs(self, output, prompt_ids, response_ids, validate, sample_kwargs=None):
         if not self.distillation_enabled or validate:
@@ -229,9 +271,8 @@ class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
         try:
             teacher_prompt = teacher_prompt_ids(self.tokenizer, prompt_ids, sample,
                                                 FireSettings.from_config(self.config.algorithm))
-        except ValueError as error:   # PrivilegedLeakError is one: FireReplayBuffer stops the step on it
-            await tq.async_kv_put(key=sample["uid"], partition_id="train",
-                                  tag={TEACHER_ERROR_TAG: (type(error).__name__, str(error))})
+        except ValueError as error:   # PrivilegedLeakError is one: FireReplayBuffer raises it as itself
+            error.fire_where = TEACHER_INPUT
             raise
         routing_key = sample.get(self.teacher_key)
         routing_key = routing_key.item() if hasattr(routing_key, "item") else routing_key

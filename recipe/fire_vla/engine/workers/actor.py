@@ -61,7 +61,8 @@ def rollout_backend(rollout: RolloutConfig, world_size: int) -> str:
     if backend == "vllm":
         if world_size != 1:
             raise ValueError(f"rollout.backend=vllm supports trainer.world_size=1 only (got {world_size}): "
-                             "the weight push is in-process, from one rank; use rollout.backend=hf")
+                             "the in-process engine joins the rank's torch.distributed world; use rollout.backend=hf "
+                             "for several ranks, or verl (docs/vllm.md, Limitations)")
         from ..rollout_vllm import require_vllm
 
         require_vllm()
