@@ -139,7 +139,8 @@ def part_graphs(root: Path, tokens: int) -> None:
     from vllm import SamplingParams
 
     from recipe.fire_vla.engine.model import generation_eos_ids
-    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout, to_sampling_params_kwargs, to_vllm_requests
+    from recipe.fire_vla.engine.rollout_vllm import (VLLMRollout, sampled_logprobs, to_sampling_params_kwargs,
+                                                     to_vllm_requests)
     from recipe.fire_vla.engine.sequences import grouped_response_logits, token_logprobs
 
     path = build(root)
@@ -153,9 +154,8 @@ def part_graphs(root: Path, tokens: int) -> None:
     with timed("vllm_generate_bf16_compiled"):
         outputs = rollout.llm.generate(to_vllm_requests(processor, messages),
                                        [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False)
-    completions = [o.outputs[0] for o in outputs]
-    sampled = [list(c.token_ids) for c in completions]
-    theirs = [torch.tensor([step[t].logprob for step, t in zip(c.logprobs, c.token_ids)]) for c in completions]
+    sampled = [list(o.outputs[0].token_ids) for o in outputs]
+    theirs = sampled_logprobs(outputs)
     with torch.no_grad():
         logits, padded, _ = grouped_response_logits(model, processor, messages, sampled)
     ours = token_logprobs(logits, padded, 1.0, banned_ids=vision_token_ids(tokenizer)).cpu()

@@ -85,3 +85,32 @@ def test_converter_rejects_a_round_the_manifest_lacks(converted):
     with pytest.raises(ValueError, match="--round 3 .* 1..2"):
         to_verl.convert(tmp / "data", tmp / "other", round_index=3)
     assert not (tmp / "other" / "train.parquet").exists()
+
+
+def test_verls_own_loaders_read_a_project_model_dir_as_vision_language(converted):
+    """verl's hf_tokenizer/hf_processor on a directory the project wrote (the tiny factory's
+    layout, also SFT's and every job's merged model): a Qwen2_5_VLProcessor, so RLHFDataset takes
+    the vision path (qwen_vl_utils, overlong filter on) and yields the image with its pixels."""
+    pytest.importorskip("qwen_vl_utils", reason="verl's vision path needs qwen_vl_utils (the verl extra)")
+    from transformers import Qwen2_5_VLProcessor
+    from verl.utils import hf_processor, hf_tokenizer
+    from verl.utils.dataset.rl_dataset import RLHFDataset
+
+    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+
+    tmp, _ = converted
+    path = build_tiny_model(tmp / "model", ["speed 4.20 m/s. Plan six waypoints."] * 4, vocab_size=400)
+    tokenizer, processor = hf_tokenizer(str(path)), hf_processor(str(path))
+    assert type(processor) is Qwen2_5_VLProcessor
+    cfg = OmegaConf.create({"image_key": "images", "prompt_key": "prompt", "max_prompt_length": 4096,
+                            "filter_overlong_prompts": True, "cache_dir": str(tmp / "cache_vl")})
+    dataset = RLHFDataset(str(tmp / "verl" / "train.parquet"), tokenizer, cfg, processor=processor)
+    assert len(dataset) == 2                      # nothing filtered: the prompts fit
+    row = dataset[0]
+    (message,) = row["raw_prompt"]
+    image = message["content"][0]["image"]
+    inputs = processor(text=[processor.apply_chat_template(row["raw_prompt"], add_generation_prompt=True,
+                                                           tokenize=False)], images=[image], return_tensors="pt")
+    assert inputs["pixel_values"].shape[0] == int(inputs["image_grid_thw"].prod())
+    assert int((inputs["input_ids"] == processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")).sum()) == \
+        int(inputs["image_grid_thw"].prod()) // 4        # 2x2 merge: one token per 4 patches

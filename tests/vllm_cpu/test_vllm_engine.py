@@ -18,7 +18,8 @@ from fire_plugin.privileged import PrivilegedLeakError, forbidden_content, stude
 from fire_plugin.trajectory import format_waypoints
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict, save_merged_hf
 from recipe.fire_vla.engine.model import load_model_and_processor, load_processor
-from recipe.fire_vla.engine.rollout_vllm import resized_like_hf, to_sampling_params_kwargs, to_vllm_requests
+from recipe.fire_vla.engine.rollout_vllm import (resized_like_hf, sampled_logprobs, to_sampling_params_kwargs,
+                                                 to_vllm_requests)
 from recipe.fire_vla.engine.sequences import Sampling, generate, grouped_response_logits, token_logprobs, vision_token_ids
 from recipe.fire_vla.engine.model import generation_eos_ids
 
@@ -133,9 +134,8 @@ def test_vllm_logprobs_equal_the_update_paths(engine_at_start, hf, tiny, tempera
                                        generation_eos_ids(tokenizer), vision_token_ids(tokenizer))
     outputs = engine_at_start.llm.generate(to_vllm_requests(processor, messages),
                                            [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False)
-    completions = [o.outputs[0] for o in outputs]
-    sampled = [list(c.token_ids) for c in completions]
-    theirs = [torch.tensor([step[token].logprob for step, token in zip(c.logprobs, c.token_ids)]) for c in completions]
+    sampled = [list(o.outputs[0].token_ids) for o in outputs]
+    theirs = sampled_logprobs(outputs)
     with torch.no_grad():
         logits, padded, mask = grouped_response_logits(model, processor, messages, sampled)
     ours = token_logprobs(logits, padded, temperature, banned_ids=vision_token_ids(tokenizer))

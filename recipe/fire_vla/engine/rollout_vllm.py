@@ -197,6 +197,19 @@ def from_vllm_outputs(tokenizer, outputs: Sequence, eos_ids: Sequence[int]) -> l
     return responses
 
 
+def sampled_logprobs(outputs: Sequence) -> list[torch.Tensor]:
+    """vLLM's log-prob of each token it sampled, one tensor per ``RequestOutput`` (requests made
+    with ``SamplingParams(logprobs=0)``; with ``logprobs_mode="processed_logprobs"`` these are of
+    the distribution vLLM sampled from)."""
+    out = []
+    for k, output in enumerate(outputs):
+        completion = output.outputs[0]
+        if completion.logprobs is None:
+            raise ValueError(f"sampled_logprobs: request {k} returned no log-probs (SamplingParams(logprobs=0))")
+        out.append(torch.tensor([step[token].logprob for step, token in zip(completion.logprobs, completion.token_ids)]))
+    return out
+
+
 # ---- weights ----------------------------------------------------------------------------------
 
 
