@@ -12,7 +12,7 @@ import json
 import hydra
 from omegaconf import DictConfig
 
-from .config import as_config, register_configs, save_config
+from .config import as_config, register_configs
 
 register_configs()
 
@@ -24,13 +24,10 @@ def run(cfg: DictConfig) -> dict:
     c = as_config(cfg)
     layout = RunLayout(c.run_dir)
     if c.stage == "sft":
-        save_config(c, layout.sft)
-        return run_sft_stage(c, layout)
+        return run_sft_stage(c, layout)   # each job writes its config.json when it starts training
     if c.stage != "rl":
         raise ValueError(f"stage: expected 'sft' or 'rl', got {c.stage!r}")
-    job = rl_job(c, layout)
-    save_config(c, job.out_dir)
-    return Trainer(c, job).run()
+    return Trainer(c, rl_job(c, layout)).run()
 
 
 @hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)

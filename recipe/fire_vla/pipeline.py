@@ -16,7 +16,7 @@ import json
 from functools import partial
 from pathlib import Path
 
-from .config import JobConfig, round_index, save_config
+from .config import JobConfig, round_index
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
 from .tasks import Task, make_task
@@ -74,7 +74,7 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, records: dict) -> str:
     if m.path:
         return m.path
     if m.name != "tiny":
-        raise ValueError(f"model.path: required for model.name={m['name']} (a local HF directory)")
+        raise ValueError(f"model.path: required for model.name={m.name} (a local HF directory)")
     if not (layout.base_model / "config.json").exists():
         from .engine.tiny_model import build_tiny_model
 
@@ -113,7 +113,6 @@ def _sft_model(cfg: JobConfig, layout: RunLayout) -> str:
     if not (path / "config.json").exists():
         # Both methods start from this one checkpoint; make it on first use (as `stage=sft` does).
         print(f"no SFT checkpoint at {path}: running the SFT stage first", flush=True)
-        save_config(cfg, layout.sft)
         run_sft_stage(cfg, layout)
     return str(path)
 

@@ -58,3 +58,14 @@ def test_saved_run_config_reloads_through_the_schema(tmp_path):
     again = load_run_config(tmp_path)
     assert again == cfg and again.round == 2 and again.optim.lr == 1e-6 and again.task.dim == 3
     assert load_run_config(tmp_path / "empty").rollout.eval_group_temperature == 0.8   # schema defaults
+
+
+def test_a_real_model_without_a_path_is_one_clear_error(tmp_path):
+    # an empty model.path (`model=qwen2_5_vl_3b model.path=`) used to fail formatting its message:
+    # TypeError: 'ModelConfig' object is not subscriptable
+    from recipe.fire_vla.config import as_config
+    from recipe.fire_vla.pipeline import RunLayout, prepare_base_model
+
+    cfg = as_config(compose_config(["model=qwen2_5_vl_3b", "model.path="]))
+    with pytest.raises(ValueError, match=r"model.path: required for model.name=qwen2_5_vl_3b \(a local HF directory\)"):
+        prepare_base_model(cfg, RunLayout(str(tmp_path)), {})

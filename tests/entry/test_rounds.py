@@ -79,6 +79,20 @@ def test_sft_is_reproducible_from_the_same_inputs(chain, tmp_path):
     assert weights.dir_weights_hash(again / "sft" / "model") == weights.dir_weights_hash(run / "sft" / "model")
 
 
+def test_a_rerun_of_a_finished_job_says_so_and_keeps_its_config(chain):
+    run, common = chain
+    before = {job: (run / job / "config.json").read_text() for job in ("sft", "grpo")}
+    out = _run(["recipe.fire_vla", "algorithm=grpo", *common, "optim.lr=0.5", "trainer.seed=7"])
+    assert "grpo: already finished" in out.stdout
+    # a task whose records the run's data cannot satisfy fails before anything is written
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    failed = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "stage=sft", "task=reaching", *common],
+                            cwd=ROOT, env=env, capture_output=True, text=True)
+    assert failed.returncode != 0
+    assert {job: (run / job / "config.json").read_text() for job in ("sft", "grpo")} == before
+    assert json.loads(before["grpo"])["optim"]["lr"] != 0.5
+
+
 def test_round_start_has_fresh_optimizer_and_scheduler(chain):
     run, _ = chain
     for k in (1, 2):

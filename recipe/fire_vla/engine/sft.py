@@ -20,7 +20,7 @@ from tqdm import tqdm
 from fire_plugin.privileged import forbidden_content
 from fire_plugin.reward import REWARDS, compute_score
 
-from ..config import JobConfig
+from ..config import JobConfig, save_config
 from ..files import atomic_write_json
 from ..tasks import make_task
 from . import checkpoint
@@ -72,7 +72,10 @@ def run_sft(cfg: JobConfig, init_path: str, out_dir: Path, train: Sequence, held
     done_file = out_dir / "done.json"
     finished = weights.trusted_summary(done_file, out_dir / "model", "weights_sha256")
     if finished is not None:
+        print(f"sft: already finished ({done_file} matches {out_dir / 'model'}); nothing to do, "
+              f"its config.json is the one it ran with", flush=True)
         return finished
+    save_config(cfg, out_dir)   # only for a stage that runs, after its data loaded
     out_dir.mkdir(parents=True, exist_ok=True)
     sft, seed = cfg.sft, cfg.trainer.seed
     torch.manual_seed(seed)

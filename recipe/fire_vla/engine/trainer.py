@@ -26,7 +26,7 @@ from tqdm import tqdm
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.privileged import assert_no_leak, forbidden_content
 
-from ..config import JobConfig, TrainerConfig
+from ..config import JobConfig, TrainerConfig, save_config
 from ..files import atomic_write_json, atomic_write_text
 from ..tasks import make_task
 from . import checkpoint
@@ -206,7 +206,10 @@ class Trainer:
         final = out / "model"
         finished = weights.trusted_summary(out / "done.json", final, "final_weights_sha256")
         if finished is not None:
+            print(f"{self.job.name}: already finished ({out / 'done.json'} matches {final}); nothing to do, "
+                  f"its config.json is the one it ran with", flush=True)
             return finished
+        save_config(self.cfg, out)   # only for a job that runs: a finished job keeps the config it ran with
         resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
         self.check_response_budget()
         factory = self.workers_factory or WorkerGroup
