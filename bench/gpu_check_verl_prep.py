@@ -35,8 +35,8 @@ ANSWER = format_answer([[1.0, 0.0]] * 6)
 PIXELS = {"max_pixels": 112 * 112, "min_pixels": 56 * 56}
 
 
-def memorise(model, processor, samples, steps: int, device: str) -> float:
-    """``steps`` Adam steps on ``ANSWER<|im_end|>`` after each sample's student prompt; the last loss."""
+def memorise(model, processor, samples, steps: int, device: str, lr: float = 3e-3) -> float:
+    """``steps`` Adam steps (learning rate ``lr``) on ``ANSWER<|im_end|>`` after each sample's student prompt; the last loss."""
     conversations = [student_context(s) + [{"role": "assistant", "content": ANSWER}] for s in samples]
     inputs = chat_inputs(processor, conversations, add_generation_prompt=False)   # left-padded: answers end rows
     target = processor.tokenizer.encode(ANSWER + "<|im_end|>\n", add_special_tokens=False)
@@ -44,7 +44,7 @@ def memorise(model, processor, samples, steps: int, device: str) -> float:
     labels = torch.full_like(inputs["input_ids"], -100)
     labels[:, -len(target):] = inputs["input_ids"][:, -len(target):]
     model.to(device).train()
-    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     for _ in range(steps):
         loss = model(**inputs, labels=labels).loss
         optimiser.zero_grad()

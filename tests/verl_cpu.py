@@ -133,39 +133,65 @@ class HFServer:
     Rollout calls sample up to ``max_new_tokens``; teacher calls (``prompt_logprobs=k``) return
     the top-k log-probs of every prompt position as verl's vLLM server does
     (verl/workers/rollout/vllm_rollout/utils.py, ``extract_prompt_logprobs``): row t holds the
-    distribution of token t + 1, highest first, and the last row is zeros.
+    distribution of token t + 1, highest first, and the last row is zeros. ``image_data`` (PIL
+    images, as verl's agent loop passes them) go through ``image_processor``; the prompt ids hold
+    their expanded ``<|image_pad|>`` tokens, as verl sends them, and the model checks that the two agree.
+    Every call is kept in ``requests`` (kind, prompt ids, number of images, rows returned).
 
     Each rollout samples from its own generator, seeded by the seed, the prompt and how often that
     prompt was asked before: verl's agent loop runs its rollouts as concurrent tasks, and one shared
     generator would hand out its draws in whatever order the tasks happen to run.
     """
 
-    def __init__(self, model, max_new_tokens: int, eos_ids: list[int], seed: int = 0):
+    def __init__(self, model, max_new_tokens: int, eos_ids: list[int], image_processor=None, seed: int = 0):
         self.model, self.max_new_tokens, self.eos_ids = model.eval(), max_new_tokens, eos_ids
-        self.seed, self.calls = seed, collections.Counter()
+        self.image_processor, self.seed, self.calls = image_processor, seed, collections.Counter()
+        self.image_token_id = getattr(model.config, "image_token_id", None)
+        self.requests: list[dict] = []
 
     def _generator(self, prompt_ids: list[int]) -> torch.Generator:
         prompt = zlib.crc32(array.array("q", prompt_ids).tobytes())
         self.calls[prompt] += 1
         return torch.Generator().manual_seed(self.seed * 1_000_003 + prompt * 101 + self.calls[prompt])
 
-    def _logits(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.model(input_ids=ids).logits[0].float()
+    def _vision(self, image_data) -> dict:
+        if not image_data:
+            return {}
+        if self.image_processor is None:
+            raise ValueError("HFServer: a request with images, and no image_processor")
+        pixels = self.image_processor(images=list(image_data), return_tensors="pt")
+        return {"pixel_values": pixels["pixel_values"], "image_grid_thw": pixels["image_grid_thw"]}
+
+    def _logits(self, ids: torch.Tensor, vision: dict) -> torch.Tensor:
+        if self.image_token_id is None:
+            return self.model(input_ids=ids).logits[0].float()
+        # verl patches the Qwen2.5-VL forward of this process (verl/models/transformers/qwen2_vl.py)
+        # to take position ids as its agent loop makes them: a text row over the 3 mrope rows
+        text = torch.arange(ids.shape[1]).view(1, 1, -1)
+        rope = text.expand(3, 1, -1)
+        if vision:
+            rope, _ = self.model.model.get_rope_index(ids, (ids == self.image_token_id).int(), vision["image_grid_thw"])
+        return self.model(input_ids=ids, position_ids=torch.cat([text, rope]), **vision).logits[0].float()
 
     @torch.no_grad()
-    async def generate(self, request_id, *, prompt_ids, sampling_params, **kwargs) -> TokenOutput:
+    async def generate(self, request_id, *, prompt_ids, sampling_params, image_data=None, **kwargs) -> TokenOutput:
         ids = torch.tensor([list(prompt_ids)])
+        vision = self._vision(image_data)
         k = sampling_params.get("prompt_logprobs")
+        record = {"kind": "rollout" if k is None else "teacher", "prompt_ids": list(prompt_ids),
+                  "images": len(image_data or [])}
+        self.requests.append(record)
         if k is not None:
-            logprobs = torch.log_softmax(self._logits(ids), dim=-1)
+            logprobs = torch.log_softmax(self._logits(ids, vision), dim=-1)
             top = torch.topk(logprobs[:-1], max(k, 1), dim=-1)
             rows = top.indices.tolist() + [[0] * max(k, 1)]
             values = top.values.tolist() + [[0.0] * max(k, 1)]
+            record["rows"] = len(rows)
             return TokenOutput(token_ids=[0], extra_fields={"prompt_ids": rows, "prompt_logprobs": values})
         out, logprobs, generator = [], [], self._generator(list(prompt_ids))
         temperature = float(sampling_params.get("temperature", 1.0))
         for _ in range(self.max_new_tokens):
-            logits = torch.log_softmax(self._logits(ids)[-1] / temperature, -1)
+            logits = torch.log_softmax(self._logits(ids, vision)[-1] / temperature, -1)
             token = int(torch.multinomial(logits.exp(), 1, generator=generator))
             out.append(token)
             logprobs.append(float(logits[token]))

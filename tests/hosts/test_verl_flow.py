@@ -1,20 +1,25 @@
-"""One FIRE-VLA training step through verl 0.9.1's own data flow, on CPU (docs/verl.md, Tests).
+"""One FIRE-VLA training step of the vision-language model through verl 0.9.1's own data flow, on
+CPU (docs/verl.md, Tests).
 
-Real: Ray (local) and TransferQueue started here; verl's RLHFDataset on the converter's parquet;
-FireTrainer (``fire_sync``) with verl's synchronous step (``_add_batch_to_generate``, the
-replay buffer, ``_balance_batch``, ``_compute_old_log_prob``, ``_compute_advantage`` with
-``fire_grpo``, ``_update_actor``); FireAgentLoopWorker running verl's agent loop (single-turn
-loop, reward loop worker with ``compute_score``, teacher call, TransferQueue put); verl's
-ActorRolloutRefWorker with its FSDP2 engine, fetching the batch through verl's ``tqbridge`` field
-selection and calling FireActorLoss on its micro-batches. Not real, because they cannot start on
-CPU (tests/verl_cpu.py): vLLM (the tiny HF model answers the rollout and teacher calls) and
-Ray worker groups (one rank in this process).
+Real: the project's tiny Qwen2.5-VL (a standard model dir: verl's ``hf_processor`` loads a
+``Qwen2_5_VLProcessor`` from it); ``python -m recipe.fire_vla.data.to_verl``'s parquet with its
+embedded images, read by verl's RLHFDataset (vision path, overlong filter on); Ray (local) and
+TransferQueue started here; FireTrainer (``fire_sync``) with verl's synchronous step
+(``_add_batch_to_generate``, the replay buffer, ``_balance_batch``, ``_compute_old_log_prob``,
+``_compute_advantage`` with ``fire_grpo``, ``_update_actor``); FireAgentLoopWorker running verl's
+agent loop (single-turn loop with its image, reward loop worker with ``compute_score``, the
+privileged teacher call with the image, ``multi_modal_inputs`` and mrope position ids, the
+TransferQueue put); verl's ActorRolloutRefWorker with its FSDP2 engine, fetching the batch through
+verl's ``tqbridge`` field selection and calling FireActorLoss on its micro-batches. Not real,
+because they cannot start on CPU (tests/verl_cpu.py): verl's vLLM servers (the tiny HF model
+answers the rollout and teacher calls) and Ray worker groups (one rank in this process).
 """
 
 from __future__ import annotations
 
 import asyncio
 import socket
+import sys
 import threading
 from pathlib import Path
 
@@ -30,12 +35,11 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
 from fire_plugin.privileged import PrivilegedLeakError  # noqa: E402
-from fire_plugin.trajectory import format_answer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))   # gpu_check_verl_prep: the GPU check's model, made here on CPU
 RESPONSE_TOKENS = 96
-STEPS, LR = 150, 4e-3
-MEMORISED = format_answer([[1.0, 0.0]] * 6)
+STEPS, LR = 120, 4e-3
 
 
 def _free_port() -> int:
@@ -44,66 +48,36 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _dataset(tmp: Path):
-    """Synthetic records -> the converter's rows, without the image (verl's vision path imports
-    qwen_vl_utils, which needs torchvision: not installed here), as train/val parquet."""
+def _dataset(tmp: Path) -> list:
+    """Synthetic records with their images -> ``python -m recipe.fire_vla.data.to_verl``'s parquet."""
     from recipe.fire_vla.data import synthetic, to_verl
-    from recipe.fire_vla.data.prompts import prompt_text
     from recipe.fire_vla.data.records import load_records
     from recipe.fire_vla.data.splits import SplitManifest, round_prompts
 
     data = tmp / "data"
     synthetic.main(["--out", str(data), "--scenes", "6", "--samples-per-scene", "4", "--eval-scenes", "1",
                     "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", "2", "--num-rounds", "1"])
+    to_verl.convert(data, tmp, round_index=1, val_samples=2)
     records = {s.sample_id: s for s in load_records(str(data / "records.jsonl"))}
-    manifest = SplitManifest.load(str(data / "splits.json"))
-    samples = {"train": [records[i] for i in round_prompts(manifest, 1, 1)],
-               "val": [records[i] for i in manifest.samples("evaluation")][:2]}
-    for split, rows in samples.items():
-        text_rows = []
-        for index, sample in enumerate(rows):
-            row = to_verl.verl_row(sample, index, split)
-            row["prompt"][0]["content"] = prompt_text(sample)
-            del row["images"]
-            text_rows.append(row)
-        to_verl.write_parquet(text_rows, tmp / f"{split}.parquet")
-    return [prompt_text(s) for s in samples["train"]]
+    return [records[i] for i in round_prompts(SplitManifest.load(str(data / "splits.json")), 1, 1)]
 
 
-def _memorising_model(path: Path, prompts: list[str]):
-    """A tiny text-only Qwen2 with the project's tokenizer, then a few optimiser steps on one answer
-    so that its samples parse (an untrained model never writes <answer>, and a step without routed
-    answer tokens has no PSD term). Text-only because verl's Qwen2.5-VL forward breaks on
-    text-only batches with transformers 5 (docs/verl.md, Limits), and images need torchvision."""
-    from transformers import Qwen2Config, Qwen2ForCausalLM
+def _memorising_model(path: Path, train: list):
+    """The project's tiny Qwen2.5-VL (its own factory, a standard model dir), after the GPU check's
+    memorising steps (bench/gpu_check_verl_prep.py) on one answer after each training prompt with
+    its image: an untrained model never writes <answer>, and without parsed answers no group is
+    routed and the step has no PSD term."""
+    from gpu_check_verl_prep import ANSWER, PIXELS, memorise
 
-    from recipe.fire_vla.engine.tiny_model import build_tokenizer
+    from recipe.fire_vla.data.prompts import text_corpus
+    from recipe.fire_vla.engine.tiny_model import build_tiny_model
 
-    tok = build_tokenizer(prompts + [MEMORISED] * 4, vocab_size=400)
-    torch.manual_seed(0)
-    model = Qwen2ForCausalLM(Qwen2Config(
-        vocab_size=len(tok), hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
-        num_key_value_heads=2, max_position_embeddings=2048, tie_word_embeddings=False,
-        bos_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id))
-    prompt_ids = [tok.apply_chat_template([{"role": "user", "content": p}], add_generation_prompt=True,
-                                          tokenize=True, return_dict=False) for p in prompts]
-    target = tok.encode(MEMORISED + "<|im_end|>", add_special_tokens=False)
-    rows = [torch.tensor(list(ids) + target) for ids in prompt_ids]
-    ids = torch.nn.utils.rnn.pad_sequence(rows, batch_first=True, padding_value=tok.pad_token_id)
-    labels = torch.full_like(ids, -100)
-    attention = torch.zeros_like(ids)
-    for i, row in enumerate(rows):
-        labels[i, len(row) - len(target):len(row)] = row[-len(target):]
-        attention[i, :len(row)] = 1
-    optimiser = torch.optim.Adam(model.parameters(), lr=LR)
-    for _ in range(STEPS):
-        loss = model(input_ids=ids, attention_mask=attention, labels=labels).loss
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
+    _, model, processor = build_tiny_model(path, list(text_corpus(train)) + [ANSWER] * 4, vocab_size=400,
+                                           return_objects=True, **PIXELS)
+    loss = memorise(model, processor, train, STEPS, "cpu", lr=LR)
+    assert loss < 0.05, f"the tiny model did not learn the answer (loss {loss:.3f})"
     model.save_pretrained(path, safe_serialization=True)
-    tok.save_pretrained(path)
-    return model.eval(), tok
+    return model.eval(), processor
 
 
 def _config(tmp: Path, model_path: Path):
@@ -111,7 +85,7 @@ def _config(tmp: Path, model_path: Path):
         cfg = compose("fire_vla", overrides=[
             f"data.train_files={tmp / 'train.parquet'}", f"data.val_files={tmp / 'val.parquet'}",
             "data.train_batch_size=2", "data.max_prompt_length=1024", f"data.max_response_length={RESPONSE_TOKENS}",
-            "data.filter_overlong_prompts=false", "data.dataloader_num_workers=0",
+            "data.dataloader_num_workers=0",
             f"actor_rollout_ref.model.path={model_path}",
             # no flash-attn on CPU, and sdpa cannot keep packed sequences apart: padded micro-batches
             "++actor_rollout_ref.model.override_config.attn_implementation=sdpa",
@@ -179,8 +153,8 @@ def verl_step(tmp_path_factory):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # tiny tensors: a second OpenMP thread only waits on a busy machine
     tmp = tmp_path_factory.mktemp("verl_flow")
-    prompts = _dataset(tmp)
-    model, tok = _memorising_model(tmp / "model", prompts)
+    train = _dataset(tmp)
+    model, processor = _memorising_model(tmp / "model", train)
     cfg = _config(tmp, tmp / "model")
 
     use_cpu_platform()
@@ -203,18 +177,25 @@ def verl_step(tmp_path_factory):
             trainer._init_dataloader()
             actor = ActorRolloutRefWorker(config=cfg.actor_rollout_ref, role="actor", distillation_config=cfg.distillation)
             actor.init_model()
+            actor_inputs = []   # what verl's FSDP engine hands the model, per micro-batch forward
+            actor.actor.engine.module.register_forward_pre_hook(
+                lambda module, args, kwargs: actor_inputs.append({k: v for k, v in kwargs.items()
+                                                                  if isinstance(v, torch.Tensor)}),
+                with_kwargs=True)
             trainer.actor_rollout_wg = InProcessWorkerGroup(actor)
             trainer.checkpoint_manager = NoWeightSync()
             trainer.distillation_config = omega_conf_to_dataclass(cfg.distillation)
             trainer.global_steps, trainer.curr_step_profile = 1, False
             trainer.on_init_end()
 
-            server = HFServer(model, RESPONSE_TOKENS, generation_eos_ids(tok))
+            server = HFServer(model, RESPONSE_TOKENS, generation_eos_ids(processor.tokenizer),
+                              image_processor=processor.image_processor)
             reward = loop.construct(RewardLoopWorker, cfg)
             trainer.reward_loop_manager = type("Rewards", (), {"reward_loop_worker_handles": [reward]})()
             worker = FireAgentLoopWorker(cfg, llm_client=server, teacher_client={"default": server},
                                          reward_loop_worker_handles=[InProcessHandle(reward)])
             trainer.agent_loop_manager = _AgentLoopManager(worker, loop)
+            trainer.actor_inputs = actor_inputs
             yield trainer
         finally:
             loop.stop()
@@ -225,19 +206,52 @@ def verl_step(tmp_path_factory):
 
 
 def test_one_fire_step_through_verls_data_flow(verl_step):
+    from transformers import Qwen2_5_VLProcessor
+
     from recipe.fire_vla.hosts.verl import FireReplayBuffer
 
     trainer = verl_step
+    # verl loaded the processor from the project's model dir as a vision-language one
+    assert type(trainer.processor) is Qwen2_5_VLProcessor
     # fire_sync is verl's synchronous trainer: sync buffer, whole-batch dataloader fetches
     assert trainer.trainer_mode == "sync" and type(trainer.replay_buffer) is FireReplayBuffer
     assert trainer.train_dataloader.batch_size == trainer.config.data.train_batch_size == 2
+    server = trainer.agent_loop_manager.worker.llm_client
+    server.requests.clear()
+    trainer.actor_inputs.clear()
     metrics, timing = {}, {}
     batch = trainer.step(metrics, timing)
     assert len(batch) == 4                                         # 2 prompts x rollout.n 2
     assert metrics["fire/psd_tokens"] > 0                          # ... some answer tokens are routed ...
     assert metrics["actor/fire_psd_tokens"] == metrics["fire/psd_tokens"]   # ... and the loss saw them all
     assert metrics["actor/fire_psd_loss"] > 0
+
+    # the rollouts and the teacher saw the image: the same expanded image tokens, the same one image
+    image_pad = trainer.processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
+    rollouts = [r for r in server.requests if r["kind"] == "rollout"]
+    teacher = [r for r in server.requests if r["kind"] == "teacher"]
+    assert len(rollouts) == len(teacher) == 4
+    for request in rollouts + teacher:
+        assert request["images"] == 1 and request["prompt_ids"].count(image_pad) > 0
+    assert {r["prompt_ids"].count(image_pad) for r in teacher} == {rollouts[0]["prompt_ids"].count(image_pad)}
+    # teacher rows: one per token of c^T + response (verl asserts it; checked here on what came back)
+    assert all(r["rows"] == len(r["prompt_ids"]) for r in teacher)
+    priv = trainer.processor.tokenizer.encode("<priv>", add_special_tokens=False)
+    assert all(_contains(r["prompt_ids"], priv) for r in teacher)
+    assert not any(_contains(r["prompt_ids"], priv) for r in rollouts)
+
+    # the actor's model got the image features and mrope position ids (text row + 3 rope rows)
+    assert trainer.actor_inputs, "the actor never ran its model"
+    for inputs in trainer.actor_inputs:
+        rows, positions = inputs["input_ids"].shape, inputs["position_ids"]
+        assert {"pixel_values", "image_grid_thw"} <= inputs.keys()
+        assert positions.shape in ((rows[0], 4, rows[1]), (4, rows[0], rows[1])), positions.shape
+        assert int((inputs["input_ids"] == image_pad).sum()) == int(inputs["image_grid_thw"].prod(-1).sum()) // 4
     tq.kv_clear(keys=batch.keys, partition_id=batch.partition_id)
+
+
+def _contains(ids: list[int], part: list[int]) -> bool:
+    return any(ids[i:i + len(part)] == part for i in range(len(ids) - len(part) + 1))
 
 
 def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
@@ -245,10 +259,12 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
     go on. The step raises the leak instead, without drawing new prompts."""
     from recipe.fire_vla.data import to_verl
 
+    import pyarrow.parquet as pq
+
     trainer = verl_step
-    rows = [{"data_source": "fire_vla", "prompt": [{"role": "user", "content": f"Drive. <priv>(1.00, 0.00)</priv> {i}"}],
-             "reward_model": {"style": "rule", "ground_truth": "[[1, 0], [2, 0], [3, 0], [4, 0], [5, 0], [6, 0]]"},
-             "extra_info": {"index": i}} for i in range(2)]
+    rows = pq.read_table(trainer.config.data.train_files).to_pylist()
+    for row in rows:   # the converter's rows (image and all), the hint leaked into the text
+        row["prompt"][0]["content"] += " <priv>(1.00, 0.00)</priv>"
     to_verl.write_parquet(rows, tmp_path / "leak.parquet")
     train_files = trainer.config.data.train_files
     trainer.config.data.train_files = str(tmp_path / "leak.parquet")
@@ -286,7 +302,8 @@ def test_a_rollout_error_stops_the_step_with_the_original_error(verl_step):
     server.generate = aborted_once
     try:
         with pytest.raises(RuntimeError, match=r"rollout failed for 1 prompt group.*ConnectionResetError: "
-                                               r"vLLM server aborted the request"):
+                                               r"vLLM server aborted the request "
+                                               r"\(raised at .*test_verl_flow.py:\d+, in aborted_once\)"):
             trainer.step({}, {})
     finally:
         server.generate = original

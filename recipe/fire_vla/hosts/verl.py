@@ -18,6 +18,7 @@ Composition only; the math lives in :mod:`fire_plugin.integrations.verl`.
 from __future__ import annotations
 
 import dataclasses
+import traceback
 from typing import Any, Sequence
 
 import ray
@@ -251,9 +252,36 @@ def teacher_prompt_ids(tokenizer, prompt_ids: Sequence[int], sample: dict, setti
     return privileged_teacher_prompt_text(tokenizer, prompt_ids, text, turn_end)
 
 
+def error_text(error: BaseException) -> str:
+    """The error's message and the line that raised it (a bare ``assert`` has no message)."""
+    frames = traceback.extract_tb(error.__traceback__)
+    at = f" (raised at {frames[-1].filename}:{frames[-1].lineno}, in {frames[-1].name})" if frames else ""
+    return f"{error}{at}"
+
+
+def load_images(messages) -> None:
+    """Decode every PIL image of chat ``messages`` now (``Image.load``), in place."""
+    for message in messages if isinstance(messages, (list, tuple)) else []:
+        content = message.get("content") if isinstance(message, dict) else None
+        for part in content if isinstance(content, list) else []:
+            image = part.get("image") if isinstance(part, dict) else None
+            if hasattr(image, "load"):
+                image.load()
+
+
 class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
-    """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``, and which
-    tags each rollout's error on its uid (:class:`FireReplayBuffer` stops the step with it)."""
+    """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``, which
+    tags each rollout's error on its uid (:class:`FireReplayBuffer` stops the step with it) and
+    decodes a prompt's images before its concurrent rollouts read them."""
+
+    async def _run_prompt(self, prompt: dict, *args, **kwargs) -> None:
+        # verl runs a prompt's rollout.n agent loops concurrently on the same messages, and each
+        # decodes their images in an executor thread (RLHFDataset.process_multi_modal_info). The
+        # dataset opens them lazily (Image.open on the parquet bytes), and PIL's lazy load is not
+        # thread-safe: two threads loading one PNG fail with a bare AssertionError (PngImagePlugin
+        # load_end), seen here on every step with n >= 2. Decoding them once, first, removes the race.
+        load_images(prompt.get("raw_prompt"))
+        return await super()._run_prompt(prompt, *args, **kwargs)
 
     async def _run_agent_loop(self, sampling_params, trajectory, *args, **kwargs):
         try:
@@ -261,7 +289,7 @@ class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
         except Exception as error:
             where = getattr(error, "fire_where", "rollout")
             await tq.async_kv_put(key=kwargs["uid"], partition_id="val" if trajectory.get("validate") else "train",
-                                  tag={ROLLOUT_ERROR_TAG: (type(error).__name__, str(error), where)})
+                                  tag={ROLLOUT_ERROR_TAG: (type(error).__name__, error_text(error), where)})
             raise
 
     async def _compute_teacher_logprobs(self, output, prompt_ids, response_ids, validate, sample_kwargs=None):
