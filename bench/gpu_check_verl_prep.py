@@ -1,11 +1,14 @@
 """Inputs of bench/gpu_check_verl.sh: the synthetic parquet and a tiny model that answers.
 
-``python bench/gpu_check_verl_prep.py --out DIR [--device cuda] [--steps 300]`` writes
+``python bench/gpu_check_verl_prep.py --out DIR [--device cuda] [--steps 300] [--lr 3e-3] [--rl-prompts 8]``
+writes
 
 * ``DIR/data``: a small synthetic dataset (records.jsonl, images, splits.json);
 * ``DIR/parquet/{train,val}.parquet``: it, converted by ``recipe.fire_vla.data.to_verl``;
 * ``DIR/model``: the tiny Qwen2.5-VL (head size 64, as vLLM needs) after ``--steps`` optimiser
-  steps on one fixed answer after every training prompt (image + text). A random model never
+  steps on one fixed answer after every training prompt (image + text), with bf16 rounding as
+  verl's bf16 rollout computes (memorised in fp32, the answer comes out garbled in bf16 and no
+  sample parses). A random model never
   writes ``<answer>``, and without parsed answers no group is routed and the PSD term is empty;
   the fixed answer scores differently against each prompt's future, so the lowest group is routed.
 
@@ -45,12 +48,28 @@ def memorise(model, processor, samples, steps: int, device: str, lr: float = 3e-
     labels[:, -len(target):] = inputs["input_ids"][:, -len(target):]
     model.to(device).train()
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
+    # verl's rollout computes in bf16, whose rounding garbles an answer memorised in fp32. Each
+    # linear layer's input and output are rounded to bf16 (the gradient passes straight through)
+    # and the weights kept on bf16's grid: bf16 numerics at fp32 speed (autocast to bf16 is 15x
+    # slower on a CPU without bf16 units).
+    hooks = [hook for module in model.modules() if isinstance(module, torch.nn.Linear)
+             for hook in (module.register_forward_pre_hook(lambda _, args: tuple(map(_bf16, args))),
+                          module.register_forward_hook(lambda _, args, out: _bf16(out)))]
     for _ in range(steps):
         loss = model(**inputs, labels=labels).loss
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-    return float(loss)
+        with torch.no_grad():
+            for param in model.parameters():
+                param.copy_(_bf16(param))
+    for hook in hooks:
+        hook.remove()
+    return float(loss.detach())
+
+
+def _bf16(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.to(torch.bfloat16).to(tensor.dtype)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -58,10 +77,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="cuda")
     p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--rl-prompts", type=int, default=8, help="training prompts (train.parquet rows)")
     args = p.parse_args(argv)
     out = Path(args.out)
     synthetic.main(["--out", str(out / "data"), "--scenes", "8", "--samples-per-scene", "4", "--eval-scenes", "1",
-                    "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", "8", "--num-rounds", "1"])
+                    "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", str(args.rl_prompts),
+                    "--num-rounds", "1"])
     counts = to_verl.convert(out / "data", out / "parquet", round_index=1, val_samples=4)
     records = {s.sample_id: s for s in load_records(str(out / "data/records.jsonl"))}
     manifest = SplitManifest.load(str(out / "data/splits.json"))
@@ -69,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
     _, model, processor = build_tiny_model(out / "model", list(text_corpus(records.values())) + [ANSWER] * 8,
                                            vocab_size=512, hidden=256, heads=4, kv_heads=2, vision_hidden=128,
                                            return_objects=True, **PIXELS)
-    loss = memorise(model, processor, train, args.steps, args.device)
+    loss = memorise(model, processor, train, args.steps, args.device, lr=args.lr)
     model.to("cpu").save_pretrained(out / "model", safe_serialization=True)
     summary = {"parquet": str(out / "parquet"), "model": str(out / "model"), "loss": round(loss, 4), **counts}
     print(json.dumps(summary))

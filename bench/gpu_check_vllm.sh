@@ -7,23 +7,18 @@
 #
 # The GPU machine reaches no package registry, and one call carries at most 64 MiB, so vLLM
 # travels in parts made here by bench/stage_vllm_wheels.sh: one `stage` call per part (carry
-# MANIFEST and that part), then `run` (carry MANIFEST). /tmp survives between calls only while
-# the machine stays warm (30 s after a call), so make the calls back to back. Where `import vllm`
-# already works, or pip reaches a registry, `run` alone is enough.
+# MANIFEST and that part), then `run` (carry MANIFEST); bench/staged_install.sh says how. Where
+# `import vllm` already works, or pip reaches a registry, `run` alone is enough.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python3}
-PARTS_HERE=.whl/vllm_parts
-PARTS=/tmp/vllm_parts
 SITE=/tmp/vllm_site
 LOG=${OUT:-/tmp}/gpu_check_vllm.log
 mode=${1:-run}
 
+source bench/staged_install.sh
 if [[ $mode == stage ]]; then
-    mkdir -p "$PARTS"
-    cp "$PARTS_HERE"/part_* "$PARTS_HERE"/MANIFEST "$PARTS" 2>/dev/null
-    echo "staged: $(cd "$PARTS" && ls part_* 2>/dev/null | tr '\n' ' ')"
-    echo "wanted: $(grep '^part_' "$PARTS/MANIFEST" | tr '\n' ' ')"
+    stage_part vllm
     exit 0
 fi
 [[ $mode == run ]] || { echo "usage: $0 stage|run"; exit 2; }
@@ -36,22 +31,12 @@ export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 VLLM_NO_USAGE_STATS=1 DO_NOT_TRAC
 "$PY" -c "import torch, transformers; print('INFO python', __import__('sys').version.split()[0], 'torch', torch.__version__, 'transformers', transformers.__version__)"
 
 if ! "$PY" -c "import vllm" 2>/dev/null; then
-    t0=$(date +%s)
-    [[ -f $PARTS_HERE/MANIFEST ]] && { mkdir -p "$PARTS"; cp "$PARTS_HERE"/MANIFEST "$PARTS_HERE"/part_* "$PARTS" 2>/dev/null; }
-    if [[ -f $PARTS/MANIFEST ]]; then
-        missing=$(cd "$PARTS" && for p in $(grep '^part_' MANIFEST); do [[ -f $p ]] || echo "$p"; done)
-        [[ -z $missing ]] || { echo "FAIL install: parts not staged: $missing (run 'stage' with each first)"; exit 1; }
-        (cd "$PARTS" && cat $(grep '^part_' MANIFEST) > /tmp/vllm_wheels.tar)
-        want=$(awk '/^sha256/ {print $2}' "$PARTS/MANIFEST")
-        [[ $(sha256sum /tmp/vllm_wheels.tar | cut -d' ' -f1) == "$want" ]] || { echo "FAIL install: tar checksum"; exit 1; }
-        rm -rf /tmp/vllm_wheels && mkdir -p /tmp/vllm_wheels && tar -C /tmp/vllm_wheels -xf /tmp/vllm_wheels.tar
-        "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" /tmp/vllm_wheels/wheels/*.whl \
-            || { echo "FAIL install: pip from staged wheels"; exit 1; }
+    if [[ -f .whl/vllm_parts/MANIFEST || -f /tmp/vllm_parts/MANIFEST ]]; then
+        install_staged vllm "$SITE" || exit 1
     else
         echo "INFO no staged wheels; trying the registry"
         "$PY" -m pip install -q --target "$SITE" "vllm==0.26.0" || { echo "FAIL install: no staged wheels and no registry"; exit 1; }
     fi
-    echo "TIME install $(( $(date +%s) - t0 ))"
 fi
 "$PY" -c "import vllm; from vllm import LLM, SamplingParams; print('INFO vllm', vllm.__version__)" \
     || { echo "FAIL import: vllm does not import (a missing dependency is named above)"; exit 1; }

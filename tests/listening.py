@@ -7,6 +7,7 @@ import ipaddress
 import os
 import re
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -98,15 +99,23 @@ def readme_components() -> dict[str, str]:
     return {name: where.strip() for name, where in rows}
 
 
-def watch_job(cmd, env) -> tuple[int, str, set[tuple[str, str, bool]]]:
+def watch_job(cmd, env, cwd=ROOT, timeout: float | None = None) -> tuple[int, str, set[tuple[str, str, bool]]]:
     """Run ``cmd`` and sample the listening sockets of its process tree until it exits:
-    ``(returncode, output, {(component, address, loopback)})``."""
-    job = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    seen: set = set()
-    while job.poll() is None:
-        seen |= _sockets_of(_descendants(job.pid), job.pid)
-        time.sleep(0.2)
-    return job.returncode, job.stdout.read(), seen
+    ``(returncode, output, {(component, address, loopback)})``. The output goes to a file while
+    it runs (a pipe read only at the end would fill and stall a talkative job)."""
+    with tempfile.TemporaryFile("w+") as output:
+        job = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=output, stderr=subprocess.STDOUT, text=True)
+        seen: set = set()
+        start = time.monotonic()
+        while job.poll() is None:
+            if timeout is not None and time.monotonic() - start > timeout:
+                job.kill()
+                job.wait()
+                break
+            seen |= _sockets_of(_descendants(job.pid), job.pid)
+            time.sleep(0.2)
+        output.seek(0)
+        return job.returncode, output.read(), seen
 
 
 def assert_loopback_or_documented(seen) -> None:

@@ -73,6 +73,44 @@ def test_example_config_composes_and_passes_the_fire_checks():
         check_fire_config(cfg)
 
 
+def test_the_start_up_check_covers_the_docs_table():
+    """Every row of docs/verl.md's config table is checked at start, all problems in one error."""
+    from hydra import compose, initialize_config_dir
+    pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
+    from recipe.fire_vla.hosts.verl import check_fire_config
+    with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
+        cfg = compose("fire_vla", overrides=[
+            "data.train_files=t.parquet", "data.val_files=v.parquet", "actor_rollout_ref.model.path=/ckpt/round0",
+            "reward.custom_reward_function.path=pkg://my_missing.rewards",
+            "distillation.distillation_loss.topk=0",
+            "distillation.teacher_models.teacher_model.model_path=/ckpt/other",
+            "distillation.teacher_models.teacher_model.inference.prompt_length=3100"])
+    with pytest.raises(ValueError) as error:
+        check_fire_config(cfg)
+    message = str(error.value)
+    for part in ("reward.custom_reward_function.path='pkg://my_missing.rewards' (cannot import my_missing.rewards",
+                 "distillation.distillation_loss.topk=0 (need a positive integer",
+                 "teacher_model.model_path='/ckpt/other' (need actor_rollout_ref.model.path='/ckpt/round0')",
+                 "teacher_model.inference.prompt_length=3100 (need >= actor_rollout_ref.rollout.prompt_length + "
+                 "128 = 3072 + 128"):
+        assert part in message, (part, message)
+    cfg.reward.custom_reward_function.path = "pkg://recipe.fire_vla.tasks.reaching"   # another task's reward
+    cfg.reward.custom_reward_function.name = "reaching_score"
+    assert "custom_reward_function" not in _problems(cfg)
+    cfg.reward.custom_reward_function.name = "score"
+    assert "reward.custom_reward_function.name='score' (no function 'score' in recipe.fire_vla.tasks.reaching)" \
+        in _problems(cfg)
+
+
+def _problems(cfg) -> str:
+    from recipe.fire_vla.hosts.verl import check_fire_config
+    try:
+        check_fire_config(cfg)
+    except ValueError as error:
+        return str(error)
+    return ""
+
+
 def test_a_missing_flash_attn_is_named_at_start():
     from hydra import compose, initialize_config_dir
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
@@ -103,8 +141,16 @@ def test_gpu_count_is_checked_before_anything_starts():
     check_gpu_count(cfg, available=5)
     with pytest.raises(ValueError, match="needs 5 GPUs .* the Ray cluster has 4"):
         check_gpu_count(cfg, available=4)
-    cfg.trainer.n_gpus_per_node = 3                         # a 4-GPU node: 3 + 1 (docs/verl.md, GPUs)
-    check_gpu_count(cfg, available=4)
+    # a 4-GPU node (docs/verl.md, GPUs): trainer 2 + teacher 1; verl's own check refuses 3 + 1,
+    # since the actor minibatch (8 prompts x 4 samples) does not split over 3 GPUs
+    from verl.trainer.ppo.utils import need_critic, need_reference_policy
+    from verl.utils.config import validate_config
+    cfg.trainer.n_gpus_per_node = 3
+    with pytest.raises((AssertionError, ValueError)):
+        validate_config(cfg, use_reference_policy=need_reference_policy(cfg), use_critic=need_critic(cfg))
+    cfg.trainer.n_gpus_per_node = 2
+    validate_config(cfg, use_reference_policy=need_reference_policy(cfg), use_critic=need_critic(cfg))
+    check_gpu_count(cfg, available=3)
 
 
 def test_gpu_check_overrides_fit_verls_schema():

@@ -18,6 +18,7 @@ Composition only; the math lives in :mod:`fire_plugin.integrations.verl`.
 from __future__ import annotations
 
 import dataclasses
+import os
 import traceback
 from typing import Any, Sequence
 
@@ -26,6 +27,7 @@ import torch
 import transfer_queue as tq
 from omegaconf import OmegaConf
 from tensordict import TensorDict
+from verl.experimental.agent_loop.agent_loop import AgentLoopWorker
 from verl.trainer.ppo.v1.agent_loop_tq import AgentLoopManagerTQ, AgentLoopWorkerTQ
 from verl.trainer.ppo.v1.replay_buffer import ReplayBuffer
 from verl.trainer.ppo.v1.trainer_base import TRAINER_REGISTRY, register_trainer
@@ -45,6 +47,11 @@ MANAGER_CLASS = f"{__name__}.FireAgentLoopManager"
 # Each rollout's error, tagged on its uid in TransferQueue: (error type, message, where)
 ROLLOUT_ERROR_TAG = "fire_rollout_error"
 TEACHER_INPUT = "privileged teacher input"
+REWARD_PATH, REWARD_NAME = "pkg://fire_plugin.integrations.verl", "compute_score"
+# teacher prompt tokens beyond the student's: "\n<priv>(x, y), ...</priv>" at two decimals is 89
+# tokens on Qwen2.5's vocabulary for six waypoints of two-digit metres, 96 with three digits
+# (Qwen splits digits one by one); 128 leaves room for a minus sign on every number
+PRIVILEGED_ROOM = 128
 
 
 def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Tensor]:
@@ -56,6 +63,29 @@ def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Te
         text, offsets = response_offsets(tokenizer, list(ids))
         masks.append(answer_token_mask(offsets, answer_span(text)))
     return masks
+
+
+def reward_function_problem(path, name) -> str | None:
+    """Why verl could not load ``reward.custom_reward_function`` (``path`` ``pkg://module`` or a
+    file, ``name`` a function in it), or None. FIRE's own is ``pkg://fire_plugin.integrations.verl``
+    / ``compute_score``; a task of its own names its module (README, "Add a task")."""
+    key = "reward.custom_reward_function"
+    if not path or not name:
+        return (f"{key}.path={path!r} / .name={name!r} (need a reward function, e.g. {REWARD_PATH!r} / "
+                f"{REWARD_NAME!r})")
+    if str(path).startswith("pkg://"):
+        import importlib
+
+        module_name = str(path)[len("pkg://"):]
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as error:
+            return f"{key}.path={path!r} (cannot import {module_name}: {error})"
+        if not callable(getattr(module, str(name), None)):
+            return f"{key}.name={name!r} (no function {name!r} in {module_name})"
+    elif not os.path.isfile(str(path)):
+        return f"{key}.path={path!r} (no such file)"
+    return None
 
 
 def check_fire_config(config) -> None:
@@ -76,6 +106,24 @@ def check_fire_config(config) -> None:
         "actor_rollout_ref.actor.fsdp_config.ulysses_sequence_parallel_size": 1,
     }
     problems = [f"{key}={get(key)!r} (need {want!r})" for key, want in need.items() if get(key) != want]
+    reward_problem = reward_function_problem(get("reward.custom_reward_function.path"),
+                                             get("reward.custom_reward_function.name"))
+    if reward_problem:
+        problems.append(reward_problem)
+    topk = get("distillation.distillation_loss.topk")
+    if not isinstance(topk, int) or isinstance(topk, bool) or topk < 1:
+        problems.append(f"distillation.distillation_loss.topk={topk!r} (need a positive integer; the paper uses 16)")
+    for name in get("distillation.teacher_models", {}) or {}:
+        key = f"distillation.teacher_models.{name}"
+        if get(f"{key}.model_path") != get("actor_rollout_ref.model.path"):
+            # the frozen teacher is the round's initial checkpoint (Eq. 9)
+            problems.append(f"{key}.model_path={get(f'{key}.model_path')!r} "
+                            f"(need actor_rollout_ref.model.path={get('actor_rollout_ref.model.path')!r})")
+        student, teacher_length = get("actor_rollout_ref.rollout.prompt_length"), get(f"{key}.inference.prompt_length")
+        if not isinstance(student, int) or not isinstance(teacher_length, int) or \
+                teacher_length < student + PRIVILEGED_ROOM:
+            problems.append(f"{key}.inference.prompt_length={teacher_length!r} (need >= actor_rollout_ref.rollout."
+                            f"prompt_length + {PRIVILEGED_ROOM} = {student!r} + {PRIVILEGED_ROOM}: room for <priv>...</priv>)")
     if get("actor_rollout_ref.actor.strategy") not in ("fsdp", "fsdp2"):
         # Megatron hands the logits processor vocab-sharded logits; Eq. 6 needs the full softmax
         problems.append(f"actor_rollout_ref.actor.strategy={get('actor_rollout_ref.actor.strategy')!r} "
@@ -273,6 +321,15 @@ class FireAgentLoopWorker(AgentLoopWorkerTQ.__ray_actor_class__):
     """verl's TransferQueue agent-loop worker whose teacher scores ``c^T + response``, which
     tags each rollout's error on its uid (:class:`FireReplayBuffer` stops the step with it) and
     decodes a prompt's images before its concurrent rollouts read them."""
+
+    def __init__(self, *args, **kwargs):
+        # AgentLoopWorkerTQ.__init__ itself, less its zero-argument super(): as a Ray actor this
+        # subclass of a @ray.remote class's original travels to its worker by value, and there
+        # the base's super() cell no longer matches the instance's class (TypeError: super(type,
+        # obj): obj must be an instance or subtype of type; seen in verl's main_ppo on CPU).
+        AgentLoopWorker.__init__(self, *args, **kwargs)
+        tq.init()
+        self.background_tasks = set()
 
     async def _run_prompt(self, prompt: dict, *args, **kwargs) -> None:
         # verl runs a prompt's rollout.n agent loops concurrently on the same messages, and each
