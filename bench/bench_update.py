@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from recipe.fire_vla.config import as_config, compose_config  # noqa: E402
 from recipe.fire_vla.pipeline import RunLayout, rl_job, run_sft_stage  # noqa: E402
+from recipe.fire_vla.tasks import make_task  # noqa: E402
 from recipe.fire_vla.engine.trainer import Trainer  # noqa: E402
 
 
@@ -38,9 +39,9 @@ def main() -> None:
                  f"trainer.world_size={args.world_size}", "trainer.save_every=0",
                  "algorithm.route_quantile=1.0", *overrides]
     cfg = as_config(compose_config(overrides))
-    layout = RunLayout(cfg.run_dir)
-    run_sft_stage(cfg, layout)
-    job = rl_job(cfg, layout)
+    layout, task = RunLayout(cfg.run_dir), make_task(cfg.task)
+    run_sft_stage(cfg, layout, task)
+    job = rl_job(cfg, layout, task)
     shutil.rmtree(job.out_dir, ignore_errors=True)      # always time fresh updates
     Trainer(cfg, job).run()
     rows = [json.loads(line) for line in (job.out_dir / "metrics.jsonl").read_text().splitlines()][1:]

@@ -47,7 +47,7 @@ def batches(cfg, job, count: int) -> list[list]:
 
     P, G = cfg.trainer.prompts_per_update, cfg.algorithm.group_size
     order = update_order(len(job.samples), P, count, job.shuffle_seed)
-    return [[job.build_messages(job.samples[i]) for i in row for _ in range(G)] for row in order]
+    return [[job.task.student_context(job.samples[i]) for i in row for _ in range(G)] for row in order]
 
 
 def run_arm(arm: str, args, overrides) -> dict:

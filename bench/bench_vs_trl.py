@@ -75,8 +75,9 @@ def bench_config(args, overrides, algorithm: str):
 
 def grpo_job(cfg):
     from recipe.fire_vla.pipeline import RunLayout, rl_job
+    from recipe.fire_vla.tasks import make_task
 
-    return rl_job(cfg, RunLayout(cfg.run_dir))
+    return rl_job(cfg, RunLayout(cfg.run_dir), make_task(cfg.task))
 
 
 # ---- the recipe arms ---------------------------------------------------------------------------
@@ -112,7 +113,7 @@ def trl_dataset(job, cfg):
     for i in order:
         sample = job.samples[i]
         prompt, images = [], []
-        for message in job.build_messages(sample):
+        for message in job.task.student_context(sample):
             content = message["content"]
             if not isinstance(content, str):
                 parts = []
@@ -156,7 +157,6 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     from trl import GRPOConfig, GRPOTrainer
 
     from fire_plugin.reward import REWARDS
-    from recipe.fire_vla.tasks import make_task
     from recipe.fire_vla.engine.model import load_model_and_processor
     from recipe.fire_vla.engine.sequences import vision_token_ids
 
@@ -170,7 +170,7 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     model, processor = load_model_and_processor(job.init_path, dtype=torch.float32,
                                                 max_pixels=cfg.model.max_pixels,
                                                 min_pixels=cfg.model.min_pixels)
-    score_fn = REWARDS.get(make_task(cfg.task).reward)
+    score_fn = REWARDS.get(job.task.reward)
     log = {"tokens": [], "valid": []}
 
     def fire_reward(prompts, completions, completion_ids, future, **kwargs):
@@ -201,7 +201,7 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     dataset, first = trl_dataset(job, cfg)
     trainer = GRPOTrainer(model=model, reward_funcs=fire_reward, args=config, train_dataset=dataset,
                           processing_class=processor, callbacks=[clock])
-    check_same_inputs(trainer, processor, dataset[0], job.build_messages(first))
+    check_same_inputs(trainer, processor, dataset[0], job.task.student_context(first))
     trainer.train()
     marks = clock.marks
     return {"update_s": [b - a for a, b in zip(marks, marks[1:])], "tokens": log["tokens"], "valid": log["valid"],
@@ -243,12 +243,13 @@ def span(values) -> str:
 def prepare_start(cfg) -> str:
     """Build (once per run dir) what both arms start from; returns a line saying what it is."""
     from recipe.fire_vla.pipeline import RunLayout, prepare_data, run_sft_stage
+    from recipe.fire_vla.tasks import make_task
 
-    layout = RunLayout(cfg.run_dir)
+    layout, task = RunLayout(cfg.run_dir), make_task(cfg.task)
     if cfg.init_checkpoint:
-        prepare_data(cfg, layout)
+        prepare_data(cfg, layout, task)
         return f"init_checkpoint {cfg.init_checkpoint}"
-    done = run_sft_stage(cfg, layout)   # data + base model + SFT; skipped when sft/done.json exists
+    done = run_sft_stage(cfg, layout, task)   # data + base model + SFT; skipped when sft/done.json exists
     check = done["held_out_t0.8"]
     return (f"SFT checkpoint {layout.sft / 'model'} ({done['steps']} steps, held-out format validity at "
             f"T=0.8: {check['valid_fraction']:.2f} of {check['n']})")

@@ -8,6 +8,8 @@ A host (our recipe, verl, any GRPO loop) composes FIRE-VLA from three injection 
 
 Each kind has a registry of factories, so config selects implementations by name
 (``task.reward=trajectory``, ``algorithm.advantage=fire_grpo``, ``algorithm.loss_terms=[psd]``).
+Advantage and loss-term factories take one argument, the :class:`~fire_plugin.settings.FireSettings`
+(the config's knobs under their config names); reward factories take the score function's name.
 Another task registers its own reward and keeps the rest.
 """
 
@@ -24,7 +26,7 @@ from .psd import capped_jsd, compact_from_topk, psd_loss
 from .registry import Registry
 from .reward import REWARDS
 from .router import route_unresolved
-from .settings import PAPER
+from .settings import PAPER, FireSettings
 
 
 # ---- 1. reward --------------------------------------------------------------------------------
@@ -77,14 +79,14 @@ class AdvantageHook(Protocol):
 
 
 class GRPOAdvantage:
-    """Standard GRPO (Eq. 2); routes nothing."""
+    """Standard GRPO (Eq. 2); routes nothing. Reads ``settings.adv_eps``."""
 
-    def __init__(self, eps: float = PAPER.adv_eps):
-        self.eps = eps
+    def __init__(self, settings: FireSettings = PAPER):
+        self.settings = settings
 
     def __call__(self, rewards, valid) -> AdvantageOutput:
         stats = group_stats(rewards, valid)
-        adv = grpo_advantages(rewards, eps=self.eps)
+        adv = grpo_advantages(rewards, eps=self.settings.adv_eps)
         return AdvantageOutput(adv, torch.zeros(len(stats), dtype=torch.bool), stats)
 
 
@@ -93,16 +95,13 @@ class FireAdvantage(GRPOAdvantage):
 
     Call it on the WHOLE global batch (all prompt groups of one update, gathered across
     ranks): the percentiles are batch statistics, never per device or micro-batch.
+    Reads ``settings.adv_eps``, ``route_quantile`` and ``route_min_valid``.
     """
-
-    def __init__(self, eps: float = PAPER.adv_eps, quantile: float = PAPER.route_quantile,
-                 min_valid: float = PAPER.route_min_valid):
-        super().__init__(eps)
-        self.quantile, self.min_valid = quantile, min_valid
 
     def __call__(self, rewards, valid) -> AdvantageOutput:
         out = super().__call__(rewards, valid)
-        out.routed = route_unresolved(out.stats, quantile=self.quantile, min_valid=self.min_valid)
+        out.routed = route_unresolved(out.stats, quantile=self.settings.route_quantile,
+                                      min_valid=self.settings.route_min_valid)
         return out
 
 
@@ -124,13 +123,14 @@ class PSDLossTerm:
     teacher's saved top-k ids/log-probs for exactly those positions (``teacher_ids``,
     ``teacher_logprobs`` [n, k]), ``answer_mask [B, T]``, ``routed [B]``, ``group_ids [B]``,
     ``psd_normalizer`` (D_B over the whole actor minibatch) and ``any_routed`` (D_B > 0).
+    Reads ``settings.psd_lambda``, ``jsd_beta`` and ``jsd_cap``.
     """
 
     requires = ("teacher_ids", "teacher_logprobs", "answer_mask", "routed", "group_ids",
                 "psd_normalizer", "any_routed")
 
-    def __init__(self, lam: float = PAPER.psd_lambda, beta: float = PAPER.jsd_beta, cap: float = PAPER.jsd_cap):
-        self.lam, self.beta, self.cap = lam, beta, cap
+    def __init__(self, settings: FireSettings = PAPER):
+        self.settings = settings
 
     def __call__(self, policy_loss, answer_logits, batch) -> tuple[torch.Tensor, dict]:
         mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None]
@@ -151,7 +151,7 @@ class PSDLossTerm:
                          teacher_logprobs: torch.Tensor) -> torch.Tensor:
         """Eq. 6 per token: capped JSD ``[n]`` between the student rows and the teacher's top-k."""
         p_s, p_t = compact_from_topk(answer_logits, teacher_ids, teacher_logprobs)
-        return capped_jsd(p_s, p_t, beta=self.beta, cap=self.cap)
+        return capped_jsd(p_s, p_t, beta=self.settings.jsd_beta, cap=self.settings.jsd_cap)
 
     def aggregate(self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: Mapping[str, Any],
                   scale: float = 1.0) -> tuple[torch.Tensor, dict]:
@@ -163,9 +163,9 @@ class PSDLossTerm:
         mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None].to(batch["answer_mask"].device)
         psd = psd_loss(token_div, batch["answer_mask"], batch["group_ids"], batch["routed"],
                        normalizer=batch["psd_normalizer"])
-        loss = hybrid_loss(policy_loss, psd * scale, lam=self.lam, any_routed=bool(batch["any_routed"]))
+        loss = hybrid_loss(policy_loss, psd * scale, lam=self.settings.psd_lambda, any_routed=bool(batch["any_routed"]))
         n = int(mask.sum())
-        capped = float((token_div.detach()[mask] >= self.cap).float().mean()) if n else 0.0
+        capped = float((token_div.detach()[mask] >= self.settings.jsd_cap).float().mean()) if n else 0.0
         return loss, {"psd_loss": float(psd.detach()), "psd_tokens": n, "psd_capped_fraction": capped}
 
 

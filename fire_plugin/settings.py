@@ -8,7 +8,8 @@ Every host reads them under these names: the recipe as ``algorithm.<name>``, ver
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,13 @@ class FireSettings:
         check_range("jsd_cap", self.jsd_cap, 0.0, open_low=True)
         check_range("psd_lambda", self.psd_lambda, 0.0)
         check_range("adv_eps", self.adv_eps, 0.0)
+
+    @classmethod
+    def of(cls, section: Any) -> "FireSettings":
+        """The knobs a config section holds under their own names (attributes or a mapping; other
+        keys of the section are not read), e.g. the recipe's ``algorithm``."""
+        get = section.__getitem__ if isinstance(section, Mapping) else section.__getattribute__
+        return cls(**{f.name: get(f.name) for f in fields(cls)})
 
 
 def check_range(name: str, value, low=None, high=None, *, integer: bool = False,

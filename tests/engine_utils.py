@@ -50,6 +50,16 @@ def target(s) -> str:
     return f"keep lane. {format_answer(s.future)}"
 
 
+def fake_task():
+    """The driving task with these fake samples' prompts and targets."""
+    import dataclasses
+
+    from recipe.fire_vla.tasks import make_task
+
+    return dataclasses.replace(make_task(), student_context=build_messages, sft_target=target, text_corpus=corpus,
+                               teacher_context=lambda s, messages: build_teacher_messages(messages, s))
+
+
 def corpus(samples):
     return [prompt_text(s) + " " + target(s) for s in samples] * 3
 

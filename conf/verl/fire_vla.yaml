@@ -5,7 +5,8 @@
 #     actor_rollout_ref.model.path=<merged round k-1> trainer.experiment_name=round<k>
 # GPUs: trainer.n_gpus_per_node x nnodes + distillation.n_gpus_per_node x nnodes = 4 + 1 = 5 (verl
 # keeps the teacher in its own pool); the fire_sync trainer checks this against the Ray cluster first.
-# Paper defaults (Sec. 4, App. B); everything not set here is verl's default.
+# Paper defaults (Sec. 4, App. B), each the same as the recipe schema's (fire_plugin/settings.py,
+# recipe/fire_vla/config.py; tests/entry/test_config.py checks every one); the rest is verl's default.
 
 hydra:
   searchpath:

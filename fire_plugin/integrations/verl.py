@@ -160,9 +160,7 @@ def compute_fire_grpo_advantage(token_level_rewards: torch.Tensor, response_mask
     rows = _group_rows(index, response_mask.sum(dim=-1) > 0)
     scores = token_level_rewards.detach().sum(dim=-1).to(torch.float64).cpu()
     rewards = scores[rows]
-    out = FireAdvantage(eps=settings.adv_eps, quantile=settings.route_quantile,
-                        min_valid=settings.route_min_valid)(
-        rewards, rewards > 0)
+    out = FireAdvantage(settings)(rewards, rewards > 0)
     batch = token_level_rewards.shape[0]
     advantage = torch.zeros(batch, dtype=torch.float64)
     advantage[rows.flatten()] = out.advantages.flatten()
@@ -253,10 +251,9 @@ class FireActorLoss:
     gradients over DP ranks; the micro-batch losses then add up to Eq. 7 over all ranks.
     """
 
-    def __init__(self, actor_config: Any, lam: float = settings.PAPER.psd_lambda,
-                 beta: float = settings.PAPER.jsd_beta, cap: float = settings.PAPER.jsd_cap):
+    def __init__(self, actor_config: Any, fire: settings.FireSettings = settings.PAPER):
         self.actor_config = actor_config
-        self.term = PSDLossTerm(lam=lam, beta=beta, cap=cap)
+        self.term = PSDLossTerm(fire)
 
     def __call__(self, model_output: dict | None = None, data=None, dp_group=None,
                  student_logits: torch.Tensor | None = None, data_format: str = "thd"):

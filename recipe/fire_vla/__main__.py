@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import hydra
 from omegaconf import DictConfig
@@ -19,15 +20,19 @@ register_configs()
 
 def run(cfg: DictConfig) -> dict:
     from .engine.trainer import Trainer
-    from .pipeline import RunLayout, rl_job, run_sft_stage
+    from .pipeline import RunLayout, prepare_data, rl_job, run_sft_stage, starts_from_missing_sft
+    from .tasks import make_task
 
     c = as_config(cfg)
-    layout = RunLayout(c.run_dir)
+    layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch
+    data = prepare_data(c, layout, task)
     if c.stage == "sft":
-        return run_sft_stage(c, layout)   # each job writes its config.json when it starts training
-    if c.stage != "rl":
-        raise ValueError(f"stage: expected 'sft' or 'rl', got {c.stage!r}")
-    return Trainer(c, rl_job(c, layout)).run()
+        return run_sft_stage(c, layout, task, data)   # each stage writes its config.json when it starts training
+    if starts_from_missing_sft(c, layout):
+        # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
+        print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
+        run_sft_stage(replace(c, stage="sft"), layout, task, data)
+    return Trainer(c, rl_job(c, layout, task, data)).run()
 
 
 @hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)

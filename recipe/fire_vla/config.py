@@ -1,7 +1,9 @@
 """Structured configs: every paper knob is a typed key with the paper's default.
 
 Registered in Hydra's ConfigStore as ``fire_vla_schema``; ``conf/fire_vla.yaml`` extends it,
-so an unknown key or a wrong type fails at start-up with one message naming the key.
+so an unknown key or a wrong type fails at start-up with one message naming the key. Each numeric
+knob's allowed range sits beside its default (:func:`knob`), each closed set of values beside its
+field (:func:`choice`); ``validation.py`` checks them all at the entry, before any worker starts.
 Defaults follow the paper (Sec. 4.1, App. B); the CPU demo overrides sizes through
 ``preset=demo`` (the default) and ``preset=paper`` restores the paper's scale.
 """
@@ -19,23 +21,40 @@ from omegaconf import DictConfig, OmegaConf
 from fire_plugin.settings import PAPER
 
 
+def knob(default, low=None, high=None, *, open_low: bool = False, open_high: bool = False):
+    """A numeric field with its allowed range: ``[low, high]`` (``None``: unbounded; ``open_*``
+    excludes the end). An int default makes it an integer knob; a list default is checked per item."""
+    sample = default[0] if isinstance(default, list) else default
+    options = {"integer": isinstance(sample, int) and not isinstance(sample, bool),
+               "open_low": open_low, "open_high": open_high}
+    bounds = (low, high, {k: v for k, v in options.items() if v})   # check_range's arguments
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"range": bounds, "each": True})
+    return field(default=default, metadata={"range": bounds})
+
+
+def choice(default: str, *others: str):
+    """A string field that takes one of a closed set of values, the first being the default."""
+    return field(default=default, metadata={"choices": (default, *others)})
+
+
 @dataclass
 class ModelConfig:
     name: str = "tiny"
     # HF directory SFT starts from (the base model). Empty for `tiny`: built (offline, random)
     # under the run dir. RL jobs start from `init_checkpoint` or the run dir's convention instead.
     path: str = ""
-    max_pixels: int = 196_608           # App. B: images contain at most 196,608 pixels
-    min_pixels: int = 3_136
+    max_pixels: int = knob(196_608, 1)  # App. B: images contain at most 196,608 pixels
+    min_pixels: int = knob(3_136, 1)
     # Only used when building the tiny random model.
-    tiny_hidden: int = 128
-    tiny_layers: int = 2
-    tiny_heads: int = 4
-    tiny_kv_heads: int = 2
-    tiny_vision_depth: int = 2
-    tiny_vision_hidden: int = 64
-    tiny_vocab_size: int = 1024
-    seed: int = 0
+    tiny_hidden: int = knob(128, 1)
+    tiny_layers: int = knob(2, 1)
+    tiny_heads: int = knob(4, 1)
+    tiny_kv_heads: int = knob(2, 1)
+    tiny_vision_depth: int = knob(2, 1)
+    tiny_vision_hidden: int = knob(64, 1)
+    tiny_vocab_size: int = knob(1024, 1)
+    seed: int = knob(0, 0)
 
 
 @dataclass
@@ -43,15 +62,15 @@ class DataConfig:
     name: str = "synthetic"
     root: str = ""                      # dataset dir (records.jsonl + splits.json); synthetic: generated
     image_root: str = ""                # where record image paths are relative to (default: root)
-    num_scenes: int = 40                # synthetic generator size
-    samples_per_scene: int = 12
-    image_size: int = 112               # square, a multiple of 28 (patch 14 x merge 2)
-    rl_prompts: int = 1200              # App. B: 1,200 prompts, seed 42
-    calib_samples: int = 256            # Sec. 3.2: 256 samples from 37 scenes
-    calib_scenes: int = 37
-    eval_scenes: int = 150
-    split_seed: int = 42                # seed of the scene-disjoint splits of a generated dataset
-    max_prompt_tokens: int = 3072
+    num_scenes: int = knob(40, 1)       # synthetic generator size
+    samples_per_scene: int = knob(12, 1)
+    image_size: int = knob(112, 28)     # square, a multiple of 28 (patch 14 x merge 2)
+    rl_prompts: int = knob(1200, 1)     # App. B: 1,200 prompts, seed 42
+    calib_samples: int = knob(256, 1)   # Sec. 3.2: 256 samples from 37 scenes
+    calib_scenes: int = knob(37, 1)
+    eval_scenes: int = knob(150, 1)
+    split_seed: int = knob(42, 0)       # seed of the scene-disjoint splits of a generated dataset
+    max_prompt_tokens: int = knob(3072, 1)
 
 
 @dataclass
@@ -61,21 +80,22 @@ class TaskConfig:
     (dataset, prompts); everything downstream of the answer text reads only these settings."""
     name: str = "driving"
     reward: str = "trajectory"          # name in fire_plugin.reward.REWARDS (the reward hook's score function)
-    num_points: int = 6                 # waypoints per answer
-    dim: int = 2                        # coordinates per waypoint
+    num_points: int = knob(6, 1)        # waypoints per answer
+    dim: int = knob(2, 1)               # coordinates per waypoint
     # metric name -> waypoint index: L2@<name> is the error AT that waypoint (driving: {1s: 1, 2s: 3,
     # 3s: 5}). Empty here because Hydra merges dicts key by key: each conf/task/*.yaml sets its own.
     horizons: dict = field(default_factory=dict)
-    severe_threshold: float = 10.0      # "Any > X m" severe-error rate; also scales the qualitative criteria
-    winsor_caps: list = field(default_factory=lambda: [3.0, 5.0, 10.0, 20.0])  # App. E caps (m)
+    # "Any > X m" severe-error rate; also scales the qualitative criteria
+    severe_threshold: float = knob(10.0, 0.0, open_low=True)
+    winsor_caps: list = knob([3.0, 5.0, 10.0, 20.0], 0.0, open_low=True)   # App. E caps (m), each
 
 
 @dataclass
 class AlgorithmConfig:
-    name: str = "fire"                  # fire | grpo
+    name: str = choice("fire", "grpo")
     advantage: str = "fire_grpo"        # name in fire_plugin.hooks.ADVANTAGES
     loss_terms: list = field(default_factory=lambda: ["psd"])
-    group_size: int = 4                 # G
+    group_size: int = knob(4, 2)        # G (G=1 has no group baseline: every advantage is 0)
     # FIRE's knobs: names and paper defaults from fire_plugin.settings (the verl host reads the
     # same names under algorithm.fire.<name>).
     adv_eps: float = PAPER.adv_eps
@@ -85,49 +105,50 @@ class AlgorithmConfig:
     jsd_beta: float = PAPER.jsd_beta
     jsd_cap: float = PAPER.jsd_cap
     psd_lambda: float = PAPER.psd_lambda
-    clip_ratio: float = 0.2
-    kl_coef: float = 0.0                # GRPO KL penalty disabled (App. B)
+    clip_ratio: float = knob(0.2, 0.0, open_low=True)
+    kl_coef: float = knob(0.0, 0.0)     # GRPO KL penalty disabled (App. B)
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 5e-7
-    weight_decay: float = 1e-2
-    warmup_ratio: float = 0.05
-    grad_clip: float = 1.0
-    betas: list = field(default_factory=lambda: [0.9, 0.999])
-    schedule: str = "constant"          # constant | cosine, after linear warm-up
+    lr: float = knob(5e-7, 0.0, open_low=True)
+    weight_decay: float = knob(1e-2, 0.0)
+    warmup_ratio: float = knob(0.05, 0.0, 1.0)
+    grad_clip: float = knob(1.0, 0.0, open_low=True)
+    betas: list = knob([0.9, 0.999], 0.0, 1.0, open_high=True)   # each
+    schedule: str = choice("constant", "cosine")   # after linear warm-up
 
 
 @dataclass
 class RolloutConfig:
-    backend: str = "hf"                 # hf | vllm (docs/vllm.md; trainer.world_size=1 only)
-    gpu_memory_utilization: float = 0.4  # vllm: GPU share for its weights + KV cache (the actor keeps the rest)
+    backend: str = choice("hf", "vllm")    # vllm: docs/vllm.md; trainer.world_size=1 only
+    # vllm: GPU share for its weights + KV cache (the actor keeps the rest)
+    gpu_memory_utilization: float = knob(0.4, 0.0, 1.0, open_low=True)
     enforce_eager: bool = False         # vllm: skip CUDA graphs / compilation (faster start, slower decode)
-    temperature: float = 1.0            # training rollouts
-    top_p: float = 1.0
-    max_response_tokens: int = 384
+    temperature: float = knob(1.0, 0.0, open_low=True)   # training rollouts; the update divides logits by it
+    top_p: float = knob(1.0, 0.0, 1.0, open_low=True)
+    max_response_tokens: int = knob(384, 1)
     # Responses per generate call on one rank; 0 = all of the rank's prompts x G in one call (the
     # fastest on CPU and on a GPU with room for them; lower it when the KV cache does not fit, to a
     # multiple of algorithm.group_size so that each group still shares one prompt forward).
-    batch_size: int = 0
-    eval_single_temperature: float = 0.2
-    eval_group_temperature: float = 0.8
-    eval_group_size: int = 4
+    batch_size: int = knob(0, 0)
+    eval_single_temperature: float = knob(0.2, 0.0)   # 0 = greedy
+    eval_group_temperature: float = knob(0.8, 0.0)
+    eval_group_size: int = knob(4, 1)
 
 
 @dataclass
 class TrainerConfig:
-    prompts_per_update: int = 8         # global batch: 8 prompt groups
-    updates: int = 0                    # 0 = one epoch over the round's prompts (75 at paper scale)
-    micro_batch_size: int = 4           # responses per forward/backward
-    world_size: int = 1                 # actor ranks (FSDP2)
-    save_every: int = 25
-    keep_checkpoints: int = 2
+    prompts_per_update: int = knob(8, 1)   # global batch: 8 prompt groups
+    updates: int = knob(0, 0)           # 0 = one epoch over the round's prompts (75 at paper scale)
+    micro_batch_size: int = knob(4, 1)  # responses per forward/backward
+    world_size: int = knob(1, 1)        # actor ranks (FSDP2)
+    save_every: int = knob(25, 0)       # 0 = only at the end
+    keep_checkpoints: int = knob(2, 1)
     resume: str = "auto"                # auto | never | <checkpoint dir>
-    seed: int = 42
-    device: str = "auto"                # auto | cpu | cuda
-    object_store_mb: int = 256
+    seed: int = knob(42, 0)
+    device: str = choice("auto", "cpu", "cuda")
+    object_store_mb: int = knob(256, 64)
     # Empty: a private single-node Ray cluster on loopback, shut down with the job. "auto" or
     # "HOST:PORT": join that running cluster (its token must be readable here; README, "Ray and security").
     ray_address: str = ""
@@ -135,17 +156,17 @@ class TrainerConfig:
 
 @dataclass
 class SFTConfig:
-    epochs: int = 3
-    lr: float = 1e-5
-    batch_size: int = 8
-    max_steps: int = 0                  # 0 = epochs decide
-    eval_samples: int = 32
+    epochs: int = knob(3, 1)
+    lr: float = knob(1e-5, 0.0, open_low=True)
+    batch_size: int = knob(8, 1)
+    max_steps: int = knob(0, 0)         # 0 = epochs decide
+    eval_samples: int = knob(32, 0)
 
 
 @dataclass
 class FireVLAConfig:
     run_dir: str = "runs/default"
-    stage: str = "rl"                   # rl | sft
+    stage: str = choice("rl", "sft")
     task: TaskConfig = field(default_factory=TaskConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -157,7 +178,7 @@ class FireVLAConfig:
     # Self-evolution rounds (Sec. 3.5). A round job is launched with `+round=k`, which adds the
     # key `round` (it is deliberately absent here: Hydra's `+` only appends absent keys, and a
     # config group cannot have numeric option names). Read it with `round_index(cfg)`.
-    rounds: int = 2
+    rounds: int = knob(2, 1)
     # HF directory this RL job starts from (FIRE-VLA's teacher is frozen from it too), e.g. an SFT
     # checkpoint made elsewhere. Empty: the run dir's convention, RUN/sft/model for GRPO and round 1
     # (made by the SFT stage if missing) and round k-1's merged RUN/fire/round{k-1}/model for round k.

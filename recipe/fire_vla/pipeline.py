@@ -12,14 +12,12 @@ Everything a run writes lives under ``run_dir``::
 
 from __future__ import annotations
 
-import json
-from functools import partial
 from pathlib import Path
 
-from .config import JobConfig, round_index
+from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
-from .tasks import Task, make_task
+from .tasks import Task
 from .engine.schedule import derive_seed
 from .engine.trainer import Job
 
@@ -42,19 +40,14 @@ class RunLayout:
         return job_dir / "model"
 
 
-def task_of(cfg: JobConfig) -> Task:
-    """The run's task (``task=...``): its dataset, prompts and answer settings."""
-    return make_task(cfg.task)
-
-
-def prepare_data(cfg: JobConfig, layout: RunLayout):
+def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
     """``(records by id, manifest)`` from a dataset dir (records.jsonl + splits.json).
 
     ``data.name=synthetic`` generates the task's synthetic dataset under the run dir on first use;
     ``data.name=nuscenes`` reads the dir written by ``python -m recipe.fire_vla.data.nuscenes``
     (``data.root``) with images under the nuScenes dataroot (``data.image_root``).
     """
-    d, task = cfg.data, task_of(cfg)
+    d = cfg.data
     root = Path(d.root) if d.root else layout.data
     if not (root / "records.jsonl").exists():
         if d.name != "synthetic":
@@ -68,7 +61,7 @@ def prepare_data(cfg: JobConfig, layout: RunLayout):
     return {r.sample_id: r for r in records}, manifest
 
 
-def prepare_base_model(cfg: JobConfig, layout: RunLayout, records: dict) -> str:
+def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: dict) -> str:
     """HF dir of the model SFT starts from: ``model.path``, or the tiny random model built here."""
     m = cfg.model
     if m.path:
@@ -78,7 +71,7 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, records: dict) -> str:
     if not (layout.base_model / "config.json").exists():
         from .engine.tiny_model import build_tiny_model
 
-        build_tiny_model(layout.base_model, task_of(cfg).text_corpus(records.values()), seed=m.seed,
+        build_tiny_model(layout.base_model, task.text_corpus(records.values()), seed=m.seed,
                          vocab_size=m.tiny_vocab_size, hidden=m.tiny_hidden, layers=m.tiny_layers,
                          heads=m.tiny_heads, kv_heads=m.tiny_kv_heads, vision_depth=m.tiny_vision_depth,
                          vision_hidden=m.tiny_vision_hidden, max_pixels=m.max_pixels,
@@ -86,15 +79,15 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, records: dict) -> str:
     return str(layout.base_model)
 
 
-def run_sft_stage(cfg: JobConfig, layout: RunLayout) -> dict:
+def run_sft_stage(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = None) -> dict:
+    """The SFT stage on ``data`` (:func:`prepare_data`'s pair; prepared here when not given)."""
     from .engine.sft import run_sft
 
-    records, manifest = prepare_data(cfg, layout)
-    base = prepare_base_model(cfg, layout, records)
+    records, manifest = data or prepare_data(cfg, layout, task)
+    base = prepare_base_model(cfg, layout, task, records)
     train = [records[i] for i in manifest.samples("sft_train")]
     held_out = [records[i] for i in manifest.samples("calibration")]
-    task = task_of(cfg)
-    return run_sft(cfg, base, layout.sft, train, held_out, task.student_context, task.sft_target)
+    return run_sft(cfg, task, base, layout.sft, train, held_out)
 
 
 def _given_start(cfg: JobConfig) -> str | None:
@@ -105,52 +98,51 @@ def _given_start(cfg: JobConfig) -> str | None:
     return given or None
 
 
+def starts_from_missing_sft(cfg: JobConfig, layout: RunLayout) -> bool:
+    """Whether this RL job starts from the run's SFT checkpoint (GRPO or round 1 without
+    ``init_checkpoint``) and that checkpoint is not there yet: the entry then runs the SFT stage first."""
+    from_sft = cfg.algorithm.name == "grpo" or cfg.round <= 1
+    return from_sft and not cfg.init_checkpoint and not (layout.merged(layout.sft) / "config.json").exists()
+
+
 def _sft_model(cfg: JobConfig, layout: RunLayout) -> str:
+    """The common initial checkpoint: ``init_checkpoint``, else the run's SFT stage output, which
+    must exist (the SFT stage is its own stage, run first by the entry, ``__main__.run``)."""
     given = _given_start(cfg)
     if given:
         return given
     path = layout.merged(layout.sft)
     if not (path / "config.json").exists():
-        # Both methods start from this one checkpoint; make it on first use (as `stage=sft` does).
-        print(f"no SFT checkpoint at {path}: running the SFT stage first", flush=True)
-        run_sft_stage(cfg, layout)
+        raise FileNotFoundError(f"no SFT checkpoint at {path}: run `python -m recipe.fire_vla stage=sft "
+                                f"run_dir={cfg.run_dir}` first (with this job's task, data and model overrides), "
+                                "or name a start with init_checkpoint=DIR")
     return str(path)
 
 
-def rl_job(cfg: JobConfig, layout: RunLayout) -> Job:
+def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = None) -> Job:
     """The GRPO baseline (all RL prompts, one shuffle) or FIRE-VLA round k (its prompt subset,
-    starting from round k-1's merged weights with a teacher frozen from the same weights)."""
-    records, manifest = prepare_data(cfg, layout)
-    task = task_of(cfg)
-    teacher = partial(_teacher_builder, task.teacher_context)
-    alg = cfg.algorithm.name
-    seed = cfg.trainer.seed
-    if alg == "grpo":
+    starting from round k-1's merged weights with a teacher frozen from the same weights), on
+    ``data`` (:func:`prepare_data`'s pair; prepared here when not given)."""
+    k = cfg.round or (1 if cfg.algorithm.name == "fire" else 0)
+    if cfg.algorithm.name == "grpo":
         if cfg.round:
             raise ValueError("algorithm=grpo runs continuously; drop `+round=` (App. B: one 150-update run)")
-        ids = manifest.samples("rl_prompts")
-        return Job("grpo", layout.grpo, [records[i] for i in ids], _sft_model(cfg, layout), None, seed,
-                   task.student_context, teacher, {"algorithm": "grpo", "task": task.name}, task.sft_target)
-    if alg != "fire":
-        raise ValueError(f"algorithm.name: expected 'fire' or 'grpo', got {alg!r}")
-    k = round_index(cfg) or 1
-    ids = round_prompts(manifest, k, cfg.rounds)
-    if k == 1:
+        init = _sft_model(cfg, layout)
+    elif k == 1:
         init = _sft_model(cfg, layout)
     else:
         init = _given_start(cfg) or str(layout.merged(layout.fire_round(k - 1)))
         if not (Path(init) / "config.json").exists():
             raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
                                     f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)")
+    records, manifest = data or prepare_data(cfg, layout, task)
+    if cfg.algorithm.name == "grpo":
+        ids = manifest.samples("rl_prompts")
+        return Job(name="grpo", out_dir=layout.grpo, task=task, samples=[records[i] for i in ids],
+                   init_path=init, teacher_path=None, shuffle_seed=cfg.trainer.seed,
+                   provenance={"algorithm": "grpo", "task": task.name})
     # Round-start teacher: the frozen copy of the same weights the student starts from.
-    return Job(f"fire/round{k}", layout.fire_round(k), [records[i] for i in ids], init, init,
-               derive_seed(seed, offset=k),
-               task.student_context, teacher, {"algorithm": "fire", "round": k, "task": task.name}, task.sft_target)
-
-
-def _teacher_builder(teacher_context, student_messages, sample):
-    return teacher_context(sample, student_messages)
-
-
-def read_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text())
+    ids = round_prompts(manifest, k, cfg.rounds)
+    return Job(name=f"fire/round{k}", out_dir=layout.fire_round(k), task=task, samples=[records[i] for i in ids],
+               init_path=init, teacher_path=init, shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
+               provenance={"algorithm": "fire", "round": k, "task": task.name})

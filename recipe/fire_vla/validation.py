@@ -1,82 +1,38 @@
 """One validation pass over a composed config, at the entry, before any data, model or Ray work.
 
 Hydra's structured schema already refuses unknown keys and wrong types; this pass refuses values
-outside their ranges, with one ``ValueError`` naming the key and the allowed range. Every numeric
-knob of the schema (``config.py``) has a row in :data:`RANGES`; the FIRE knobs are checked by
-:class:`fire_plugin.settings.FireSettings` itself, under the same names.
+outside their ranges, with one ``ValueError`` naming the key and the allowed range. The ranges and
+choices are written beside their fields in ``config.py`` (:func:`~recipe.fire_vla.config.knob`,
+:func:`~recipe.fire_vla.config.choice`) and read from there; the FIRE knobs are checked by
+:class:`fire_plugin.settings.FireSettings` itself, under the same names. Checks across fields follow.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import fields, is_dataclass
 
 from fire_plugin.settings import FireSettings, check_range
 
-INT, OPEN_LOW = {"integer": True}, {"open_low": True}
+from .config import FireVLAConfig
 
-#: key -> (low, high, options of :func:`fire_plugin.settings.check_range`); None = unbounded.
-RANGES: dict[str, tuple] = {
-    "model.max_pixels": (1, None, INT),
-    "model.min_pixels": (1, None, INT),
-    "model.tiny_hidden": (1, None, INT),
-    "model.tiny_layers": (1, None, INT),
-    "model.tiny_heads": (1, None, INT),
-    "model.tiny_kv_heads": (1, None, INT),
-    "model.tiny_vision_depth": (1, None, INT),
-    "model.tiny_vision_hidden": (1, None, INT),
-    "model.tiny_vocab_size": (1, None, INT),
-    "model.seed": (0, None, INT),
-    "data.num_scenes": (1, None, INT),
-    "data.samples_per_scene": (1, None, INT),
-    "data.image_size": (28, None, INT),
-    "data.rl_prompts": (1, None, INT),
-    "data.calib_samples": (1, None, INT),
-    "data.calib_scenes": (1, None, INT),
-    "data.eval_scenes": (1, None, INT),
-    "data.split_seed": (0, None, INT),
-    "data.max_prompt_tokens": (1, None, INT),
-    "task.num_points": (1, None, INT),
-    "task.dim": (1, None, INT),
-    "task.severe_threshold": (0.0, None, OPEN_LOW),
-    "algorithm.group_size": (2, None, INT),       # G=1 has no group baseline: every advantage is 0
-    "algorithm.clip_ratio": (0.0, None, OPEN_LOW),
-    "algorithm.kl_coef": (0.0, None, {}),
-    "optim.lr": (0.0, None, OPEN_LOW),
-    "optim.weight_decay": (0.0, None, {}),
-    "optim.warmup_ratio": (0.0, 1.0, {}),
-    "optim.grad_clip": (0.0, None, OPEN_LOW),
-    "rollout.gpu_memory_utilization": (0.0, 1.0, OPEN_LOW),
-    "rollout.temperature": (0.0, None, OPEN_LOW),  # the update divides logits by it
-    "rollout.top_p": (0.0, 1.0, OPEN_LOW),
-    "rollout.max_response_tokens": (1, None, INT),
-    "rollout.batch_size": (0, None, INT),          # 0 = one generate call per rank
-    "rollout.eval_single_temperature": (0.0, None, {}),   # 0 = greedy
-    "rollout.eval_group_temperature": (0.0, None, {}),
-    "rollout.eval_group_size": (1, None, INT),
-    "trainer.prompts_per_update": (1, None, INT),
-    "trainer.updates": (0, None, INT),             # 0 = one epoch over the job's prompts
-    "trainer.micro_batch_size": (1, None, INT),
-    "trainer.world_size": (1, None, INT),
-    "trainer.save_every": (0, None, INT),          # 0 = only at the end
-    "trainer.keep_checkpoints": (1, None, INT),
-    "trainer.seed": (0, None, INT),
-    "trainer.object_store_mb": (64, None, INT),
-    "sft.epochs": (1, None, INT),
-    "sft.lr": (0.0, None, OPEN_LOW),
-    "sft.batch_size": (1, None, INT),
-    "sft.max_steps": (0, None, INT),               # 0 = epochs decide
-    "sft.eval_samples": (0, None, INT),
-    "rounds": (1, None, INT),
-}
 
+def schema_fields(section=FireVLAConfig, prefix: str = ""):
+    """``(dotted key, dataclass field)`` of every leaf of the schema, section by section."""
+    for f in fields(section):
+        if isinstance(f.default_factory, type) and is_dataclass(f.default_factory):
+            yield from schema_fields(f.default_factory, f"{prefix}{f.name}.")
+        else:
+            yield prefix + f.name, f
+
+
+#: key -> (low, high, options of :func:`fire_plugin.settings.check_range`), read from the fields.
+RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields()
+                            if "range" in f.metadata and not f.metadata.get("each")}
+#: list key -> the range of each of its items.
+ITEM_RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields() if f.metadata.get("each")}
 #: key -> allowed values (``trainer.resume`` may also be a checkpoint directory).
-CHOICES: dict[str, tuple] = {
-    "stage": ("rl", "sft"),
-    "algorithm.name": ("fire", "grpo"),
-    "optim.schedule": ("constant", "cosine"),
-    "rollout.backend": ("hf", "vllm"),
-    "trainer.device": ("auto", "cpu", "cuda"),
-}
+CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields() if "choices" in f.metadata}
 
 
 def _get(cfg, key: str):
@@ -99,14 +55,12 @@ def validate_config(cfg, cpus: int | None = None) -> None:
             raise ValueError(f"{key}: expected one of {', '.join(allowed)}, got {_get(cfg, key)!r}")
     alg = cfg.algorithm
     try:
-        FireSettings(**{name: _get(alg, name) for name in ("route_quantile", "route_min_valid", "top_k",
-                                                           "jsd_beta", "jsd_cap", "psd_lambda", "adv_eps")})
+        FireSettings.of(alg)
     except ValueError as err:
         raise ValueError(f"algorithm.{err}") from None
-    for i, beta in enumerate(cfg.optim.betas):
-        check_range(f"optim.betas[{i}]", beta, 0.0, 1.0, open_high=True)
-    for i, cap in enumerate(cfg.task.winsor_caps):
-        check_range(f"task.winsor_caps[{i}]", cap, 0.0, None, open_low=True)
+    for key, (low, high, options) in ITEM_RANGES.items():
+        for i, item in enumerate(_get(cfg, key)):
+            check_range(f"{key}[{i}]", item, low, high, **options)
     if cfg.model.min_pixels > cfg.model.max_pixels:
         raise ValueError(f"model.min_pixels: {cfg.model.min_pixels} exceeds model.max_pixels={cfg.model.max_pixels}")
     if cfg.data.image_size % 28:
@@ -137,6 +91,10 @@ def _check_round(cfg) -> None:
 
 def _check_world(cfg, cpus: int) -> None:
     world, responses = cfg.trainer.world_size, cfg.trainer.prompts_per_update * cfg.algorithm.group_size
+    if cfg.rollout.backend == "vllm" and world != 1:
+        raise ValueError(f"rollout.backend=vllm supports trainer.world_size=1 only (got {world}): "
+                         "the in-process engine joins the rank's torch.distributed world; use rollout.backend=hf "
+                         "for several ranks, or verl (docs/vllm.md, Limitations)")
     if responses % world:
         raise ValueError(f"trainer.world_size: {world} ranks cannot share the {responses} responses of an update "
                          f"(trainer.prompts_per_update x algorithm.group_size) evenly")

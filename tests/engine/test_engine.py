@@ -19,7 +19,7 @@ from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup
 from recipe.fire_vla.engine.workers.teacher import TeacherWorker
 
-from engine_utils import (build_messages, build_teacher_messages, build_tiny, fake_samples, small_cfg,
+from engine_utils import (build_messages, build_teacher_messages, build_tiny, fake_samples, fake_task, small_cfg,
                           target)
 
 
@@ -139,8 +139,8 @@ def _no_process_group_leaks():
 
 
 def _job(samples, path, out_dir, teacher=True):
-    return Job("fire/round1", out_dir, samples, path, path if teacher else None, 7,
-               build_messages, build_teacher_messages)
+    return Job(name="fire/round1", out_dir=out_dir, task=fake_task(), samples=samples, init_path=path,
+               teacher_path=path if teacher else None, shuffle_seed=7)
 
 
 def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):

@@ -19,6 +19,7 @@ from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 from recipe.fire_vla.engine import model as M
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict
 from recipe.fire_vla.data.prompts import sft_target, student_context, teacher_context
+from recipe.fire_vla.tasks import make_task
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
 from recipe.fire_vla.engine.sequences import (Sampling, generate, response_budget, response_logits,
                                        teacher_forced_batch, token_logprobs, vision_token_ids)
@@ -161,8 +162,7 @@ def test_sft_steps_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
     cfg = config([f"run_dir={tmp_path}", "sft.max_steps=2", "sft.batch_size=2", "sft.eval_samples=2",
                   "sft.lr=1e-3", "rollout.max_response_tokens=6", "model.max_pixels=3136", "model.min_pixels=784"])
     with pytest.warns(RuntimeWarning, match="sft: max_response_tokens=6 cannot hold a valid answer"):
-        summary = run_sft(cfg, qwen_vocab_dir, tmp_path / "sft", samples[:3], samples[3:], student_context,
-                          sft_target)
+        summary = run_sft(cfg, make_task(), qwen_vocab_dir, tmp_path / "sft", samples[:3], samples[3:])
     assert summary["steps"] == 2 and math.isfinite(summary["final_loss"]) and summary["model_bytes"] > 3e7
     assert summary["weights_sha256"] != dir_weights_hash(qwen_vocab_dir)
     _, processor = M.load_model_and_processor(tmp_path / "sft" / "model")
@@ -211,8 +211,8 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
         prompts = samples[:2]
         off = dataclasses.replace(prompts[1], future=prompts[1].future + 1.0)   # every waypoint 1 m off in x and y
         responses = [sft_target(prompts[0])] * 2 + [sft_target(off)] * 2
-        job = Job("fire/round1", tmp_path, prompts, qwen_vocab_dir, qwen_vocab_dir, 0, student_context,
-                  lambda m, s: teacher_context(s, m), build_target=sft_target)
+        job = Job(name="fire/round1", out_dir=tmp_path, task=make_task(), samples=prompts, init_path=qwen_vocab_dir,
+                  teacher_path=qwen_vocab_dir, shuffle_seed=0)
         trainer = Trainer(cfg, job)
         trainer.order = np.array([[0, 1]])
         assert trainer.check_response_budget()["target_tokens"] <= 128

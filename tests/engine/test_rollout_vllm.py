@@ -18,6 +18,7 @@ from PIL import Image
 from fire_plugin.privileged import student_messages
 from recipe.fire_vla.engine import rollout_vllm
 from recipe.fire_vla.engine.model import chat_inputs, generation_eos_ids, load_processor
+from recipe.fire_vla.validation import validate_config
 from recipe.fire_vla.engine.rollout_vllm import (from_vllm_outputs, per_request_kwargs, require_vllm,
                                           sync_weights, to_sampling_params_kwargs, to_vllm_requests)
 from recipe.fire_vla.engine.sequences import Sampling, vision_token_ids
@@ -239,10 +240,11 @@ def _actor_cfg(tmp_path, backend="vllm", world_size=1):
 
 def test_actor_backend_errors_come_before_any_model_loading(tmp_path, monkeypatch):
     # a path that is no model: the errors must come first
+    # value and world size: checked once, at the entry (validation.py), before any worker
     with pytest.raises(ValueError, match="world_size=1 only"):
-        ActorWorker(_actor_cfg(tmp_path, world_size=2), 0, 2, "", str(tmp_path / "none"), total_steps=1)
-    with pytest.raises(ValueError, match="rollout.backend: expected 'hf' or 'vllm', got 'sglang'"):
-        ActorWorker(_actor_cfg(tmp_path, backend="sglang"), 0, 1, "", str(tmp_path / "none"), total_steps=1)
+        validate_config(_actor_cfg(tmp_path, world_size=2), cpus=2)
+    with pytest.raises(ValueError, match="rollout.backend: expected one of hf, vllm, got 'sglang'"):
+        validate_config(_actor_cfg(tmp_path, backend="sglang"))
     monkeypatch.setitem(sys.modules, "vllm", None)
     with pytest.raises(ImportError, match="pip install"):
         ActorWorker(_actor_cfg(tmp_path), 0, 1, "", str(tmp_path / "none"), total_steps=1)

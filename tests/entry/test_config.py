@@ -65,7 +65,49 @@ def test_a_real_model_without_a_path_is_one_clear_error(tmp_path):
     # TypeError: 'ModelConfig' object is not subscriptable
     from recipe.fire_vla.config import as_config
     from recipe.fire_vla.pipeline import RunLayout, prepare_base_model
+    from recipe.fire_vla.tasks import make_task
 
     cfg = as_config(compose_config(["model=qwen2_5_vl_3b", "model.path="]))
     with pytest.raises(ValueError, match=r"model.path: required for model.name=qwen2_5_vl_3b \(a local HF directory\)"):
-        prepare_base_model(cfg, RunLayout(str(tmp_path)), {})
+        prepare_base_model(cfg, RunLayout(str(tmp_path)), make_task(cfg.task), {})
+
+
+def test_the_verl_example_config_spells_out_the_schema_defaults_exactly():
+    """conf/verl/fire_vla.yaml writes the paper's values out for a verl reader; every one of them is
+    checked here against its single source (``fire_plugin.settings.PAPER`` and the recipe schema)."""
+    from dataclasses import fields
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from fire_plugin.settings import PAPER, FireSettings
+    from recipe.fire_vla.config import FireVLAConfig
+
+    verl = OmegaConf.load(Path(__file__).resolve().parents[2] / "conf/verl/fire_vla.yaml")
+    fire = verl.algorithm.fire
+    for f in fields(FireSettings):
+        if f.name != "top_k":          # verl's own key: distillation.distillation_loss.topk
+            assert fire[f.name] == getattr(PAPER, f.name), f.name
+    s = FireVLAConfig()
+    actor, rollout = verl.actor_rollout_ref.actor, verl.actor_rollout_ref.rollout
+    same = {
+        "distillation.distillation_loss.topk": (verl.distillation.distillation_loss.topk, PAPER.top_k),
+        "data.train_batch_size": (verl.data.train_batch_size, s.trainer.prompts_per_update),
+        "data.max_prompt_length": (verl.data.max_prompt_length, s.data.max_prompt_tokens),
+        "data.max_response_length": (verl.data.max_response_length, s.rollout.max_response_tokens),
+        "rollout.response_length": (rollout.response_length, s.rollout.max_response_tokens),
+        "rollout.prompt_length": (rollout.prompt_length, s.data.max_prompt_tokens),
+        "rollout.n": (rollout.n, s.algorithm.group_size),
+        "rollout.temperature": (rollout.temperature, s.rollout.temperature),
+        "rollout.top_p": (rollout.top_p, s.rollout.top_p),
+        "rollout.val_kwargs.temperature": (rollout.val_kwargs.temperature, s.rollout.eval_single_temperature),
+        "actor.clip_ratio": (actor.clip_ratio, s.algorithm.clip_ratio),
+        "actor.grad_clip": (actor.grad_clip, s.optim.grad_clip),
+        "actor.optim.clip_grad": (actor.optim.clip_grad, s.optim.grad_clip),
+        "actor.optim.lr": (actor.optim.lr, s.optim.lr),
+        "actor.optim.weight_decay": (actor.optim.weight_decay, s.optim.weight_decay),
+        "actor.optim.lr_warmup_steps_ratio": (actor.optim.lr_warmup_steps_ratio, s.optim.warmup_ratio),
+        "trainer.total_training_steps": (verl.trainer.total_training_steps,
+                                         s.data.rl_prompts // s.rounds // s.trainer.prompts_per_update),
+    }
+    assert {key: pair[0] for key, pair in same.items()} == {key: pair[1] for key, pair in same.items()}

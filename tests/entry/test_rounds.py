@@ -134,9 +134,10 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
 def _job(overrides):
     from recipe.fire_vla.config import as_config, compose_config
     from recipe.fire_vla.pipeline import RunLayout, rl_job
+    from recipe.fire_vla.tasks import make_task
 
     cfg = as_config(compose_config(overrides))
-    return rl_job(cfg, RunLayout(cfg.run_dir))
+    return rl_job(cfg, RunLayout(cfg.run_dir), make_task(cfg.task))
 
 
 def test_rl_jobs_start_from_the_run_convention_not_the_base_model(chain, tmp_path):

@@ -20,6 +20,7 @@ from verl import DataProto  # noqa: E402
 from verl.utils import tensordict_utils as tu  # noqa: E402
 
 from fire_plugin.hooks import FireAdvantage, PSDLossTerm  # noqa: E402
+from fire_plugin.settings import FireSettings  # noqa: E402
 from fire_plugin.integrations import verl as fv  # noqa: E402
 from fire_plugin.reward import compute_score as core_compute_score  # noqa: E402
 from fire_plugin.trajectory import format_answer  # noqa: E402
@@ -130,7 +131,7 @@ def test_fire_grpo_through_verls_compute_advantage():
     assert adv.tolist() == pytest.approx(expected, abs=1e-6)
     assert torch.equal(out.batch["advantages"][:, 1:], out.batch["advantages"][:, :1].expand(-1, 2))
     # the same numbers as the plugin core on the [N, G] layout
-    core = FireAdvantage(quantile=0.5)(torch.tensor([[0.5, 0.3], [0.1, 0.1], [0.9, 0.7], [0.0, 0.0]]),
+    core = FireAdvantage(FireSettings(route_quantile=0.5))(torch.tensor([[0.5, 0.3], [0.1, 0.1], [0.9, 0.7], [0.0, 0.0]]),
                                        torch.tensor([[1, 1], [1, 1], [1, 1], [0, 0]]).bool())
     assert adv[[0, 4, 1, 5, 2, 6, 3, 7]].tolist() == pytest.approx(core.advantages.flatten().tolist(), abs=1e-6)
     assert core.routed.tolist() == [False, True, False, False]

@@ -8,6 +8,7 @@ import torch
 from fire_plugin.hooks import ADVANTAGES, LOSS_TERMS, REWARD_HOOKS, PSDLossTerm
 from fire_plugin.psd import teacher_topk
 from fire_plugin.reward import REWARDS
+from fire_plugin.settings import FireSettings
 
 GT = [[float(i), 0.0] for i in range(1, 7)]
 EXACT = "<answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0)</answer>"
@@ -54,7 +55,7 @@ def test_psd_term_adds_lambda_times_psd_only_for_routed_tokens():
     answer = torch.tensor([[False, True, True], [True, False, False]])
     routed = torch.tensor([True, True])
     ids, logp = teacher_topk(teacher[answer], k)
-    term = LOSS_TERMS.get("psd")(lam=0.1, beta=0.5, cap=10.0)   # cap off: plain JSD
+    term = LOSS_TERMS.get("psd")(FireSettings(psd_lambda=0.1, jsd_beta=0.5, jsd_cap=10.0))   # cap off: plain JSD
     policy = torch.tensor(2.0)
     loss, metrics = term(policy, student[answer], {
         "teacher_ids": ids, "teacher_logprobs": logp, "answer_mask": answer, "routed": routed,
@@ -80,3 +81,24 @@ def test_psd_term_with_nothing_routed_is_the_policy_loss_with_graph():
     assert loss.item() == 1.5 and metrics["psd_tokens"] == 0
     loss.backward()
     assert policy.grad.item() == 1.0
+
+
+def test_hooks_take_the_settings_object_under_the_config_names():
+    """One knob, one name from YAML to the math: the recipe's composed ``algorithm`` section is read
+    by ``FireSettings.of`` and handed to the hooks as it is; the old keyword spellings are refused."""
+    from fire_plugin.settings import PAPER
+    from recipe.fire_vla.config import as_config, compose_config
+
+    alg = as_config(compose_config(["algorithm.route_quantile=0.5", "algorithm.jsd_cap=0.04",
+                                    "algorithm.psd_lambda=0.3"])).algorithm
+    settings = FireSettings.of(alg)
+    assert (settings.route_quantile, settings.jsd_cap, settings.psd_lambda) == (0.5, 0.04, 0.3)
+    assert FireSettings.of({name: getattr(PAPER, name) for name in vars(PAPER)}) == PAPER
+    term, adv = LOSS_TERMS.get("psd")(settings), ADVANTAGES.get("fire_grpo")(settings)
+    assert term.settings is settings and adv.settings is settings
+    rewards = torch.tensor([[0.5, 0.3], [0.1, 0.1], [0.9, 0.7], [0.0, 0.0]])
+    assert adv(rewards, rewards > 0).routed.tolist() == [False, True, False, False]   # q = 0.5, not 0.3
+    for factory, old in ((LOSS_TERMS.get("psd"), {"lam": 0.3}), (ADVANTAGES.get("fire_grpo"), {"quantile": 0.5}),
+                         (ADVANTAGES.get("grpo"), {"eps": 1e-6})):
+        with pytest.raises(TypeError, match="unexpected keyword"):
+            factory(**old)

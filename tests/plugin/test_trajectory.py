@@ -92,7 +92,7 @@ OUTER_VALID = [
     f"<answer>[{SIX}]</answer>",                                               # a list of tuples
     "<answer>\n[\n  [1, 2],\n  [3, 4],\n  [5, 6],\n  [7, 8],\n  [9, 10],\n  [11, 12]\n]\n</answer>",
     f"<answer>waypoints: [{LISTED}] metres</answer>",                          # text outside the list
-    f"<answer>[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]</answer>",
+    "<answer>[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]</answer>",
 ]
 OUTER_INVALID = [
     "<answer>[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]]</answer>",                        # 5 pairs

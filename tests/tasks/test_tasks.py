@@ -186,8 +186,8 @@ def test_trainer_uses_the_task_reward(tmp_path):
     # ground truths by hand: A all at (3, 4, 0) cm -> |gt|^2 = 0.0025 (1 tolerance^2) -> r = 1/2;
     # B all at (6, 0, 8) cm -> |gt|^2 = 0.01 (4 tolerance^2) -> r = 1/5
     samples[0].future, samples[1].future = np.tile([0.03, 0.04, 0.0], (8, 1)), np.tile([0.06, 0.0, 0.08], (8, 1))
-    job = Job("fire/round1", tmp_path, samples, "unused", "unused", 0, task.student_context,
-              lambda m, s: task.teacher_context(s, m))
+    job = Job(name="fire/round1", out_dir=tmp_path, task=task, samples=samples, init_path="unused",
+              teacher_path="unused", shuffle_seed=0)
     metrics = Trainer(cfg, job).step(CannedWorkers(), 0)
     # (1/2 + 0 + 1/5 + 0) / 4: the driving-format answers are invalid for the 3-D task
     assert metrics["reward_mean"] == pytest.approx(0.175)

@@ -22,7 +22,7 @@ from fire_plugin.reward import REWARDS, compute_score
 
 from ..config import JobConfig, save_config
 from ..files import atomic_write_json
-from ..tasks import make_task
+from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .model import load_model_and_processor
@@ -66,9 +66,9 @@ def format_validity(model, processor, messages: Sequence, futures: Sequence, tem
     return {"valid_fraction": float(np.mean(valid)), "reward_mean": float(np.mean(scores)), "n": len(valid)}
 
 
-def run_sft(cfg: JobConfig, init_path: str, out_dir: Path, train: Sequence, held_out: Sequence,
-            build_messages: Callable, build_target: Callable) -> dict:
-    """Train on ``train`` samples' targets, check validity on ``held_out``, save ``out_dir/model``."""
+def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Sequence, held_out: Sequence) -> dict:
+    """Train on ``train`` samples' targets (``task.sft_target``), check validity on ``held_out``
+    with the task's reward, save ``out_dir/model``."""
     done_file = out_dir / "done.json"
     finished = weights.trusted_summary(done_file, out_dir / "model", "weights_sha256")
     if finished is not None:
@@ -83,9 +83,9 @@ def run_sft(cfg: JobConfig, init_path: str, out_dir: Path, train: Sequence, held
                                                 max_pixels=cfg.model.max_pixels,
                                                 min_pixels=cfg.model.min_pixels)
     tok = processor.tokenizer
-    messages = [build_messages(s) for s in train]
+    messages = [task.student_context(s) for s in train]
     forbidden = [forbidden_content(s.future) for s in train]
-    texts = [build_target(s) for s in train]
+    texts = [task.sft_target(s) for s in train]
     targets = [target_ids(tok, t) for t in texts]
     response_budget(tok, [s.future for s in train], cfg.rollout.max_response_tokens, "sft", texts)
     bs = sft.batch_size
@@ -112,11 +112,11 @@ def run_sft(cfg: JobConfig, init_path: str, out_dir: Path, train: Sequence, held
                               "lr": scheduler.get_last_lr()[0]}) + "\n")
     log.close()
     n_eval = min(len(held_out), sft.eval_samples)
-    check = format_validity(model, processor, [build_messages(s) for s in held_out[:n_eval]],
+    check = format_validity(model, processor, [task.student_context(s) for s in held_out[:n_eval]],
                             [s.future for s in held_out[:n_eval]],
                             temperature=cfg.rollout.eval_group_temperature,
                             max_new_tokens=cfg.rollout.max_response_tokens, seed=seed,
-                            score_fn=REWARDS.get(make_task(cfg.task).reward))
+                            score_fn=REWARDS.get(task.reward))
     checkpoint.save_merged_hf(model, out_dir / "model", processor=processor)
     model_bytes = weights.dir_bytes(out_dir / "model")
     print(f"sft: merged model {out_dir / 'model'}: {model_bytes / 1e9:.2f} GB", flush=True)

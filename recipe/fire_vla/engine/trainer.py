@@ -11,7 +11,6 @@ builders come from the task.
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import math
@@ -25,10 +24,11 @@ from tqdm import tqdm
 
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.privileged import assert_no_leak, forbidden_content
+from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, save_config
 from ..files import atomic_write_json, atomic_write_text
-from ..tasks import make_task
+from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .schedule import derive_seed
@@ -37,19 +37,18 @@ from .sequences import Sampling, response_budget
 logger = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Job:
-    """What one training launch does: which prompts, from which weights, with which teacher."""
+    """What one training launch does: which prompts, from which weights, with which teacher; the
+    task (built once per launch) turns its samples into prompts, teacher contexts and targets."""
     name: str                     # "grpo" or "fire/round1", ...
     out_dir: Path
+    task: Task
     samples: list                 # prompt samples (.sample_id, .future = ground truth [T, D], ...)
     init_path: str                # round-start weights (HF dir)
     teacher_path: str | None      # frozen round-start copy; None for GRPO
     shuffle_seed: int
-    build_messages: object        # sample -> student chat messages
-    build_teacher_messages: object  # (student messages, sample) -> teacher chat messages
     provenance: dict = field(default_factory=dict)
-    build_target: object = None   # sample -> SFT target text (sizes the response budget check)
 
 
 class MetricsLog:
@@ -97,12 +96,6 @@ def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: 
     return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
 
 
-def build_hook(factory, **settings):
-    """Call a hook factory with the config settings its signature names (others are ignored)."""
-    params = inspect.signature(factory).parameters
-    return factory(**{k: v for k, v in settings.items() if k in params})
-
-
 def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
     return trainer.updates or num_samples // trainer.prompts_per_update
 
@@ -115,9 +108,8 @@ class Trainer:
         self.P = cfg.trainer.prompts_per_update
         self.updates = num_updates(cfg.trainer, len(job.samples))
         self.order = update_order(len(job.samples), self.P, self.updates, job.shuffle_seed)
-        self.reward_hook = REWARD_HOOKS.get("score_function")(make_task(cfg.task).reward)
-        self.adv_hook = build_hook(ADVANTAGES.get(alg.advantage), eps=alg.adv_eps,
-                                   quantile=alg.route_quantile, min_valid=alg.route_min_valid)
+        self.reward_hook = REWARD_HOOKS.get("score_function")(job.task.reward)
+        self.adv_hook = ADVANTAGES.get(alg.advantage)(FireSettings.of(alg))
         self.uses_teacher = bool(alg.loss_terms)
         if self.uses_teacher and job.teacher_path is None:
             raise ValueError(f"{job.name}: algorithm.loss_terms={alg.loss_terms} needs a teacher checkpoint")
@@ -128,7 +120,7 @@ class Trainer:
     def _rollout(self, workers, samples, step: int):
         messages, forbidden = [], []
         for s in samples:
-            m = self.job.build_messages(s)
+            m = self.job.task.student_context(s)
             banned = forbidden_content(s.future)   # the markers and the sample's future as the hint writes it
             assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
             messages += [m] * self.G
@@ -154,7 +146,7 @@ class Trainer:
         teacher_out = {}
         if self.uses_teacher and bool(adv.routed.any()):
             idx = [i for i in range(len(responses)) if routed_resp[i] and answer_masks[i].any()]
-            t_msgs = [self.job.build_teacher_messages(messages[i], samples[i // self.G]) for i in idx]
+            t_msgs = [self.job.task.teacher_context(samples[i // self.G], messages[i]) for i in idx]
             tops = workers.teacher_topk(t_msgs, [responses[i].token_ids for i in idx],
                                         [answer_masks[i] for i in idx], self.cfg.trainer.micro_batch_size)
             teacher_out = dict(zip(idx, tops))
@@ -192,7 +184,7 @@ class Trainer:
         ``sequences.response_budget``), measured with the start checkpoint's tokenizer."""
         from .model import load_tokenizer
 
-        targets = [self.job.build_target(s) for s in self.job.samples] if self.job.build_target else []
+        targets = [self.job.task.sft_target(s) for s in self.job.samples]
         return response_budget(load_tokenizer(self.job.init_path), [s.future for s in self.job.samples],
                                self.cfg.rollout.max_response_tokens, self.job.name, targets)
 

@@ -250,8 +250,7 @@ class FireTrainer(PPOTrainerSync):
         super().on_init_end()
         settings = FireSettings.from_config(self.config.algorithm)
         actor_config = omega_conf_to_dataclass(self.config.actor_rollout_ref.actor)
-        self.actor_rollout_wg.set_loss_fn(FireActorLoss(actor_config, lam=settings.psd_lambda,
-                                                        beta=settings.jsd_beta, cap=settings.jsd_cap))
+        self.actor_rollout_wg.set_loss_fn(FireActorLoss(actor_config, settings))
 
     def _update_actor(self, batch, metrics: dict):
         data = tq.kv_batch_get(keys=batch.keys, partition_id=batch.partition_id,

@@ -22,6 +22,7 @@ import torch
 
 from fire_plugin.hooks import LOSS_TERMS
 from fire_plugin.losses import grpo_policy_loss
+from fire_plugin.settings import FireSettings
 
 from ...config import JobConfig, RolloutConfig
 from .. import checkpoint
@@ -55,18 +56,13 @@ def _micro_batch_totals(sums: dict, n_micro: int) -> dict:
 
 
 def rollout_backend(rollout: RolloutConfig, world_size: int) -> str:
-    backend = rollout.backend
-    if backend not in ("hf", "vllm"):
-        raise ValueError(f"rollout.backend: expected 'hf' or 'vllm', got {backend!r}")
-    if backend == "vllm":
-        if world_size != 1:
-            raise ValueError(f"rollout.backend=vllm supports trainer.world_size=1 only (got {world_size}): "
-                             "the in-process engine joins the rank's torch.distributed world; use rollout.backend=hf "
-                             "for several ranks, or verl (docs/vllm.md, Limitations)")
+    """The rollout backend (its value and ``world_size`` are checked at the entry, validation.py);
+    for vLLM, that it is installed, before any model is loaded."""
+    if rollout.backend == "vllm":
         from ..rollout_vllm import require_vllm
 
         require_vllm()
-    return backend
+    return rollout.backend
 
 
 def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.long) -> torch.Tensor:
@@ -112,8 +108,7 @@ class ActorWorker:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(total_steps, optim.warmup_ratio, optim.schedule))
         alg = cfg.algorithm
-        self.loss_terms = [LOSS_TERMS.get(name)(lam=alg.psd_lambda, beta=alg.jsd_beta, cap=alg.jsd_cap)
-                           for name in alg.loss_terms]
+        self.loss_terms = [LOSS_TERMS.get(name)(FireSettings.of(alg)) for name in alg.loss_terms]
 
     def _reshard(self) -> None:
         """FSDP2 keeps the root's params unsharded after a no-grad forward; the optimizer needs them sharded."""
