@@ -1,5 +1,6 @@
 """Which processes of a job listen where: /proc's TCP tables and each process's fds, named as
-the README's "Ray and security" table names them (tests/engine/test_ray_security.py, tests/vllm_cpu)."""
+the "Ray and security" table of docs/security.md names them (tests/engine/test_ray_security.py,
+tests/vllm_cpu)."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def _is_loopback(address) -> bool:
 
 
 def component(comm: str, is_driver: bool, cmdline: str = "") -> str:
-    """The README's name for the process that owns a socket."""
+    """The docs/security.md table's name for the process that owns a socket."""
     if is_driver:
         return "driver"
     if comm in ("gcs_server", "raylet"):
@@ -92,8 +93,8 @@ def _sockets_of(pids: set[int], driver: int) -> set[tuple[str, str, bool]]:
 
 
 def readme_components() -> dict[str, str]:
-    """component -> where it listens, from the README's "Ray and security" table."""
-    text = (ROOT / "README.md").read_text()
+    """component -> where it listens, from the "Ray and security" table of docs/security.md."""
+    text = (ROOT / "docs" / "security.md").read_text()
     section = text.split("## Ray and security", 1)[1].split("\n## ", 1)[0]
     rows = re.findall(r"^\| `([^`]+)` \| [^|]+ \| ([^|]+) \|$", section, flags=re.M)
     return {name: where.strip() for name, where in rows}
@@ -119,12 +120,13 @@ def watch_job(cmd, env, cwd=ROOT, timeout: float | None = None) -> tuple[int, st
 
 
 def assert_loopback_or_documented(seen) -> None:
-    """Every listening component is in the README table, and those it puts on 127.0.0.1 stay there."""
+    """Every listening component is in the docs/security.md table, and those it puts on 127.0.0.1
+    stay there."""
     documented = readme_components()
     names = {name for name, _, _ in seen}
     assert {"gcs_server", "raylet", "worker"} <= names, f"Ray's servers were not observed: {seen}"
     undocumented = names - set(documented)
-    assert not undocumented, f"listening components missing from the README table: {undocumented}"
+    assert not undocumented, f"listening components missing from the docs/security.md table: {undocumented}"
     exposed = {(name, address) for name, address, loopback in seen
                if not loopback and documented[name] == "127.0.0.1"}
-    assert not exposed, f"listening beyond loopback, README says loopback: {exposed}"
+    assert not exposed, f"listening beyond loopback, docs/security.md says loopback: {exposed}"

@@ -1,4 +1,4 @@
-# FIRE-VLA on verl 0.9.1 (docs/verl.md). One file = one round; see the README for the round loop.
+# FIRE-VLA on verl 0.9.1 (docs/verl.md). One file = one round; rounds: docs/verl.md, "Rounds and merging".
 #   python -m recipe.fire_vla.data.to_verl --data DATA --out data/verl [--round k]
 #   python -m verl.trainer.main_ppo --config-path=$PWD/conf/verl --config-name=fire_vla \
 #     data.train_files=data/verl/train.parquet data.val_files=data/verl/val.parquet \

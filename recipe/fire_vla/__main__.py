@@ -1,8 +1,16 @@
-"""Hydra entry: ``python -m recipe.fire_vla [stage=sft] [algorithm=grpo] [+round=k] key=value ...``.
+"""Hydra entry, one grammar for every stage: ``python -m recipe.fire_vla [stage=...] key=value ...``.
+
+Training (the config is the composed one):
 
 * ``stage=sft``                      the common initial checkpoint (run_dir/sft/model)
 * ``algorithm=grpo``                 the standard GRPO baseline (run_dir/grpo)
 * ``+round=k`` (algorithm=fire)      FIRE-VLA round k (run_dir/fire/round{k})
+
+Reading a run (the config is the run's saved one with the command's keys on top, ``config.stage_config``):
+
+* ``stage=eval eval.name=sft eval.split=calibration``   per-sample records of one checkpoint (run_dir/eval/)
+* ``stage=calibrate``                the frozen detector from the SFT calibration records
+* ``stage=report``                   the report (run_dir/report/)
 """
 
 from __future__ import annotations
@@ -13,17 +21,28 @@ from dataclasses import replace
 import hydra
 from omegaconf import DictConfig
 
-from .config import as_config, register_configs
+from .config import EVAL_STAGES, JobConfig, as_config, compose_config, register_configs, stage_config
 
 register_configs()
 
 
-def run(cfg: DictConfig) -> dict:
+def command_config(cfg: DictConfig, overrides) -> tuple[JobConfig, frozenset]:
+    """The config a command runs with: the composed ``cfg`` for training; for ``stage=eval |
+    calibrate | report`` the run's saved settings with ``overrides`` (the command line) on top, and
+    the keys that the run or the command set (:func:`config.stage_config`)."""
+    c = as_config(cfg)
+    return stage_config(overrides) if c.stage in EVAL_STAGES else (c, frozenset())
+
+
+def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
+    return read_run(c, given) if c.stage in EVAL_STAGES else train(c)
+
+
+def train(c: JobConfig) -> dict:
     from .engine.trainer import Trainer
     from .pipeline import RunLayout, prepare_data, rl_job, run_sft_stage, starts_from_missing_sft
     from .tasks import make_task
 
-    c = as_config(cfg)
     layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch
     data = prepare_data(c, layout, task)
     if c.stage == "sft":
@@ -35,13 +54,43 @@ def run(cfg: DictConfig) -> dict:
     return Trainer(c, rl_job(c, layout, task, data)).run()
 
 
+def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:
+    if c.stage == "eval":
+        from .evaluation.evaluate import run_eval
+
+        return run_eval(c, given)
+    if c.stage == "calibrate":
+        from .evaluation.calibrate import run_calibrate
+
+        return run_calibrate(c)
+    from .evaluation.report import run_report
+
+    return run_report(c)
+
+
+def run_command(overrides) -> dict:
+    """``python -m recipe.fire_vla OVERRIDES`` in this process (tests, scripts): composed, checked
+    and run as the command line does (one ValueError for a bad value), without Hydra's job dir."""
+    from .validation import validate_config
+
+    cfg = compose_config(list(overrides))
+    validate_config(cfg)
+    c, given = command_config(cfg, list(overrides))
+    validate_config(c)
+    return run(c, given)
+
+
 @hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)
 def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
     from .validation import exit_on_invalid
 
     exit_on_invalid(cfg)   # before any data, model or Ray work
-    summary = run(cfg)
-    print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1))
+    c, given = command_config(cfg, HydraConfig.get().overrides.task)
+    exit_on_invalid(c)     # a read stage: the run's settings with the command's on top
+    summary = run(c, given)
+    print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1, default=str))
 
 
 if __name__ == "__main__":

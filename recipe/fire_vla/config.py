@@ -150,7 +150,7 @@ class TrainerConfig:
     device: str = choice("auto", "cpu", "cuda")
     object_store_mb: int = knob(256, 64)
     # Empty: a private single-node Ray cluster on loopback, shut down with the job. "auto" or
-    # "HOST:PORT": join that running cluster (its token must be readable here; README, "Ray and security").
+    # "HOST:PORT": join that running cluster (its token must be readable here; docs/security.md, "Ray and security").
     ray_address: str = ""
 
 
@@ -164,9 +164,27 @@ class SFTConfig:
 
 
 @dataclass
+class EvalConfig:
+    """``stage=eval | calibrate | report`` (``recipe.fire_vla.evaluation``). These stages read the
+    run's own settings (its ``config.json``: task, data, pixel limits, ``rollout.eval_*``) with the
+    command's overrides on top (:func:`stage_config`)."""
+    name: str = "sft"                   # eval: the method, its model from the run layout (fire: the last round)
+    model: str = ""                     # eval: an HF dir to evaluate instead of the layout's model for `name`
+    split: str = "evaluation"           # eval: the split evaluated; report: the split reported
+    limit: int = knob(0, 0)             # eval: the first N samples only (0: all)
+    # eval: samples per generate call (x G in the group call; the G copies share one prompt forward).
+    # Demo, 96 samples: 8 per call 19.6 s, 32 per call 14.2 s for one checkpoint.
+    batch_size: int = knob(32, 1)
+    seed: int = knob(0, 0)              # eval: the sampling seed; report: the bootstrap seed
+    # report: the labels of the reference, baseline and method (records: RUN/eval/{sft,grpo,fire})
+    names: list = field(default_factory=lambda: ["Common SFT", "Standard GRPO", "FIRE-VLA"])
+    n_boot: int = knob(10_000, 1)       # report: bootstrap replicates
+
+
+@dataclass
 class FireVLAConfig:
     run_dir: str = "runs/default"
-    stage: str = choice("rl", "sft")
+    stage: str = choice("rl", "sft", "eval", "calibrate", "report")
     task: TaskConfig = field(default_factory=TaskConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -175,6 +193,7 @@ class FireVLAConfig:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     sft: SFTConfig = field(default_factory=SFTConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
     # Self-evolution rounds (Sec. 3.5). A round job is launched with `+round=k`, which adds the
     # key `round` (it is deliberately absent here: Hydra's `+` only appends absent keys, and a
     # config group cannot have numeric option names). Read it with `round_index(cfg)`.
@@ -242,14 +261,62 @@ def run_config(run_dir) -> dict:
 REMOVED_KEYS = {"model": ("dtype",), "data": ("eval_samples",), "trainer": ("log_every",)}
 
 
-def load_run_config(run_dir) -> JobConfig:
-    """:func:`run_config` through the schema: the run's settings, the schema's defaults where the
-    run saved none (or no config at all)."""
-    saved = run_config(run_dir)
+def saved_run_config(run_dir) -> dict:
+    """:func:`run_config` less the keys of :data:`REMOVED_KEYS` (and a saved ``stage``: the
+    command names its own)."""
+    saved = {k: v for k, v in run_config(run_dir).items() if k != "stage"}
     for section, keys in REMOVED_KEYS.items():
         if isinstance(saved.get(section), dict):
             saved[section] = {k: v for k, v in saved[section].items() if k not in keys}
-    return as_config(saved)
+    return saved
+
+
+def load_run_config(run_dir) -> JobConfig:
+    """:func:`run_config` through the schema: the run's settings, the schema's defaults where it
+    saved none (or no config at all)."""
+    return as_config(saved_run_config(run_dir))
+
+
+#: The stages that read a finished run instead of training one.
+EVAL_STAGES = ("eval", "calibrate", "report")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value and key != "horizons":   # horizons: one dict-valued knob
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _nested(flat: dict) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        *sections, leaf = key.split(".")
+        node = out
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[leaf] = value
+    return out
+
+
+def stage_config(overrides) -> tuple[JobConfig, frozenset]:
+    """The config of a ``stage=eval | calibrate | report`` command: the run's saved settings
+    (:func:`run_config` of ``run_dir``), then every key this command sets (named in an override,
+    or changed by a group such as ``preset=smoke``) on top, then the schema's defaults. Also
+    returns the dotted keys that the run or the command set (the rest are defaults)."""
+    overrides = list(overrides)
+    composed = _flat(OmegaConf.to_container(compose_config(overrides), resolve=True))
+    defaults = _flat(OmegaConf.to_container(compose_config([]), resolve=True))
+    named = {o.split("=", 1)[0].lstrip("+~") for o in overrides if "=" in o}
+    command = {k: v for k, v in composed.items()
+               if k in named or any(k.startswith(n + ".") for n in named) or v != defaults.get(k)}
+    saved = _flat(saved_run_config(composed["run_dir"]))
+    # run_dir is where the command points, even if the run was trained under another path
+    merged = {**saved, **command, "run_dir": composed["run_dir"]}
+    return as_config(_nested(merged)), frozenset(saved) | frozenset(command)
 
 
 def register_configs() -> None:

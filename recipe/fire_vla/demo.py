@@ -35,11 +35,11 @@ def run_demo(overrides: list[str]) -> Path:
     for name, split in evals:
         if not (run / "eval" / name / f"{split}.summary.json").exists():
             _stage(f"evaluate {name} on {split}",
-                   ["recipe.fire_vla.evaluate", "--run-dir", str(run), "--name", name, "--split", split])
+                   ["recipe.fire_vla", "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides])
         if split == "calibration" and not (run / "eval" / "detector.json").exists():
             _stage("calibrate the frozen detector on SFT G=4 records",
-                   ["recipe.fire_vla.calibrate", "--run-dir", str(run)])
-    _stage("report", ["recipe.fire_vla.report", "--run-dir", str(run)])
+                   ["recipe.fire_vla", "stage=calibrate", *overrides])
+    _stage("report", ["recipe.fire_vla", "stage=report", *overrides])
     report = run / "report" / "report.md"
     print(f"\nreport: {report} (and report.html)")
     return report

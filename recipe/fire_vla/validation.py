@@ -65,6 +65,9 @@ def validate_config(cfg, cpus: int | None = None) -> None:
         raise ValueError(f"model.min_pixels: {cfg.model.min_pixels} exceeds model.max_pixels={cfg.model.max_pixels}")
     if cfg.data.image_size % 28:
         raise ValueError(f"data.image_size: expected a multiple of 28 (patch 14 x merge 2), got {cfg.data.image_size}")
+    names = list(cfg.eval.names)
+    if len(names) != 3 or len(set(names)) != 3:
+        raise ValueError(f"eval.names: expected three distinct labels [reference, baseline, method], got {names}")
     if cfg.trainer.resume not in ("auto", "never") and not cfg.trainer.resume:
         raise ValueError("trainer.resume: expected auto, never or a checkpoint directory, got ''")
     _check_round(cfg)

@@ -107,7 +107,7 @@ def test_the_gcs_port_is_closed_on_the_external_address(private_cluster):
 
 
 def test_the_users_own_driver_joins_with_ray_address(private_cluster):
-    # A second driver on the node of a loopback cluster must be local-only too (README, "Ray and security").
+    # A second driver on the node of a loopback cluster must be local-only too (docs/security.md, "Ray and security").
     result = _connect(JOINER, private_cluster, clean_env(RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0"))
     assert result.returncode == 0, result.stderr[-2000:]
     assert "CONNECTED 1.0" in result.stdout

@@ -111,3 +111,34 @@ def test_the_verl_example_config_spells_out_the_schema_defaults_exactly():
                                          s.data.rl_prompts // s.rounds // s.trainer.prompts_per_update),
     }
     assert {key: pair[0] for key, pair in same.items()} == {key: pair[1] for key, pair in same.items()}
+
+
+def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_path):
+    """``stage=eval | calibrate | report``: one reader of the run config (``stage_config``)."""
+    import json
+    import subprocess
+    import sys
+
+    from recipe.fire_vla.config import as_config, stage_config
+
+    trained = as_config(compose_config(["task=reaching", "preset=smoke", "rollout.eval_group_size=3",
+                                        "algorithm.route_quantile=0.4", f"run_dir={tmp_path / 'elsewhere'}"]))
+    from dataclasses import asdict
+    (tmp_path / "sft").mkdir()
+    (tmp_path / "sft" / "config.json").write_text(json.dumps({**asdict(trained), "stage": "sft"}))
+    cfg, given = stage_config(["stage=eval", f"run_dir={tmp_path}", "eval.name=grpo", "rollout.eval_group_size=4"])
+    assert (cfg.stage, cfg.eval.name, cfg.run_dir) == ("eval", "grpo", str(tmp_path))   # the command's
+    assert cfg.task.name == "reaching" and cfg.task.num_points == 8                       # the run's
+    assert cfg.algorithm.route_quantile == 0.4 and cfg.rollout.max_response_tokens == trained.rollout.max_response_tokens
+    assert cfg.rollout.eval_group_size == 4        # named on the command line, though it is the default
+    assert "model.max_pixels" in given             # the run saved its pixel limits
+    bare, given = stage_config(["stage=report", f"run_dir={tmp_path / 'none'}"])   # no saved config: defaults
+    assert bare.task.name == "driving" and not any(k.startswith("model.") for k in given)
+    # a bad value in the read stage's own section: one line, exit 1, before anything is read
+    out = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "stage=report", f"run_dir={tmp_path}",
+                          "eval.names=[a,a,b]"], capture_output=True, text=True)
+    assert out.returncode == 1 and out.stderr.strip().splitlines()[-1] == \
+        "config error: eval.names: expected three distinct labels [reference, baseline, method], got ['a', 'a', 'b']"
+    old = subprocess.run([sys.executable, "-m", "recipe.fire_vla.evaluate", "--run-dir", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert old.returncode == 1 and "python -m recipe.fire_vla stage=eval run_dir=RUN" in old.stderr

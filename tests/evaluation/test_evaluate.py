@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fire_plugin.router import FrozenDetector
+from recipe.fire_vla.__main__ import run_command
 from recipe.fire_vla.evaluation import calibrate as C
 from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.evaluation import records as R
@@ -147,8 +148,8 @@ def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
     path, samples = tiny
     run = tmp_path / "run"
     _write_dataset(samples, run / "data")
-    E.main(["--run-dir", str(run), "--name", "sft", "--model", str(path), "--limit", "2",
-            "--batch-size", "2", "--max-new-tokens", "3"])
+    run_command(["stage=eval", f"run_dir={run}", "eval.name=sft", f"eval.model={path}", "eval.limit=2",
+                 "eval.batch_size=2", "rollout.max_response_tokens=3"])
     rows = E.read_jsonl(run / "eval" / "sft" / "evaluation.jsonl")
     assert [r["sample_id"] for r in rows] == _ids(samples[:2])
     settings = json.loads((run / "eval" / "sft" / "evaluation.config.json").read_text())["settings"]
@@ -173,8 +174,8 @@ def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):
     assert E.run_dataset(run) == (dataset, str(dataroot))
     assert E.run_dataset(run, data_dir=tmp_path / "d", image_root="/i") == (tmp_path / "d", "/i")
     assert E.run_dataset(tmp_path / "plain") == (tmp_path / "plain" / "data", str(tmp_path / "plain" / "data"))
-    E.main(["--run-dir", str(run), "--name", "sft", "--model", str(path), "--split", "calibration",
-            "--batch-size", "3", "--max-new-tokens", "3"])
+    run_command(["stage=eval", f"run_dir={run}", "eval.name=sft", f"eval.model={path}", "eval.split=calibration",
+                 "eval.batch_size=3", "rollout.max_response_tokens=3"])
     rows = E.read_jsonl(run / "eval" / "sft" / "calibration.jsonl")
     assert [r["sample_id"] for r in rows] == _ids(samples[3:])
     # the random tiny model answers nothing valid: give the candidates valid answers to calibrate on
@@ -182,7 +183,7 @@ def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):
         for j, cand in enumerate(row["group"]):
             cand.update(valid=True, waypoints=row["gt"], reward=0.1 * (i + 1) + 0.01 * j)
     _write_rows(run / "eval" / "sft" / "calibration.jsonl", rows)
-    result = C.main(["--run-dir", str(run)])   # its overlap check reads the external splits.json
+    result = run_command(["stage=calibrate", f"run_dir={run}"])   # its overlap check reads the external splits.json
     assert result["samples"] == 3 and result["calibration_scenes"] == ["scene-0001"]
 
 
@@ -320,6 +321,6 @@ def test_calibrate_cli(tmp_path):
     run = tmp_path / "run"
     _calib_file(run / "eval" / "sft" / "calibration.jsonl")
     _manifest().save(str(run / "data" / "splits.json"))
-    result = C.main(["--run-dir", str(run)])
+    result = run_command(["stage=calibrate", f"run_dir={run}"])
     assert result["mean_max"] == pytest.approx(0.47)
     assert FrozenDetector.load(run / "eval" / "detector.json").std_max == pytest.approx(0.09)

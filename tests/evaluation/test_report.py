@@ -15,6 +15,7 @@ import pytest
 from PIL import Image
 
 from fire_plugin.router import FrozenDetector
+from recipe.fire_vla.__main__ import run_command
 from recipe.fire_vla.evaluation import report as R
 from recipe.fire_vla.evaluation.calibrate import CalibrationOverlapError
 from recipe.fire_vla.data.records import DrivingSample, write_records
@@ -205,8 +206,8 @@ def test_front_images_come_from_the_runs_dataset(run, tmp_path, monkeypatch):
     # checkpoints trained elsewhere: no run config, the dataset named on the command line
     (other / "sft" / "config.json").unlink()
     seen.clear()
-    R.main(["--run-dir", str(other), "--records", str(dataset / "records.jsonl"), "--image-root", str(dataroot),
-            "--n-boot", "10"])
+    run_command(["stage=report", f"run_dir={other}", f"data.root={dataset}", f"data.image_root={dataroot}",
+                 "eval.n_boot=10"])
     assert sorted(seen) == IDS and all(Path(seen[i]).parent == dataroot / "images" for i in IDS)
 
 
@@ -214,7 +215,7 @@ def test_report_refuses_misaligned_or_overlapping_inputs(run, tmp_path):
     root, _ = run
     shuffled = _write_method(tmp_path / "fire.jsonl", "fire", order=[1, 0, *range(2, 12)])
     with pytest.raises(ValueError, match="same ordered samples"):
-        R.main(["--run-dir", str(root), "--fire", str(shuffled), "--out", str(tmp_path / "x"), "--n-boot", "10"])
+        R.write_report(root, fire=shuffled, out_dir=tmp_path / "x", n_boot=10)
     bad = tmp_path / "detector.json"
     bad.write_text(json.dumps({**DETECTOR.to_dict(), "calibration_scenes": ["B"]}))
     with pytest.raises(CalibrationOverlapError, match="'B'"):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from fire_plugin.router import FrozenDetector
+from recipe.fire_vla.__main__ import run_command
 from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.evaluation import report as R
 from recipe.fire_vla.tasks.reaching import reaching_score
@@ -34,7 +35,7 @@ def run(tmp_path_factory):
     out = _run(["recipe.fire_vla", "+round=1", *common]).stdout
     assert "running the SFT stage first" in out and (run / "sft" / "done.json").exists()
     for name in ("sft", "fire"):
-        E.main(["--run-dir", str(run), "--name", name, "--split", "evaluation"])
+        run_command(["stage=eval", f"run_dir={run}", f"eval.name={name}", "eval.split=evaluation"])
     return run
 
 

@@ -7,13 +7,12 @@ and written to JSON. Every later analysis loads that file unchanged; nothing rec
 method. Calibration and evaluation must share no sample and no scene: :func:`check_disjoint`
 raises one :class:`CalibrationOverlapError` naming the overlap.
 
-CLI: ``python -m recipe.fire_vla.calibrate --run-dir RUN`` (reads RUN/eval/sft/calibration.jsonl
-and RUN/data/splits.json, writes RUN/eval/detector.json).
+Command: ``python -m recipe.fire_vla stage=calibrate run_dir=RUN`` (reads RUN/eval/sft/calibration.jsonl
+and the run dataset's splits.json, writes RUN/eval/detector.json).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 from pathlib import Path
@@ -22,10 +21,10 @@ from fire_plugin.groups import group_stats
 from fire_plugin.router import FrozenDetector
 from fire_plugin.settings import PAPER
 
-from ..config import AlgorithmConfig, load_run_config
+from ..config import JobConfig
 from ..data.splits import SplitManifest
 from ..files import atomic_write_json
-from .evaluate import run_dataset
+from .evaluate import dataset_of
 from .records import load_eval_records
 
 
@@ -107,28 +106,13 @@ def check_evaluation_against(detector_info: dict, scene_ids) -> None:
         raise CalibrationOverlapError(f"evaluation records come from calibration scenes: {_listing(shared)}")
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description="Calibrate and freeze the persistent-failure detector.")
-    p.add_argument("--run-dir", type=Path)
-    p.add_argument("--records", type=Path, help="SFT G=4 eval JSONL on the calibration split "
-                   "(default RUN/eval/sft/calibration.jsonl)")
-    p.add_argument("--splits", type=Path, help="splits.json (default: the run's dataset, RUN/data)")
-    p.add_argument("--out", type=Path, help="detector JSON (default RUN/eval/detector.json)")
-    p.add_argument("--quantile", type=float, help="default: the run's algorithm.route_quantile (paper: 0.3)")
-    p.add_argument("--min-valid", type=float, help="default: the run's algorithm.route_min_valid (paper: 0.5)")
-    args = p.parse_args(argv)
-    if args.run_dir is None and None in (args.records, args.splits, args.out):
-        p.error("pass --run-dir, or all of --records, --splits and --out")
-    run = args.run_dir or Path(".")
-    alg = load_run_config(args.run_dir).algorithm if args.run_dir else AlgorithmConfig()
-    result = calibrate_detector(args.records or run / "eval" / "sft" / "calibration.jsonl",
-                                args.splits or run_dataset(run)[0] / "splits.json",
-                                args.out or run / "eval" / "detector.json",
-                                quantile=alg.route_quantile if args.quantile is None else args.quantile,
-                                min_valid=alg.route_min_valid if args.min_valid is None else args.min_valid)
+def run_calibrate(cfg: JobConfig) -> dict:
+    """``stage=calibrate``: freeze ``RUN/eval/detector.json`` from the SFT G=4 records on the
+    calibration split (``RUN/eval/sft/calibration.jsonl``) with the run's ``algorithm.route_quantile``
+    and ``route_min_valid``; ``cfg`` comes from :func:`config.stage_config`."""
+    run = Path(cfg.run_dir)
+    result = calibrate_detector(run / "eval" / "sft" / "calibration.jsonl", dataset_of(cfg)[0] / "splits.json",
+                                run / "eval" / "detector.json", quantile=cfg.algorithm.route_quantile,
+                                min_valid=cfg.algorithm.route_min_valid)
     print(json.dumps({k: v for k, v in result.items() if k != "calibration_scenes"}, indent=1))
     return result
-
-
-if __name__ == "__main__":
-    main()

@@ -23,16 +23,16 @@ generating and ``<split>.summary.json`` after. Completed batches go to ``<split>
 
 Reading the records back for the metrics: :mod:`.records`.
 
-CLI: ``python -m recipe.fire_vla.evaluate --run-dir RUN --split evaluation --name sft``.
+Command: ``python -m recipe.fire_vla stage=eval run_dir=RUN eval.name=sft eval.split=evaluation``.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -44,13 +44,11 @@ from fire_plugin.trajectory import parse_waypoints
 
 from ..engine import schedule
 from ..files import atomic_write_json, atomic_write_text
-from ..config import RolloutConfig, load_run_config, run_config
+from ..config import EvalConfig, JobConfig, RolloutConfig, load_run_config
 from .records import read_jsonl, sidecar
 
 MODES = ("single", "group")
-# Samples per generate call (x group_size in the group call; the G copies share one prompt
-# forward). Demo, 96 samples: 8 per call 19.6 s, 32 per call 14.2 s for one checkpoint.
-EVAL_BATCH_SIZE = 32
+EVAL_BATCH_SIZE = EvalConfig.batch_size
 SCHEMA_VERSION = 1
 
 
@@ -226,88 +224,63 @@ def summarize(rows: Sequence[dict]) -> dict:
                       "invalid": sum(not c["valid"] for c in group), "candidates": len(group)}}
 
 
-# --- CLI -------------------------------------------------------------------------------------
+# --- the stage -------------------------------------------------------------------------------------
 
 def default_model(run_dir: Path, name: str) -> Path:
     """The checkpoint a method name refers to in the run layout (fire = the last round)."""
     if name == "fire":
         rounds = sorted((run_dir / "fire").glob("round*/model"), key=lambda p: int(p.parent.name[5:] or 0))
         if not rounds:
-            raise FileNotFoundError(f"no FIRE-VLA round model under {run_dir / 'fire'}; pass --model")
+            raise FileNotFoundError(f"no FIRE-VLA round model under {run_dir / 'fire'}; pass eval.model=DIR")
         return rounds[-1]
     return run_dir / name / "model"
 
 
-def run_dataset(run_dir, data_dir=None, image_root=None) -> tuple[Path, str]:
-    """``(dataset dir, image root)`` a run was trained on; each given argument wins on its own.
-
-    Defaults: the run's ``data.root`` / ``data.image_root`` (:func:`config.run_config`; a
+def dataset_of(cfg: JobConfig) -> tuple[Path, str]:
+    """``(dataset dir, image root)`` of a run's config: ``data.root`` / ``data.image_root`` (a
     nuScenes run keeps its records outside the run dir and its images under the dataroot; a
     relative ``data.root`` is relative to the working directory, as in training), else
-    ``RUN/data`` with images relative to the dataset dir.
-    """
-    data = load_run_config(run_dir).data
-    root = Path(data_dir or data.root or Path(run_dir) / "data")
-    return root, str(image_root or data.image_root or root)
+    ``RUN/data`` with images relative to the dataset dir."""
+    root = Path(cfg.data.root or Path(cfg.run_dir) / "data")
+    return root, str(cfg.data.image_root or root)
 
 
-def main(argv=None) -> dict:
+def run_dataset(run_dir, data_dir=None, image_root=None) -> tuple[Path, str]:
+    """:func:`dataset_of` the run's saved config (:func:`config.load_run_config`); each given
+    argument wins on its own."""
+    cfg = load_run_config(run_dir)
+    data = replace(cfg.data, root=str(data_dir or cfg.data.root), image_root=str(image_root or cfg.data.image_root))
+    return dataset_of(replace(cfg, run_dir=str(run_dir), data=data))
+
+
+def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
+    """``stage=eval``: one checkpoint (``eval.model``, else the run layout's for ``eval.name``) on
+    ``eval.split`` of the run's dataset, sampled with the run's ``rollout.eval_*`` settings.
+    ``cfg`` comes from :func:`config.stage_config`; ``given``: the keys the run or the command set."""
     from ..data.records import load_records
     from ..data.splits import SplitManifest
-    from ..tasks import task_of_run
+    from ..tasks import make_task
 
-    p = argparse.ArgumentParser(description="Evaluate one checkpoint on one split (per-sample JSONL).")
-    p.add_argument("--run-dir", required=True, type=Path)
-    p.add_argument("--name", required=True, help="method name, e.g. sft | grpo | fire")
-    p.add_argument("--model", type=Path, help="HF model dir (default: from the run layout and --name)")
-    p.add_argument("--split", default="evaluation")
-    p.add_argument("--data-dir", type=Path, help="dir with records.jsonl + splits.json "
-                   "(default: the run's data.root, else RUN/data)")
-    p.add_argument("--image-root", type=Path, help="dir the records' image paths are relative to "
-                   "(default: the run's data.image_root, else the data dir)")
-    p.add_argument("--single-temperature", type=float)
-    p.add_argument("--group-temperature", type=float)
-    p.add_argument("--group-size", type=int)
-    p.add_argument("--max-new-tokens", type=int)
-    p.add_argument("--max-pixels", type=int)
-    p.add_argument("--min-pixels", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, default=EVAL_BATCH_SIZE)
-    p.add_argument("--limit", type=int, default=0, help="first N samples only (smoke runs)")
-    p.add_argument("--device", default="auto")
-    args = p.parse_args(argv)
-    saved = run_config(args.run_dir)
-    run = load_run_config(args.run_dir)   # the run's settings; the schema's defaults where it saved none
-    rollout, task = run.rollout, task_of_run(args.run_dir)
-    # Pixel limits: the run's, else the checkpoint processor's own (a run dir without a config)
-    pixels = run.model if "model" in saved else None
-
-    def pick(flag, default):
-        return flag if flag is not None else default
-
-    data_dir, image_root = run_dataset(args.run_dir, args.data_dir, args.image_root)
+    run_dir, e, rollout, task = Path(cfg.run_dir), cfg.eval, cfg.rollout, make_task(cfg.task)
+    # Pixel limits: the run's or the command's, else the checkpoint processor's own (a run dir
+    # without a config, checkpoints trained elsewhere)
+    pixels = cfg.model if any(k.startswith("model.") for k in given) else None
+    data_dir, image_root = dataset_of(cfg)
     records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), image_root, task.schema)}
     manifest = SplitManifest.load(str(data_dir / "splits.json"))
-    if args.split not in manifest.splits:
-        raise ValueError(f"--split: {args.split!r} not in {sorted(manifest.splits)}")
-    ids = manifest.samples(args.split)
-    samples = [records[i] for i in (ids[:args.limit] if args.limit else ids)]
+    if e.split not in manifest.splits:
+        raise ValueError(f"eval.split: {e.split!r} not in {sorted(manifest.splits)}")
+    ids = manifest.samples(e.split)
+    samples = [records[i] for i in (ids[:e.limit] if e.limit else ids)]
     summary = evaluate_checkpoint(
-        args.model or default_model(args.run_dir, args.name), samples,
-        args.run_dir / "eval" / args.name / f"{args.split}.jsonl",
-        single_temperature=pick(args.single_temperature, rollout.eval_single_temperature),
-        group_temperature=pick(args.group_temperature, rollout.eval_group_temperature),
-        group_size=pick(args.group_size, rollout.eval_group_size),
-        max_new_tokens=pick(args.max_new_tokens, rollout.max_response_tokens),
-        top_p=rollout.top_p, seed=args.seed, batch_size=args.batch_size,
-        max_pixels=pick(args.max_pixels, pixels and pixels.max_pixels),
-        min_pixels=pick(args.min_pixels, pixels and pixels.min_pixels),
-        config={"run_dir": str(args.run_dir), "name": args.name, "limit": args.limit},
-        device=args.device, split=args.split, prompt_builder=task.student_context,
+        Path(e.model) if e.model else default_model(run_dir, e.name), samples,
+        run_dir / "eval" / e.name / f"{e.split}.jsonl",
+        single_temperature=rollout.eval_single_temperature, group_temperature=rollout.eval_group_temperature,
+        group_size=rollout.eval_group_size, max_new_tokens=rollout.max_response_tokens,
+        top_p=rollout.top_p, seed=e.seed, batch_size=e.batch_size,
+        max_pixels=pixels and pixels.max_pixels, min_pixels=pixels and pixels.min_pixels,
+        config={"run_dir": str(run_dir), "name": e.name, "limit": e.limit},
+        device=cfg.trainer.device, split=e.split, prompt_builder=task.student_context,
         reward=task.reward, progress=True)
     print(json.dumps(summary, indent=1))
     return summary
-
-
-if __name__ == "__main__":
-    main()

@@ -8,13 +8,12 @@ threshold, the winsorizing caps and the wording of the coordinates and the rewar
 Outputs under ``out_dir``: ``report.md``, ``report.html`` (figures embedded as base64 PNG),
 ``figures/*.png`` and ``tables.json`` (every table, formatted and raw).
 
-CLI: ``python -m recipe.fire_vla.report --run-dir RUN`` (RUN/eval/{sft,grpo,fire}/evaluation.jsonl,
-RUN/eval/detector.json, RUN/data/records.jsonl -> RUN/report/).
+Command: ``python -m recipe.fire_vla stage=report run_dir=RUN`` (RUN/eval/{sft,grpo,fire}/evaluation.jsonl,
+RUN/eval/detector.json, the run dataset's records.jsonl -> RUN/report/).
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
 import html
 import json
@@ -27,13 +26,14 @@ from fire_plugin.router import FrozenDetector
 
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
+from ..config import EvalConfig, JobConfig
 from ..files import atomic_write_json, atomic_write_text
-from .evaluate import run_dataset
+from .evaluate import dataset_of, run_dataset
 from .records import load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
 from ..tasks import Task, make_task, task_of_run
 
-DEFAULT_NAMES = ("Common SFT", "Standard GRPO", "FIRE-VLA")
+DEFAULT_NAMES = tuple(EvalConfig().names)
 RUN_KEYS = ("sft", "grpo", "fire")
 # Settings that must agree across methods (identical sampling for every checkpoint).
 SHARED_SETTINGS = ("single", "group", "seed", "seed_rule", "batch_size", "max_pixels", "min_pixels",
@@ -56,7 +56,7 @@ def load_report_data(paths: dict, detector, threshold: float = 10.0, horizons: d
     for name, path in paths.items():
         if not Path(path).exists():
             raise FileNotFoundError(f"report: no eval records for {name!r} at {path} "
-                                    "(run python -m recipe.fire_vla.evaluate first)")
+                                    "(run python -m recipe.fire_vla stage=eval first)")
         loaded[name] = load_eval_records(path)
         settings[name] = _settings(path)
     first = next(iter(paths))
@@ -206,7 +206,7 @@ def render(blocks: list) -> tuple[str, str]:
 
 
 def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, image_root=None,
-                 out_dir=None, names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = 10000, seed: int = 0,
+                 out_dir=None, names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = EvalConfig.n_boot, seed: int = 0,
                  threshold: float | None = None, criteria: QualitativeCriteria | None = None,
                  task: Task | None = None) -> dict:
     """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
@@ -234,7 +234,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
         detector_source = str(detector)
         if not Path(detector).exists():
             raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
-                                    "recipe.fire_vla.evaluation.calibrate first)")
+                                    "recipe.fire_vla stage=calibrate first)")
         detector, det_info = load_detector(detector)
     task = task or (task_of_run(run) if run is not None else make_task())
     threshold = task.settings.severe_threshold if threshold is None else threshold
@@ -306,30 +306,14 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     return result
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description="Write the FIRE-VLA evaluation report (Markdown + HTML).")
-    p.add_argument("--run-dir", type=Path)
-    for key in RUN_KEYS:
-        p.add_argument(f"--{key}", type=Path, help=f"eval JSONL (default RUN/eval/{key}/<split>.jsonl)")
-    p.add_argument("--detector", type=Path)
-    p.add_argument("--records", type=Path, help="dataset records.jsonl for the front images "
-                   "(default: the run's dataset)")
-    p.add_argument("--image-root", type=Path, help="dir the records' image paths are relative to")
-    p.add_argument("--out", type=Path)
-    p.add_argument("--split", default="evaluation")
-    p.add_argument("--names", default=",".join(DEFAULT_NAMES), help="reference,baseline,method")
-    p.add_argument("--n-boot", type=int, default=10000)
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    names = tuple(n.strip() for n in args.names.split(","))
-    if len(names) != 3 or len(set(names)) != 3:
-        p.error("--names: three distinct names, reference,baseline,method")
-    result = write_report(args.run_dir, sft=args.sft, grpo=args.grpo, fire=args.fire, detector=args.detector,
-                          records=args.records, image_root=args.image_root, out_dir=args.out, names=names,
-                          split=args.split, n_boot=args.n_boot, seed=args.seed)
+def run_report(cfg: JobConfig) -> dict:
+    """``stage=report``: the report of the run's three methods on ``eval.split`` (records from
+    RUN/eval/{sft,grpo,fire}, labelled ``eval.names``), with the run's task and dataset images;
+    ``cfg`` comes from :func:`config.stage_config`."""
+    data_dir, image_root = dataset_of(cfg)
+    records = data_dir / "records.jsonl"
+    result = write_report(cfg.run_dir, records=records if records.exists() else None, image_root=image_root,
+                          names=tuple(cfg.eval.names), split=cfg.eval.split, n_boot=cfg.eval.n_boot,
+                          seed=cfg.eval.seed, task=make_task(cfg.task))
     print(json.dumps({k: str(v) for k, v in result.items()}, indent=1))
     return result
-
-
-if __name__ == "__main__":
-    main()

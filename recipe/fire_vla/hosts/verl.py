@@ -68,7 +68,7 @@ def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Te
 def reward_function_problem(path, name) -> str | None:
     """Why verl could not load ``reward.custom_reward_function`` (``path`` ``pkg://module`` or a
     file, ``name`` a function in it), or None. FIRE's own is ``pkg://fire_plugin.integrations.verl``
-    / ``compute_score``; a task of its own names its module (README, "Add a task")."""
+    / ``compute_score``; a task of its own names its module (README, "Add your own task")."""
     key = "reward.custom_reward_function"
     if not path or not name:
         return (f"{key}.path={path!r} / .name={name!r} (need a reward function, e.g. {REWARD_PATH!r} / "

@@ -79,7 +79,7 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
     Returns True when this call started or joined Ray (the caller then shuts it down). An already
     initialised Ray must have room for ``num_cpus`` actors, or actors would wait forever.
     The private cluster listens on loopback only, with no dashboard, when this process had not
-    imported ``ray`` before (README, "Ray and security"); joining uses the cluster's token.
+    imported ``ray`` before (docs/security.md, "Ray and security"); joining uses the cluster's token.
     ``num_gpus`` None lets Ray detect the GPUs.
     """
     import sys
