@@ -56,7 +56,7 @@ $(ENGINES_STAMP): pyproject.toml $(ENGINES_CONSTRAINTS)
 engines: $(ENGINES_STAMP)
 
 test-verl: $(ENGINES_STAMP)
-	$(ENGINES_PY) -m pytest -q tests/hosts
+	$(ENGINES_PY) -m pytest -q tests/hosts tests/integrations tests/data/test_to_verl.py
 
 # FIRE_VLA_REQUIRE_VLLM=1: here a vLLM that does not import fails the tests instead of skipping them
 test-vllm: $(ENGINES_STAMP)

@@ -6,7 +6,7 @@
 # GPUs: trainer.n_gpus_per_node x nnodes + distillation.n_gpus_per_node x nnodes = 4 + 1 = 5 (verl
 # keeps the teacher in its own pool); the fire_sync trainer checks this against the Ray cluster first.
 # Paper defaults (Sec. 4, App. B), each the same as the recipe schema's (fire_plugin/settings.py,
-# recipe/fire_vla/config.py; tests/entry/test_config.py checks every one); the rest is verl's default.
+# recipe/fire_vla/config.py; tests/fire_vla/test_config.py checks every one); the rest is verl's default.
 
 hydra:
   searchpath:

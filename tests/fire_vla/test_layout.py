@@ -88,3 +88,36 @@ def test_plugin_outside_integrations_imports_no_framework():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
+#: Test folders that follow an environment, not a package: each has its own make target.
+SUITES = {"vllm_cpu": "recipe/fire_vla/engine/rollout_vllm.py on the real vLLM engine (make test-vllm)"}
+
+
+def _code_packages() -> dict[str, Path]:
+    """Folder name -> folder, for every folder of ``fire_plugin`` and ``recipe/fire_vla`` that holds code."""
+    found: dict[str, list[Path]] = {}
+    for root in (ROOT / "fire_plugin", ROOT / "recipe" / "fire_vla"):
+        for folder in [root, *sorted(p for p in root.rglob("*") if p.is_dir())]:
+            if folder.name != "__pycache__" and any(folder.glob("*.py")):
+                found.setdefault(folder.name, []).append(folder)
+    twice = {name: paths for name, paths in found.items() if len(paths) > 1}
+    assert not twice, f"package names must be unique for tests/<name> to say which one: {twice}"
+    return {name: paths[0] for name, paths in found.items()}
+
+
+def test_test_folders_mirror_the_code():
+    """tests/<name>/ tests the package folder of that name (tests/fire_plugin, tests/integrations =
+    fire_plugin/integrations, tests/fire_vla = recipe/fire_vla's own modules, tests/engine, ...);
+    every package has its folder, or shares its parent's (engine/workers: tests/engine)."""
+    packages = _code_packages()
+    folders = {p.name for p in (ROOT / "tests").iterdir() if p.is_dir() and p.name not in ("__pycache__",)}
+    strays = sorted(folders - set(packages) - set(SUITES))
+    assert not strays, f"tests/ folders that name no package ({sorted(packages)}): {strays}"
+    uncovered = sorted(str(path.relative_to(ROOT)) for name, path in packages.items()
+                       if name not in folders and path.parent.name not in folders)
+    assert not uncovered, f"packages without a tests/ folder of their name or their parent's: {uncovered}"
+    loose = sorted(p.name for p in (ROOT / "tests").glob("test_*.py"))
+    assert not loose, f"test files outside a package folder: {loose}"
+    for suite, what in SUITES.items():
+        assert (ROOT / "tests" / suite).is_dir(), f"SUITES names a missing folder tests/{suite} ({what})"
