@@ -9,6 +9,9 @@ user turn, so it sits after the observation and before the (shared) student resp
 from __future__ import annotations
 
 import copy
+import math
+import re
+from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 from .trajectory import format_waypoints
@@ -60,10 +63,64 @@ def teacher_messages(student: Sequence[dict], future, decimals: int = 2) -> list
     return messages
 
 
-def forbidden_content(future=None, decimals: int = 2) -> tuple[str, ...]:
+# A number as text: signs, decimals, exponents; not the digits of a word ("x1", "step2").
+_NUMBER = re.compile(r"(?<![\w.])[-+]?(\d+(?:\.(\d*))?|\.(\d+))(?:[eE]([-+]?\d+))?")
+
+
+def _numbers(text: str) -> list[tuple[float, float]]:
+    """``(value, tolerance)`` of every number in ``text``, in order; the tolerance is half a unit
+    of the last printed digit (``1.2`` -> 0.05, ``1.234e1`` -> 0.0005, ``3`` -> 0.5)."""
+    out = []
+    for m in _NUMBER.finditer(text):
+        digits = len(m.group(2) or m.group(3) or "")
+        exponent = int(m.group(4) or 0)
+        value = float(m.group(0))
+        if math.isfinite(value):
+            out.append((value, 0.5 * 10.0 ** (exponent - digits) * (1 + 1e-9) + 1e-12))
+    return out
+
+
+@dataclass(frozen=True)
+class FutureValues:
+    """A sample's future, recognised by value: it is in a text when ``min_points`` or more
+    consecutive waypoints appear there as consecutive numbers, in either coordinate order, each
+    equal to the true coordinate at the precision it is printed with. So any notation counts (1 or
+    3 decimals, full repr, ``[x, y]``, a JSON list, exponents, bare numbers, any separators), as
+    does ``(y, x)`` or the first five of six. A run of one repeated point is not counted: "the ego
+    stays put" is also what its own history says, and the history is the student's to read."""
+
+    points: tuple[tuple[float, ...], ...]
+    min_points: int
+
+    @classmethod
+    def of(cls, future) -> "FutureValues":
+        points = tuple(tuple(float(v) for v in p) for p in (future.tolist() if hasattr(future, "tolist") else future))
+        return cls(points, max(2, len(points) - 1))
+
+    def found_in(self, text: str) -> bool:
+        numbers = _numbers(text)
+        for order in (slice(None), slice(None, None, -1)):          # (x, y) and (y, x)
+            for first in range(len(self.points) - self.min_points + 1):
+                window = self.points[first:]
+                if len(set(window[:self.min_points])) < 2:
+                    continue
+                wanted = [v for p in window for v in p[order]]
+                need = self.min_points * len(self.points[0])
+                for start in range(len(numbers) - need + 1):
+                    if all(abs(numbers[start + i][0] - wanted[i]) <= numbers[start + i][1] for i in range(need)):
+                        return True
+        return False
+
+    def __str__(self) -> str:
+        return f"the sample's future waypoints, as numbers ({len(self.points)} points)"
+
+
+def forbidden_content(future=None, decimals: int = 2) -> tuple:
     """What a student input must never hold: the markers and, given the sample's ground truth,
-    its waypoints as the teacher's hint writes them (the hint's payload, also the SFT answer)."""
-    return PRIV_MARKERS + (() if future is None else (format_waypoints(future, decimals),))
+    its waypoints, both as the teacher's hint writes them and by value (:class:`FutureValues`)."""
+    if future is None:
+        return PRIV_MARKERS
+    return PRIV_MARKERS + (format_waypoints(future, decimals), FutureValues.of(future))
 
 
 def _texts(obj: Any) -> Iterable[str]:
@@ -109,7 +166,10 @@ def assert_no_leak(student_input: Any, token_ids: Iterable[int] | None = None,
     if student_input is not None:
         text = "".join(_texts(student_input))
         for item in PRIV_MARKERS + tuple(f for f in forbidden if f not in PRIV_MARKERS):
-            if item and item in text:
+            if isinstance(item, FutureValues):
+                if item.found_in(text):
+                    raise PrivilegedLeakError(f"student context contains the sample's privileged future: {item}")
+            elif item and item in text:
                 what = "privileged marker" if item in PRIV_MARKERS else "sample's privileged future"
                 raise PrivilegedLeakError(f"student context contains the {what} {item!r}")
     sequences = [tuple(int(i) for i in s) if isinstance(s, (list, tuple)) else (int(s),)

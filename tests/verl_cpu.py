@@ -15,7 +15,10 @@ from __future__ import annotations
 import array
 import collections
 import contextlib
+import importlib.abc
+import importlib.util
 import os
+import sys
 import zlib
 from pathlib import Path
 from typing import Any
@@ -128,9 +131,59 @@ def _gloo_once(init_process_group):
     return init
 
 
+def _torch_linear_dispatch(layer, remove_weight: bool) -> None:
+    layer.cpu_linear = torch.nn.functional.linear
+
+
+_torch_linear_dispatch.fire_vla_cpu = True
+_VLLM_GEMM = "vllm.model_executor.layers.utils"
+
+
+def _keep_vllm_weights(module) -> None:
+    module.dispatch_cpu_unquantized_gemm = _torch_linear_dispatch
+
+
+class _PatchOnImport(importlib.abc.MetaPathFinder):
+    """Runs ``patch(module)`` right after ``name`` is imported (once), in this process and in its forks."""
+
+    def __init__(self, name: str, patch):
+        self.name, self.patch = name, patch
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname != self.name:
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(fullname)
+        run = spec.loader.exec_module
+
+        def exec_module(module):
+            run(module)
+            self.patch(module)
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+
+def keep_vllm_weights_loadable() -> None:
+    """vLLM's CPU backend repacks each linear weight for its AMX (bf16) or oneDNN kernels and replaces
+    the parameter by an empty one without a ``weight_loader`` (vllm/model_executor/layers/utils.py,
+    ``dispatch_cpu_unquantized_gemm(remove_weight=True)``). verl's weight sync (``load_weights``)
+    then fails in the server (``'Parameter' object has no attribute 'weight_loader'``) and verl's
+    sender waits forever. Measured: on an AMX CPU in bf16, on any CPU in fp32; GPUs repack nothing.
+    The CPU tests therefore run vLLM's linear layers as plain ``torch.nn.functional.linear`` on the
+    loaded weight, patched where the module is (already or later) imported."""
+    module = sys.modules.get(_VLLM_GEMM)
+    if module is not None:
+        _keep_vllm_weights(module)
+    elif not any(isinstance(f, _PatchOnImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _PatchOnImport(_VLLM_GEMM, _keep_vllm_weights))
+
+
 def register_cpu_platform() -> None:
     """Register :class:`CPUPlatform` as verl platform ``cpu`` (picked by ``VERL_PLATFORM=cpu``), the
-    FSDP language-model engine for ``cpu``, and plain gloo for verl's process groups."""
+    FSDP language-model engine for ``cpu``, plain gloo for verl's process groups, and vLLM linear
+    layers whose weights verl can sync (:func:`keep_vllm_weights_loadable`)."""
+    keep_vllm_weights_loadable()
     from verl.plugin.platform.platform_manager import PlatformRegistry
 
     # first: importing verl's engines (or most of verl) asks for the platform

@@ -40,18 +40,21 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 
 def train(c: JobConfig) -> dict:
     from .engine.trainer import Trainer
+    from .files import job_lock
     from .pipeline import RunLayout, prepare_data, rl_job, run_sft_stage, starts_from_missing_sft
     from .tasks import make_task
 
     layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch
-    data = prepare_data(c, layout, task)
-    if c.stage == "sft":
-        return run_sft_stage(c, layout, task, data)   # each stage writes its config.json when it starts training
-    if starts_from_missing_sft(c, layout):
-        # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
-        print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
-        run_sft_stage(replace(c, stage="sft"), layout, task, data)
-    return Trainer(c, rl_job(c, layout, task, data)).run()
+    with job_lock(layout.job(c), f"{c.stage} job"):   # one job per job dir, taken before anything is written
+        data = prepare_data(c, layout, task)
+        if c.stage == "sft":
+            return run_sft_stage(c, layout, task, data)   # each stage writes its config.json when it starts training
+        if starts_from_missing_sft(c, layout):
+            # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
+            print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
+            with job_lock(layout.sft, "sft job"):
+                run_sft_stage(replace(c, stage="sft"), layout, task, data)
+        return Trainer(c, rl_job(c, layout, task, data)).run()
 
 
 def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:
@@ -84,12 +87,17 @@ def run_command(overrides) -> dict:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
+    from .engine.checkpoint import CheckpointWriteError
+    from .files import JobLockedError
     from .validation import exit_on_invalid
 
     exit_on_invalid(cfg)   # before any data, model or Ray work
     c, given = command_config(cfg, HydraConfig.get().overrides.task)
     exit_on_invalid(c)     # a read stage: the run's settings with the command's on top
-    summary = run(c, given)
+    try:
+        summary = run(c, given)
+    except (JobLockedError, CheckpointWriteError) as err:   # one line: what and where, no traceback
+        raise SystemExit(f"error: {getattr(err, 'cause', None) or err}") from None
     print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1, default=str))
 
 

@@ -24,9 +24,42 @@ def _stage(title: str, args: list[str]) -> None:
     print(f"=== {title}: done in {time.perf_counter() - start:.0f} s", flush=True)
 
 
+def answer_budget_problem(cfg) -> str | None:
+    """Why the demo's evaluation cannot work with these settings, or None: a response budget
+    (``rollout.max_response_tokens``) below the longest ground-truth answer leaves every candidate
+    invalid, and calibration then finds no group to calibrate on. Measured at start, before any
+    training, with the tokenizer the run will use (the tiny model's is built here, in seconds)."""
+    import warnings
+
+    from .config import as_config
+    from .engine.model import load_tokenizer
+    from .engine.sequences import response_budget
+    from .pipeline import RunLayout, prepare_base_model, prepare_data
+    from .tasks import make_task
+
+    c = as_config(cfg)
+    layout, task = RunLayout(c.run_dir), make_task(c.task)
+    records, manifest = prepare_data(c, layout, task)
+    tokenizer = load_tokenizer(prepare_base_model(c, layout, task, records))
+    futures = [records[i].future for i in manifest.samples("calibration")]
+    budget = c.rollout.max_response_tokens
+    with warnings.catch_warnings():   # the measurement, not the training-time warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        need = response_budget(tokenizer, futures, budget, "demo")["answer_tokens"]
+    if need <= budget:
+        return None
+    return (f"rollout.max_response_tokens={budget} cannot hold an answer: the longest calibration answer takes "
+            f"{need} tokens with this run's tokenizer, so every evaluated candidate would be invalid and the "
+            f"frozen detector could not be calibrated. Pass rollout.max_response_tokens={need} or more (the "
+            "smoke preset's budget is for the tests' training steps only; the demo's preset=demo holds answers)")
+
+
 def run_demo(overrides: list[str]) -> Path:
     cfg = compose_config(overrides)
     exit_on_invalid(cfg)
+    problem = answer_budget_problem(cfg)
+    if problem:
+        raise SystemExit(f"demo: {problem}")
     run = Path(cfg.run_dir)
     _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
     _stage("standard GRPO baseline", ["recipe.fire_vla", "algorithm=grpo", *overrides])

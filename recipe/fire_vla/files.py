@@ -55,6 +55,21 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, text + "\n")
 
 
+def open_rgb(path: str | os.PathLike):
+    """The image file at ``path``, decoded to RGB. A file PIL refuses (not an image, truncated,
+    beyond PIL's decompression-bomb limit) raises one ValueError naming it; a missing one stays
+    FileNotFoundError."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            return img.convert("RGB")
+    except FileNotFoundError:
+        raise
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise ValueError(f"image {path}: {type(err).__name__}: {err}") from None
+
+
 def read_json(path: str | os.PathLike) -> Any:
     """The parsed JSON file; a file that is not valid JSON raises one ValueError naming it."""
     path = Path(path)
@@ -105,3 +120,37 @@ def atomic_dir(final_dir: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+class JobLockedError(RuntimeError):
+    """Another live process holds the directory (:func:`job_lock`)."""
+
+
+@contextlib.contextmanager
+def job_lock(directory: str | os.PathLike, what: str = "job", wait: bool = False) -> Iterator[None]:
+    """Hold ``directory`` for this process: an exclusive ``flock`` on ``.<name>.lock`` beside it
+    (beside, so that nothing that rewrites the directory can drop the lock). The kernel releases
+    it when the process ends, however it ends, so the lock of a killed job never blocks a rerun.
+    A second process fails at once with :class:`JobLockedError` naming the holder's pid and
+    command (``wait``: it waits for the holder instead). Why not a pid file: a stale pid can be
+    reused; an flock cannot outlive its holder."""
+    import fcntl
+    import sys
+
+    target = Path(directory)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    path = target.with_name(f".{target.name}.lock")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+    except BlockingIOError:
+        holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "unknown process"
+        os.close(fd)
+        raise JobLockedError(f"{target}: another {what} is running on it ({holder}); wait for it to end "
+                             f"or stop it (lock file {path})") from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}: {' '.join([sys.executable, *sys.argv])}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)   # releases the flock; the file stays, holding the last holder's line

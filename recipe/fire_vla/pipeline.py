@@ -17,6 +17,7 @@ from pathlib import Path
 from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
+from .files import job_lock
 from .tasks import Task
 from .engine.schedule import derive_seed
 from .engine.trainer import Job
@@ -39,6 +40,12 @@ class RunLayout:
     def merged(self, job_dir: Path) -> Path:
         return job_dir / "model"
 
+    def job(self, cfg: JobConfig) -> Path:
+        """The directory the job of ``cfg`` writes: sft/, grpo/ or fire/round{k}/."""
+        if cfg.stage == "sft":
+            return self.sft
+        return self.grpo if cfg.algorithm.name == "grpo" else self.fire_round(cfg.round or 1)
+
 
 def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
     """``(records by id, manifest)`` from a dataset dir (records.jsonl + splits.json).
@@ -54,8 +61,11 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
             raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
                                     "`python -m recipe.fire_vla.data.nuscenes --dataroot D --out DIR` "
                                     "and set data.root=DIR data.image_root=D")
-        summary = task.write_synthetic(cfg, str(root))
-        print(f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} scenes -> {root}")
+        with job_lock(root, "dataset writer", wait=True):   # two jobs starting at once: one writes it
+            if not (root / "records.jsonl").exists():
+                summary = task.write_synthetic(cfg, str(root))
+                print(f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} "
+                      f"scenes -> {root}")
     records = load_records(str(root / "records.jsonl"), d.image_root or str(root), schema=task.schema)
     manifest = SplitManifest.load(str(root / "splits.json"))
     return {r.sample_id: r for r in records}, manifest
@@ -68,14 +78,15 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: d
         return m.path
     if m.name != "tiny":
         raise ValueError(f"model.path: required for model.name={m.name} (a local HF directory)")
-    if not (layout.base_model / "config.json").exists():
-        from .engine.tiny_model import build_tiny_model
+    from .engine.tiny_model import build_tiny_model
 
-        build_tiny_model(layout.base_model, task.text_corpus(records.values()), seed=m.seed,
-                         vocab_size=m.tiny_vocab_size, hidden=m.tiny_hidden, layers=m.tiny_layers,
-                         heads=m.tiny_heads, kv_heads=m.tiny_kv_heads, vision_depth=m.tiny_vision_depth,
-                         vision_hidden=m.tiny_vision_hidden, max_pixels=m.max_pixels,
-                         min_pixels=m.min_pixels)
+    with job_lock(layout.base_model, "base-model writer", wait=True):
+        if not (layout.base_model / "config.json").exists():
+            build_tiny_model(layout.base_model, task.text_corpus(records.values()), seed=m.seed,
+                             vocab_size=m.tiny_vocab_size, hidden=m.tiny_hidden, layers=m.tiny_layers,
+                             heads=m.tiny_heads, kv_heads=m.tiny_kv_heads, vision_depth=m.tiny_vision_depth,
+                             vision_hidden=m.tiny_vision_hidden, max_pixels=m.max_pixels,
+                             min_pixels=m.min_pixels)
     return str(layout.base_model)
 
 

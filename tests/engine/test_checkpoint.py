@@ -193,6 +193,56 @@ def test_resume_with_every_checkpoint_broken_starts_over_with_warnings(tmp_path,
         f"skipping checkpoint {tmp_path / 'step_000002'}", f"skipping checkpoint {tmp_path / 'step_000001'}"]
 
 
+def _full_model():
+    torch.manual_seed(0)   # 4 MB of weights + 8 MB of AdamW moments per checkpoint
+    model = torch.nn.Linear(1000, 1000)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    model(torch.randn(2, 1000)).sum().backward()
+    optimizer.step()
+    return model, optimizer
+
+
+def test_a_full_disk_fails_the_save_naming_the_path_and_frees_the_staging_dir(tmp_path, monkeypatch):
+    """Issue 22, case 3, with an injected ENOSPC: one error naming the checkpoint and "no space
+    left", no staging dir left, the older checkpoint intact and still the one to resume from."""
+    import errno
+
+    model, opt, sched = _make(0)
+    first = ckpt.save_training_state(tmp_path, 1, model, opt, sched, extra={"update": 1}, writer="job-a")
+
+    def full(path, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(ckpt, "atomic_write_bytes", full)
+    with pytest.raises(ckpt.CheckpointWriteError, match=re.escape(f"checkpoint {tmp_path / 'step_000002'}: "
+                                                                  "no space left on device")) as info:
+        ckpt.save_training_state(tmp_path, 2, model, opt, sched, extra={"update": 2}, writer="job-a")
+    assert info.value.errno == errno.ENOSPC
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000001"]
+    assert ckpt.latest_checkpoint(tmp_path) == first and ckpt.checkpoint_problem(first) is None
+
+
+def test_a_full_small_filesystem_fails_the_save_with_one_clear_error(tmp_path):
+    """Issue 22, case 3, on a real full filesystem (a 30 MB tmpfs, as in the issue, where mounting is permitted): the
+    third save runs out of space inside torch's writer, which reports no errno."""
+    import subprocess
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=30m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("mounting a small tmpfs is not permitted here (the injected-ENOSPC test covers the path)")
+    try:
+        model, opt = _full_model()
+        with pytest.raises(ckpt.CheckpointWriteError, match=r"checkpoint .*step_0000\d\d: no space left on device"):
+            for step in range(1, 10):
+                ckpt.save_training_state(disk, step, model, opt, None, keep=None, writer="w")
+        assert not [p.name for p in disk.iterdir() if ".tmp" in p.name]   # the partial save is gone
+        complete = ckpt.list_checkpoints(disk)
+        assert complete and all(ckpt.checkpoint_problem(path) is None for _, path in complete)
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
 def test_read_json_names_the_file(tmp_path):
     (tmp_path / "done.json").write_text('{"updates": 3,')
     with pytest.raises(ValueError, match=r"done\.json: invalid JSON \(.*line 1"):

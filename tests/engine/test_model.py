@@ -256,3 +256,59 @@ def test_bad_inputs(tmp_path, tiny):
         T.build_tiny_model(tmp_path / "y", _corpus(20), hidden=130)
     with pytest.raises(ValueError, match="messages_list"):
         M.chat_inputs(None, [])
+
+
+def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_built(tiny, tmp_path, monkeypatch):
+    """Issue 22, case 4: another architecture, missing tokenizer files, a cut or damaged safetensors
+    file: each refused from the files (the model class is never reached), naming the file."""
+    def built(*args, **kwargs):
+        raise AssertionError("the model was built before the directory was checked")
+
+    monkeypatch.setattr(M.Qwen2_5_VLForConditionalGeneration, "from_pretrained", built)
+
+    def copy(name):
+        return shutil.copytree(tiny[0], tmp_path / name)
+
+    other = copy("llama")
+    config = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "model_type": "llama", "architectures": ["LlamaForCausalLM"]}))
+    with pytest.raises(ValueError, match=rf"{other / 'config.json'}: model_type 'llama' \(architectures "
+                                         r"\['LlamaForCausalLM'\]\) is not Qwen2.5-VL"):
+        M.load_model_and_processor(other)
+    no_tok = copy("no_tokenizer")
+    (no_tok / "tokenizer.json").unlink()
+    (no_tok / "tokenizer_config.json").unlink()
+    with pytest.raises(ValueError, match=rf"{no_tok}: tokenizer files missing: tokenizer_config.json, tokenizer.json"):
+        M.load_model_and_processor(no_tok)
+    cut = copy("cut")
+    weights = cut / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1000])
+    with pytest.raises(ValueError, match=rf"{weights}: truncated: its tensors end at byte \d+, the file has \d+"):
+        M.load_model_and_processor(cut)
+    weights.write_bytes(b"\xff" * 64)
+    with pytest.raises(ValueError, match=rf"{weights}: not a readable safetensors file \(header length"):
+        M.load_model_and_processor(cut)
+    weights.write_bytes((10).to_bytes(8, "little") + b"not json!!" + b"\0" * 16)
+    with pytest.raises(ValueError, match=rf"{weights}: unreadable safetensors header"):
+        M.load_model_and_processor(cut)
+    empty = copy("no_weights")
+    (empty / "model.safetensors").unlink()
+    with pytest.raises(ValueError, match=rf"{empty}: no weights"):
+        M.load_model_and_processor(empty)
+    M.check_model_dir(tiny[0])   # the intact directory passes
+
+
+def test_images_pil_refuses_name_the_file(tmp_path, monkeypatch, loaded):
+    from recipe.fire_vla.files import open_rgb
+
+    big = tmp_path / "big.png"
+    Image.new("RGB", (64, 64)).save(big)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)   # 4096 pixels > 2 x the limit: PIL's bomb error
+    with pytest.raises(ValueError, match=rf"image {big}: DecompressionBombError"):
+        open_rgb(big)
+    text = tmp_path / "not_an_image.png"
+    text.write_text("hello")
+    with pytest.raises(ValueError, match=rf"image {text}: UnidentifiedImageError"):
+        M.chat_inputs(loaded[1], [student_messages("go", image=str(text))])
+    with pytest.raises(FileNotFoundError):
+        open_rgb(tmp_path / "missing.png")

@@ -53,3 +53,43 @@ def test_atomic_dir_replaces_existing_dir(tmp_path):
         (staging / "w.txt").write_text("v2")
     assert sorted(p.name for p in final.iterdir()) == ["w.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hf"]
+
+
+HOLD = """
+import sys, time
+from recipe.fire_vla.files import job_lock
+with job_lock(sys.argv[1], "rl job"):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_one_job_per_job_dir_across_real_processes(tmp_path):
+    """Issue 22, case 1: a second job on a job dir fails at once, before writing anything, naming
+    the holder's pid and command; the lock of a SIGKILLed holder never blocks the next job."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    run = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run / "grpo")], cwd=root, env=env,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        second = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
+                                 f"run_dir={run}"], cwd=root, env=env, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 1
+        last = second.stderr.strip().splitlines()[-1]
+        assert last.startswith(f"error: {run / 'grpo'}: another rl job is running on it (pid {holder.pid}: ")
+        assert "-c" in last and f"lock file {run / '.grpo.lock'}" in last
+        # no data, no config, no job dir (hydra/: Hydra's own log dir, made before the entry runs)
+        assert sorted(p.name for p in run.iterdir()) == [".grpo.lock", "hydra"]
+    finally:
+        holder.kill()   # SIGKILL: no clean-up code runs; the kernel drops the flock
+        holder.wait()
+    with files.job_lock(run / "grpo", "rl job"):
+        assert f"pid {os.getpid()}: " in (run / ".grpo.lock").read_text()
+    with files.job_lock(run / "data", "dataset writer", wait=True):   # the waiting form, uncontended
+        pass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -19,9 +20,9 @@ from recipe.fire_vla.data.splits import SplitManifest, round_prompts
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _run(args, **kw):
+def _run(args, check=True, **kw):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=True,
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=check,
                           capture_output=True, text=True, **kw)
 
 
@@ -181,3 +182,20 @@ def test_run_config_falls_back_to_the_first_rl_job(tmp_path):
     (tmp_path / "grpo").mkdir()
     (tmp_path / "grpo" / "config.json").write_text(json.dumps({"n": 2}))
     assert run_config(tmp_path)["n"] == 2
+
+
+def test_the_demo_refuses_at_start_a_budget_that_cannot_hold_an_answer(tmp_path):
+    """Issue 22, case 8: preset=smoke's 16-token budget used to run SFT, GRPO and both rounds before
+    calibration failed (no group with valid_frac >= 0.5); now the demo stops before any training."""
+    from recipe.fire_vla.config import compose_config
+    from recipe.fire_vla.demo import answer_budget_problem
+
+    run = tmp_path / "run"
+    out = _run(["recipe.fire_vla.demo", "preset=smoke", f"run_dir={run}"], check=False)
+    assert out.returncode == 1
+    assert re.fullmatch(r"demo: rollout.max_response_tokens=16 cannot hold an answer: the longest calibration "
+                        r"answer takes (\d+) tokens .* Pass rollout.max_response_tokens=\1 or more .*",
+                        out.stderr.strip().splitlines()[-1])
+    assert not (run / "sft").exists() and not (run / "grpo").exists()
+    assert answer_budget_problem(compose_config(["preset=smoke", f"run_dir={run}",
+                                                 "rollout.max_response_tokens=128"])) is None

@@ -227,3 +227,18 @@ def test_plugin_names_no_task():
         assert not re.search(r"^\s*(from|import)\s+recipe", source, re.M), path
         # no task named in code (a docstring may mention one as an example)
         assert not re.search(r"[\"'](driving|reaching)[\"']|task\s*==", source), path
+
+
+def test_value_leak_guard_has_no_false_positive_on_the_built_in_datasets():
+    """Issue 22, case 7: the by-value guard on every student prompt of the demo-size synthetic
+    driving and reaching datasets (40 scenes x 12 samples each), against each sample's own future."""
+    from fire_plugin.privileged import FutureValues, _texts
+    from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
+
+    driving = generate_scenes(40, seed=42, cfg=SyntheticConfig(samples_per_scene=12))
+    reaching = [s for i in range(40) for s in RCH.scene_samples(i, 42, RCH.ReachingConfig(samples_per_scene=12))]
+    for name, samples in (("driving", driving), ("reaching", reaching)):
+        task = make_task(compose_config([f"task={name}"]).task)
+        flagged = [s.sample_id for s in samples
+                   if FutureValues.of(s.future).found_in("".join(_texts(task.student_context(s))))]
+        assert len(samples) == 480 and flagged == [], f"{name}: {len(flagged)} false positives: {flagged[:5]}"

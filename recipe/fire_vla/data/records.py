@@ -22,7 +22,7 @@ from typing import Any, Iterable
 import numpy as np
 from PIL import Image
 
-from ..files import atomic_write_text
+from ..files import atomic_write_text, open_rgb
 
 NUM_WAYPOINTS = 6
 WAYPOINT_DT = 0.5  # seconds between future waypoints
@@ -73,8 +73,7 @@ class DrivingSample:
         """The front image as RGB (opened from disk when ``image`` is a path)."""
         if isinstance(self.image, Image.Image):
             return self.image.convert("RGB")
-        with Image.open(self.image) as img:
-            return img.convert("RGB")
+        return open_rgb(self.image)
 
     @property
     def current(self) -> dict:

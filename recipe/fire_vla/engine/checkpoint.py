@@ -20,6 +20,7 @@ sizes), so a checkpoint damaged after the fact is skipped with a warning, not lo
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import logging
@@ -37,6 +38,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
+from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
@@ -53,7 +55,7 @@ log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 1
 META_FILE = "meta.json"
 _STEP_DIR = re.compile(r"^step_(\d+)$")
-_LEFTOVER_DIR = re.compile(r"^step_\d+\.(tmp|old-\d+)$")  # staging / moved-aside dirs of a killed save
+_LEFTOVER_DIR = re.compile(r"^step_\d+\.(tmp(-[\w-]+)?|old-\d+)$")  # staging / moved-aside dirs of a killed save
 
 
 # --------------------------------------------------------------------------- RNG state
@@ -227,12 +229,16 @@ def save_training_state(
     rank: int | None = None,
     world_size: int | None = None,
     keep: int | None = 3,
+    writer: str = "",
 ) -> Path:
     """Write `root/step_{step:06d}` (collective: call on every rank). Returns the checkpoint path.
 
     Model + optimizer go through `get_state_dict` + `dcp.save` (each rank writes its own FSDP2
     shard; a plain module without a process group works too). `extra` must be JSON-serialisable
     (rank 0's copy is written). `keep`: number of newest checkpoints kept (None keeps all).
+    `writer`: a name the ranks of one job share (the worker group's), which makes the staging
+    directory `step_N.tmp-<writer>` its own. A failed write (a full disk, say) removes the staging
+    directory, leaves the older checkpoints as they are and raises :class:`CheckpointWriteError`.
     """
     if not isinstance(step, int) or step < 0:
         raise ValueError(f"save_training_state: step must be an int >= 0, got {step!r}")
@@ -241,35 +247,76 @@ def save_training_state(
     rank, world_size = _rank_and_world(rank, world_size)
     root = Path(root)
     final = step_dir(root, step)
-    staging = final.with_name(final.name + ".tmp")
+    staging = final.with_name(final.name + ".tmp" + (f"-{writer}" if writer else ""))
     try:  # every rank checks its copy, so a bad `extra` fails everywhere before any collective
         extra_text = json.dumps(dict(extra or {}), indent=2, sort_keys=True)
     except TypeError as e:
         raise ValueError(f"save_training_state: extra is not JSON-serialisable: {e}") from e
-    if rank == 0:
-        root.mkdir(parents=True, exist_ok=True)
-        if staging.exists():  # left by a run killed while saving this step
-            shutil.rmtree(staging)
-        (staging / "rng").mkdir(parents=True)
-    _barrier()
+    try:
+        if rank == 0:
+            root.mkdir(parents=True, exist_ok=True)
+            if staging.exists():  # left by a run killed while saving this step
+                shutil.rmtree(staging)
+            (staging / "rng").mkdir(parents=True)
+        _barrier()
 
-    model_sd, optim_sd = get_state_dict(model, optimizer)
-    with _single_process_quiet():
-        dcp.save({"model": model_sd, "optim": optim_sd}, checkpoint_id=staging / "dcp", no_dist=not _distributed())
-    atomic_write_json(staging / "rng" / f"rank_{rank:05d}.json", capture_rng_state())
-    _barrier()
+        model_sd, optim_sd = get_state_dict(model, optimizer)
+        with _single_process_quiet():
+            dcp.save({"model": model_sd, "optim": optim_sd}, checkpoint_id=staging / "dcp",
+                     no_dist=not _distributed())
+        atomic_write_json(staging / "rng" / f"rank_{rank:05d}.json", capture_rng_state())
+        _barrier()
 
+        if rank == 0:
+            buffer = io.BytesIO()
+            torch.save(scheduler.state_dict() if scheduler is not None else None, buffer)
+            atomic_write_bytes(staging / "scheduler.pt", buffer.getvalue())
+            atomic_write_text(staging / "extra.json", extra_text + "\n")
+            meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
+            atomic_write_json(staging / META_FILE, meta)
+            publish_dir(staging, final)
+    except (Exception, CheckpointException) as err:   # torch's CheckpointException is a BaseException
+        raise _write_error(final, staging, err) from err
     if rank == 0:
-        buffer = io.BytesIO()
-        torch.save(scheduler.state_dict() if scheduler is not None else None, buffer)
-        atomic_write_bytes(staging / "scheduler.pt", buffer.getvalue())
-        atomic_write_text(staging / "extra.json", extra_text + "\n")
-        meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
-        atomic_write_json(staging / META_FILE, meta)
-        publish_dir(staging, final)
         _prune(root, step, keep)
     _barrier()  # nobody returns before the checkpoint is published
     return final
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written; its staging directory is gone, older checkpoints are intact."""
+
+
+def _os_errors(err: BaseException):
+    """The OSErrors behind ``err``: its cause chain and, for torch's ``CheckpointException``, the
+    per-rank failures it collects (torch's own writer reports a full disk as a RuntimeError)."""
+    seen, todo = set(), [err]
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, OSError):
+            yield e
+        failures = getattr(e, "failures", None)
+        if isinstance(failures, dict):
+            todo += [f[0] if isinstance(f, tuple) else f for f in failures.values()]
+        todo += [e.__cause__, e.__context__]
+
+
+def _write_error(final: Path, staging: Path, err: Exception) -> CheckpointWriteError:
+    """One error naming the checkpoint and why (``no space left on device`` when the disk is full,
+    else the OS error); the staging directory is removed first, so a full disk is freed again."""
+    free = shutil.disk_usage(next(p for p in (staging, *staging.parents) if p.exists())).free
+    shutil.rmtree(staging, ignore_errors=True)
+    causes = list(_os_errors(err))
+    if free < 1 << 20 or any(e.errno == errno.ENOSPC for e in causes):
+        code, why = errno.ENOSPC, f"no space left on device ({free} bytes free while writing)"
+    else:
+        cause = causes[0] if causes else err
+        code, why = getattr(cause, "errno", None), f"{type(cause).__name__}: {cause}"
+    return CheckpointWriteError(code, f"checkpoint {final}: {why}; removed the partial save {staging.name}, "
+                                      f"older checkpoints are intact")
 
 
 def load_training_state(

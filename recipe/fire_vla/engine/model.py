@@ -11,6 +11,7 @@ layout (:func:`save_processor`), so ``AutoProcessor``, vLLM and verl read it as 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -26,7 +27,7 @@ from transformers import (
 
 from fire_plugin.privileged import PRIV_MARKERS, PrivilegedLeakError, assert_no_leak
 
-from ..files import atomic_write_json, read_json
+from ..files import atomic_write_json, open_rgb, read_json
 
 # Qwen2.5-VL's special tokens, in its order. The vision ones must be single tokens: the
 # processor expands <|image_pad|> and the model finds image positions by its id.
@@ -134,11 +135,12 @@ def load_processor(path, max_pixels: int | None = None,
 
 def load_model_and_processor(path, dtype: torch.dtype | str | None = None, device: str | torch.device = "cpu",
                              max_pixels: int | None = None, min_pixels: int | None = None):
-    """``(model, processor)`` from a local Qwen2.5-VL HF directory (the tiny one or a real one).
+    """``(model, processor)`` from a local Qwen2.5-VL HF directory (the tiny one or a real one),
+    checked first (:func:`check_model_dir`).
 
     ``dtype=None`` keeps the dtype stored in the checkpoint's config (float32 for the tiny model).
     """
-    path = _local_dir(path)
+    path = check_model_dir(path)
     if isinstance(dtype, str) and dtype != "auto":
         name, dtype = dtype, getattr(torch, dtype, None)
         if not isinstance(dtype, torch.dtype):
@@ -155,6 +157,56 @@ def _local_dir(path) -> str:
     return os.fspath(path)
 
 
+MODEL_TYPE = "qwen2_5_vl"
+
+
+def check_model_dir(path) -> str:
+    """``path`` as a Qwen2.5-VL directory, checked from its files in milliseconds, before anything
+    is built: ``config.json`` names the Qwen2.5-VL architecture (another one would build a
+    default-size vision tower before transformers refuses the weights), the tokenizer files are
+    there (without them a one-token tokenizer loads silently) and every safetensors file's header
+    reads and covers its tensors. Each problem is one ValueError naming the directory or the file."""
+    path = _local_dir(path)
+    config_file = os.path.join(path, "config.json")
+    config = read_json(config_file)
+    if config.get("model_type") != MODEL_TYPE:
+        raise ValueError(f"{config_file}: model_type {config.get('model_type')!r} (architectures "
+                         f"{config.get('architectures')}) is not Qwen2.5-VL ({MODEL_TYPE!r})")
+    has = lambda name: os.path.isfile(os.path.join(path, name))   # noqa: E731
+    missing = [name for name in ("tokenizer_config.json",) if not has(name)]
+    if not (has("tokenizer.json") or (has("vocab.json") and has("merges.txt"))):
+        missing.append("tokenizer.json (or vocab.json + merges.txt)")
+    if missing:
+        raise ValueError(f"{path}: tokenizer files missing: {', '.join(missing)}")
+    weights = sorted(name for name in os.listdir(path) if name.endswith(".safetensors"))
+    if not weights:
+        raise ValueError(f"{path}: no weights (*.safetensors)")
+    for name in weights:
+        check_safetensors_header(os.path.join(path, name))
+    return path
+
+
+def check_safetensors_header(file) -> None:
+    """The safetensors layout: an 8-byte little-endian header length, that many bytes of JSON, then
+    the tensor data, whose offsets the header gives. A cut or damaged file: one ValueError naming it."""
+    size = os.path.getsize(file)
+    with open(file, "rb") as f:
+        head = f.read(8)
+        length = int.from_bytes(head, "little") if len(head) == 8 else -1
+        if not 0 < length <= size - 8:
+            raise ValueError(f"{file}: not a readable safetensors file (header length {length}, "
+                             f"file size {size} bytes)")
+        try:
+            header = json.loads(f.read(length))
+        except ValueError as err:
+            raise ValueError(f"{file}: unreadable safetensors header ({err})") from None
+    ends = [entry["data_offsets"][1] for key, entry in header.items()
+            if key != "__metadata__" and isinstance(entry, dict) and "data_offsets" in entry]
+    if max(ends, default=0) > size - 8 - length:
+        raise ValueError(f"{file}: truncated: its tensors end at byte {8 + length + max(ends)}, "
+                         f"the file has {size}")
+
+
 def _images_of(messages: Sequence[dict]) -> list:
     images = []
     for message in messages:
@@ -167,8 +219,7 @@ def _images_of(messages: Sequence[dict]) -> list:
             if part.get("type") == "image" or "image" in part:
                 image = part.get("image")
                 if isinstance(image, (str, os.PathLike)):
-                    with Image.open(image) as im:
-                        image = im.convert("RGB")
+                    image = open_rgb(image)
                 if not isinstance(image, Image.Image):
                     raise ValueError(f"chat_inputs: an image part holds {type(image).__name__}, "
                                      "expected a PIL image or a path")

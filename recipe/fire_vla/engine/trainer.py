@@ -201,6 +201,10 @@ class Trainer:
             print(f"{self.job.name}: already finished ({out / 'done.json'} matches {final}); nothing to do, "
                   f"its config.json is the one it ran with", flush=True)
             return finished
+        from .model import check_model_dir
+
+        for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
+            check_model_dir(path)   # here, in seconds, not inside a worker after minutes of building
         save_config(self.cfg, out)   # only for a job that runs: a finished job keeps the config it ran with
         resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
         self.check_response_budget()

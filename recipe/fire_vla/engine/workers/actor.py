@@ -224,9 +224,10 @@ class ActorWorker:
 
     # ---- checkpoints -----------------------------------------------------------------------
 
-    def save(self, root: str, step: int, extra: dict, keep: int) -> str:
+    def save(self, root: str, step: int, extra: dict, keep: int, writer: str = "") -> str:
         return str(checkpoint.save_training_state(root, step, self.model, self.optimizer, self.scheduler,
-                                                  extra, rank=self.rank, world_size=self.world_size, keep=keep))
+                                                  extra, rank=self.rank, world_size=self.world_size, keep=keep,
+                                                  writer=writer))
 
     def load(self, path: str) -> dict:
         self.vllm_stale = True

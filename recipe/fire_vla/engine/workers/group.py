@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 from typing import Sequence
 
@@ -48,6 +49,8 @@ class WorkerGroup:
         self.world_size = cfg.trainer.world_size
         self.backend = rollout_backend(cfg.rollout, self.world_size)   # fail here, not inside a Ray actor
         self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
+        # one checkpoint staging name per job launch, shared by its ranks (checkpoint.save_training_state)
+        self.writer = f"{os.getpid()}-{secrets.token_hex(4)}"
         gpu = resolve_device(cfg.trainer.device) == "cuda"
         if gpu:   # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
             check_job_memory(model_path, self.world_size, bool(teacher_path), cfg.rollout.backend,
@@ -107,7 +110,7 @@ class WorkerGroup:
     def save(self, root: str, step: int, extra: dict, keep: int) -> str:
         import ray
 
-        return ray.get([a.save.remote(root, step, extra, keep) for a in self.actors])[0]
+        return ray.get([a.save.remote(root, step, extra, keep, self.writer) for a in self.actors])[0]
 
     def load(self, path: str) -> dict:
         import ray
