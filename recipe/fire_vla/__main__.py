@@ -16,6 +16,7 @@ Reading a run (the config is the run's saved one with the command's keys on top,
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import replace
 
 import hydra
@@ -88,16 +89,23 @@ def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     from .engine.checkpoint import CheckpointWriteError
+    from .engine.workers.group import WorkerTimeoutError
     from .files import JobLockedError
+    from .signals import install_stop_handlers
     from .validation import exit_on_invalid
 
     exit_on_invalid(cfg)   # before any data, model or Ray work
     c, given = command_config(cfg, HydraConfig.get().overrides.task)
     exit_on_invalid(c)     # a read stage: the run's settings with the command's on top
+    install_stop_handlers()
     try:
         summary = run(c, given)
-    except (JobLockedError, CheckpointWriteError) as err:   # one line: what and where, no traceback
+    except (JobLockedError, CheckpointWriteError, WorkerTimeoutError) as err:   # one line: what and where
         raise SystemExit(f"error: {getattr(err, 'cause', None) or err}") from None
+    except KeyboardInterrupt as err:   # Ctrl-C or SIGTERM, after the workers and Ray were shut down
+        print(f"stopped ({err or 'SIGINT'}): workers and Ray shut down, finished files intact; the same "
+              "command resumes from the last checkpoint", file=sys.stderr, flush=True)
+        raise SystemExit(getattr(err, "exit_code", 130)) from None
     print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1, default=str))
 
 

@@ -149,6 +149,9 @@ class TrainerConfig:
     seed: int = knob(42, 0)
     device: str = choice("auto", "cpu", "cuda")
     object_store_mb: int = knob(256, 64)
+    # Seconds a worker may take to answer one call (start-up with the model load, a rollout, an
+    # update, a save) before the job fails naming it: a stopped or hung worker ends the job.
+    worker_timeout_s: float = knob(3600.0, 0.0, open_low=True)
     # Empty: a private single-node Ray cluster on loopback, shut down with the job. "auto" or
     # "HOST:PORT": join that running cluster (its token must be readable here; docs/security.md, "Ray and security").
     ray_address: str = ""

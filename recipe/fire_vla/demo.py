@@ -8,19 +8,21 @@ as at scale, and is skipped when its output is complete, so a re-run resumes whe
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from .config import compose_config
+from .signals import install_stop_handlers, run_child
 from .validation import exit_on_invalid
 
 
 def _stage(title: str, args: list[str]) -> None:
     print(f"\n=== {title}: python -m {' '.join(args)}", flush=True)
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", *args], check=True)
+    code = run_child([sys.executable, "-m", *args])
+    if code:
+        raise SystemExit(f"=== {title}: exited with status {code}")
     print(f"=== {title}: done in {time.perf_counter() - start:.0f} s", flush=True)
 
 
@@ -79,7 +81,11 @@ def run_demo(overrides: list[str]) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    run_demo(list(sys.argv[1:] if argv is None else argv))
+    install_stop_handlers()
+    try:
+        run_demo(list(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt as err:   # passed on to the running stage, which stopped cleanly
+        raise SystemExit(getattr(err, "exit_code", 130)) from None
 
 
 if __name__ == "__main__":

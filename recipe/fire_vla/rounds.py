@@ -12,13 +12,13 @@ Provenance of all rounds goes to ``run_dir/fire/rounds.json``.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 from .config import compose_config
 from .engine import weights
 from .files import atomic_write_json, read_json
 from .pipeline import RunLayout
+from .signals import install_stop_handlers, run_child
 from .validation import exit_on_invalid
 
 
@@ -54,14 +54,20 @@ def run_rounds(overrides: list[str]) -> dict:
             print(f"round {k}: finished, skipped")
             continue
         print(f"round {k}: launching", flush=True)
-        subprocess.run(round_command(k, cfg.rounds, overrides), check=True)
+        code = run_child(round_command(k, cfg.rounds, overrides))
+        if code:
+            raise SystemExit(f"round {k}: its job exited with status {code}")
     provenance = round_provenance(layout, cfg.rounds)
     atomic_write_json(layout.root / "fire" / "rounds.json", provenance)
     return provenance
 
 
 def main(argv: list[str] | None = None) -> None:
-    provenance = run_rounds(list(sys.argv[1:] if argv is None else argv))
+    install_stop_handlers()
+    try:
+        provenance = run_rounds(list(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt as err:   # passed on to the round job, which stopped cleanly
+        raise SystemExit(getattr(err, "exit_code", 130)) from None
     print(json.dumps({k: v for k, v in provenance.items() if k != "rounds"}, indent=1))
 
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -199,3 +201,86 @@ def test_the_demo_refuses_at_start_a_budget_that_cannot_hold_an_answer(tmp_path)
     assert not (run / "sft").exists() and not (run / "grpo").exists()
     assert answer_budget_problem(compose_config(["preset=smoke", f"run_dir={run}",
                                                  "rollout.max_response_tokens=128"])) is None
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return open(f"/proc/{pid}/cmdline").read().replace("\x00", " ")
+    except OSError:
+        return ""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path, signum):
+    """Issue 22, case 6: Ctrl-C or SIGTERM to ``rounds`` (the controller only, as `kill` sends it)
+    goes on to the round job, which stops like Ctrl-C (workers and Ray shut down) and exits
+    128 + signal; afterwards no process of the job runs and its Ray temp and rendezvous dirs are gone."""
+    import glob
+    import shutil
+
+    from listening import _descendants
+
+    run, _ = chain
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("round2", "rounds.json", ".*.lock"))
+    rendezvous = lambda: set(glob.glob(os.path.join(tempfile.gettempdir(), "fire-rdzv-*")))  # noqa: E731
+    before = rendezvous()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    controller = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla.rounds", "preset=smoke", f"run_dir={copy}",
+                                   "rounds=2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, start_new_session=True)
+    ckpts = copy / "fire" / "round2" / "checkpoints"
+    deadline = time.time() + 120
+    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
+        time.sleep(0.2)
+    job = _descendants(controller.pid)
+    assert job, "the round job was not running"
+    # the job's private Ray temp dir, as its Ray processes were started with it
+    ray_dirs = {m for p in job for m in re.findall(r"/tmp/ray[^/\s\x00]+", _cmdline(p))}
+    assert ray_dirs
+    controller.send_signal(signum)
+    _, err = controller.communicate(timeout=180)
+    assert controller.returncode == 128 + signum
+    assert f"stopped ({signal.Signals(signum).name}): workers and Ray shut down" in err
+    deadline = time.time() + 15
+    alive = lambda: [p for p in job if os.path.exists(f"/proc/{p}")  # noqa: E731
+                     and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+    while alive() and time.time() < deadline:
+        time.sleep(0.2)
+    assert not alive(), f"left running: {[_cmdline(p) for p in alive()]}"
+    assert not [d for d in ray_dirs if os.path.exists(d)] and rendezvous() <= before
+    assert checkpoint.latest_checkpoint(ckpts) is not None and not (copy / "fire" / "round2" / "done.json").exists()
+
+
+def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path):
+    """Issue 22, case 5: a SIGSTOPped actor rank used to make the driver wait in silence; with
+    trainer.worker_timeout_s it fails the job, naming the worker and the stage, and stops the rest."""
+    import shutil
+
+    from listening import _descendants
+
+    run, _ = chain
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("grpo", "fire", ".*.lock"))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    job = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
+                            f"run_dir={copy}", "trainer.worker_timeout_s=5"], cwd=ROOT, env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    ckpts = copy / "grpo" / "checkpoints"
+    deadline = time.time() + 120
+    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
+        time.sleep(0.1)
+    actor = [p for p in _descendants(job.pid) if _cmdline(p).startswith("ray::ActorWorker")]
+    assert actor, "no actor rank found"
+    os.kill(actor[0], signal.SIGSTOP)
+    try:
+        _, err = job.communicate(timeout=120)
+    finally:
+        for pid in actor:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+    assert job.returncode == 1
+    last = err.strip().splitlines()[-1]
+    assert re.fullmatch(r"error: (rollout|update|checkpoint save|merged model save): actor rank 0 did not answer "
+                        r"within trainer.worker_timeout_s=5 s .*", last), last
+    assert not (copy / "grpo" / "done.json").exists()

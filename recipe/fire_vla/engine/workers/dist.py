@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 
 import torch
@@ -103,8 +104,12 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
         return True
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")   # Ray's socket paths must stay short
+    _PRIVATE_TEMP_DIRS.append(temp)
     ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _temp_dir=temp,
              object_store_memory=object_store_mb * 1024 * 1024, log_to_driver=True, runtime_env=runtime_env)
+    from ...signals import install_stop_handlers
+
+    install_stop_handlers()   # Ray's core worker took SIGTERM over (its handler aborts the driver)
     node_ip = ray.util.get_node_ip_address()
     if node_ip != "127.0.0.1":
         import warnings
@@ -113,6 +118,41 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
                       f"all interfaces of {node_ip}; its token authentication still refuses other clients",
                       stacklevel=2)
     return True
+
+
+#: The temp dirs of the private clusters this process started (removed by :func:`shutdown_ray`).
+_PRIVATE_TEMP_DIRS: list[str] = []
+
+
+def shutdown_ray(wait_s: float = 15.0) -> None:
+    """``ray.shutdown()`` and, for a private cluster, removal of its temp dir (sockets, logs, session
+    files; Ray leaves it behind, world-writable), once its processes are gone: Ray's agents outlive
+    ``ray.shutdown()`` by a second or so and would write into a dir removed before they end."""
+    import time
+
+    import ray
+
+    ray.shutdown()
+    while _PRIVATE_TEMP_DIRS:
+        temp = _PRIVATE_TEMP_DIRS.pop()
+        deadline = time.monotonic() + wait_s
+        while _processes_using(temp) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _processes_using(path: str) -> list[int]:
+    """Live processes started with ``path`` on their command line (Linux /proc; elsewhere none)."""
+    found = []
+    for entry in os.listdir("/proc") if os.path.isdir("/proc") else ():
+        if entry.isdigit() and entry != str(os.getpid()):
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    if path.encode() in f.read():
+                        found.append(int(entry))
+            except OSError:   # gone meanwhile
+                pass
+    return found
 
 
 def place_roles(world_size: int, with_teacher: bool, gpu: bool, timeout_s: float = 120.0):

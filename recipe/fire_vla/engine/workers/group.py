@@ -11,7 +11,7 @@ from ...config import JobConfig
 from ..memory import check_job_memory
 from ..sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
-from .dist import init_ray, place_roles, rendezvous_file, resolve_device
+from .dist import init_ray, place_roles, rendezvous_file, resolve_device, shutdown_ray
 from .teacher import TeacherWorker
 
 
@@ -42,6 +42,10 @@ def merge_rank_metrics(results: Sequence[dict]) -> dict:
     return merged
 
 
+class WorkerTimeoutError(RuntimeError):
+    """A worker did not answer within ``trainer.worker_timeout_s``."""
+
+
 class WorkerGroup:
     """N actor ranks (``trainer.world_size``) plus an optional teacher, as Ray actors."""
 
@@ -49,6 +53,7 @@ class WorkerGroup:
         self.world_size = cfg.trainer.world_size
         self.backend = rollout_backend(cfg.rollout, self.world_size)   # fail here, not inside a Ray actor
         self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
+        self.timeout_s = cfg.trainer.worker_timeout_s
         # one checkpoint staging name per job launch, shared by its ranks (checkpoint.save_training_state)
         self.writer = f"{os.getpid()}-{secrets.token_hex(4)}"
         gpu = resolve_device(cfg.trainer.device) == "cuda"
@@ -65,76 +70,96 @@ class WorkerGroup:
                                  address=cfg.trainer.ray_address)
         import ray   # after init_ray: the first import decides whether Ray stays on loopback
 
+        self.actors, self.teacher, self.placement = [], None, None
         self.rendezvous = rendezvous_file()
-        self.placement, actor_opts, teacher_opts = place_roles(self.world_size, bool(teacher_path), gpu)
-        actor_cls = ray.remote(ActorWorker)
-        self.actors = [actor_cls.options(**opts).remote(cfg, rank, self.world_size, self.rendezvous, model_path,
-                                                        total_steps, threads=threads)
-                       for rank, opts in enumerate(actor_opts)]
-        self.teacher = None
-        if teacher_path:   # on rank 0's GPU (place_roles)
-            self.teacher = ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path,
-                                                                                   threads=teacher_threads)
-        ray.get([a.ping.remote() for a in self.actors])
+        try:   # a failed or interrupted start still stops what it started
+            self.placement, actor_opts, teacher_opts = place_roles(self.world_size, bool(teacher_path), gpu)
+            actor_cls = ray.remote(ActorWorker)
+            self.actors = [actor_cls.options(**opts).remote(cfg, rank, self.world_size, self.rendezvous,
+                                                            model_path, total_steps, threads=threads)
+                           for rank, opts in enumerate(actor_opts)]
+            if teacher_path:   # on rank 0's GPU (place_roles)
+                self.teacher = ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path,
+                                                                                       threads=teacher_threads)
+            self._answers([a.ping.remote() for a in self.actors], "start-up (loading the model)")
+        except BaseException:
+            self.shutdown()
+            raise
 
     def generate(self, messages: Sequence, sampling: Sampling, chunk: int, forbidden: Sequence | None = None) -> list:
-        import ray
-
         shards = _split(messages, self.world_size)
         banned = _split(forbidden, self.world_size) if forbidden is not None else [None] * self.world_size
-        parts = ray.get([a.generate_timed.remote(s, sampling, chunk, f)
-                         for a, s, f in zip(self.actors, shards, banned)])
+        parts = self._answers([a.generate_timed.remote(s, sampling, chunk, f)
+                               for a, s, f in zip(self.actors, shards, banned)], "rollout")
         self.last_times["worker_generate_s"] = max(seconds for _, seconds in parts)
         return [r for part, _ in parts for r in part]
 
     def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int) -> list:
-        import ray
-
         if self.teacher is None:
             raise RuntimeError("teacher_topk called without a teacher (algorithm=grpo)")
-        out, seconds = ray.get(self.teacher.topk_timed.remote(teacher_messages, responses, answer_masks,
-                                                              micro_batch_size))
+        (out, seconds), = self._answers([self.teacher.topk_timed.remote(teacher_messages, responses, answer_masks,
+                                                                        micro_batch_size)], "teacher", ["teacher"])
         self.last_times["worker_teacher_s"] = seconds
         return out
 
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
-        import ray
-
         shards = _split(items, self.world_size)
-        results = ray.get([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)])
+        results = self._answers([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)],
+                                "update")
         merged = merge_rank_metrics(results)
         merged.update(self.last_times)
         self.last_times = {}
         return merged
 
     def save(self, root: str, step: int, extra: dict, keep: int) -> str:
-        import ray
-
-        return ray.get([a.save.remote(root, step, extra, keep, self.writer) for a in self.actors])[0]
+        return self._answers([a.save.remote(root, step, extra, keep, self.writer) for a in self.actors],
+                             "checkpoint save")[0]
 
     def load(self, path: str) -> dict:
-        import ray
-
-        return ray.get([a.load.remote(path) for a in self.actors])[0]
+        return self._answers([a.load.remote(path) for a in self.actors], "checkpoint load")[0]
 
     def save_merged(self, out_dir: str) -> str:
+        return self._answers([a.save_merged.remote(out_dir) for a in self.actors], "merged model save")[0]
+
+    def _answers(self, refs: list, stage: str, names: Sequence[str] | None = None) -> list:
+        """``ray.get(refs)``, waiting at most ``trainer.worker_timeout_s``: a worker that does not
+        answer in time (stopped, hung) fails the job with :class:`WorkerTimeoutError` naming it and
+        the stage. A worker that dies fails at once (Ray raises ``RayActorError``)."""
+        import time
+
         import ray
 
-        return ray.get([a.save_merged.remote(out_dir) for a in self.actors])[0]
+        names = list(names or [f"actor rank {rank}" for rank in range(len(refs))])
+        deadline, late = time.monotonic() + self.timeout_s, list(refs)
+        while late:
+            ready, late = ray.wait(late, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
+            if not ready:
+                break
+            ray.get(ready)   # a failed or dead worker raises here, at once, not at the deadline
+        if late:
+            who = ", ".join(names[refs.index(ref)] for ref in late)
+            raise WorkerTimeoutError(f"{stage}: {who} did not answer within trainer.worker_timeout_s="
+                                     f"{self.timeout_s:g} s (stopped, hung, or slower than the limit allows); "
+                                     "the job stops; the same command resumes from the last checkpoint")
+        return ray.get(refs)
 
     def shutdown(self) -> None:
+        """Stop the workers and, if this job started it, Ray; a Ctrl-C or SIGTERM meanwhile waits."""
         import ray
-
         from ray.util.placement_group import remove_placement_group
 
-        if self.backend == "vllm":   # the engine's own shutdown, before its process goes
-            try:
-                ray.get([a.close.remote() for a in self.actors], timeout=60)
-            except Exception:   # a dead or stuck rank: ray.kill below ends it all the same
-                pass
-        for handle in self.actors + ([self.teacher] if self.teacher else []):
-            ray.kill(handle)
-        remove_placement_group(self.placement)
-        shutil.rmtree(os.path.dirname(self.rendezvous), ignore_errors=True)
-        if self.owns_ray:
-            ray.shutdown()
+        from ...signals import deferred_stop
+
+        with deferred_stop():
+            if self.backend == "vllm":   # the engine's own shutdown, before its process goes
+                try:
+                    ray.get([a.close.remote() for a in self.actors], timeout=60)
+                except Exception:   # a dead or stuck rank: ray.kill below ends it all the same
+                    pass
+            for handle in self.actors + ([self.teacher] if self.teacher else []):
+                ray.kill(handle)
+            if self.placement is not None:
+                remove_placement_group(self.placement)
+            shutil.rmtree(os.path.dirname(self.rendezvous), ignore_errors=True)
+            if self.owns_ray:
+                shutdown_ray()
