@@ -55,8 +55,10 @@ $(ENGINES_STAMP): pyproject.toml $(ENGINES_CONSTRAINTS)
 
 engines: $(ENGINES_STAMP)
 
+# Order matters: verl's RLHFDataset forks a worker pool (datasets), which can hang in a process that
+# earlier tests filled with threads, so the tests that read datasets (converter, flow) go first.
 test-verl: $(ENGINES_STAMP)
-	$(ENGINES_PY) -m pytest -q tests/hosts tests/integrations tests/data/test_to_verl.py
+	$(ENGINES_PY) -m pytest -q tests/data/test_to_verl.py tests/hosts tests/integrations
 
 # FIRE_VLA_REQUIRE_VLLM=1: here a vLLM that does not import fails the tests instead of skipping them
 test-vllm: $(ENGINES_STAMP)
