@@ -240,3 +240,23 @@ def test_sampling_settings_must_match(run, tmp_path):
     (tmp_path / "fire" / "evaluation.config.json").write_text(json.dumps({"settings": hotter}))
     with pytest.raises(ValueError, match="different settings \\(group\\)"):
         R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "bad", n_boot=10)
+
+
+def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):
+    from recipe.fire_vla.evaluation.curves import training_series
+
+    def log(job, rewards):
+        (tmp_path / job).mkdir(parents=True)
+        (tmp_path / job / "metrics.jsonl").write_text("".join(
+            json.dumps({"update": i, "reward_mean": r, "valid_fraction": 1.0, "routed_groups": i, "psd_tokens": 3 * i,
+                        "psd_loss": 0.01 * i}) + "\n" for i, r in enumerate(rewards)))
+
+    log("grpo", [0.1, 0.2, 0.3, 0.4])
+    log("fire/round1", [0.1, 0.2])
+    log("fire/round2", [0.3, 0.5])
+    series = training_series(tmp_path)
+    assert list(series) == ["GRPO", "FIRE-VLA round 1", "FIRE-VLA round 2"]
+    assert series["GRPO"]["update"] == [1, 2, 3, 4]
+    assert series["FIRE-VLA round 1"]["update"] == [1, 2] and series["FIRE-VLA round 2"]["update"] == [3, 4]
+    assert series["FIRE-VLA round 2"]["reward_mean"] == [0.3, 0.5] and series["FIRE-VLA round 2"]["psd_tokens"] == [0, 3]
+    assert training_series(tmp_path / "nothing") == {}

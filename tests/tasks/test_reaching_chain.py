@@ -73,3 +73,24 @@ def test_report_uses_the_task_horizons_and_scale(run, tmp_path):
     assert "(x, y, z) points" in md and "the end effector stays put" in md
     tables = json.loads(result["tables"].read_text())["tables"]
     assert [r[0] for r in tables["tab:winsorized"]["rows"]] == ["0.02m", "0.05m", "0.1m", "0.2m", "none"]
+
+
+def test_report_draws_the_training_curves_from_the_metrics_files(run, tmp_path):
+    """Issue 23: the report's training curves are each job's metrics.jsonl, update by update."""
+    from recipe.fire_vla.evaluation.curves import KEYS
+
+    result = R.write_report(run, grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
+                            detector=FrozenDetector(0.5, 0.05, 0.5), n_boot=20,
+                            names=("Common SFT", "SFT again", "FIRE-VLA"))
+    written = {p.name: p for p in result["figures"]}
+    assert {"training_reward.png", "training_psd.png"} <= set(written)
+    assert all(written[name].stat().st_size > 0 for name in ("training_reward.png", "training_psd.png"))
+    md = result["markdown"].read_text()
+    assert "## Training curves" in md and "_Rollout reward mean and valid-answer rate per update" in md
+    series = json.loads(result["tables"].read_text())["training_curves"]
+    assert list(series) == ["FIRE-VLA round 1"]          # the chain ran no GRPO job
+    rows = [json.loads(line) for line in (run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()]
+    drawn = series["FIRE-VLA round 1"]
+    assert drawn["update"] == [r["update"] + 1 for r in rows]
+    for key in KEYS:
+        np.testing.assert_array_equal(drawn[key], [r[key] for r in rows])

@@ -26,6 +26,7 @@ from fire_plugin.router import FrozenDetector
 
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
+from .curves import curve_figures, training_series
 from ..config import EvalConfig, JobConfig
 from ..files import atomic_write_json, atomic_write_text
 from .evaluate import dataset_of, run_dataset
@@ -262,6 +263,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     has_bev = bev_figure(data, selections, images, bev_png)
     if not has_bev and bev_png.exists():
         bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
+    series = training_series(run) if run is not None else {}
+    curves = curve_figures(series, figures)
 
     d = data.detector
     s0 = next((s for s in settings.values() if s), None)
@@ -282,6 +285,9 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
               ("table", full), ("h", "Paired comparisons", 2), ("table", clustered), ("table", winsor),
               ("h", "Severe tail", 2), ("table", tail), ("table", dist),
               ("h", "Reward/L2 correlation and recovery", 2), ("table", tables[7]), ("table", tables[8]),
+              ("h", "Training curves", 2),
+              *([("img", png, caption) for png, caption in curves] or
+                [("p", "No training metrics (metrics.jsonl) under the run dir.")]),
               ("h", "Figures", 2), ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
               ("h", "Qualitative panel", 2),
               ("p", "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
@@ -296,13 +302,14 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
                        "black, all G candidates coloured), one shared extent per row."))
     md, page = render(blocks)
     result = {"markdown": out / "report.md", "html": out / "report.html", "tables": out / "tables.json",
-              "figures": [dist_png] + ([bev_png] if has_bev else [])}
+              "figures": [dist_png] + ([bev_png] if has_bev else []) + [png for png, _ in curves]}
     atomic_write_text(result["markdown"], md)
     atomic_write_text(result["html"], page)
     atomic_write_json(result["tables"], {
         "tables": {t.label: t.to_dict() for t in tables}, "qualitative": [s.to_dict() for s in selections],
         "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
-        "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed})
+        "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed,
+        "training_curves": series})
     return result
 
 

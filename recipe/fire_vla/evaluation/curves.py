@@ -1,0 +1,85 @@
+"""Training curves for the report, from each job's ``metrics.jsonl`` (one line per update).
+
+GRPO runs its updates continuously; FIRE-VLA's rounds run one after another, so the rounds share
+one update axis (round 2's first update follows round 1's last), which GRPO's matches: matched
+budgets put both methods' last update at the same place.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+#: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
+KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss")
+
+
+def training_series(run_dir) -> dict[str, dict[str, list]]:
+    """``{job label: {"update": [...], key: [...]}}`` for GRPO and each FIRE-VLA round that has a
+    metrics file, in order; the rounds' ``update`` continues across rounds. NaNs stay NaN."""
+    run = Path(run_dir)
+    jobs = [("GRPO", run / "grpo")]
+    rounds = sorted((run / "fire").glob("round*/metrics.jsonl"), key=lambda p: int(p.parent.name[5:] or 0))
+    jobs += [(f"FIRE-VLA {p.parent.name.replace('round', 'round ')}", p.parent) for p in rounds]
+    series, offset = {}, 0
+    for label, job in jobs:
+        path = job / "metrics.jsonl"
+        if not path.exists():
+            continue
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if not rows:
+            continue
+        start = offset if label.startswith("FIRE") else 0
+        series[label] = {"update": [start + int(r["update"]) + 1 for r in rows],
+                         **{k: [float(r.get(k, math.nan)) for r in rows] for k in KEYS}}
+        if label.startswith("FIRE"):
+            offset = series[label]["update"][-1]
+    return series
+
+
+def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
+    """The two training-curve figures with the line under each; none when no job logged updates."""
+    if not series:
+        return []
+    out = []
+    fig = Figure(figsize=(10, 3.6))
+    reward_ax, valid_ax = fig.subplots(1, 2)
+    for label, s in series.items():
+        reward_ax.plot(s["update"], s["reward_mean"], marker=".", lw=1.2, label=label)
+        valid_ax.plot(s["update"], s["valid_fraction"], marker=".", lw=1.2, label=label)
+    reward_ax.set_title("reward mean (Eq. 1)", fontsize=9)
+    valid_ax.set_title("valid-answer rate", fontsize=9)
+    for ax in (reward_ax, valid_ax):
+        ax.set_xlabel("update (FIRE-VLA rounds in sequence)")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    reward_ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = figures_dir / "training_reward.png"
+    fig.savefig(path, dpi=110)
+    out.append((path, "Rollout reward mean and valid-answer rate per update, GRPO and each FIRE-VLA round on "
+                      "one update axis (from each job's metrics.jsonl)."))
+    fire = {label: s for label, s in series.items() if label.startswith("FIRE")}
+    if fire:
+        fig = Figure(figsize=(12, 3.4))
+        axes = fig.subplots(1, 3)
+        for label, s in fire.items():
+            for ax, key in zip(axes, ("routed_groups", "psd_tokens", "psd_loss")):
+                ax.plot(s["update"], s[key], marker=".", lw=1.2, label=label)
+        for ax, name in zip(axes, ("routed groups (Eq. 4)", "routed answer tokens (D_B)",
+                                   "capped JSD on routed answer tokens (Eq. 6-7)")):
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("update")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.tight_layout()
+        path = figures_dir / "training_psd.png"
+        fig.savefig(path, dpi=110)
+        out.append((path, "FIRE-VLA per update: prompt groups routed to PSD, routed answer tokens, and the "
+                          "token-mean capped JSD on them (the PSD loss before lambda)."))
+    return out
