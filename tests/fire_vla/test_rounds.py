@@ -266,11 +266,11 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
     job = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
                             f"run_dir={copy}", "trainer.worker_timeout_s=5"], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    ckpts = copy / "grpo" / "checkpoints"
-    deadline = time.time() + 120
-    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
-        time.sleep(0.1)
-    actor = [p for p in _descendants(job.pid) if _cmdline(p).startswith("ray::ActorWorker")]
+    # stop the actor rank as soon as it exists: a smoke job's few updates end in about a second
+    deadline, actor = time.time() + 120, []
+    while time.time() < deadline and not actor and job.poll() is None:
+        actor = [p for p in _descendants(job.pid) if _cmdline(p).startswith("ray::ActorWorker")]
+        time.sleep(0.05)
     assert actor, "no actor rank found"
     os.kill(actor[0], signal.SIGSTOP)
     try:
@@ -281,6 +281,7 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
                 os.kill(pid, signal.SIGCONT)
     assert job.returncode == 1
     last = err.strip().splitlines()[-1]
-    assert re.fullmatch(r"error: (rollout|update|checkpoint save|merged model save): actor rank 0 did not answer "
+    assert re.fullmatch(r"error: (start-up \(loading the model\)|rollout|update|checkpoint save|merged model save): "
+                        r"actor rank 0 did not answer "
                         r"within trainer.worker_timeout_s=5 s .*", last), last
     assert not (copy / "grpo" / "done.json").exists()
