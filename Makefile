@@ -8,13 +8,22 @@ STAMP  := $(VENV)/.fire-vla-installed
 
 .PHONY: setup test engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
 
-$(PY):
-	python3 -m venv $(VENV)
+# Installs go through uv, a pinned installer from PyPI that downloads and unpacks in parallel: the
+# same pinned versions as pip's, `make setup` on a fresh machine 31 s instead of 82 s (2026-12-18).
+# uv reads no pip config, so it is handed the local wheel folders pip is configured with (find-links:
+# this machine's torch 2.13.0 CPU wheel). $(call uv_venv,DIR) makes the venv DIR with uv in it;
+# $(call uv,DIR) is `pip install` into it.
+UV_VERSION   := 0.13.15
+LOCAL_WHEELS := $(shell python3 -m pip config list 2>/dev/null | sed -n "s/^[^=]*find-links='\(.*\)'$$/\1/p" | head -1)
+uv_venv = test -x $(1)/bin/python || python3 -m venv $(1); \
+          test -x $(1)/bin/uv || $(1)/bin/python -m pip install -q uv==$(UV_VERSION)
+uv      = $(1)/bin/uv pip install -q --python $(1)/bin/python $(foreach d,$(LOCAL_WHEELS),--find-links $(d))
 
 # torch first, pinned to the local CPU wheel: an unpinned torch would pull a multi-GB CUDA build.
-$(STAMP): $(PY) pyproject.toml constraints.txt
-	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install torch==2.13.0
-	$(PY) -m pip install -c constraints.txt -e '.[test]'
+$(STAMP): pyproject.toml constraints.txt
+	$(call uv_venv,$(VENV))
+	$(PY) -c "import torch" 2>/dev/null || $(call uv,$(VENV)) torch==2.13.0
+	$(call uv,$(VENV)) -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -75,9 +84,9 @@ TRL_VENV  ?= .venv-trl
 TRL_STAMP := $(TRL_VENV)/.fire-vla-trl-installed
 
 $(TRL_STAMP): pyproject.toml constraints.txt
-	test -x $(TRL_VENV)/bin/python || python3 -m venv $(TRL_VENV)
-	$(TRL_VENV)/bin/python -c "import torch" 2>/dev/null || $(TRL_VENV)/bin/python -m pip install torch==2.13.0
-	$(TRL_VENV)/bin/python -m pip install -c constraints.txt -e '.[bench]'
+	$(call uv_venv,$(TRL_VENV))
+	$(TRL_VENV)/bin/python -c "import torch" 2>/dev/null || $(call uv,$(TRL_VENV)) torch==2.13.0
+	$(call uv,$(TRL_VENV)) -c constraints.txt -e '.[bench]'
 	touch $(TRL_STAMP)
 
 bench-trl: $(TRL_STAMP)
