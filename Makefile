@@ -9,15 +9,16 @@ STAMP  := $(VENV)/.fire-vla-installed
 .PHONY: setup test engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
 
 # Installs go through uv, a pinned installer from PyPI that downloads and unpacks in parallel: the
-# same pinned versions as pip's, `make setup` on a fresh machine 31 s instead of 82 s (2026-12-18).
+# same pinned versions as pip's, `make setup` on a fresh machine 39 s instead of 82 s (2026-12-18).
 # uv reads no pip config, so it is handed the local wheel folders pip is configured with (find-links:
-# this machine's torch 2.13.0 CPU wheel). $(call uv_venv,DIR) makes the venv DIR with uv in it;
+# this machine's torch 2.13.0 CPU wheel). --compile-bytecode as pip does: with PYTHONDONTWRITEBYTECODE
+# set (as here) a venv without .pyc files recompiles torch at every import (13 s instead of 6 s). $(call uv_venv,DIR) makes the venv DIR with uv in it;
 # $(call uv,DIR) is `pip install` into it.
 UV_VERSION   := 0.13.15
 LOCAL_WHEELS := $(shell python3 -m pip config list 2>/dev/null | sed -n "s/^[^=]*find-links='\(.*\)'$$/\1/p" | head -1)
 uv_venv = test -x $(1)/bin/python || python3 -m venv $(1); \
           test -x $(1)/bin/uv || $(1)/bin/python -m pip install -q uv==$(UV_VERSION)
-uv      = $(1)/bin/uv pip install -q --python $(1)/bin/python $(foreach d,$(LOCAL_WHEELS),--find-links $(d))
+uv      = $(1)/bin/uv pip install -q --compile-bytecode --python $(1)/bin/python $(foreach d,$(LOCAL_WHEELS),--find-links $(d))
 
 # torch first, pinned to the local CPU wheel: an unpinned torch would pull a multi-GB CUDA build.
 $(STAMP): pyproject.toml constraints.txt

@@ -38,8 +38,8 @@ row; ``--run-dir`` defaults to /tmp/fire_bench_trl.
 
 Per arm it prints the median over updates 2..N (the first includes warm-up) of seconds per
 update and generated tokens per second (response tokens incl. EOS / update wall time), the range
-over repeats, and the ratios: recipe GRPO / TRL tokens/s (goal >= 1.5) and FIRE / GRPO s/update
-(goal <= 1.25). Results also go to ``DIR/bench_vs_trl/summary.json``. Timings only mean something
+over repeats, and the ratios per alternated pair with the worse one: recipe GRPO / TRL tokens/s
+(goal >= 2.5) and FIRE / GRPO s/update (goal <= 1.15). Results also go to ``DIR/bench_vs_trl/summary.json``. Timings only mean something
 on a machine nothing else is using.
 """
 
@@ -270,19 +270,22 @@ def report(runs: dict, args, cfg, trl_version: str, start: str) -> dict:
               f"{span([r['tokens_per_s'] for r in rows]):>28}"
               f"{statistics.median(r['tokens_per_update'] for r in rows):>12.0f}"
               f"{statistics.fmean(r['valid'] for r in rows):>7.2f}")
-    med = {arm: {k: statistics.median(r[k] for r in rows) for k in ("s_per_update", "tokens_per_s")}
-           for arm, rows in per_arm.items()}
-    ratios = {}
-    if "trl" in med and "grpo" in med:
-        ratios["grpo_vs_trl_tokens_per_s"] = med["grpo"]["tokens_per_s"] / med["trl"]["tokens_per_s"]
-        ratios["grpo_vs_trl_s_per_update"] = med["grpo"]["s_per_update"] / med["trl"]["s_per_update"]
-        print(f"GRPO, recipe / TRL: tokens/s {ratios['grpo_vs_trl_tokens_per_s']:.2f}x (goal >= 1.5), "
-              f"s/update {ratios['grpo_vs_trl_s_per_update']:.2f}x")
-    if "fire" in med and "grpo" in med:
-        ratios["fire_vs_grpo_s_per_update"] = med["fire"]["s_per_update"] / med["grpo"]["s_per_update"]
+    # one ratio per alternated pair (repeat r of each arm), and the worse of them: the claim
+    ratios, pairs = {}, range(args.repeats)
+    if "trl" in per_arm and "grpo" in per_arm:
+        each = [per_arm["grpo"][r]["tokens_per_s"] / per_arm["trl"][r]["tokens_per_s"] for r in pairs]
+        ratios["grpo_vs_trl_tokens_per_s"] = min(each)
+        ratios["grpo_vs_trl_tokens_per_s_pairs"] = each
+        print(f"GRPO, recipe / TRL tokens/s: {ratios['grpo_vs_trl_tokens_per_s']:.2f}x, the worse pair "
+              f"(goal >= 2.5; pairs {', '.join(f'{x:.2f}x' for x in each)})")
+    if "fire" in per_arm and "grpo" in per_arm:
+        each = [per_arm["fire"][r]["s_per_update"] / per_arm["grpo"][r]["s_per_update"] for r in pairs]
+        ratios["fire_vs_grpo_s_per_update"] = max(each)
+        ratios["fire_vs_grpo_s_per_update_pairs"] = each
         routed = [statistics.fmean(r["routed_groups"][1:]) for r in runs["fire"]]
-        print(f"FIRE / GRPO s/update (recipe, same run): {ratios['fire_vs_grpo_s_per_update']:.2f}x (goal <= 1.25); "
-              f"routed groups/update {statistics.fmean(routed):.1f} of {cfg.trainer.prompts_per_update}")
+        print(f"FIRE / GRPO s/update (recipe, same run): {ratios['fire_vs_grpo_s_per_update']:.2f}x, the worse "
+              f"pair (goal <= 1.15; pairs {', '.join(f'{x:.2f}x' for x in each)}); routed groups/update "
+              f"{statistics.fmean(routed):.1f} of {cfg.trainer.prompts_per_update}")
     return {"start": start, "per_arm": per_arm, "ratios": ratios, "runs": runs, "trl_version": trl_version}
 
 

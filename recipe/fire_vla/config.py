@@ -152,6 +152,10 @@ class TrainerConfig:
     # Seconds a worker may take to answer one call (start-up with the model load, a rollout, an
     # update, a save) before the job fails naming it: a stopped or hung worker ends the job.
     worker_timeout_s: float = knob(3600.0, 0.0, open_low=True)
+    # FIRE rounds: at the end, the frozen teacher answers (greedy, from its privileged context) this
+    # many of the round's routed prompts, a seeded sample; its reward beside the student's on them
+    # (teacher_probe.json, the report's mechanism table). 0 = no probe.
+    teacher_probe_prompts: int = knob(16, 0)
     # Empty: a private single-node Ray cluster on loopback, shut down with the job. "auto" or
     # "HOST:PORT": join that running cluster (its token must be readable here; docs/security.md, "Ray and security").
     ray_address: str = ""

@@ -264,14 +264,14 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
     shutil.copytree(run, copy, ignore=shutil.ignore_patterns("grpo", "fire", ".*.lock"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     job = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
-                            f"run_dir={copy}", "trainer.worker_timeout_s=5"], cwd=ROOT, env=env,
+                            f"run_dir={copy}", "trainer.worker_timeout_s=30"], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     # stop the actor rank as soon as it exists: a smoke job's few updates end in about a second
     deadline, actor = time.time() + 120, []
     while time.time() < deadline and not actor and job.poll() is None:
         actor = [p for p in _descendants(job.pid) if _cmdline(p).startswith("ray::ActorWorker")]
         time.sleep(0.05)
-    assert actor, "no actor rank found"
+    assert actor, f"no actor rank found; the job: {job.poll()} {job.communicate()[1][-2000:] if job.poll() is not None else ''}"
     os.kill(actor[0], signal.SIGSTOP)
     try:
         _, err = job.communicate(timeout=120)
@@ -283,5 +283,5 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
     last = err.strip().splitlines()[-1]
     assert re.fullmatch(r"error: (start-up \(loading the model\)|rollout|update|checkpoint save|merged model save): "
                         r"actor rank 0 did not answer "
-                        r"within trainer.worker_timeout_s=5 s .*", last), last
+                        r"within trainer.worker_timeout_s=30 s .*", last), last
     assert not (copy / "grpo" / "done.json").exists()

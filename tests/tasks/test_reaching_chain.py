@@ -31,8 +31,10 @@ def _run(args):
 def run(tmp_path_factory):
     run = tmp_path_factory.mktemp("reaching")
     common = ["task=reaching", "preset=smoke", f"run_dir={run}"]
-    # the issue's one command on an empty run dir: round 1 makes its SFT start checkpoint first
-    out = _run(["recipe.fire_vla", "+round=1", *common]).stdout
+    # the issue's one command on an empty run dir: round 1 makes its SFT start checkpoint first;
+    # every group routed (smoke's 16-token answers are never valid), so the teacher probe has prompts
+    routed = ["algorithm.route_quantile=1.0", "algorithm.route_min_valid=0.0"]
+    out = _run(["recipe.fire_vla", "+round=1", *common, *routed]).stdout
     assert "running the SFT stage first" in out and (run / "sft" / "done.json").exists()
     for name in ("sft", "fire"):
         run_command(["stage=eval", f"run_dir={run}", f"eval.name={name}", "eval.split=evaluation"])
@@ -87,6 +89,7 @@ def test_report_draws_the_training_curves_from_the_metrics_files(run, tmp_path):
     assert all(written[name].stat().st_size > 0 for name in ("training_reward.png", "training_psd.png"))
     md = result["markdown"].read_text()
     assert "## Training curves" in md and "_Rollout reward mean and valid-answer rate per update" in md
+    assert "**tab:teacher_probe**" in md and "| round 1 |" in md   # the mechanism row of the round
     series = json.loads(result["tables"].read_text())["training_curves"]
     assert list(series) == ["FIRE-VLA round 1"]          # the chain ran no GRPO job
     rows = [json.loads(line) for line in (run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()]
@@ -94,3 +97,21 @@ def test_report_draws_the_training_curves_from_the_metrics_files(run, tmp_path):
     assert drawn["update"] == [r["update"] + 1 for r in rows]
     for key in KEYS:
         np.testing.assert_array_equal(drawn[key], [r[key] for r in rows])
+
+
+def test_teacher_probe_answers_a_sample_of_the_rounds_routed_prompts(run):
+    """Issue 23, the mechanism in numbers: at the round's end the frozen teacher answers (greedy,
+    from its privileged context) a seeded sample of the routed prompts, scored with the task's reward,
+    beside the student's group mean reward that routed each of them."""
+    rows = [json.loads(line) for line in (run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()]
+    routed = {pid: m for r in rows for pid, m in zip(r["routed_prompt_ids"], r["routed_reward_mean"])}
+    assert len(routed) == sum(r["routed_groups"] for r in rows) > 0
+    probe = json.loads((run / "fire" / "round1" / "teacher_probe.json").read_text())
+    assert json.loads((run / "fire" / "round1" / "done.json").read_text())["teacher_probe"] == probe
+    assert probe["routed_prompts"] == len(routed) and probe["prompts"] == min(16, len(routed))
+    futures = {r["sample_id"]: r["future"] for r in
+               map(json.loads, (run / "data" / "records.jsonl").read_text().splitlines())}
+    for p in probe["per_prompt"]:
+        assert p["student_reward"] == routed[p["sample_id"]]
+        assert p["teacher_reward"] == reaching_score("probe", p["teacher_answer"], futures[p["sample_id"]])["score"]
+    assert probe["teacher_reward"] == np.mean([p["teacher_reward"] for p in probe["per_prompt"]])

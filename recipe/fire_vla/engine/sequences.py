@@ -70,19 +70,20 @@ def generation_settings(sampling: Sampling, tokenizer) -> dict:
 
 @torch.no_grad()
 def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sampling,
-             synced_gpus: bool = False, forbidden: Sequence[Sequence[str]] | None = None) -> list[Response]:
+             synced_gpus: bool = False, forbidden: Sequence[Sequence[str]] | None = None,
+             privileged: bool = False) -> list[Response]:
     """Sample one response per message list; equal consecutive message lists (a group's G copies)
     share one prompt forward (:mod:`.shared_prompt`). ``synced_gpus`` keeps FSDP ranks stepping
     together until every rank has finished (otherwise a rank that stops early deadlocks the
     others' all-gathers). ``forbidden``: per prompt, what the leak guard refuses besides the
-    markers (see ``model.chat_inputs``).
+    markers (see ``model.chat_inputs``); ``privileged``: the prompts are the teacher's c^T.
 
     The sampler reads only :func:`generation_settings`: the checkpoint's ``generation_config.json``
     (a real Qwen2.5-VL carries repetition_penalty 1.05, top_k 1, top_p 0.001) never shapes the samples."""
     tok = processor.tokenizer
     device = next(model.parameters()).device
     prompts, index = distinct_prompts(messages)
-    inputs = chat_inputs(processor, prompts, forbidden=merged_forbidden(forbidden, index))
+    inputs = chat_inputs(processor, prompts, forbidden=merged_forbidden(forbidden, index), privileged=privileged)
     batch = {k: v.to(device) for k, v in _model_inputs(inputs).items()}
     settings = generation_settings(sampling, tok)
     rows = sample(model, batch, index, temperature=settings["temperature"] if settings["do_sample"] else 0.0,

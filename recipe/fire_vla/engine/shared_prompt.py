@@ -82,35 +82,22 @@ def prompt_positions(model, inputs: dict) -> tuple[torch.Tensor, torch.Tensor, b
 class Prefix:
     """Prompt state, one row per response: the cache, the mask so far, where text continues."""
     cache: object
-    attention_mask: torch.Tensor      # [B, columns so far], or [B, capacity] for a static cache
-    columns: int                      # columns filled so far
+    attention_mask: torch.Tensor      # [B, columns so far]
     next_position: torch.Tensor       # [B, 1] text position of the next token
     mrope: bool
     last_logits: torch.Tensor         # [B, V] the prompt's last column: predicts the first response token
-    cache_kwarg: str                  # the forward's name for the cache (read once, not per decode step)
-    static: bool = False
+    cache_kwarg: str                  # the forward's name for the cache
 
 
-def prefill(model, inputs: dict, index: torch.Tensor, capacity: int | None = None) -> Prefix:
-    """Run the distinct prompts once and gather their state to the rows of ``index``.
-
-    ``capacity``: total columns (prompt + new tokens) of a preallocated cache (HF ``StaticCache``),
-    which decoding fills in place; without it the cache grows by concatenation, which copies the
-    whole cache at every step (half of a demo decode step's time at 32 rows)."""
+def prefill(model, inputs: dict, index: torch.Tensor) -> Prefix:
+    """Run the distinct prompts once and gather their state to the rows of ``index``."""
     positions, next_position, mrope = prompt_positions(model, inputs)
     index = index.to(inputs["input_ids"].device)
-    mask = inputs["attention_mask"].index_select(0, index)
-    extra, cache_kwarg = {}, _cache_kwarg(model)
-    if capacity is not None:
-        from transformers import StaticCache
-
-        extra[cache_kwarg] = StaticCache(config=model.config, max_cache_len=capacity)
-        mask = torch.cat([mask, mask.new_zeros((len(index), capacity - mask.shape[1]))], dim=1)
-    out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1, **extra)
+    out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
     cache = _output_cache(out)
     cache.reorder_cache(index)
-    return Prefix(cache, mask, inputs["attention_mask"].shape[1], next_position.index_select(0, index),
-                  mrope, out.logits[:, -1].index_select(0, index), cache_kwarg, static=capacity is not None)
+    return Prefix(cache, inputs["attention_mask"].index_select(0, index), next_position.index_select(0, index),
+                  mrope, out.logits[:, -1].index_select(0, index), _cache_kwarg(model))
 
 
 def extend(model, prefix: Prefix, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -120,12 +107,7 @@ def extend(model, prefix: Prefix, ids: torch.Tensor, mask: torch.Tensor) -> torc
     positions = prefix.next_position.to(ids.device) + steps                 # [B, L]
     if prefix.mrope:
         positions = positions.unsqueeze(0).expand(3, -1, -1)
-    mask = mask.to(prefix.attention_mask.dtype)
-    if prefix.static:   # the buffer's later columns stay 0 (and causally masked) until filled
-        prefix.attention_mask[:, prefix.columns:prefix.columns + ids.shape[1]] = mask
-    else:
-        prefix.attention_mask = torch.cat([prefix.attention_mask, mask], dim=1)
-    prefix.columns += ids.shape[1]
+    prefix.attention_mask = torch.cat([prefix.attention_mask, mask.to(prefix.attention_mask.dtype)], dim=1)
     out = model(input_ids=ids, attention_mask=prefix.attention_mask, position_ids=positions,
                 use_cache=True, **{prefix.cache_kwarg: prefix.cache})
     prefix.next_position = prefix.next_position + ids.shape[1]
@@ -177,29 +159,50 @@ def _everyone_finished(finished: torch.Tensor, synced: bool) -> bool:
 def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_p: float, max_new_tokens: int,
            eos_ids: Sequence[int], pad_id: int | None, banned_ids: Sequence[int] = (), seed: int = 0,
            synced_gpus: bool = False) -> list[list[int]]:
-    """Sampled responses, one per row of ``index``, up to and including the first EOS."""
+    """Sampled responses, one per row of ``index``, up to and including the first EOS.
+
+    The prompts run once; decode steps read each prompt's keys and values once for its rows
+    (:mod:`.prefix_attention`). Rows that have finished leave the batch once they are half of it
+    (demo answers end between ~90 and 128 tokens); each row still draws from its own softmax,
+    though which random numbers it gets depends on the rows beside it."""
+    from .prefix_attention import DecodeState, decode_step
+
     device = inputs["input_ids"].device
-    prefix = prefill(model, inputs, index, capacity=inputs["input_ids"].shape[1] + max_new_tokens)
+    positions, next_position, mrope = prompt_positions(model, inputs)
+    out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
+    index = index.to(device)
+    state = DecodeState.start(_output_cache(out), inputs["attention_mask"], index, max_new_tokens)
+    logits, next_position = out.logits[:, -1].index_select(0, index), next_position.index_select(0, index)
+    del out
     generator = torch.Generator(device=device).manual_seed(int(seed))
     banned = torch.tensor(list(banned_ids), dtype=torch.long, device=device) if banned_ids else None
     eos = torch.tensor(list(eos_ids), dtype=torch.long, device=device)
     pad = pad_id if pad_id is not None else int(eos_ids[0])   # fills rows that have finished
     rows = len(index)
+    tokens = torch.full((rows, max(1, max_new_tokens)), pad, dtype=torch.long, device=device)
+    active = torch.arange(rows, device=device)                 # the batch's rows, as rows of `tokens`
     finished = torch.zeros(rows, dtype=torch.bool, device=device)
-    ones = torch.ones((rows, 1), dtype=torch.long, device=device)
-    logits, columns = prefix.last_logits, []
+    steps = 0
     for step in range(max_new_tokens):
         token = pick_tokens(logits, temperature, top_p, banned, generator)
         token = torch.where(finished, torch.full_like(token, pad), token)
-        columns.append(token)
+        tokens[active, step] = token
+        steps = step + 1
         finished |= torch.isin(token, eos)
         if step + 1 == max_new_tokens or _everyone_finished(finished, synced_gpus):
             break
-        logits = extend(model, prefix, token[:, None], ones)[:, -1]
-    out = torch.stack(columns, dim=1).tolist() if columns else [[] for _ in range(rows)]
+        done = int(finished.sum())
+        # half the rows finished: drop them; a synced rank whose rows all finished keeps one stepping
+        if (2 * done >= len(active) and done < len(active)) or (synced_gpus and done == len(active) > 1):
+            keep = (~finished).nonzero().flatten() if done < len(active) else active.new_zeros(1)
+            state.keep(keep)
+            active, finished, token, next_position = active[keep], finished[keep], token[keep], next_position[keep]
+        step_positions = next_position.unsqueeze(0).expand(3, -1, -1) if mrope else next_position
+        logits = decode_step(model, state, token[:, None], step_positions)
+        next_position = next_position + 1
     eos_set = set(int(e) for e in eos_ids)
     responses = []
-    for row in out:
+    for row in (tokens[:, :steps].tolist() if max_new_tokens else [[] for _ in range(rows)]):
         ids = []
         for t in row:
             ids.append(t)

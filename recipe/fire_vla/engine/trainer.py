@@ -167,6 +167,7 @@ class Trainer:
         actor = workers.update(items, totals, self.cfg.trainer.micro_batch_size)
         t_upd = time.perf_counter()
         l2 = [x for x in reward.extras.get("l2", []) if x == x]
+        routed_groups = adv.routed.nonzero().flatten().tolist()
         return {
             "reward_mean": float(rewards.mean()), "valid_fraction": float(valid.float().mean()),
             "mean_l2": float(np.mean(l2)) if l2 else float("nan"),
@@ -177,6 +178,9 @@ class Trainer:
             "time_generate_s": t_gen - t0, "time_reward_s": t_rew - t_gen, "time_teacher_s": t_teach - t_rew,
             "time_update_s": t_upd - t_teach, "time_total_s": t_upd - t0,
             "prompt_ids": [s.sample_id for s in samples],
+            # what the teacher probe (probe.py) reads back at the round's end, resumed or not
+            "routed_prompt_ids": [samples[g].sample_id for g in routed_groups],
+            "routed_reward_mean": [float(rewards[g].mean()) for g in routed_groups],
         }
 
     def check_response_budget(self) -> dict:
@@ -187,6 +191,24 @@ class Trainer:
         targets = [self.job.task.sft_target(s) for s in self.job.samples]
         return response_budget(load_tokenizer(self.job.init_path), [s.future for s in self.job.samples],
                                self.cfg.rollout.max_response_tokens, self.job.name, targets)
+
+    def teacher_probe(self, workers, metrics_path: Path) -> dict | None:
+        """FIRE rounds: the frozen teacher's greedy privileged answers on a seeded sample of the
+        round's routed prompts vs the student's reward there (probe.py); logged and saved."""
+        n = self.cfg.trainer.teacher_probe_prompts
+        if not (self.uses_teacher and n):
+            return None
+        from .probe import FILE, teacher_probe
+
+        probe = teacher_probe(workers, self.job, self.reward_hook, metrics_path, n, self.job.shuffle_seed,
+                              self.cfg.rollout.max_response_tokens)
+        atomic_write_json(self.job.out_dir / FILE, probe)
+        if probe["prompts"]:
+            print(f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
+                  f"prompts: teacher (greedy, privileged) reward {probe['teacher_reward']:.3f} "
+                  f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
+                  flush=True)
+        return probe
 
     # ---- the loop --------------------------------------------------------------------------
 
@@ -241,6 +263,7 @@ class Trainer:
                     disk["checkpoint_bytes"] = weights.dir_bytes(saved)
                     print(f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
                           f"(the newest {keep} kept: trainer.keep_checkpoints)", flush=True)
+            probe = self.teacher_probe(workers, log.path)
             workers.save_merged(str(final))
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
@@ -253,6 +276,6 @@ class Trainer:
                    if self.job.teacher_path else None,
                    "final_weights_sha256": weights.dir_weights_hash(final),
                    "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
-                   **disk, **self.job.provenance}
+                   **disk, **({"teacher_probe": probe} if probe else {}), **self.job.provenance}
         atomic_write_json(out / "done.json", summary)
         return summary

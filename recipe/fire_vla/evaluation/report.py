@@ -27,6 +27,7 @@ from fire_plugin.router import FrozenDetector
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
+from .mechanism import teacher_probe_table
 from ..config import EvalConfig, JobConfig
 from ..files import atomic_write_json, atomic_write_text
 from .evaluate import dataset_of, run_dataset
@@ -265,6 +266,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
         bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
     series = training_series(run) if run is not None else {}
     curves = curve_figures(series, figures)
+    probe = teacher_probe_table(run) if run is not None else None
 
     d = data.detector
     s0 = next((s for s in settings.values() if s), None)
@@ -288,6 +290,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
               ("h", "Training curves", 2),
               *([("img", png, caption) for png, caption in curves] or
                 [("p", "No training metrics (metrics.jsonl) under the run dir.")]),
+              ("h", "Where PSD applies: does the teacher know better?", 2),
+              ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
               ("h", "Figures", 2), ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
               ("h", "Qualitative panel", 2),
               ("p", "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
@@ -306,7 +310,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     atomic_write_text(result["markdown"], md)
     atomic_write_text(result["html"], page)
     atomic_write_json(result["tables"], {
-        "tables": {t.label: t.to_dict() for t in tables}, "qualitative": [s.to_dict() for s in selections],
+        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else [])}, "qualitative": [s.to_dict() for s in selections],
         "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
         "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed,
         "training_curves": series})

@@ -102,6 +102,12 @@ class WorkerGroup:
         self.last_times["worker_teacher_s"] = seconds
         return out
 
+    def teacher_generate(self, teacher_messages: Sequence, sampling: Sampling) -> list:
+        if self.teacher is None:
+            raise RuntimeError("teacher_generate called without a teacher (algorithm=grpo)")
+        return self._answers([self.teacher.generate.remote(teacher_messages, sampling)], "teacher probe",
+                             ["teacher"])[0]
+
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
         shards = _split(items, self.world_size)
         results = self._answers([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)],

@@ -16,7 +16,7 @@ from fire_plugin.psd import teacher_topk
 
 from ...config import JobConfig
 from ..model import load_model_and_processor
-from ..sequences import grouped_response_logits
+from ..sequences import Sampling, generate, grouped_response_logits
 from .dist import resolve_device
 
 
@@ -48,6 +48,11 @@ class TeacherWorker:
                 out.append((ids.cpu(), logp.cpu()))
             del logits
         return out
+
+    def generate(self, teacher_messages: Sequence[Sequence[dict]], sampling: Sampling) -> list:
+        """The teacher's own answers to its privileged contexts c^T (the mechanism probe,
+        ``trainer.teacher_probe_prompts``): what it knows where PSD applies it."""
+        return generate(self.model, self.processor, teacher_messages, sampling, privileged=True)
 
     def topk_timed(self, *args) -> tuple[list, float]:
         start = time.perf_counter()
