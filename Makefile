@@ -12,8 +12,8 @@ STAMP  := $(VENV)/.fire-vla-installed
 # same pinned versions as pip's, `make setup` on a fresh machine 39 s instead of 82 s (2026-12-18).
 # uv reads no pip config, so it is handed the local wheel folders pip is configured with (find-links:
 # this machine's torch 2.13.0 CPU wheel). --compile-bytecode as pip does: with PYTHONDONTWRITEBYTECODE
-# set (as here) a venv without .pyc files recompiles torch at every import (13 s instead of 6 s). $(call uv_venv,DIR) makes the venv DIR with uv in it;
-# $(call uv,DIR) is `pip install` into it.
+# set (as here) a venv without .pyc files recompiles torch at every import (13 s instead of 6 s).
+# $(call uv_venv,DIR) makes the venv DIR with uv in it; $(call uv,DIR) is `pip install` into it.
 UV_VERSION   := 0.13.15
 LOCAL_WHEELS := $(shell python3 -m pip config list 2>/dev/null | sed -n "s/^[^=]*find-links='\(.*\)'$$/\1/p" | head -1)
 uv_venv = test -x $(1)/bin/python || python3 -m venv $(1); \

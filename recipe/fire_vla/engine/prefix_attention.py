@@ -13,7 +13,7 @@ The model runs unchanged: its text attention is routed here by name (transformer
 ``AttentionInterface``; the text config's ``_attn_implementation`` is switched for the decode steps
 only, and never saved) and every forward that is not a decode step of :class:`DecodeState` is
 SDPA's own, exactly as before. Why not a library: HF's ``generate`` repeats the prompt per sample
-(shared_prompt.py), and vLLM's prefix caching needs vLLM (``rollout.backend=vllm`` does use it).
+(shared_prompt.py), and vLLM's own prefix caching needs vLLM (``rollout.backend=vllm``).
 """
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ class DecodeState:
         if not r or not torch.equal(index, torch.arange(prompts, device=index.device).repeat_interleave(r)):
             keys, values = [k.index_select(0, index) for k in keys], [v.index_select(0, index) for v in values]
             bias, r = bias.index_select(0, index), 1
-        shape = lambda k: (rows, k.shape[1], max(1, max_new_tokens), k.shape[3])   # noqa: E731
-        return cls(keys, values, bias, r, [k.new_empty(shape(k)) for k in keys],
-                   [v.new_empty(shape(v)) for v in values])
+        columns = max(1, max_new_tokens)
+        return cls(keys, values, bias, r, [k.new_empty(rows, k.shape[1], columns, k.shape[3]) for k in keys],
+                   [v.new_empty(rows, v.shape[1], columns, v.shape[3]) for v in values])
 
     def keep(self, rows: torch.Tensor) -> None:
         """Only ``rows`` go on (finished rows leave); their prompts become one copy per row."""

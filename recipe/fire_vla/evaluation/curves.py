@@ -18,13 +18,18 @@ from matplotlib.ticker import MaxNLocator
 KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss")
 
 
+def fire_rounds(run_dir, file: str) -> list[tuple[int, Path]]:
+    """``[(round, RUN/fire/round<k>/<file>)]`` for the rounds that wrote ``file``, in round order."""
+    paths = Path(run_dir).glob(f"fire/round*/{file}")
+    return sorted(((int(p.parent.name[5:] or 0), p) for p in paths), key=lambda rp: rp[0])
+
+
 def training_series(run_dir) -> dict[str, dict[str, list]]:
     """``{job label: {"update": [...], key: [...]}}`` for GRPO and each FIRE-VLA round that has a
     metrics file, in order; the rounds' ``update`` continues across rounds. NaNs stay NaN."""
     run = Path(run_dir)
     jobs = [("GRPO", run / "grpo")]
-    rounds = sorted((run / "fire").glob("round*/metrics.jsonl"), key=lambda p: int(p.parent.name[5:] or 0))
-    jobs += [(f"FIRE-VLA {p.parent.name.replace('round', 'round ')}", p.parent) for p in rounds]
+    jobs += [(f"FIRE-VLA round {r}", p.parent) for r, p in fire_rounds(run, "metrics.jsonl")]
     series, offset = {}, 0
     for label, job in jobs:
         path = job / "metrics.jsonl"

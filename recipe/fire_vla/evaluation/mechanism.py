@@ -5,16 +5,15 @@ applied to, one row per FIRE-VLA round, from each round's ``teacher_probe.json``
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from ..engine.probe import FILE
+from .curves import fire_rounds
 from .tables import Table, f4
 
 
 def probe_rounds(run_dir) -> list[tuple[int, dict]]:
     """``[(round, probe)]`` for every FIRE-VLA round that saved a probe, in round order."""
-    paths = sorted(Path(run_dir).glob(f"fire/round*/{FILE}"), key=lambda p: int(p.parent.name[5:] or 0))
-    return [(int(p.parent.name[5:]), json.loads(p.read_text())) for p in paths]
+    return [(r, json.loads(p.read_text())) for r, p in fire_rounds(run_dir, FILE)]
 
 
 def teacher_probe_table(run_dir) -> Table | None:

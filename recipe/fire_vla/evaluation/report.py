@@ -310,7 +310,8 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     atomic_write_text(result["markdown"], md)
     atomic_write_text(result["html"], page)
     atomic_write_json(result["tables"], {
-        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else [])}, "qualitative": [s.to_dict() for s in selections],
+        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else [])},
+        "qualitative": [s.to_dict() for s in selections],
         "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
         "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed,
         "training_curves": series})
