@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import torch
 import torch.nn.functional as F
 
-from recipe.fire_vla.engine.prefix_attention import DecodeState, _ACTIVE, attention
+from recipe.fire_vla.engine.prefix_attention import DecodeState, _ACTIVE, _written_out, attention, attention_with_lse
 
 
 def _reference(q, prompt_k, prompt_v, mask, own_k, own_v, index, scaling):
@@ -63,3 +63,17 @@ def test_outside_a_decode_step_the_attention_is_sdpas():
     assert _ACTIVE.get() is None
     out, _ = attention(module, q, k, v, None, scaling=0.5)
     torch.testing.assert_close(out, F.scaled_dot_product_attention(q, k, v, is_causal=True, scale=0.5).transpose(1, 2))
+
+
+def test_the_cpu_kernel_and_the_written_out_path_give_one_attention_and_log_sum_exp():
+    g = torch.Generator().manual_seed(1)
+    q, k, v = (torch.randn(3, 2, n, 8, generator=g) for n in (4, 9, 9))
+    bias = torch.zeros(3, 1, 1, 9).masked_fill(torch.arange(9) < 2, float("-inf"))   # left padding
+    for b in (None, bias):
+        out, lse = attention_with_lse(q, k, v, 0.3, b)
+        ref_out, ref_lse = _written_out(q, k, v, 0.3, b)
+        scores = q @ k.transpose(-1, -2) * 0.3 + (0 if b is None else b)
+        torch.testing.assert_close(lse, torch.logsumexp(scores, -1))
+        torch.testing.assert_close(ref_lse, torch.logsumexp(scores, -1))
+        torch.testing.assert_close(out, ref_out)
+        torch.testing.assert_close(out, F.scaled_dot_product_attention(q, k, v, attn_mask=b, scale=0.3))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from recipe.fire_vla.engine.decode_step import FusedDecoder
 from recipe.fire_vla.engine.model import chat_inputs, load_model_and_processor
 from recipe.fire_vla.engine.workers.dist import init_process_group, rendezvous_file, shard_model
 
@@ -38,6 +39,7 @@ def test_bf16_layers_give_fp32_logits_from_an_fp32_root(tmp_path, process_group,
         sharded.config.tie_word_embeddings = True
         sharded.lm_head.weight = sharded.model.language_model.embed_tokens.weight
     sharded = shard_model(sharded, "cpu", bf16=True)
+    assert FusedDecoder.of(sharded) is None          # sharded weights: decode steps run the model itself
     with torch.no_grad():
         got = sharded(**inputs).logits
     assert got.dtype == torch.float32

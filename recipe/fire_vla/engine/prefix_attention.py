@@ -31,6 +31,25 @@ NAME = "fire_shared_prefix_sdpa"
 _ACTIVE: ContextVar["DecodeState | None"] = ContextVar("fire_decode_state", default=None)
 
 
+def attention_with_lse(query, key, value, scale: float, bias=None):
+    """Softmax attention ``[N, H, L, D]`` and each query's log-sum-exp ``[N, H, L]``: what merging
+    two parts of one softmax exactly needs (the public ``scaled_dot_product_attention`` returns no
+    log-sum-exp). On CPU it is SDPA's own kernel; on other devices :func:`_written_out`."""
+    if query.device.type != "cpu":
+        return _written_out(query, key, value, scale, bias)
+    out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, attn_mask=bias,
+                                                                         scale=scale)
+    return out, lse
+
+
+def _written_out(query, key, value, scale: float, bias=None):
+    """The same arithmetic in public ops (a CPU-only kernel has no CUDA twin to call)."""
+    scores = torch.matmul(query, key.transpose(-1, -2)) * scale
+    if bias is not None:
+        scores = scores + bias
+    return torch.matmul(torch.softmax(scores, -1), value), torch.logsumexp(scores, -1)
+
+
 @dataclass
 class DecodeState:
     """Everything a decode step attends to, per layer: the distinct prompts' keys and values
@@ -74,37 +93,36 @@ class DecodeState:
 
     def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                scaling: float) -> torch.Tensor:
-        """One decode step of layer ``layer``: ``query [B, H, 1, D]``, the new token's ``key`` and
-        ``value [B, KV, 1, D]``; returns ``[B, 1, H, D]`` (what SDPA's forward returns)."""
+        """One decode step of layer ``layer`` as SDPA's forward takes it: ``query [B, H, 1, D]``, the
+        new token's ``key`` and ``value [B, KV, 1, D]``; returns ``[B, 1, H, D]``."""
         rows, heads, _, dim = query.shape
+        out = self.attend_rows(layer, query[:, :, 0], key[:, :, 0], value[:, :, 0], scaling)
+        return out.view(rows, 1, heads, dim)
+
+    def attend_rows(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+                    scaling: float) -> torch.Tensor:
+        """One decode step of layer ``layer``: ``query [B, H, D]``, the new token's ``key`` and
+        ``value [B, KV, D]`` (stored as column ``filled``); returns ``[B, H * D]``."""
+        rows, heads, dim = query.shape
         kv = key.shape[1]
         g, r = heads // kv, self.rows_per_prompt
         prompts = rows // r
         t = self.filled
-        self.response_keys[layer][:, :, t] = key[:, :, 0]
-        self.response_values[layer][:, :, t] = value[:, :, 0]
+        self.response_keys[layer][:, :, t] = key
+        self.response_values[layer][:, :, t] = value
         own_k, own_v = self.response_keys[layer][:, :, :t + 1], self.response_values[layer][:, :, :t + 1]
         q = query.reshape(rows, kv, g, dim)              # head h reads key/value head h // g
         # the prompt part: all r rows x g heads of a prompt against its one copy
         qp = q.view(prompts, r, kv, g, dim).transpose(1, 2).reshape(prompts, kv, r * g, dim)
-        sp = torch.matmul(qp, self.prompt_keys[layer].transpose(-1, -2)) * scaling + self.prompt_bias
-        mp = sp.amax(-1, keepdim=True)
-        ep = torch.exp(sp - mp)
-        op, lp = torch.matmul(ep, self.prompt_values[layer]), ep.sum(-1, keepdim=True)
+        op, lp = attention_with_lse(qp, self.prompt_keys[layer], self.prompt_values[layer], scaling,
+                                    self.prompt_bias)
+        op = op.view(prompts, kv, r, g, dim).transpose(1, 2).reshape(rows, kv, g, dim)
+        lp = lp.view(prompts, kv, r, g).transpose(1, 2).reshape(rows, kv, g)
         # the response part: each row against its own columns (all of them, so no mask)
-        sr = torch.matmul(q, own_k.transpose(-1, -2)) * scaling
-        mr = sr.amax(-1, keepdim=True)
-        er = torch.exp(sr - mr)
-        orr, lr = torch.matmul(er, own_v), er.sum(-1, keepdim=True)
-
-        def per_row(x):   # [P, KV, r*g, n] -> [B, KV, g, n]
-            return x.view(prompts, kv, r, g, -1).transpose(1, 2).reshape(rows, kv, g, -1)
-
-        op, lp, mp = per_row(op), per_row(lp), per_row(mp)
-        m = torch.maximum(mp, mr)
-        a, b = torch.exp(mp - m), torch.exp(mr - m)
-        out = (op * a + orr * b) / (lp * a + lr * b)
-        return out.reshape(rows, heads, 1, dim).transpose(1, 2)
+        orr, lr = attention_with_lse(q, own_k, own_v, scaling)
+        # softmax over both parts = each part's output weighted by its share of the total mass
+        out = torch.lerp(orr, op, torch.sigmoid(lp - lr).unsqueeze(-1))
+        return out.reshape(rows, heads * dim)
 
 
 def attention(module, query, key, value, attention_mask, scaling=None, **kwargs):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
+from functools import partial
 from typing import Sequence
 
 import torch
@@ -165,8 +166,11 @@ def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_
     (:mod:`.prefix_attention`). Rows that have finished leave the batch once they are half of it
     (demo answers end between ~90 and 128 tokens); each row still draws from its own softmax,
     though which random numbers it gets depends on the rows beside it."""
+    from .decode_step import FusedDecoder
     from .prefix_attention import DecodeState, decode_step
 
+    fused = FusedDecoder.of(model)
+    step_fn = fused.step if fused is not None else partial(decode_step, model)
     device = inputs["input_ids"].device
     positions, next_position, mrope = prompt_positions(model, inputs)
     out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
@@ -198,7 +202,7 @@ def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_
             state.keep(keep)
             active, finished, token, next_position = active[keep], finished[keep], token[keep], next_position[keep]
         step_positions = next_position.unsqueeze(0).expand(3, -1, -1) if mrope else next_position
-        logits = decode_step(model, state, token[:, None], step_positions)
+        logits = step_fn(state, token[:, None], step_positions)
         next_position = next_position + 1
     eos_set = set(int(e) for e in eos_ids)
     responses = []
