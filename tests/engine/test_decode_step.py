@@ -76,10 +76,29 @@ def test_greedy_samples_are_the_same_through_either_step(loaded, monkeypatch):
     assert SP.sample(model, inputs, torch.tensor([0, 0]), **kwargs) == fused
 
 
+def test_rotary_tables_per_mrope_axis_are_merged_as_the_model_merges_them(loaded, monkeypatch):
+    """transformers 5.10 (the engines venv, where the steps above run against its own attention)
+    returns one table per mrope axis; merged by section they are the tables 5.27's rotary gives."""
+    model, _ = loaded
+    fused = FusedDecoder.of(model)
+    h = torch.zeros(2, model.config.get_text_config().hidden_size)
+    positions = torch.tensor([[[5], [6]], [[7], [8]], [[9], [11]]])            # [3, B, 1]: t, h, w differ
+    want = fused.rotary(h, positions)
+    if want[0].dim() != 3:
+        pytest.skip("this transformers returns per-axis tables: the decode steps above check the merge")
+    per_axis = [torch.stack([fused.rotary(h, positions[a].expand(3, -1, -1))[i] for a in range(3)]) for i in (0, 1)]
+    monkeypatch.setattr(fused, "rotary", lambda *_: tuple(per_axis))
+    for got, table in zip(fused._rotary(h, positions), want):
+        torch.testing.assert_close(got, table, atol=0, rtol=0)
+
+
 def test_no_fused_step_for_another_model(loaded):
     """Sharded (FSDP2) weights are checked in test_shard_model.py."""
     model, _ = loaded
     other = copy.deepcopy(model)
     other.config.get_text_config().hidden_act = "gelu"
     assert FusedDecoder.of(other) is None
+    unsectioned = copy.deepcopy(model)
+    unsectioned.config.get_text_config().rope_parameters.pop("mrope_section")
+    assert FusedDecoder.of(unsectioned) is None
     assert FusedDecoder.of(torch.nn.Linear(2, 2)) is None

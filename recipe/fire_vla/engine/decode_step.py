@@ -63,6 +63,8 @@ class FusedDecoder:
         self.scaling = self.head_dim ** -0.5
         self.eps = config.rms_norm_eps
         self.embed, self.rotary = text.embed_tokens.weight, text.rotary_emb
+        # Qwen2-VL's mrope: the channel sections taken from the temporal, height and width tables
+        self.mrope_section = (getattr(config, "rope_parameters", None) or {}).get("mrope_section")
         self.norm, self.lm_head = text.norm.weight, model.lm_head.weight
         with torch.no_grad():
             self.layers = [_Layer(
@@ -82,6 +84,9 @@ class FusedDecoder:
         config = getattr(text, "config", None)
         if getattr(config, "model_type", None) not in _QWEN_TEXT_MODELS or getattr(model, "lm_head", None) is None:
             return None
+        mrope = config.model_type != "qwen2"
+        if mrope and not (getattr(config, "rope_parameters", None) or {}).get("mrope_section"):
+            return None
         if config.hidden_act != "silu" or getattr(config, "use_sliding_window", False) \
                 or config._attn_implementation != "sdpa":
             return None
@@ -97,13 +102,25 @@ class FusedDecoder:
         """The model's RMSNorm: normalised in fp32, cast back, then scaled."""
         return weight * F.rms_norm(x.float(), (x.shape[-1],), eps=self.eps).to(x.dtype)
 
+    def _rotary(self, h: torch.Tensor, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rotary tables ``[B, 1, D]`` at ``positions``. transformers 5.10 (the engines venv's)
+        returns Qwen2-VL's tables per mrope axis (``[3, B, 1, D]``) and merges their sections in the
+        attention (``apply_multimodal_rotary_pos_emb``), 5.27 merges them in ``rotary_emb``; either
+        way the step gets the merged tables."""
+        cos, sin = self.rotary(h, positions)
+        if cos.dim() == 3:
+            return cos, sin
+        sections = list(self.mrope_section) * 2
+        return tuple(torch.cat([part[i % 3] for i, part in enumerate(table.split(sections, dim=-1))], dim=-1)
+                     for table in (cos, sin))
+
     @torch.no_grad()
     def step(self, state: DecodeState, ids: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """Logits ``[B, V]`` after feeding one token per row (``ids [B, 1]``) at ``positions``
         (``[3, B, 1]`` for mrope, else ``[B, 1]``); advances ``state`` by one column."""
         h = F.embedding(ids[:, 0], self.embed)                                # [B, hidden]
         rows, heads, kv, dim = h.shape[0], self.heads, self.kv_heads, self.head_dim
-        cos, sin = self.rotary(h, positions)                                 # [B, 1, D]
+        cos, sin = self._rotary(h, positions)                                # [B, 1, D]
         half = dim // 2
         for index, layer in enumerate(self.layers):
             qkv = F.linear(self._rms(h, layer.norm1), layer.qkv, layer.qkv_bias)
