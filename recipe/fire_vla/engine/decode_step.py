@@ -84,8 +84,7 @@ class FusedDecoder:
         config = getattr(text, "config", None)
         if getattr(config, "model_type", None) not in _QWEN_TEXT_MODELS or getattr(model, "lm_head", None) is None:
             return None
-        mrope = config.model_type != "qwen2"
-        if mrope and not (getattr(config, "rope_parameters", None) or {}).get("mrope_section"):
+        if config.model_type != "qwen2" and not (getattr(config, "rope_parameters", None) or {}).get("mrope_section"):
             return None
         if config.hidden_act != "silu" or getattr(config, "use_sliding_window", False) \
                 or config._attn_implementation != "sdpa":

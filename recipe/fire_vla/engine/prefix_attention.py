@@ -37,9 +37,7 @@ def attention_with_lse(query, key, value, scale: float, bias=None):
     log-sum-exp). On CPU it is SDPA's own kernel; on other devices :func:`_written_out`."""
     if query.device.type != "cpu":
         return _written_out(query, key, value, scale, bias)
-    out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, attn_mask=bias,
-                                                                         scale=scale)
-    return out, lse
+    return torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(query, key, value, attn_mask=bias, scale=scale)
 
 
 def _written_out(query, key, value, scale: float, bias=None):
