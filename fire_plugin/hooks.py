@@ -25,7 +25,7 @@ from .losses import hybrid_loss
 from .psd import capped_jsd, compact_from_topk, psd_loss
 from .registry import Registry
 from .reward import REWARDS
-from .router import route_unresolved
+from .router import route_groups
 from .settings import PAPER, FireSettings
 
 
@@ -75,7 +75,7 @@ class AdvantageOutput:
 
 
 class AdvantageHook(Protocol):
-    def __call__(self, rewards: torch.Tensor, valid: torch.Tensor) -> AdvantageOutput: ...
+    def __call__(self, rewards: torch.Tensor, valid: torch.Tensor, seed: int | None = None) -> AdvantageOutput: ...
 
 
 class GRPOAdvantage:
@@ -84,7 +84,7 @@ class GRPOAdvantage:
     def __init__(self, settings: FireSettings = PAPER):
         self.settings = settings
 
-    def __call__(self, rewards, valid) -> AdvantageOutput:
+    def __call__(self, rewards, valid, seed: int | None = None) -> AdvantageOutput:
         stats = group_stats(rewards, valid)
         adv = grpo_advantages(rewards, eps=self.settings.adv_eps)
         return AdvantageOutput(adv, torch.zeros(len(stats), dtype=torch.bool), stats)
@@ -95,13 +95,15 @@ class FireAdvantage(GRPOAdvantage):
 
     Call it on the WHOLE global batch (all prompt groups of one update, gathered across
     ranks): the percentiles are batch statistics, never per device or micro-batch.
-    Reads ``settings.adv_eps``, ``route_quantile`` and ``route_min_valid``.
+    Reads ``settings.adv_eps``, ``route`` (Eq. 4 or a control, :func:`route_groups`),
+    ``route_quantile`` and ``route_min_valid``; ``seed`` (one per update) fixes ``route=random``'s draw.
     """
 
-    def __call__(self, rewards, valid) -> AdvantageOutput:
+    def __call__(self, rewards, valid, seed: int | None = None) -> AdvantageOutput:
         out = super().__call__(rewards, valid)
-        out.routed = route_unresolved(out.stats, quantile=self.settings.route_quantile,
-                                      min_valid=self.settings.route_min_valid)
+        s = self.settings
+        out.routed = route_groups(out.stats, s.route, quantile=s.route_quantile, min_valid=s.route_min_valid,
+                                  seed=seed)
         return out
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from .groups import GroupStats
-from .settings import PAPER
+from .settings import PAPER, ROUTES
 
 #: The paper's frozen thresholds (Sec. 3.2 and App. C), calibrated on the SFT G=4 split.
 PAPER_MEAN_MAX = 0.4457839238
@@ -68,6 +68,37 @@ def route_unresolved(stats: GroupStats, quantile: float = PAPER.route_quantile,
     mean_q = _percentile(stats.mean, quantile)
     std_q = _percentile(stats.std, quantile)
     return _gate(stats, mean_q, std_q, min_valid)
+
+
+def route_groups(stats: GroupStats, route: str = PAPER.route, quantile: float = PAPER.route_quantile,
+                 min_valid: float = PAPER.route_min_valid, seed: int | None = None) -> torch.Tensor:
+    """The groups that get PSD under ``route`` (``settings.ROUTES``), a BoolTensor [N]:
+
+    * ``unresolved``: Eq. 4 (:func:`route_unresolved`), the paper's gate;
+    * ``valid``: every group with ``valid_frac >= min_valid`` (Eq. 4's third condition alone);
+    * ``random``: as many groups as Eq. 4 routes in this batch, drawn uniformly without replacement
+      among those valid ones (``seed``, required, fixes the draw: the host passes one per update,
+      so a resumed run draws what an uninterrupted one would).
+
+    The two controls keep Eq. 4's validity condition, so every routed group still has answer
+    tokens for PSD; they change only which of those groups are chosen.
+    """
+    if route not in ROUTES:
+        raise ValueError(f"route: expected one of {', '.join(ROUTES)}, got {route!r}")
+    gate = route_unresolved(stats, quantile=quantile, min_valid=min_valid)
+    if route == "unresolved":
+        return gate
+    eligible = stats.valid_frac >= _check_fraction(min_valid, "min_valid")
+    if route == "valid":
+        return eligible
+    if seed is None:
+        raise ValueError("route_groups: route='random' needs a seed (one per update)")
+    candidates = eligible.nonzero().flatten().cpu()
+    draw = torch.randperm(len(candidates), generator=torch.Generator().manual_seed(int(seed)))
+    chosen = candidates[draw[:int(gate.sum())]]
+    out = torch.zeros_like(gate)
+    out[chosen.to(out.device)] = True
+    return out
 
 
 @dataclass(frozen=True)

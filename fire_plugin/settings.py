@@ -12,8 +12,15 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 
+#: Which groups get PSD (Eq. 4 and its controls): ``unresolved``, the paper's gate; ``valid``, every
+#: group with at least ``route_min_valid`` valid answers; ``random``, as many groups as the gate
+#: routes in that batch, drawn at random among those valid ones (a control for *which* groups).
+ROUTES = ("unresolved", "valid", "random")
+
+
 @dataclass(frozen=True)
 class FireSettings:
+    route: str = "unresolved"        # ROUTES; the paper's is Eq. 4's unresolved-failure gate
     route_quantile: float = 0.3      # Eq. 4: q of the batch percentiles of group mean and std
     route_min_valid: float = 0.5     # Eq. 4: a routed group has at least this valid fraction
     top_k: int = 16                  # Eq. 6: teacher tokens kept per answer token (+ a residual bucket)
@@ -23,6 +30,8 @@ class FireSettings:
     adv_eps: float = 1e-6            # Eq. 2: added to the group std (outside the square root)
 
     def __post_init__(self) -> None:
+        if self.route not in ROUTES:
+            raise ValueError(f"route: expected one of {', '.join(ROUTES)}, got {self.route!r}")
         check_range("route_quantile", self.route_quantile, 0.0, 1.0)
         check_range("route_min_valid", self.route_min_valid, 0.0, 1.0)
         check_range("top_k", self.top_k, 1, integer=True)

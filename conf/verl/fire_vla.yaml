@@ -77,6 +77,7 @@ algorithm:
   norm_adv_by_std_in_grpo: true
   use_kl_in_reward: false
   fire:                    # the recipe's algorithm.<name> knobs, same names and defaults (fire_plugin.settings)
+    route: unresolved
     route_quantile: 0.3
     route_min_valid: 0.5
     adv_eps: 1.0e-6

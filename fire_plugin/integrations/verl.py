@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import warnings
+import zlib
 from dataclasses import dataclass, fields
 from typing import Any, Sequence
 
@@ -160,7 +161,9 @@ def compute_fire_grpo_advantage(token_level_rewards: torch.Tensor, response_mask
     rows = _group_rows(index, response_mask.sum(dim=-1) > 0)
     scores = token_level_rewards.detach().sum(dim=-1).to(torch.float64).cpu()
     rewards = scores[rows]
-    out = FireAdvantage(settings)(rewards, rewards > 0)
+    # route=random draws per step; verl's uids are fresh per step, so a hash of them seeds the draw
+    seed = zlib.crc32("\x00".join(map(str, index)).encode())
+    out = FireAdvantage(settings)(rewards, rewards > 0, seed=seed)
     batch = token_level_rewards.shape[0]
     advantage = torch.zeros(batch, dtype=torch.float64)
     advantage[rows.flatten()] = out.advantages.flatten()

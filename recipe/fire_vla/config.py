@@ -18,7 +18,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from fire_plugin.settings import PAPER
+from fire_plugin.settings import PAPER, ROUTES
 
 
 def knob(default, low=None, high=None, *, open_low: bool = False, open_high: bool = False):
@@ -99,6 +99,7 @@ class AlgorithmConfig:
     # FIRE's knobs: names and paper defaults from fire_plugin.settings (the verl host reads the
     # same names under algorithm.fire.<name>).
     adv_eps: float = PAPER.adv_eps
+    route: str = choice(*ROUTES)        # which groups get PSD: the paper's gate or a control (settings.ROUTES)
     route_quantile: float = PAPER.route_quantile
     route_min_valid: float = PAPER.route_min_valid
     top_k: int = PAPER.top_k
@@ -107,6 +108,12 @@ class AlgorithmConfig:
     psd_lambda: float = PAPER.psd_lambda
     clip_ratio: float = knob(0.2, 0.0, open_low=True)
     kl_coef: float = knob(0.0, 0.0)     # GRPO KL penalty disabled (App. B)
+    # Ablations of what the teacher is (docs/design.md, "Ablations"): its context, the privileged c^T
+    # (the paper) or the student's own c^S (same weights, no hidden future: the noisy-teacher
+    # control); and teacher promotion, each round's teacher frozen from that round's start weights
+    # (the paper: round k's teacher is round k-1's merged model) or kept at the SFT model.
+    teacher_context: str = choice("privileged", "student")
+    teacher_promotion: bool = True
 
 
 @dataclass
@@ -189,6 +196,14 @@ class EvalConfig:
 
 
 @dataclass
+class StudyConfig:
+    """``python -m recipe.fire_vla.study`` (recipe/fire_vla/study.py): these arms x these training seeds,
+    from one SFT checkpoint, each run evaluated, one table. Measured here: see docs/results.md, "Study"."""
+    seeds: list = knob([1, 2], 0)       # trainer.seed of each run: the prompt order and the rollouts' sampling
+    arms: list = field(default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher"])
+
+
+@dataclass
 class FireVLAConfig:
     run_dir: str = "runs/default"
     stage: str = choice("rl", "sft", "eval", "calibrate", "report")
@@ -201,6 +216,7 @@ class FireVLAConfig:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     sft: SFTConfig = field(default_factory=SFTConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    study: StudyConfig = field(default_factory=StudyConfig)
     # Self-evolution rounds (Sec. 3.5). A round job is launched with `+round=k`, which adds the
     # key `round` (it is deliberately absent here: Hydra's `+` only appends absent keys, and a
     # config group cannot have numeric option names). Read it with `round_index(cfg)`.

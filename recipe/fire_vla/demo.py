@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from .config import compose_config
-from .signals import install_stop_handlers, run_child
+from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
 
@@ -81,11 +81,7 @@ def run_demo(overrides: list[str]) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    install_stop_handlers()
-    try:
-        run_demo(list(sys.argv[1:] if argv is None else argv))
-    except KeyboardInterrupt as err:   # passed on to the running stage, which stopped cleanly
-        raise SystemExit(getattr(err, "exit_code", 130)) from None
+    controller_main(run_demo, argv)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
-from .files import job_lock
+from .files import job_lock, read_json
 from .tasks import Task
 from .engine.schedule import derive_seed
 from .engine.trainer import Job
@@ -130,6 +130,17 @@ def _sft_model(cfg: JobConfig, layout: RunLayout) -> str:
     return str(path)
 
 
+def _first_teacher(layout: RunLayout) -> str:
+    """Round 1's teacher (its start: the SFT model, wherever it came from), read from round 1's
+    ``done.json``: the teacher every round keeps under ``algorithm.teacher_promotion=false``."""
+    done = layout.fire_round(1) / "done.json"
+    teacher = read_json(done).get("teacher_path") if done.exists() else None
+    if not teacher or not (Path(teacher) / "config.json").exists():
+        raise FileNotFoundError(f"algorithm.teacher_promotion=false keeps round 1's teacher, but {done} names "
+                                "no teacher model that is still there (run round 1 first)")
+    return teacher
+
+
 def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = None) -> Job:
     """The GRPO baseline (all RL prompts, one shuffle) or FIRE-VLA round k (its prompt subset,
     starting from round k-1's merged weights with a teacher frozen from the same weights), on
@@ -152,8 +163,10 @@ def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = N
         return Job(name="grpo", out_dir=layout.grpo, task=task, samples=[records[i] for i in ids],
                    init_path=init, teacher_path=None, shuffle_seed=cfg.trainer.seed,
                    provenance={"algorithm": "grpo", "task": task.name})
-    # Round-start teacher: the frozen copy of the same weights the student starts from.
+    # Round-start teacher: the frozen copy of the same weights the student starts from (teacher
+    # promotion, the paper's); algorithm.teacher_promotion=false keeps every round's teacher at SFT.
+    teacher = init if cfg.algorithm.teacher_promotion or k == 1 else _first_teacher(layout)
     ids = round_prompts(manifest, k, cfg.rounds)
     return Job(name=f"fire/round{k}", out_dir=layout.fire_round(k), task=task, samples=[records[i] for i in ids],
-               init_path=init, teacher_path=init, shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
-               provenance={"algorithm": "fire", "round": k, "task": task.name})
+               init_path=init, teacher_path=teacher, shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
+               provenance={"algorithm": "fire", "round": k, "task": task.name, "teacher_path": teacher})

@@ -18,7 +18,7 @@ from .config import compose_config
 from .engine import weights
 from .files import atomic_write_json, read_json
 from .pipeline import RunLayout
-from .signals import install_stop_handlers, run_child
+from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
 
@@ -63,11 +63,7 @@ def run_rounds(overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    install_stop_handlers()
-    try:
-        provenance = run_rounds(list(sys.argv[1:] if argv is None else argv))
-    except KeyboardInterrupt as err:   # passed on to the round job, which stopped cleanly
-        raise SystemExit(getattr(err, "exit_code", 130)) from None
+    provenance = controller_main(run_rounds, argv)
     print(json.dumps({k: v for k, v in provenance.items() if k != "rounds"}, indent=1))
 
 

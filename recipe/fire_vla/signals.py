@@ -87,3 +87,14 @@ def run_child(cmd: list[str]) -> int:
             child.kill()
             child.wait()
         raise
+
+
+def controller_main(run, argv: list[str] | None = None):
+    """The command line of a controller that runs stages as children (demo, rounds, study): the stop
+    handlers, then ``run(overrides)``; a Ctrl-C or SIGTERM, passed on to the running stage and waited
+    for (:func:`run_child`), ends the command with the stage's exit status (130 or 143)."""
+    install_stop_handlers()
+    try:
+        return run(list(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt as err:
+        raise SystemExit(getattr(err, "exit_code", 130)) from None

@@ -71,6 +71,7 @@ def validate_config(cfg, cpus: int | None = None) -> None:
     if cfg.trainer.resume not in ("auto", "never") and not cfg.trainer.resume:
         raise ValueError("trainer.resume: expected auto, never or a checkpoint directory, got ''")
     _check_round(cfg)
+    _check_ablations(cfg)
     _check_world(cfg, (os.cpu_count() or 1) if cpus is None else cpus)
 
 
@@ -90,6 +91,34 @@ def _check_round(cfg) -> None:
         return
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= cfg.rounds:
         raise ValueError(f"round: expected an integer in [1, rounds={cfg.rounds}] (`+round=1`), got {value!r}")
+
+
+def ablations(cfg) -> dict[str, object]:
+    """The ablation keys set away from the paper's choice (``algorithm.route``, ``teacher_context``,
+    ``teacher_promotion``), ``{key: value}``."""
+    alg = cfg.algorithm
+    paper = {"route": "unresolved", "teacher_context": "privileged", "teacher_promotion": True}
+    return {f"algorithm.{key}": getattr(alg, key) for key, value in paper.items() if getattr(alg, key) != value}
+
+
+def _check_ablations(cfg) -> None:
+    """Refuse an ablation that cannot change what the trainer does: each one chooses how PSD is
+    applied, so it needs FIRE's route and PSD term with a weight above 0; teacher promotion
+    needs a second round."""
+    changed = ablations(cfg)
+    if not changed:
+        return
+    alg, what = cfg.algorithm, ", ".join(f"{k}={v}" for k, v in changed.items())
+    if alg.name != "fire" or "psd" not in list(alg.loss_terms) or alg.advantage != "fire_grpo":
+        raise ValueError(f"{what}: an ablation of FIRE-VLA's PSD, but algorithm={alg.name} (advantage "
+                         f"{alg.advantage}, loss_terms {list(alg.loss_terms)}) has no routed PSD to ablate; "
+                         "use algorithm=fire")
+    if alg.psd_lambda == 0:
+        raise ValueError(f"{what}: with algorithm.psd_lambda=0 the PSD term weighs nothing, so this ablation "
+                         "changes nothing (psd_lambda=0 is itself the no-PSD ablation: GRPO on FIRE's rounds)")
+    if not alg.teacher_promotion and cfg.rounds < 2:
+        raise ValueError("algorithm.teacher_promotion=false: with rounds=1 the only teacher is the SFT model "
+                         "either way; promotion needs rounds >= 2")
 
 
 def _check_world(cfg, cpus: int) -> None:

@@ -26,8 +26,8 @@ from engine_utils import (build_messages, build_teacher_messages, build_tiny, fa
 class RouteAll(GRPOAdvantage):
     """Test-only advantage stage that routes every group, so the PSD path always runs."""
 
-    def __call__(self, rewards, valid):
-        out = super().__call__(rewards, valid)
+    def __call__(self, rewards, valid, seed=None):
+        out = super().__call__(rewards, valid, seed)
         out.routed[:] = True
         return out
 
@@ -229,8 +229,10 @@ def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
     """world_size=2: FSDP2 over gloo in two Ray actors, synced generation, one optimizer step
     per update; PSD and GRPO normalisers are global, so the routed-token counts add up."""
     samples, path = tiny
+    # the probe off: its round-start and round-end rollouts would sit between the updates' own
     cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=2",
-                               "trainer.world_size=2", "trainer.micro_batch_size=1", "trainer.save_every=0"])
+                               "trainer.world_size=2", "trainer.micro_batch_size=1", "trainer.save_every=0",
+                               "trainer.teacher_probe_prompts=0"])
     out = Trainer(cfg, _job(samples, path, tmp_path / "w2"), workers_factory=RecordingGroup).run()
     lines = [json.loads(l) for l in (tmp_path / "w2" / "metrics.jsonl").read_text().splitlines()]
     assert len(lines) == 2 and out["rollouts"] == 8

@@ -50,8 +50,9 @@ class _Workers:
     def __init__(self, texts):
         self.texts, self.sent = texts, None
 
-    def teacher_generate(self, messages, sampling):
+    def teacher_generate(self, messages, sampling, privileged=True):
         self.sent = (messages, sampling)
+        self.privileged = privileged
         return [_Answer(t) for t in self.texts[:len(messages)]]
 
 

@@ -188,8 +188,11 @@ class InProcessWorkers:
             out.append(Response(ids, *M.response_offsets(tok, ids), True))
         return out
 
-    def teacher_topk(self, *args):
-        return self.teacher.topk(*args)
+    def teacher_topk(self, *args, **kwargs):
+        return self.teacher.topk(*args, **kwargs)
+
+    def teacher_answer_nll(self, *args, **kwargs):
+        return self.teacher.answer_nll(*args, **kwargs)
 
     def update(self, items, totals, micro):
         self.items = items
@@ -232,6 +235,21 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
         after = full_model_state_dict(actor.model)
         assert any(not torch.equal(before[k], after[k]) for k in before)
         assert len(workers.sampled) == 2 and all(1 <= len(r.token_ids) <= 4 for r in workers.sampled)
+        # the mechanism numbers: the real teacher's NLL of the routed prompt's true answer, with c^T and c^S,
+        # equal to a plain teacher-forced forward over the whole sequence
+        from recipe.fire_vla.engine.sequences import answer_mask_of, response_logits, teacher_forced_batch
+
+        tok, task = teacher.processor.tokenizer, make_task()
+        target = target_ids(tok, sft_target(prompts[1]))
+        mask = answer_mask_of(tok, target)
+        assert tok.decode([t for t, keep in zip(target, mask) if keep]) in sft_target(prompts[1])
+        student = task.student_context(prompts[1])
+        for key, messages, privileged in (("routed_nll_privileged", task.teacher_context(prompts[1], student), True),
+                                          ("routed_nll_student", student, False)):
+            batch = teacher_forced_batch(teacher.processor, [messages], [target], privileged=privileged)
+            logits = response_logits(teacher.model, batch)[0].float()
+            nll = torch.nn.functional.cross_entropy(logits[mask], torch.tensor(target)[mask])
+            assert metrics[key] == [pytest.approx(float(nll), rel=1e-4)]
     finally:
         import torch.distributed as dist
         if dist.is_initialized():

@@ -136,6 +136,26 @@ def test_fire_grpo_through_verls_compute_advantage():
     assert core.routed.tolist() == [False, True, False, False]
 
 
+def test_fire_grpo_route_controls_through_verls_compute_advantage():
+    """algorithm.fire.route (issue 30): every valid group, or as many random valid groups as Eq. 4 routes,
+    drawn from a seed of the step's uids (the same uids: the same draw)."""
+    from verl.trainer.ppo.ray_trainer import compute_advantage
+    scores = [0.5, 0.1, 0.9, 0.0, 0.3, 0.1, 0.7, 0.0]   # groups b, a, c, d as above (d invalid)
+    uids = ["b", "a", "c", "d", "b", "a", "c", "d"]
+
+    def routed(route, batch_uids=uids):
+        cfg = OmegaConf.create({"adv_estimator": "fire_grpo", "fire": {"route_quantile": 0.5, "route": route}})
+        out = compute_advantage(_reward_batch(scores, batch_uids), adv_estimator="fire_grpo", config=cfg)
+        return out.batch["returns"][:, 0].tolist()
+
+    assert routed("unresolved") == [0, 1, 0, 0, 0, 1, 0, 0]
+    assert routed("valid") == [1, 1, 1, 0, 1, 1, 1, 0]
+    draws = {tuple(routed("random", [f"{u}{step}" for u in uids])) for step in range(8)}
+    for draw in draws:   # one group (the gate's count), never the invalid d, both responses of the group
+        assert sum(draw) == 2 and draw[3] == draw[7] == 0 and draw[:4] == draw[4:]
+    assert len(draws) > 1 and routed("random") == routed("random")
+
+
 def test_fire_grpo_refuses_what_it_cannot_route():
     from verl.trainer.ppo.ray_trainer import compute_advantage
     uneven = _reward_batch([0.5, 0.3, 0.1], ["b", "b", "a"])

@@ -24,6 +24,7 @@ from recipe.fire_vla.engine.sequences import Response
 from recipe.fire_vla.tasks import make_task
 from recipe.fire_vla.tasks import reaching as RCH
 from recipe.fire_vla.tasks.reaching_render import COLOURS, Block, render_table_view
+from recipe.fire_vla.engine.tiny_model import build_tokenizer
 from recipe.fire_vla.engine.trainer import Job, Trainer
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -171,8 +172,11 @@ class CannedWorkers:
         return [Response(list(range(len(t))), t, torch.tensor([[i, i + 1] for i in range(len(t))]), True)
                 for t in texts]
 
-    def teacher_topk(self, messages, token_ids, masks, micro):
+    def teacher_topk(self, messages, token_ids, masks, micro, privileged=True):
         return [(torch.zeros((int(m.sum()), 16), dtype=torch.long), torch.zeros((int(m.sum()), 16))) for m in masks]
+
+    def teacher_answer_nll(self, messages, targets, masks, micro, privileged):
+        return [1.0] * len(messages)
 
     def update(self, items, totals, micro):
         self.items = items
@@ -188,7 +192,9 @@ def test_trainer_uses_the_task_reward(tmp_path):
     samples[0].future, samples[1].future = np.tile([0.03, 0.04, 0.0], (8, 1)), np.tile([0.06, 0.0, 0.08], (8, 1))
     job = Job(name="fire/round1", out_dir=tmp_path, task=task, samples=samples, init_path="unused",
               teacher_path="unused", shuffle_seed=0)
-    metrics = Trainer(cfg, job).step(CannedWorkers(), 0)
+    trainer = Trainer(cfg, job)
+    trainer._tokenizer = build_tokenizer(task.text_corpus(samples), vocab_size=400)   # the routed prompts' targets
+    metrics = trainer.step(CannedWorkers(), 0)
     # (1/2 + 0 + 1/5 + 0) / 4: the driving-format answers are invalid for the 3-D task
     assert metrics["reward_mean"] == pytest.approx(0.175)
     assert metrics["valid_fraction"] == 0.5 and metrics["mean_l2"] == pytest.approx(0.075)  # (0.05 + 0.1) / 2

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fire_plugin.privileged import forbidden_content
+
 from .sequences import Sampling
 
 FILE = "teacher_probe.json"
@@ -39,20 +41,25 @@ def probe_sample(routed: dict[str, float], n: int, seed: int) -> list[str]:
     return [ids[i] for i in keep]
 
 
-def teacher_probe(workers, job, reward_hook, metrics_path: Path, n: int, seed: int, max_new_tokens: int) -> dict:
-    """Greedy privileged answers of the teacher on ``n`` routed prompts of the round vs the student's
-    group mean reward there; the returned dict is what ``teacher_probe.json`` holds."""
+def teacher_probe(workers, job, reward_hook, metrics_path: Path, n: int, seed: int, max_new_tokens: int,
+                  privileged: bool = True) -> dict:
+    """Greedy answers of the teacher on ``n`` routed prompts of the round, from the context it trains
+    with (c^T; c^S under ``algorithm.teacher_context=student``), vs the student's group mean reward
+    there; the returned dict is what ``teacher_probe.json`` holds."""
     routed = routed_prompts(metrics_path)
     ids = probe_sample(routed, n, seed)
+    context = "privileged context c^T" if privileged else "student context c^S"
     out = {"routed_prompts": len(routed), "prompts": len(ids), "sample_ids": ids,
-           "teacher": "greedy, privileged context c^T", "student": "mean reward of its G rollouts (routing statistic)"}
+           "teacher": f"greedy, {context}", "student": "mean reward of its G rollouts (routing statistic)"}
     if not ids:
         return {**out, "teacher_reward": None, "teacher_valid": None, "student_reward": None, "per_prompt": []}
     by_id = {s.sample_id: s for s in job.samples}
     samples = [by_id[i] for i in ids]
     task = job.task
-    messages = [task.teacher_context(s, task.student_context(s)) for s in samples]
-    answers = workers.teacher_generate(messages, Sampling(temperature=0.0, max_new_tokens=max_new_tokens, seed=seed))
+    messages = [task.teacher_context(s, task.student_context(s)) if privileged else task.student_context(s)
+                for s in samples]
+    answers = workers.teacher_generate(messages, Sampling(temperature=0.0, max_new_tokens=max_new_tokens, seed=seed),
+                                       privileged=privileged)
     reward = reward_hook([a.text for a in answers], [s.future.tolist() for s in samples])
     teacher = [float(x) for x in reward.scores]
     student = [routed[i] for i in ids]
@@ -60,3 +67,70 @@ def teacher_probe(workers, job, reward_hook, metrics_path: Path, n: int, seed: i
             "student_reward": float(np.mean(student)),
             "per_prompt": [{"sample_id": i, "teacher_reward": t, "student_reward": s, "teacher_answer": a.text}
                            for i, t, s, a in zip(ids, teacher, student, answers)]}
+
+
+# ---- does PSD move the answers where it is applied? --------------------------------------------
+
+START_FILE = "round_start_rewards.json"
+MOVEMENT_FILE = "psd_movement.json"
+
+
+def prompt_rewards(workers, job, reward_hook, group_size: int, sampling: Sampling, world_size: int = 1) -> dict:
+    """``{sample_id: mean reward of group_size fresh samples}`` of the current student on the job's
+    prompts (the first ``n`` whose ``n x group_size`` responses split evenly over the actor ranks)."""
+    n = len(job.samples)
+    while n and (n * group_size) % world_size:
+        n -= 1
+    samples = job.samples[:n]
+    task = job.task
+    messages, forbidden = [], []
+    for s in samples:
+        messages += [task.student_context(s)] * group_size
+        forbidden += [forbidden_content(s.future)] * group_size
+    responses = workers.generate(messages, sampling, len(messages), forbidden=forbidden)
+    reward = reward_hook([r.text for r in responses], [s.future.tolist() for s in samples for _ in range(group_size)])
+    means = reward.scores.view(n, group_size).mean(dim=1)
+    return {s.sample_id: float(m) for s, m in zip(samples, means)}
+
+
+def matched_controls(start: dict, routed: list[str]) -> list[str]:
+    """For each routed prompt (in order), the never-routed prompt whose round-start reward is nearest
+    (ties: the first in ``start``'s order), without replacement while any are left."""
+    pool = [i for i in start if i not in set(routed)]
+    left, out = list(pool), []
+    for r in routed:
+        candidates = left or pool
+        best = min(candidates, key=lambda i: abs(start[i] - start[r]))
+        out.append(best)
+        if left:
+            left.remove(best)
+    return out
+
+
+def psd_movement(start: dict, end: dict, routed: list[str], scene_of: dict, n_boot: int, seed: int) -> dict:
+    """Per routed prompt its reward change over the round (``end - start``: fresh samples, the same
+    seeds at both ends), beside the change of a never-routed prompt matched on start reward
+    (:func:`matched_controls`: routed prompts were picked for low rewards, which regress upward
+    on their own). The difference of the mean changes gets fire_plugin's scene-clustered paired
+    bootstrap, each (routed, control) pair clustered by the routed prompt's scene."""
+    from fire_plugin.bootstrap import SampleMean, clustered_paired_bootstrap
+
+    routed = [i for i in routed if i in start and i in end]
+    if not routed or len(routed) == len(start):
+        return {"pairs": 0, "why": "no routed prompt measured at both ends" if not routed
+                else "every prompt was routed: nothing to match"}
+    controls = matched_controls(start, routed)
+    moved = np.array([end[i] - start[i] for i in routed])
+    control = np.array([end[i] - start[i] for i in controls])
+    boot = clustered_paired_bootstrap(SampleMean("change", better="higher"), {"change": moved},
+                                      {"change": control}, [scene_of[i] for i in routed], n_boot=n_boot, seed=seed,
+                                      names=("routed", "matched never-routed"))
+    return {"pairs": len(routed), "distinct_controls": len(set(controls)),
+            "routed_start": float(np.mean([start[i] for i in routed])),
+            "routed_end": float(np.mean([end[i] for i in routed])),
+            "control_start": float(np.mean([start[i] for i in controls])),
+            "control_end": float(np.mean([end[i] for i in controls])),
+            "difference": boot.delta, "ci_low": boot.ci_low, "ci_high": boot.ci_high,
+            "interpretation": boot.interpretation, "n_boot": n_boot,
+            "per_pair": [{"routed": r, "control": c, "routed_change": float(a), "control_change": float(b)}
+                         for r, c, a, b in zip(routed, controls, moved, control)]}

@@ -40,6 +40,12 @@ class Response:
         return answer_token_mask(self.offsets, answer_span(self.text))
 
 
+def answer_mask_of(tokenizer, token_ids: Sequence[int]) -> torch.Tensor:
+    """The answer-token mask ``[T]`` of a token sequence (a response or a target), as for a rollout."""
+    text, offsets = response_offsets(tokenizer, token_ids)
+    return answer_token_mask(offsets, answer_span(text))
+
+
 def _model_inputs(batch: dict) -> dict:
     keys = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
     return {k: batch[k] for k in keys if k in batch}

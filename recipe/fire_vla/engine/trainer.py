@@ -27,14 +27,19 @@ from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, save_config
-from ..files import atomic_write_json, atomic_write_text
+from ..files import atomic_write_json, atomic_write_text, read_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .schedule import derive_seed
-from .sequences import Sampling, response_budget
+from .sequences import Sampling, answer_mask_of, response_budget
 
 logger = logging.getLogger(__name__)
+
+#: derive_seed offset of an update's random route draw (algorithm.route=random), apart from its rollout seeds
+ROUTE_SEED = 50_021
+#: derive_seed offset of the round-start and round-end student samples (probe.prompt_rewards)
+MOVEMENT_SEED = 60_013
 
 
 @dataclass(kw_only=True)
@@ -139,17 +144,23 @@ class Trainer:
         gts = [s.future.tolist() for s in samples for _ in range(self.G)]
         reward = self.reward_hook([r.text for r in responses], gts)
         rewards, valid = reward.scores.view(self.P, self.G), reward.valid.view(self.P, self.G)
-        adv = self.adv_hook(rewards, valid)
+        # route=random draws its groups from a seed of this update's own (a resume draws the same)
+        adv = self.adv_hook(rewards, valid, seed=derive_seed(self.cfg.trainer.seed, step=step, offset=ROUTE_SEED))
         t_rew = time.perf_counter()
         answer_masks = [r.answer_mask for r in responses]
         routed_resp = adv.routed.repeat_interleave(self.G)
-        teacher_out = {}
-        if self.uses_teacher and bool(adv.routed.any()):
+        routed_groups = adv.routed.nonzero().flatten().tolist()
+        teacher_out, mechanism = {}, {}
+        if self.uses_teacher and routed_groups:
             idx = [i for i in range(len(responses)) if routed_resp[i] and answer_masks[i].any()]
-            t_msgs = [self.job.task.teacher_context(samples[i // self.G], messages[i]) for i in idx]
+            t_msgs = [self.teacher_messages(samples[i // self.G], messages[i]) for i in idx]
             tops = workers.teacher_topk(t_msgs, [responses[i].token_ids for i in idx],
-                                        [answer_masks[i] for i in idx], self.cfg.trainer.micro_batch_size)
+                                        [answer_masks[i] for i in idx], self.cfg.trainer.micro_batch_size,
+                                        privileged=self.privileged_teacher)
             teacher_out = dict(zip(idx, tops))
+            t_mech = time.perf_counter()
+            mechanism = self.routed_answer_nll(workers, [samples[g] for g in routed_groups])
+            mechanism["time_mechanism_s"] = time.perf_counter() - t_mech
         t_teach = time.perf_counter()
         k = self.cfg.algorithm.top_k
         no_tokens = (torch.zeros((0, k), dtype=torch.long), torch.zeros((0, k)))
@@ -167,7 +178,6 @@ class Trainer:
         actor = workers.update(items, totals, self.cfg.trainer.micro_batch_size)
         t_upd = time.perf_counter()
         l2 = [x for x in reward.extras.get("l2", []) if x == x]
-        routed_groups = adv.routed.nonzero().flatten().tolist()
         return {
             "reward_mean": float(rewards.mean()), "valid_fraction": float(valid.float().mean()),
             "mean_l2": float(np.mean(l2)) if l2 else float("nan"),
@@ -181,7 +191,44 @@ class Trainer:
             # what the teacher probe (probe.py) reads back at the round's end, resumed or not
             "routed_prompt_ids": [samples[g].sample_id for g in routed_groups],
             "routed_reward_mean": [float(rewards[g].mean()) for g in routed_groups],
+            **mechanism,
         }
+
+    @property
+    def privileged_teacher(self) -> bool:
+        """Whether the teacher reads c^T (the paper) or, under ``algorithm.teacher_context=student``,
+        the student's own c^S (the noisy-teacher control: same weights, no hidden future)."""
+        return self.cfg.algorithm.teacher_context == "privileged"
+
+    def teacher_messages(self, sample, student_messages: list) -> list:
+        """The teacher's context for one prompt (Eq. 5's c^T, or c^S under the control)."""
+        return self.job.task.teacher_context(sample, student_messages) if self.privileged_teacher else student_messages
+
+    def routed_answer_nll(self, workers, samples) -> dict:
+        """The mechanism, per update: the teacher's teacher-forced NLL (nats/token) of the true answer
+        (the answer span of the task's SFT target) on this update's routed prompts, under c^T and under
+        c^S with the same weights. PSD can only help where the first is well below the second."""
+        from .sft import target_ids
+
+        tok = self.tokenizer
+        student = [self.job.task.student_context(s) for s in samples]
+        targets = [target_ids(tok, self.job.task.sft_target(s)) for s in samples]
+        masks = [answer_mask_of(tok, t) for t in targets]
+        micro = self.cfg.trainer.micro_batch_size
+        priv = workers.teacher_answer_nll([self.job.task.teacher_context(s, m) for s, m in zip(samples, student)],
+                                          targets, masks, micro, privileged=True)
+        plain = workers.teacher_answer_nll(student, targets, masks, micro, privileged=False)
+        return {"teacher_nll_privileged": float(np.mean(priv)), "teacher_nll_student": float(np.mean(plain)),
+                "teacher_nll_halved_fraction": float(np.mean([p <= 0.5 * q for p, q in zip(priv, plain)])),
+                "routed_nll_privileged": priv, "routed_nll_student": plain}
+
+    @property
+    def tokenizer(self):
+        if getattr(self, "_tokenizer", None) is None:
+            from .model import load_tokenizer
+
+            self._tokenizer = load_tokenizer(self.job.init_path)
+        return self._tokenizer
 
     def check_response_budget(self) -> dict:
         """Warn when ``rollout.max_response_tokens`` cannot hold this job's answers (see
@@ -201,7 +248,7 @@ class Trainer:
         from .probe import FILE, teacher_probe
 
         probe = teacher_probe(workers, self.job, self.reward_hook, metrics_path, n, self.job.shuffle_seed,
-                              self.cfg.rollout.max_response_tokens)
+                              self.cfg.rollout.max_response_tokens, privileged=self.privileged_teacher)
         atomic_write_json(self.job.out_dir / FILE, probe)
         if probe["prompts"]:
             print(f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
@@ -209,6 +256,56 @@ class Trainer:
                   f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
                   flush=True)
         return probe
+
+    def movement_sampling(self) -> Sampling:
+        """The rollout's own sampling with one fixed seed, the same at the round's start and end."""
+        roll = self.cfg.rollout
+        return Sampling(temperature=roll.temperature, top_p=roll.top_p, max_new_tokens=roll.max_response_tokens,
+                        seed=derive_seed(self.job.shuffle_seed, offset=MOVEMENT_SEED))
+
+    def round_start_rewards(self, workers, start: int) -> dict | None:
+        """FIRE rounds with the probe on (``trainer.teacher_probe_prompts`` > 0): the student's mean reward
+        over G fresh samples on every round prompt before the first update, saved, so that a resumed
+        round compares with them. None when off, or lost (resumed past update 0 without the file)."""
+        from .probe import START_FILE, prompt_rewards
+
+        if not (self.uses_teacher and self.cfg.trainer.teacher_probe_prompts):
+            return None
+        path = self.job.out_dir / START_FILE
+        if start == 0:
+            t0 = time.perf_counter()
+            rewards = prompt_rewards(workers, self.job, self.reward_hook, self.G, self.movement_sampling(),
+                                     self.cfg.trainer.world_size)
+            atomic_write_json(path, rewards)
+            print(f"{self.job.name}: round-start rewards of {len(rewards)} prompts x {self.G} samples in "
+                  f"{time.perf_counter() - t0:.1f} s ({path.name})", flush=True)
+            return rewards
+        return read_json(path) if path.exists() else None
+
+    def psd_movement(self, workers, metrics_path: Path, start_rewards: dict | None) -> dict | None:
+        """At the round's end: the same measurement again, and the routed prompts' change beside matched
+        never-routed ones (probe.psd_movement); logged and saved."""
+        from .probe import MOVEMENT_FILE, prompt_rewards, psd_movement, routed_prompts
+
+        if not (self.uses_teacher and self.cfg.trainer.teacher_probe_prompts):
+            return None
+        if start_rewards is None:
+            movement = {"pairs": 0, "why": "the round resumed past update 0 without its round-start rewards"}
+        else:
+            t0 = time.perf_counter()
+            end = prompt_rewards(workers, self.job, self.reward_hook, self.G, self.movement_sampling(),
+                                 self.cfg.trainer.world_size)
+            movement = psd_movement(start_rewards, end, list(routed_prompts(metrics_path)),
+                                    {s.sample_id: s.scene_id for s in self.job.samples},
+                                    n_boot=self.cfg.eval.n_boot, seed=self.cfg.eval.seed)
+            movement["end_seconds"] = time.perf_counter() - t0
+        atomic_write_json(self.job.out_dir / MOVEMENT_FILE, movement)
+        if movement["pairs"]:
+            print(f"{self.job.name}: reward change over the round, {movement['pairs']} routed prompts "
+                  f"{movement['routed_end'] - movement['routed_start']:+.4f} vs matched never-routed "
+                  f"{movement['control_end'] - movement['control_start']:+.4f}: difference {movement['difference']:+.4f} "
+                  f"[{movement['ci_low']:+.4f}, {movement['ci_high']:+.4f}] ({movement['interpretation']})", flush=True)
+        return movement
 
     # ---- the loop --------------------------------------------------------------------------
 
@@ -244,6 +341,7 @@ class Trainer:
                    else f"no intact checkpoint under {out / 'checkpoints'}")
             logger.warning("%s: %s: restarting from update 0 (%s emptied)", self.job.name, why, log.path)
         log.truncate_after(start - 1)
+        start_rewards = self.round_start_rewards(workers, start)
         save_every = self.cfg.trainer.save_every
         disk = {}
         try:
@@ -264,6 +362,7 @@ class Trainer:
                     print(f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
                           f"(the newest {keep} kept: trainer.keep_checkpoints)", flush=True)
             probe = self.teacher_probe(workers, log.path)
+            movement = self.psd_movement(workers, log.path, start_rewards)
             workers.save_merged(str(final))
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
@@ -276,6 +375,8 @@ class Trainer:
                    if self.job.teacher_path else None,
                    "final_weights_sha256": weights.dir_weights_hash(final),
                    "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
-                   **disk, **({"teacher_probe": probe} if probe else {}), **self.job.provenance}
+                   **disk, **({"teacher_probe": probe} if probe else {}),
+                   **({"psd_movement": {k: v for k, v in movement.items() if k != "per_pair"}} if movement else {}),
+                   **self.job.provenance}
         atomic_write_json(out / "done.json", summary)
         return summary

@@ -15,7 +15,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 #: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
-KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss")
+KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss", "teacher_nll_privileged",
+        "teacher_nll_student", "psd_capped_fraction")
 
 
 def fire_rounds(run_dir, file: str) -> list[tuple[int, Path]]:
@@ -46,6 +47,13 @@ def training_series(run_dir) -> dict[str, dict[str, list]]:
     return series
 
 
+def _update_axes(axes, xlabel: str = "update") -> None:
+    for ax in axes:
+        ax.set_xlabel(xlabel)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+
+
 def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
     """The two training-curve figures with the line under each; none when no job logged updates."""
     if not series:
@@ -58,10 +66,7 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
         valid_ax.plot(s["update"], s["valid_fraction"], marker=".", lw=1.2, label=label)
     reward_ax.set_title("reward mean (Eq. 1)", fontsize=9)
     valid_ax.set_title("valid-answer rate", fontsize=9)
-    for ax in (reward_ax, valid_ax):
-        ax.set_xlabel("update (FIRE-VLA rounds in sequence)")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.grid(alpha=0.3)
+    _update_axes((reward_ax, valid_ax), "update (FIRE-VLA rounds in sequence)")
     reward_ax.legend(fontsize=8)
     fig.tight_layout()
     path = figures_dir / "training_reward.png"
@@ -78,13 +83,35 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
         for ax, name in zip(axes, ("routed groups (Eq. 4)", "routed answer tokens (D_B)",
                                    "capped JSD on routed answer tokens (Eq. 6-7)")):
             ax.set_title(name, fontsize=9)
-            ax.set_xlabel("update")
-            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-            ax.grid(alpha=0.3)
+        _update_axes(axes)
         axes[0].legend(fontsize=8)
         fig.tight_layout()
         path = figures_dir / "training_psd.png"
         fig.savefig(path, dpi=110)
         out.append((path, "FIRE-VLA per update: prompt groups routed to PSD, routed answer tokens, and the "
                           "token-mean capped JSD on them (the PSD loss before lambda)."))
+        out.append(_mechanism_figure(fire, figures_dir / "training_mechanism.png"))
     return out
+
+
+def _mechanism_figure(fire: dict, path: Path) -> tuple[Path, str]:
+    """Per FIRE-VLA update: the teacher's NLL of the true answer on the routed prompts with c^T and c^S,
+    and the share of routed answer tokens at the JSD cap (updates that routed nothing: gaps)."""
+    fig = Figure(figsize=(10, 3.4))
+    nll_ax, cap_ax = fig.subplots(1, 2)
+    for n, (label, s) in enumerate(fire.items()):
+        colour = f"C{n}"
+        nll_ax.plot(s["update"], s["teacher_nll_privileged"], marker=".", lw=1.2, color=colour,
+                    label=f"{label}, c^T")
+        nll_ax.plot(s["update"], s["teacher_nll_student"], marker="x", lw=1.0, ls="--", color=colour,
+                    label=f"{label}, c^S")
+        cap_ax.plot(s["update"], s["psd_capped_fraction"], marker=".", lw=1.2, color=colour, label=label)
+    nll_ax.set_title("teacher NLL of the true answer, routed prompts (nats/token)", fontsize=9)
+    cap_ax.set_title("routed answer tokens at the JSD cap", fontsize=9)
+    _update_axes((nll_ax, cap_ax))
+    nll_ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path, ("FIRE-VLA per update: the frozen teacher's teacher-forced NLL of the true answer on the routed "
+                  "prompts with its privileged context c^T (solid) and with the student's c^S (dashed), and the "
+                  "share of routed answer tokens whose capped JSD is at the cap.")

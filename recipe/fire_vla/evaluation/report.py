@@ -27,7 +27,7 @@ from fire_plugin.router import FrozenDetector
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
-from .mechanism import teacher_probe_table
+from .mechanism import movement_table, teacher_nll_table, teacher_probe_table
 from ..config import EvalConfig, JobConfig
 from ..files import atomic_write_json, atomic_write_text
 from .evaluate import dataset_of, run_dataset
@@ -267,6 +267,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     series = training_series(run) if run is not None else {}
     curves = curve_figures(series, figures)
     probe = teacher_probe_table(run) if run is not None else None
+    mechanism = [t for t in (teacher_nll_table(run), movement_table(run)) if t] if run is not None else []
 
     d = data.detector
     s0 = next((s for s in settings.values() if s), None)
@@ -292,6 +293,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
                 [("p", "No training metrics (metrics.jsonl) under the run dir.")]),
               ("h", "Where PSD applies: does the teacher know better?", 2),
               ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
+              *[("table", t) for t in mechanism],
               ("h", "Figures", 2), ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
               ("h", "Qualitative panel", 2),
               ("p", "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
@@ -310,7 +312,7 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     atomic_write_text(result["markdown"], md)
     atomic_write_text(result["html"], page)
     atomic_write_json(result["tables"], {
-        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else [])},
+        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else []) + mechanism},
         "qualitative": [s.to_dict() for s in selections],
         "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
         "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed,

@@ -94,19 +94,25 @@ class WorkerGroup:
         self.last_times["worker_generate_s"] = max(seconds for _, seconds in parts)
         return [r for part, _ in parts for r in part]
 
-    def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int) -> list:
+    def _teacher(self, call: str):
         if self.teacher is None:
-            raise RuntimeError("teacher_topk called without a teacher (algorithm=grpo)")
-        (out, seconds), = self._answers([self.teacher.topk_timed.remote(teacher_messages, responses, answer_masks,
-                                                                        micro_batch_size)], "teacher", ["teacher"])
+            raise RuntimeError(f"{call} called without a teacher (algorithm=grpo)")
+        return self.teacher
+
+    def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int,
+                     privileged: bool = True) -> list:
+        (out, seconds), = self._answers([self._teacher("teacher_topk").topk_timed.remote(
+            teacher_messages, responses, answer_masks, micro_batch_size, privileged)], "teacher", ["teacher"])
         self.last_times["worker_teacher_s"] = seconds
         return out
 
-    def teacher_generate(self, teacher_messages: Sequence, sampling: Sampling) -> list:
-        if self.teacher is None:
-            raise RuntimeError("teacher_generate called without a teacher (algorithm=grpo)")
-        return self._answers([self.teacher.generate.remote(teacher_messages, sampling)], "teacher probe",
-                             ["teacher"])[0]
+    def teacher_answer_nll(self, messages, targets, answer_masks, micro_batch_size: int, privileged: bool) -> list:
+        return self._answers([self._teacher("teacher_answer_nll").answer_nll.remote(
+            messages, targets, answer_masks, micro_batch_size, privileged)], "teacher answer NLL", ["teacher"])[0]
+
+    def teacher_generate(self, teacher_messages: Sequence, sampling: Sampling, privileged: bool = True) -> list:
+        return self._answers([self._teacher("teacher_generate").generate.remote(teacher_messages, sampling, privileged)],
+                             "teacher probe", ["teacher"])[0]
 
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
         shards = _split(items, self.world_size)

@@ -32,27 +32,46 @@ class TeacherWorker:
         self.top_k = cfg.algorithm.top_k
         self.model_path = model_path
 
-    @torch.no_grad()
-    def topk(self, teacher_messages: Sequence[Sequence[dict]], responses: Sequence[Sequence[int]],
-             answer_masks: Sequence[torch.Tensor], micro_batch_size: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per response: ``(ids [n_i, k], logprobs [n_i, k])`` at its answer-mask positions."""
-        out = []
+    def _answer_rows(self, messages, responses, answer_masks, micro_batch_size: int, privileged: bool):
+        """Per response, its temperature-1 logits at its answer-mask positions ``[n_i, V]``; a
+        group's responses share one prompt forward (shared_prompt). ``privileged``: the prompts are
+        c^T; otherwise they are student contexts c^S and pass the leak guard."""
         for lo in range(0, len(responses), micro_batch_size):
             hi = lo + micro_batch_size
-            # a group's responses share one teacher prompt: forwarded once (shared_prompt)
-            logits, _, _ = grouped_response_logits(self.model, self.processor, teacher_messages[lo:hi],
-                                                   responses[lo:hi], privileged=True)   # [b, R, V], temperature 1
+            logits, _, _ = grouped_response_logits(self.model, self.processor, messages[lo:hi],
+                                                   responses[lo:hi], privileged=privileged)   # [b, R, V]
             for row, mask in enumerate(answer_masks[lo:hi]):
                 mask = torch.as_tensor(mask, dtype=torch.bool)
-                ids, logp = teacher_topk(logits[row, :len(mask)][mask.to(logits.device)].float(), self.top_k)
-                out.append((ids.cpu(), logp.cpu()))
+                yield logits[row, :len(mask)][mask.to(logits.device)].float()
             del logits
+
+    @torch.no_grad()
+    def topk(self, teacher_messages: Sequence[Sequence[dict]], responses: Sequence[Sequence[int]],
+             answer_masks: Sequence[torch.Tensor], micro_batch_size: int,
+             privileged: bool = True) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per response: ``(ids [n_i, k], logprobs [n_i, k])`` at its answer-mask positions."""
+        out = []
+        for rows in self._answer_rows(teacher_messages, responses, answer_masks, micro_batch_size, privileged):
+            ids, logp = teacher_topk(rows, self.top_k)
+            out.append((ids.cpu(), logp.cpu()))
         return out
 
-    def generate(self, teacher_messages: Sequence[Sequence[dict]], sampling: Sampling) -> list:
-        """The teacher's own answers to its privileged contexts c^T (the mechanism probe,
-        ``trainer.teacher_probe_prompts``): what it knows where PSD applies it."""
-        return generate(self.model, self.processor, teacher_messages, sampling, privileged=True)
+    @torch.no_grad()
+    def answer_nll(self, messages: Sequence[Sequence[dict]], targets: Sequence[Sequence[int]],
+                   answer_masks: Sequence[torch.Tensor], micro_batch_size: int, privileged: bool) -> list[float]:
+        """Per target: the mean negative log-likelihood (nats/token) of its answer tokens, teacher-forced
+        after ``messages`` (c^T with ``privileged``, else c^S): how well these weights know the answer."""
+        out = []
+        for (rows, target), mask in zip(zip(self._answer_rows(messages, targets, answer_masks, micro_batch_size,
+                                                              privileged), targets), answer_masks):
+            ids = torch.as_tensor(list(target), dtype=torch.long)[torch.as_tensor(mask, dtype=torch.bool)]
+            out.append(float(torch.nn.functional.cross_entropy(rows, ids.to(rows.device))))
+        return out
+
+    def generate(self, teacher_messages: Sequence[Sequence[dict]], sampling: Sampling, privileged: bool = True) -> list:
+        """The teacher's own answers to its contexts (the mechanism probe, ``trainer.teacher_probe_prompts``):
+        what it knows where PSD applies it. ``privileged``: c^T; else c^S under the leak guard."""
+        return generate(self.model, self.processor, teacher_messages, sampling, privileged=privileged)
 
     def topk_timed(self, *args) -> tuple[list, float]:
         start = time.perf_counter()
