@@ -200,7 +200,8 @@ class StudyConfig:
     """``python -m recipe.fire_vla.study`` (recipe/fire_vla/study.py): these arms x these training seeds,
     from one SFT checkpoint, each run evaluated, one table. Measured here: see docs/results.md, "Study"."""
     seeds: list = knob([1, 2], 0)       # trainer.seed of each run: the prompt order and the rollouts' sampling
-    arms: list = field(default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher"])
+    arms: list = field(default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher",
+                                                "no_psd"])
 
 
 @dataclass

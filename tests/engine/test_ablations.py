@@ -212,7 +212,9 @@ def test_mechanism_tables_from_the_round_files(tmp_path):
     # 3 routed prompts; halved: 0.2 <= 0.5 yes, 0.9 no, 0.3 <= 0.25 no -> 1/3; lower: 0.2, 0.9, 0.3 all -> 3/3
     assert v["routed_prompts"] == 3 and v["halved_fraction"] == pytest.approx(1 / 3) and v["better_fraction"] == 1.0
     assert v["nll_privileged"] == pytest.approx(1.4 / 3) and v["capped_fraction"] == pytest.approx((5 + 3) / 40)
-    assert "fewer than 80%" in table.notes[-1]
+    assert "fewer than 80%" in table.notes[-1] and "knows less" not in table.notes[-1]
+    (r1 / "metrics.jsonl").write_text(json.dumps({**rows[0], "routed_nll_privileged": [1.2, 1.1]}) + "\n")
+    assert "raises the teacher's NLL" in teacher_nll_table(tmp_path).notes[-1]
     (r1 / "psd_movement.json").write_text(json.dumps({"pairs": 1, "routed_start": 0.1, "routed_end": 0.2,
                                                        "control_start": 0.1, "control_end": 0.1, "difference": 0.1,
                                                        "ci_low": 0.05, "ci_high": 0.15, "interpretation": "x"}))

@@ -73,11 +73,18 @@ def teacher_nll_table(run_dir) -> Table | None:
                      f"{better:.2f}", f"{halved:.2f}", f"{capped:.2f}"])
     if not rows:
         return None
-    weak = [v["round"] for v in values if v["halved_fraction"] < 0.8]
-    verdict = (f"In round(s) {', '.join(map(str, weak))} the privileged context halves the teacher's NLL of the "
-               "true answer on fewer than 80% of routed prompts: there the teacher knows little more than the student."
-               if weak else "In every round the privileged context at least halves the teacher's NLL of the true "
-                            "answer on at least 80% of routed prompts: the teacher knows better where PSD applies it.")
+    worse = [v["round"] for v in values if v["better_fraction"] < 0.5]
+    weak = [v["round"] for v in values if v["halved_fraction"] < 0.8 and v["round"] not in worse]
+    notes = []
+    if worse:
+        notes.append(f"In round(s) {', '.join(map(str, worse))} the privileged context raises the teacher's NLL of the "
+                     "true answer on most routed prompts: there the teacher knows less than the student, and PSD pulls "
+                     "the student toward it.")
+    if weak:
+        notes.append(f"In round(s) {', '.join(map(str, weak))} the privileged context halves the teacher's NLL on fewer "
+                     "than 80% of routed prompts: there the teacher knows little more than the student.")
+    verdict = " ".join(notes) or ("In every round the privileged context at least halves the teacher's NLL of the true "
+                                  "answer on at least 80% of routed prompts: the teacher knows better where PSD applies it.")
     return Table("tab:teacher_nll", "Teacher-forced NLL of the true answer on routed prompts (nats/token)",
                  ["FIRE-VLA", "routed prompts", "NLL with c^T", "NLL with c^S", "c^T lower", "c^T <= half",
                   "tokens at the JSD cap"], rows, values,
