@@ -162,7 +162,7 @@ def test_ablations_that_change_nothing_are_refused(overrides, message):
         validate_config(compose_config(overrides))
 
 
-def test_teacher_promotion_off_keeps_round_one_teacher(tmp_path):
+def test_teacher_promotion_off_keeps_round_one_teacher(tmp_path, monkeypatch):
     from recipe.fire_vla.pipeline import RunLayout, rl_job
 
     cfg = lambda *o: as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "+round=2", *o]))
@@ -174,14 +174,9 @@ def test_teacher_promotion_off_keeps_round_one_teacher(tmp_path):
     with pytest.raises(FileNotFoundError, match="teacher_promotion=false keeps round 1's teacher"):
         rl_job(cfg("algorithm.teacher_promotion=false"), layout, make_task(), data)
     (layout.fire_round(1) / "done.json").write_text(json.dumps({"teacher_path": str(tmp_path / "elsewhere" / "sft")}))
-    import recipe.fire_vla.pipeline as P
-    P_round_prompts = P.round_prompts
-    try:
-        P.round_prompts = lambda manifest, k, rounds: []
-        kept = rl_job(cfg("algorithm.teacher_promotion=false"), layout, make_task(), data)
-        promoted = rl_job(cfg(), layout, make_task(), data)
-    finally:
-        P.round_prompts = P_round_prompts
+    monkeypatch.setattr("recipe.fire_vla.pipeline.round_prompts", lambda manifest, k, rounds: [])
+    kept = rl_job(cfg("algorithm.teacher_promotion=false"), layout, make_task(), data)
+    promoted = rl_job(cfg(), layout, make_task(), data)
     assert kept.init_path == promoted.init_path == promoted.teacher_path == str(layout.fire_round(1) / "model")
     assert kept.teacher_path == str(tmp_path / "elsewhere" / "sft")
 

@@ -9,7 +9,6 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -223,9 +222,12 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
     run, _ = chain
     copy = tmp_path / "copy"
     shutil.copytree(run, copy, ignore=shutil.ignore_patterns("round2", "rounds.json", ".*.lock"))
-    rendezvous = lambda: set(glob.glob(os.path.join(tempfile.gettempdir(), "fire-rdzv-*")))  # noqa: E731
+    # the job's own temp dir: another job on the machine cannot add or remove rendezvous dirs in it
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    rendezvous = lambda: set(glob.glob(os.path.join(tmp, "fire-rdzv-*")))  # noqa: E731
     before = rendezvous()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
     controller = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla.rounds", "preset=smoke", f"run_dir={copy}",
                                    "rounds=2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True, start_new_session=True)

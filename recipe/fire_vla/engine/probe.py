@@ -17,8 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from fire_plugin.privileged import forbidden_content
-
 from .sequences import Sampling
 
 FILE = "teacher_probe.json"
@@ -78,15 +76,13 @@ MOVEMENT_FILE = "psd_movement.json"
 def prompt_rewards(workers, job, reward_hook, group_size: int, sampling: Sampling, world_size: int = 1) -> dict:
     """``{sample_id: mean reward of group_size fresh samples}`` of the current student on the job's
     prompts (the first ``n`` whose ``n x group_size`` responses split evenly over the actor ranks)."""
+    from .trainer import group_prompts
+
     n = len(job.samples)
     while n and (n * group_size) % world_size:
         n -= 1
     samples = job.samples[:n]
-    task = job.task
-    messages, forbidden = [], []
-    for s in samples:
-        messages += [task.student_context(s)] * group_size
-        forbidden += [forbidden_content(s.future)] * group_size
+    messages, forbidden = group_prompts(job.task, samples, group_size)
     responses = workers.generate(messages, sampling, len(messages), forbidden=forbidden)
     reward = reward_hook([r.text for r in responses], [s.future.tolist() for s in samples for _ in range(group_size)])
     means = reward.scores.view(n, group_size).mean(dim=1)

@@ -101,6 +101,19 @@ def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: 
     return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
 
 
+def group_prompts(task: Task, samples, group_size: int) -> tuple[list, list]:
+    """``(messages, forbidden)``: each sample's student context c^S ``group_size`` times, with what the
+    leak guard refuses in it (the markers and the sample's future as the hint writes it)."""
+    messages, forbidden = [], []
+    for s in samples:
+        m = task.student_context(s)
+        banned = forbidden_content(s.future)
+        assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
+        messages += [m] * group_size
+        forbidden += [banned] * group_size
+    return messages, forbidden
+
+
 def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
     return trainer.updates or num_samples // trainer.prompts_per_update
 
@@ -123,13 +136,7 @@ class Trainer:
     # ---- one update ------------------------------------------------------------------------
 
     def _rollout(self, workers, samples, step: int):
-        messages, forbidden = [], []
-        for s in samples:
-            m = self.job.task.student_context(s)
-            banned = forbidden_content(s.future)   # the markers and the sample's future as the hint writes it
-            assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
-            messages += [m] * self.G
-            forbidden += [banned] * self.G
+        messages, forbidden = group_prompts(self.job.task, samples, self.G)
         roll = self.cfg.rollout
         sampling = Sampling(temperature=roll.temperature, top_p=roll.top_p,
                             max_new_tokens=roll.max_response_tokens, seed=derive_seed(self.cfg.trainer.seed, step=step))

@@ -62,8 +62,8 @@ class TeacherWorker:
         """Per target: the mean negative log-likelihood (nats/token) of its answer tokens, teacher-forced
         after ``messages`` (c^T with ``privileged``, else c^S): how well these weights know the answer."""
         out = []
-        for (rows, target), mask in zip(zip(self._answer_rows(messages, targets, answer_masks, micro_batch_size,
-                                                              privileged), targets), answer_masks):
+        rows_of = self._answer_rows(messages, targets, answer_masks, micro_batch_size, privileged)
+        for rows, target, mask in zip(rows_of, targets, answer_masks):
             ids = torch.as_tensor(list(target), dtype=torch.long)[torch.as_tensor(mask, dtype=torch.bool)]
             out.append(float(torch.nn.functional.cross_entropy(rows, ids.to(rows.device))))
         return out
