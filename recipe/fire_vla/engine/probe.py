@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sequences import Sampling
+from .sequences import Sampling, group_prompts
 
 FILE = "teacher_probe.json"
 
@@ -76,8 +76,6 @@ MOVEMENT_FILE = "psd_movement.json"
 def prompt_rewards(workers, job, reward_hook, group_size: int, sampling: Sampling, world_size: int = 1) -> dict:
     """``{sample_id: mean reward of group_size fresh samples}`` of the current student on the job's
     prompts (the first ``n`` whose ``n x group_size`` responses split evenly over the actor ranks)."""
-    from .trainer import group_prompts
-
     n = len(job.samples)
     while n and (n * group_size) % world_size:
         n -= 1

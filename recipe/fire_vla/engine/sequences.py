@@ -13,6 +13,7 @@ from typing import Iterable, Sequence
 
 import torch
 
+from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 
 from .model import chat_inputs, generation_eos_ids, response_offsets
@@ -196,3 +197,16 @@ def token_logprobs(logits: torch.Tensor, ids: torch.Tensor, temperature: float =
         scaled = scaled.index_fill(-1, torch.as_tensor(list(banned_ids), device=scaled.device), float("-inf"))
     picked = scaled.gather(-1, ids.to(logits.device).unsqueeze(-1)).squeeze(-1)
     return picked - torch.logsumexp(scaled, dim=-1)
+
+
+def group_prompts(task, samples, group_size: int) -> tuple[list, list]:
+    """``(messages, forbidden)``: each sample's student context c^S ``group_size`` times, with what the
+    leak guard refuses in it (the markers and the sample's future as the hint writes it)."""
+    messages, forbidden = [], []
+    for s in samples:
+        m = task.student_context(s)
+        banned = forbidden_content(s.future)
+        assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
+        messages += [m] * group_size
+        forbidden += [banned] * group_size
+    return messages, forbidden

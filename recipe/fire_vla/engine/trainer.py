@@ -23,7 +23,6 @@ import torch
 from tqdm import tqdm
 
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
-from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, save_config
@@ -32,7 +31,7 @@ from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .schedule import derive_seed
-from .sequences import Sampling, answer_mask_of, response_budget
+from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
 
 logger = logging.getLogger(__name__)
 
@@ -99,19 +98,6 @@ def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: 
         raise ValueError(f"trainer.updates={updates} x {prompts_per_update} prompts exceeds the "
                          f"{num_samples} prompts of this job (one epoch without replacement)")
     return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
-
-
-def group_prompts(task: Task, samples, group_size: int) -> tuple[list, list]:
-    """``(messages, forbidden)``: each sample's student context c^S ``group_size`` times, with what the
-    leak guard refuses in it (the markers and the sample's future as the hint writes it)."""
-    messages, forbidden = [], []
-    for s in samples:
-        m = task.student_context(s)
-        banned = forbidden_content(s.future)
-        assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
-        messages += [m] * group_size
-        forbidden += [banned] * group_size
-    return messages, forbidden
 
 
 def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
