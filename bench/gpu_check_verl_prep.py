@@ -7,8 +7,8 @@ writes
 * ``DIR/parquet/{train,val}.parquet``: it, converted by ``recipe.fire_vla.data.to_verl``;
 * ``DIR/model``: the tiny Qwen2.5-VL (head size 64, as vLLM needs) after ``--steps`` optimiser
   steps on one fixed answer after every training prompt (image + text), with bf16 rounding as
-  verl's bf16 rollout computes (memorised in fp32, the answer comes out garbled in bf16 and no
-  sample parses). A random model never
+  verl's bf16 rollout computes (memorised in fp32, the answer came out garbled in bf16 and no
+  sample parsed, before the image-normalisation fix of docs/verl.md, "Rollout weights"). A random model never
   writes ``<answer>``, and without parsed answers no group is routed and the PSD term is empty;
   the fixed answer scores differently against each prompt's future, so the lowest group is routed.
 
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict:
     train = [records[i] for i in round_prompts(manifest, 1, 1)]
     _, model, processor = build_tiny_model(out / "model", list(text_corpus(records.values())) + [ANSWER] * 8,
                                            vocab_size=512, hidden=256, heads=4, kv_heads=2, vision_hidden=128,
-                                           return_objects=True, **PIXELS)
+                                           return_objects=True, tie_word_embeddings=True, **PIXELS)
     loss = memorise(model, processor, train, args.steps, args.device, lr=args.lr)
     model.to("cpu").save_pretrained(out / "model", safe_serialization=True)
     summary = {"parquet": str(out / "parquet"), "model": str(out / "model"), "loss": round(loss, 4), **counts}

@@ -3,8 +3,9 @@
 Three parts, each in its own process (two vLLM engines in one process would share its global
 distributed state):
 
-``--part engine``  a tiny Qwen2.5-VL (head size 64) in fp32, eager: HF greedy vs vLLM greedy on
-    the same prompts with images, one of them resized by the processors (token ids equal), then
+``--part engine``  a tiny Qwen2.5-VL (head size 64) in fp32 with IEEE dots (``ieee_fp32``), eager:
+    HF greedy vs vLLM greedy on the same prompts with images, one of them resized by the
+    processors (token ids equal), then
     random changes to the HF weights, ``sync_weights`` (vLLM's ``reload_weights``), and greedy
     again (equal again, and different from before), the pushed lm_head read back from vLLM, and
     temperature-1 samples of one prompt (not all equal, no vision token).
@@ -88,9 +89,20 @@ def same_tokens(name: str, ref: list, got: list) -> None:
     check(name, equal, f"matching prefix lengths {prefix} of {[len(a.token_ids) for a in ref]}")
 
 
+def ieee_fp32() -> None:
+    """fp32 dots in IEEE precision on both sides, so greedy tokens can be compared for equality.
+    On CUDA vLLM's fp32 attention runs Triton kernels whose ``tl.dot`` rounds its inputs to TF32
+    unless ``TRITON_F32_DEFAULT=ieee`` (read when a kernel compiles), and cuDNN's convolutions
+    (HF's vision patch embedding) allow TF32 by default; torch's matmuls do not."""
+    os.environ["TRITON_F32_DEFAULT"] = "ieee"
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+
+
 def part_engine(root: Path, tokens: int) -> None:
     from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
 
+    ieee_fp32()   # the engine runs in this process (VLLM_ENABLE_V1_MULTIPROCESSING=0)
     path = build(root)
     model, processor = load_model_and_processor(path, dtype=torch.float32, device="cuda")
     messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)

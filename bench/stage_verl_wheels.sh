@@ -32,37 +32,20 @@ STAGED=(verl TransferQueue tensordict pyvers orjson importlib-metadata lazy-impo
 mapfile -t WANT < <(for name in "${STAGED[@]}"; do pin "$name"; done)
 "$PY" -m pip download -q "${PLATFORM[@]}" --no-deps -d .whl/stage/wheels "${WANT[@]}"
 drop_image_wheels .whl/stage/wheels
+# verl 0.9.1 declares transformers>=5.5.3,<5.11 (not 5.6.0); the image has 5.17. Staged on top: the
+# engines venv's transformers 5.10.4 with its tokenizers and huggingface-hub, which shadow the
+# image's in the check's own site dir only (pure Python but tokenizers, which needs no torch), so
+# verl runs inside its declared range; vLLM 0.26 accepts it (>=5.5.3).
+SHADOW=(transformers tokenizers huggingface-hub)
+mapfile -t SHADOWED < <(for name in "${SHADOW[@]}"; do pin "$name"; done)
+"$PY" -m pip download -q "${PLATFORM[@]}" --no-deps -d .whl/stage/wheels "${SHADOWED[@]}"
 du -h .whl/stage/wheels/*.whl
 # Every requirement of a staged wheel must be in the image, in this stage or in the vLLM stage
 # (its requirement list and no-deps pins), or be one verl's FIRE run never imports (ABSENT).
 ABSENT="wandb pylatexenc mathruler torchcodec nvtx mbridge pre-commit py-spy pytest-asyncio pytest-rerunfailures
         pybind11 tensorboard"
-"$PY" - .whl/stage/wheels "$IMAGE_HAS $ABSENT" bench/stage_vllm_wheels.sh <<'PYEOF'
-import re, sys, zipfile
-from pathlib import Path
-
-from packaging.requirements import Requirement
-
-norm = lambda name: re.sub(r"[-_.]+", "-", name).lower()  # noqa: E731
-env = {"python_version": "3.12", "python_full_version": "3.12.0", "sys_platform": "linux", "platform_system": "Linux",
-       "platform_machine": "x86_64", "implementation_name": "cpython", "os_name": "posix", "extra": ""}
-text = Path(sys.argv[3]).read_text()
-vllm_stage = re.findall(r"^([A-Za-z0-9_.-]+)", text.split("<<'EOF'", 1)[1].split("\nEOF", 1)[0], re.M)
-vllm_stage += re.findall(r'"([A-Za-z0-9_.-]+)==', text)
-have = {norm(n) for n in sys.argv[2].split() + vllm_stage + ["vllm", "hydra-core", "omegaconf", "antlr4-python3-runtime"]}
-wheels = sorted(Path(sys.argv[1]).glob("*.whl"))
-staged = {norm(w.name.split("-")[0]) for w in wheels}
-missing = {}
-for whl in wheels:
-    with zipfile.ZipFile(whl) as z:
-        meta = z.read(next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))).decode()
-    for line in re.findall(r"^Requires-Dist: (.+)$", meta, re.M):
-        req = Requirement(line)
-        if (req.marker is None or req.marker.evaluate(env)) and norm(req.name) not in have | staged:
-            missing.setdefault(norm(req.name), []).append(whl.name.split("-")[0])
-if missing:
-    sys.exit("requirements staged nowhere: " + "; ".join(f"{k} (of {', '.join(v)})" for k, v in sorted(missing.items())))
-print(f"requirements: every one of the {len(wheels)} staged wheels' is in the image, this stage or the vLLM stage")
-PYEOF
+[[ -f bench/staged/vllm.txt ]] || { echo "bench/staged/vllm.txt missing: run bench/stage_vllm_wheels.sh first" >&2; exit 1; }
+check_requirements .whl/stage/wheels "$ABSENT" bench/staged/vllm.txt
+staged_list .whl/stage/wheels bench/staged/verl.txt
 pack_parts .whl/stage "$OUT" verl_wheels bench/gpu_check_verl.sh
 echo "with the vLLM parts staged the same way; then: carry [\"$OUT/MANIFEST\", \".whl/vllm_parts/MANIFEST\"]  command: bash bench/gpu_check_verl.sh run"

@@ -25,9 +25,10 @@ rm -rf .whl/stage "$OUT" && mkdir -p .whl/stage/wheels "$OUT"
 
 source bench/staging.sh
 
-# vLLM 0.26.0's own requirements that an offline LLM imports (its METADATA, less torch*, the
-# server-only and the heavy optional kernel packages; xgrammar, for structured outputs only, pins
-# an apache-tvm-ffi that vLLM's own pin contradicts).
+# vLLM 0.26.0's own requirements that an offline LLM and verl's vLLM HTTP server import (its
+# METADATA, less torch* and the heavy optional kernel packages; uvicorn, from its fastapi[standard],
+# serves verl's server, model-hosting-container-standards and OpenTelemetry are imported by vLLM's
+# app and tracing).
 cat > .whl/stage/requirements.txt <<'EOF'
 cachetools
 blake3
@@ -53,10 +54,25 @@ ijson
 setproctitle
 openai-harmony>=0.0.3
 depyf==0.20.0
+uvicorn
+model-hosting-container-standards<1.0.0,>=0.1.14
+opentelemetry-sdk>=1.27.0
+opentelemetry-api>=1.27.0
+opentelemetry-exporter-otlp>=1.27.0
+opentelemetry-semantic-conventions-ai>=0.4.1
 EOF
 # Pinned by vLLM but depending on torch (whose resolution pip cannot finish for this platform):
 # fetched without their dependencies; theirs besides torch/transformers are in the list above.
-NO_DEPS=("vllm==0.26.0" "compressed-tensors==0.17.0" "loguru")
+# xgrammar: imported by vLLM's parsers on the server's import path; 0.2.6 is the newest that takes
+# the apache-tvm-ffi vLLM pins (0.2.8 wants >= 0.1.11).
+NO_DEPS=("vllm==0.26.0" "compressed-tensors==0.17.0" "loguru" "xgrammar==0.2.6" "apache-tvm-ffi==0.1.10")
+# Requirements of staged wheels left out on purpose: the optional GPU kernel packages vLLM imports
+# inside try/except (flashinfer, tilelang, cutlass-dsl, quack, tokenspeed-mla, humming,
+# cudnn-frontend, fastsafetensors, nvtx), its video decoders (torchcodec, PyNvVideoCodec: images
+# only here), and the API-server extras for Anthropic's API and MCP tools. What verl's FIRE run
+# imports is checked against the stage by tests/hosts/test_staged_install.py.
+ABSENT="flashinfer-python tilelang nvidia-cutlass-dsl quack-kernels tokenspeed-mla humming-kernels
+        nvidia-cudnn-frontend fastsafetensors nvtx torchcodec PyNvVideoCodec anthropic mcp"
 
 "$PY" -m pip download -q "${PLATFORM[@]}" -d .whl/stage/wheels -r .whl/stage/requirements.txt
 "$PY" -m pip download -q "${PLATFORM[@]}" --no-deps -d .whl/stage/wheels "${NO_DEPS[@]}"
@@ -66,6 +82,7 @@ NO_DEPS=("vllm==0.26.0" "compressed-tensors==0.17.0" "loguru")
 "$PY" -m pip wheel -q --no-deps -w .whl/stage/wheels "antlr4-python3-runtime==4.9.3"
 
 drop_image_wheels .whl/stage/wheels
+check_requirements .whl/stage/wheels "$ABSENT"
 "$PY" - <<'EOF'
 import zipfile
 from pathlib import Path
@@ -88,5 +105,6 @@ for whl in sorted(wheels.glob("*.whl")):
     print(f"{whl.stat().st_size / 2**20:8.1f} MiB  {whl.name}")
 EOF
 
+staged_list .whl/stage/wheels bench/staged/vllm.txt
 pack_parts .whl/stage "$OUT" vllm_wheels bench/gpu_check_vllm.sh
 echo "then: carry [\"$OUT/MANIFEST\"]  command: bash bench/gpu_check_vllm.sh run"

@@ -45,6 +45,59 @@ for whl in sorted(Path(sys.argv[1]).glob("*.whl")):
 PYEOF
 }
 
+# staged_list DIR FILE: FILE lists DIR's wheels as name==version, one per line (committed: what a
+# stage holds, read by tests/hosts/test_staged_install.py and by the verl stage's check).
+staged_list() {
+    mkdir -p "$(dirname "$2")"
+    { echo "# written by bench/$(basename "$0") from the wheels it staged; do not edit"
+      for whl in "$1"/*.whl; do name=$(basename "$whl"); echo "${name%%-*}==$(echo "$name" | cut -d- -f2)"; done | sort -f
+    } > "$2"
+}
+
+# check_requirements DIR ABSENT [LIST...]: every requirement every wheel in DIR declares (for the
+# image's Python 3.12 on x86-64 Linux) is met by a wheel of DIR or of a LIST (name and version), or
+# named in IMAGE_HAS (the image's version is not known here) or in ABSENT (never imported by a
+# FIRE run). vLLM's own requirements are read from its wheel, like any other.
+check_requirements() {
+    local dir=$1 absent=$2
+    shift 2
+    "$PY" - "$dir" "$IMAGE_HAS" "$absent" "$@" <<'PYEOF'
+import re, sys, zipfile
+from pathlib import Path
+
+from packaging.requirements import Requirement
+from packaging.version import Version
+
+norm = lambda name: re.sub(r"[-_.]+", "-", name).lower()  # noqa: E731
+env = {"python_version": "3.12", "python_full_version": "3.12.0", "sys_platform": "linux", "platform_system": "Linux",
+       "platform_machine": "x86_64", "implementation_name": "cpython", "os_name": "posix", "extra": ""}
+wheels = sorted(Path(sys.argv[1]).glob("*.whl"))
+versions = {norm(w.name.split("-")[0]): w.name.split("-")[1] for w in wheels}
+for listed in sys.argv[4:]:
+    for line in Path(listed).read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, version = line.split("==")
+            versions.setdefault(norm(name), version)
+image, absent = {norm(n) for n in sys.argv[2].split()}, {norm(n) for n in sys.argv[3].split()}
+problems = []
+for whl in wheels:
+    with zipfile.ZipFile(whl) as z:
+        meta = z.read(next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))).decode()
+    for line in re.findall(r"^Requires-Dist: (.+)$", meta, re.M):
+        req, name = Requirement(line), norm(Requirement(line).name)
+        if req.marker is not None and not req.marker.evaluate(env) or name in absent:
+            continue
+        if name in versions:
+            if not req.specifier.contains(Version(versions[name]), prereleases=True):
+                problems.append(f"{whl.name.split('-')[0]} wants {req}, staged {name}=={versions[name]}")
+        elif name not in image:
+            problems.append(f"{whl.name.split('-')[0]} wants {req}, staged nowhere")
+if problems:
+    sys.exit("requirements not met by the stage:\n  " + "\n  ".join(problems))
+print(f"requirements: every one of the {len(wheels)} staged wheels' is met by a staged version or the image")
+PYEOF
+}
+
 # pack_parts STAGE OUT NAME CHECK: tar STAGE/wheels, cut it into PART_MB parts in OUT with a
 # MANIFEST (sha256 of the tar, part names), and print the device calls that carry them.
 pack_parts() {

@@ -201,6 +201,19 @@ def register_cpu_platform() -> None:
         torch.distributed.init_process_group = _gloo_once(torch.distributed.init_process_group)
 
 
+SKIP_WEIGHT_SYNC = "FIRE_VLA_CPU_SKIP_WEIGHT_SYNC"
+
+
+def skip_weight_sync() -> None:
+    """The rollout server drops the weights verl's sync sends it (``FIRE_VLA_CPU_SKIP_WEIGHT_SYNC=1``
+    in ``main_ppo``'s environment; the sync's protocol runs as usual): what the agreement bound of
+    tests/hosts/test_verl_fit.py must catch, a server on the weights it started with (docs/verl.md,
+    "Rollout weights")."""
+    from verl.workers.rollout.vllm_rollout.utils import vLLMColocateWorkerExtension
+
+    vLLMColocateWorkerExtension._update_weights = lambda self, weights, peft_config, base_sync_done: None
+
+
 def use_cpu_platform() -> None:
     """Select :class:`CPUPlatform` in this process (the in-process flow test)."""
     from verl.plugin.platform.platform_manager import set_platform
@@ -361,3 +374,5 @@ class NoWeightSync:
 
 if os.environ.get("VERL_PLATFORM") == "cpu":   # loaded as a verl plugin (cpu_site)
     register_cpu_platform()
+    if os.environ.get(SKIP_WEIGHT_SYNC) == "1":
+        skip_weight_sync()

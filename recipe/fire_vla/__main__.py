@@ -16,8 +16,10 @@ Reading a run (the config is the run's saved one with the command's keys on top,
 from __future__ import annotations
 
 import json
+import os
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
@@ -59,17 +61,22 @@ def train(c: JobConfig) -> dict:
 
 
 def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:
-    if c.stage == "eval":
+    from .files import job_lock
+
+    if c.stage == "eval":   # each evaluation file is locked where it is written (evaluate_checkpoint)
         from .evaluation.evaluate import run_eval
 
         return run_eval(c, given)
+    run = Path(c.run_dir)
     if c.stage == "calibrate":
         from .evaluation.calibrate import run_calibrate
 
-        return run_calibrate(c)
+        with job_lock(run / "eval" / "detector.json", "calibrate stage"):
+            return run_calibrate(c)
     from .evaluation.report import run_report
 
-    return run_report(c)
+    with job_lock(run / "report", "report stage"):
+        return run_report(c)
 
 
 def run_command(overrides) -> dict:
@@ -84,11 +91,14 @@ def run_command(overrides) -> dict:
     return run(c, given)
 
 
+TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"   # 1: a user error's traceback too, not only its one line
+
+
 @hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from .engine.checkpoint import CheckpointWriteError
+    from .engine.checkpoint import CheckpointWriteError, NonFiniteError
     from .engine.workers.group import WorkerTimeoutError
     from .files import JobLockedError
     from .signals import install_stop_handlers
@@ -100,8 +110,13 @@ def main(cfg: DictConfig) -> None:
     install_stop_handlers()
     try:
         summary = run(c, given)
-    except (JobLockedError, CheckpointWriteError, WorkerTimeoutError) as err:   # one line: what and where
+    except (JobLockedError, CheckpointWriteError, WorkerTimeoutError, NonFiniteError) as err:   # one line
         raise SystemExit(f"error: {getattr(err, 'cause', None) or err}") from None
+    except (ValueError, OSError) as err:   # bad input a user can fix (data, paths, permissions): one line
+        if os.environ.get(TRACEBACK_ENV) == "1":
+            raise
+        raise SystemExit(f"error: {type(err).__name__}: {getattr(err, 'cause', None) or err} "
+                         f"({TRACEBACK_ENV}=1 shows the traceback)") from None
     except KeyboardInterrupt as err:   # Ctrl-C or SIGTERM, after the workers and Ray were shut down
         print(f"stopped ({err or 'SIGINT'}): workers and Ray shut down, finished files intact; the same "
               "command resumes from the last checkpoint", file=sys.stderr, flush=True)

@@ -118,7 +118,7 @@ class AlgorithmConfig:
 
 @dataclass
 class OptimConfig:
-    lr: float = knob(5e-7, 0.0, open_low=True)
+    lr: float = knob(5e-7, 0.0, 1.0, open_low=True)   # above 1, AdamW moves each weight by more than 1 a step
     weight_decay: float = knob(1e-2, 0.0)
     warmup_ratio: float = knob(0.05, 0.0, 1.0)
     grad_clip: float = knob(1.0, 0.0, open_low=True)
@@ -149,6 +149,10 @@ class TrainerConfig:
     prompts_per_update: int = knob(8, 1)   # global batch: 8 prompt groups
     updates: int = knob(0, 0)           # 0 = one epoch over the round's prompts (75 at paper scale)
     micro_batch_size: int = knob(4, 1)  # responses per forward/backward
+    # recompute each block's activations in the backward pass (transformers' gradient checkpointing,
+    # non-reentrant) instead of keeping them: same loss and gradients, about a third more update
+    # compute, a fraction of the activation memory (engine/memory.py; docs/vllm.md, GPU memory)
+    gradient_checkpointing: bool = False
     world_size: int = knob(1, 1)        # actor ranks (FSDP2)
     save_every: int = knob(25, 0)       # 0 = only at the end
     keep_checkpoints: int = knob(2, 1)
@@ -171,7 +175,7 @@ class TrainerConfig:
 @dataclass
 class SFTConfig:
     epochs: int = knob(3, 1)
-    lr: float = knob(1e-5, 0.0, open_low=True)
+    lr: float = knob(1e-5, 0.0, 1.0, open_low=True)
     batch_size: int = knob(8, 1)
     max_steps: int = knob(0, 0)         # 0 = epochs decide
     eval_samples: int = knob(32, 0)
@@ -268,6 +272,42 @@ def save_config(cfg: JobConfig, out_dir: Path) -> None:
 
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(out_dir) / "config.json", asdict(cfg))
+
+
+#: Settings a resumed job may change: where it runs and how it is watched, saved and evaluated,
+#: none of which changes what it trains (the rest, seeds and learning rates included, must match).
+RESUMABLE_KEYS = ("run_dir", "stage", "trainer.resume", "trainer.worker_timeout_s", "trainer.save_every",
+                  "trainer.keep_checkpoints", "trainer.object_store_mb", "trainer.ray_address")
+RESUMABLE_SECTIONS = ("eval.", "study.")
+
+
+def resume_differences(saved: dict, cfg: JobConfig) -> tuple[dict, dict]:
+    """``(refused, recorded)``: the settings in which ``cfg`` differs from the ``saved`` config of
+    the job it resumes (``config.json``), each ``key: (saved, now)``. ``recorded`` holds those of
+    :data:`RESUMABLE_KEYS` / :data:`RESUMABLE_SECTIONS`; a key the saved config lacks (a knob added
+    since) counts as the schema's default."""
+    before = _flat(asdict(as_config({k: v for k, v in saved.items() if k != "stage"})))
+    now = _flat(asdict(cfg))
+    refused, recorded = {}, {}
+    for key in sorted(now):
+        if before.get(key) != now[key]:
+            resumable = key in RESUMABLE_KEYS or key.startswith(RESUMABLE_SECTIONS)
+            (recorded if resumable else refused)[key] = (before.get(key), now[key])
+    return refused, recorded
+
+
+def check_resume(config_path, cfg: JobConfig, where: str) -> dict:
+    """One ValueError naming every refused difference (:func:`resume_differences`) between the job
+    being resumed and ``config_path``; returns the recorded ones. Nothing to compare: ``{}``."""
+    path = Path(config_path)
+    if not path.exists():
+        return {}
+    refused, recorded = resume_differences(json.loads(path.read_text()), cfg)
+    if refused:
+        changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in refused.items())
+        raise ValueError(f"{where}: these settings differ from the run it would resume ({path}): {changes}; "
+                         "rerun with the run's settings, or with trainer.resume=never to start it over")
+    return recorded
 
 
 def run_config(run_dir) -> dict:

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -53,6 +55,66 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     except TypeError as e:
         raise ValueError(f"atomic_write_json({path}): object is not JSON-serialisable: {e}") from e
     atomic_write_text(path, text + "\n")
+
+
+def atomic_savefig(fig, path: str | os.PathLike, **kwargs) -> None:
+    """``fig.savefig`` that leaves the old figure or the whole new one (a kill mid-write never
+    leaves a 0-byte file behind a report's link); the format from ``path``'s suffix."""
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format=Path(path).suffix.lstrip(".") or "png", **kwargs)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _nulls_for_non_finite(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nulls_for_non_finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nulls_for_non_finite(v) for v in obj]
+    return obj
+
+
+def json_line(obj: Any) -> str:
+    """One line of a ``.jsonl`` log in strict JSON: a non-finite number (NaN, inf) is written as
+    ``null``, which every JSON reader accepts (bare ``NaN`` is a Python extension), and
+    :func:`read_jsonl` reads it back as NaN."""
+    return json.dumps(_nulls_for_non_finite(obj), allow_nan=False) + "\n"
+
+
+def _nan_for_null(obj: Any) -> Any:
+    if obj is None:
+        return math.nan
+    if isinstance(obj, dict):
+        return {k: _nan_for_null(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_for_null(v) for v in obj]
+    return obj
+
+
+def read_jsonl(path: str | os.PathLike, null_as_nan: bool = False) -> list[dict]:
+    """The records of a ``.jsonl`` file; ``null_as_nan``: ``null`` read as NaN (a metrics log of
+    :func:`json_line`; elsewhere null means "none", e.g. an evaluation candidate's waypoints). A
+    last line cut by a kill is left out with one warning naming the file; any other line that is
+    not a JSON object raises one ValueError naming the file and the line."""
+    path = Path(path)
+    lines = [(n, line) for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if line.strip()]
+    rows = []
+    for i, (n, line) in enumerate(lines):
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as err:
+            if i == len(lines) - 1:
+                warnings.warn(f"{path}: line {n} is cut (a kill mid-write?); read without it", RuntimeWarning,
+                              stacklevel=2)
+                break
+            raise ValueError(f"{path}: line {n} is not a JSON record ({err})") from None
+        rows.append(_nan_for_null(row) if null_as_nan else row)
+    return rows
 
 
 def open_rgb(path: str | os.PathLike):

@@ -162,7 +162,20 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         KilledAtUpdate2(cfg, _job(samples, path, tmp_path / "run")).run()
     assert checkpoint.latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_000002"
+    # a resume that would change the experiment is refused before any worker starts, naming each key
+    changed = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=3", "trainer.save_every=1",
+                                   "optim.lr=5e-4", "trainer.seed=7"])
+    with pytest.raises(ValueError, match=r"fire/round1: resuming from .*step_000002: these settings differ from the "
+                                         r"run it would resume .*config.json\): optim.lr 0.001 -> 0.0005, "
+                                         r"trainer.seed 42 -> 7; rerun with the run's settings"):
+        Trainer(changed, _job(samples, path, tmp_path / "run")).run()
+    # ... one that only watches it differently goes on, and says what it changed
+    cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=3", "trainer.save_every=1",
+                               "trainer.worker_timeout_s=900"])
     resumed = Trainer(cfg, _job(samples, path, tmp_path / "run")).run()
+    assert json.loads((tmp_path / "run" / "resumes.json").read_text()) == [
+        {"checkpoint": str(tmp_path / "run" / "checkpoints" / "step_000002"),
+         "changed": {"trainer.worker_timeout_s": [3600.0, 900.0]}}]
     lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [l["update"] for l in lines] == [0, 1, 2]
     # same seeds + restored weights, optimizer and scheduler: the resumed run ends where the reference did
@@ -245,3 +258,66 @@ def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
         assert line["psd_tokens"] == merged["psd_tokens"]
     assert (tmp_path / "w2" / "model" / "config.json").exists()
     assert checkpoint.latest_checkpoint(tmp_path / "w2" / "checkpoints").name == "step_000002"
+
+
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path):
+    """trainer.gradient_checkpointing recomputes the decoder blocks in the backward pass and changes
+    neither the loss nor any gradient (the full-sequence forward it takes against the shared-prompt one)."""
+    samples, path = tiny
+    teacher = TeacherWorker(small_cfg(tmp_path / "teacher", ["trainer.device=cpu"]), path)
+    results = {}
+    for on in (False, True):
+        cfg = small_cfg(tmp_path / str(on), ["trainer.device=cpu", f"trainer.gradient_checkpointing={str(on).lower()}"])
+        actor = ActorWorker(cfg, 0, 1, rendezvous_file(), path, total_steps=3)
+        items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
+        mlp, phase, calls = actor.model.model.language_model.layers[0].mlp, ["forward"], []
+        forward = mlp.forward
+        mlp.forward = lambda *args, **kwargs: calls.append(phase[0]) or forward(*args, **kwargs)
+        actor.model.train()
+        loss, metrics = actor._micro_loss(items, totals)
+        phase[0] = "backward"
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in actor.model.named_parameters() if p.grad is not None}
+        results[on] = float(loss.detach()), metrics["psd_loss"], grads, calls.count("backward")
+    (loss, psd, grads, recomputed), (loss_c, psd_c, grads_c, recomputed_c) = results[False], results[True]
+    assert recomputed == 0 and recomputed_c > 0 and psd > 0
+    assert loss_c == pytest.approx(loss, abs=1e-6) and psd_c == pytest.approx(psd, abs=1e-7)
+    assert grads.keys() == grads_c.keys() and len(grads) > 0
+    for name, grad in grads.items():
+        assert torch.allclose(grads_c[name], grad, atol=1e-6, rtol=1e-5), name
+
+
+def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
+    """A NaN term stops the update with one line naming the update and the term; no weight moves."""
+    from recipe.fire_vla.engine.checkpoint import NonFiniteError
+
+    samples, path = tiny
+    actor = ActorWorker(small_cfg(tmp_path, ["trainer.device=cpu"]), 0, 1, rendezvous_file(), path, total_steps=3)
+    teacher = TeacherWorker(small_cfg(tmp_path / "t", ["trainer.device=cpu"]), path)
+    items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
+    before = {k: v.clone() for k, v in full_model_state_dict(actor.model).items()}
+    items[1]["advantage"] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"^fire update 0: grpo_loss is nan: stopped before the step, nothing "
+                                             r"applied or saved; the learning rate was 0.001 \(optim.lr=0.001\)$"):
+        actor.update(items, totals, micro_batch_size=2)
+    after = full_model_state_dict(actor.model)
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkeypatch):
+    from recipe.fire_vla.engine import sft
+    from recipe.fire_vla.engine.checkpoint import NonFiniteError
+
+    samples, path = tiny
+    cfg = small_cfg(tmp_path, ["sft.max_steps=3", "sft.batch_size=2", "sft.eval_samples=0"])
+    real, calls = sft.sft_loss, []
+
+    def nan_at_step_1(*args, **kwargs):   # as sft.lr=1e30 gives from its second step
+        calls.append(1)
+        loss = real(*args, **kwargs)
+        return loss * float("nan") if len(calls) == 2 else loss
+
+    monkeypatch.setattr(sft, "sft_loss", nan_at_step_1)
+    with pytest.raises(NonFiniteError, match=r"^sft step 1: loss is nan: stopped before the step"):
+        sft.run_sft(cfg, fake_task(), path, tmp_path / "sft", samples[:4], samples[4:])
+    assert not (tmp_path / "sft" / "model").exists() and not (tmp_path / "sft" / "done.json").exists()

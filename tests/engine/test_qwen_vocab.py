@@ -231,7 +231,7 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
         assert all(it["teacher_ids"].shape == (int(it["answer_mask"].sum()), 16) for it in routed)
         assert all(it["forbidden"] == forbidden_content(prompts[it["group_id"]].future) for it in workers.items)
         # equal rewards within each group: GRPO advantages are 0, the step is PSD's alone
-        assert metrics["psd_loss"] > 0 and 0 < metrics["grad_norm"] < math.inf and metrics["skipped_step"] == 0
+        assert metrics["psd_loss"] > 0 and 0 < metrics["grad_norm"] < math.inf
         after = full_model_state_dict(actor.model)
         assert any(not torch.equal(before[k], after[k]) for k in before)
         assert len(workers.sampled) == 2 and all(1 <= len(r.token_ids) <= 4 for r in workers.sampled)

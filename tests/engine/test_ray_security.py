@@ -67,6 +67,20 @@ def test_private_cluster_is_on_loopback(private_cluster):
     assert private_cluster.startswith("127.0.0.1:")
 
 
+@pytest.mark.parametrize("value", ["gcs", "auto"])
+def test_ray_address_in_the_environment_does_not_redirect_the_private_cluster(private_cluster, value):
+    """With RAY_ADDRESS naming a running cluster (or "auto" while one runs), the job still starts its
+    own private cluster, and says so in one line."""
+    address = private_cluster if value == "gcs" else "auto"
+    job = subprocess.run([sys.executable, "-c", JOB], cwd=ROOT, env=clean_env(RAY_ADDRESS=address), input="",
+                         capture_output=True, text=True, timeout=120)
+    assert job.returncode == 0, job.stderr[-2000:]
+    notice, own = job.stdout.strip().splitlines()[-2:]
+    assert notice == (f"RAY_ADDRESS={address} ignored: this job starts its own private Ray cluster "
+                      "(trainer.ray_address=... joins a running one)")
+    assert own.startswith("127.0.0.1:") and own != private_cluster
+
+
 @pytest.mark.parametrize("who", ["no token", "wrong token", "client auth disabled"])
 def test_a_driver_without_the_token_is_refused(private_cluster, tmp_path, who):
     home = tmp_path / "stranger"   # another user's home: Ray's default token file is not there

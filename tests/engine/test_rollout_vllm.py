@@ -213,13 +213,15 @@ def fake_vllm_module(version):
 
 def test_missing_or_old_vllm_gives_one_clear_import_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "vllm", None)            # `import vllm` now raises ImportError
-    with pytest.raises(ImportError, match="pip install 'vllm>=0.26.0'"):
+    with pytest.raises(ImportError, match=r"pip install 'vllm>=0.26.0,<0.32'"):
         require_vllm()
-    monkeypatch.setitem(sys.modules, "vllm", fake_vllm_module("0.20.1"))
-    with pytest.raises(ImportError, match="needs vLLM >= 0.26.0, found 0.20.1"):
-        require_vllm()
-    monkeypatch.setitem(sys.modules, "vllm", fake_vllm_module("0.34.0"))
-    assert require_vllm().__version__ == "0.34.0"
+    for outside in ("0.20.1", "0.32.0", "1.0.0"):
+        monkeypatch.setitem(sys.modules, "vllm", fake_vllm_module(outside))
+        with pytest.raises(ImportError, match=rf"needs vLLM >= 0.26.0 and < 0.32 .*found {outside}"):
+            require_vllm()
+    for inside in ("0.26.0", "0.31.0+cpu"):
+        monkeypatch.setitem(sys.modules, "vllm", fake_vllm_module(inside))
+        assert require_vllm().__version__ == inside
 
 
 def test_require_vllm_keeps_the_engine_in_process_and_its_store_on_loopback(monkeypatch):

@@ -125,6 +125,19 @@ def test_evaluate_bad_input(tiny, tmp_path):
         E.evaluate_checkpoint(tiny[0], tiny[1], tmp_path / "x.jsonl", max_new_tokens=4, fallback="last")
 
 
+def test_a_second_evaluation_of_one_file_fails_at_once(tiny, tmp_path):
+    """Two evaluations writing one file: the second stops before it touches it, naming the first."""
+    from recipe.fire_vla.files import JobLockedError, job_lock
+
+    out = tmp_path / "eval" / "sft" / "evaluation.jsonl"
+    with job_lock(out, "evaluation of another checkpoint"):
+        with pytest.raises(JobLockedError, match=r"evaluation.jsonl: another evaluation of .* is running on it"):
+            E.evaluate_checkpoint(tiny[0], tiny[1], out, max_new_tokens=4)
+    assert not out.exists() and not out.with_name("evaluation.jsonl.partial").exists()
+    E.evaluate_checkpoint(tiny[0], tiny[1][:2], out, max_new_tokens=4, group_size=2)   # free again
+    assert len(E.read_jsonl(out)) == 2
+
+
 def _ids(samples):
     return [s.sample_id for s in samples]
 

@@ -93,3 +93,47 @@ def test_one_job_per_job_dir_across_real_processes(tmp_path):
         assert f"pid {os.getpid()}: " in (run / ".grpo.lock").read_text()
     with files.job_lock(run / "data", "dataset writer", wait=True):   # the waiting form, uncontended
         pass
+
+
+def test_jsonl_logs_are_strict_json_and_read_back_with_nan(tmp_path):
+    import math
+
+    from recipe.fire_vla.files import json_line, read_jsonl
+
+    path = tmp_path / "metrics.jsonl"
+    rows = [{"update": 0, "mean_l2": float("nan"), "list": [1.0, float("inf")]}, {"update": 1, "mean_l2": 0.5}]
+    path.write_text("".join(json_line(r) for r in rows))
+    assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()
+    assert [json.loads(line) for line in path.read_text().splitlines()][0] == {"update": 0, "mean_l2": None,
+                                                                                "list": [1.0, None]}
+    back = read_jsonl(path, null_as_nan=True)
+    assert math.isnan(back[0]["mean_l2"]) and math.isnan(back[0]["list"][1]) and back[1] == rows[1]
+    with open(path, "a") as f:
+        f.write('{"update": 2, "rew')                        # the line a kill cut
+    with pytest.warns(RuntimeWarning, match=r"metrics.jsonl: line 3 is cut \(a kill mid-write\?\); read without it"):
+        assert len(read_jsonl(path)) == 2
+    path.write_text('{"update": 0}\nnot json\n{"update": 1}\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl: line 2 is not a JSON record"):
+        read_jsonl(path)
+
+
+def test_a_figure_is_written_whole_or_not_at_all(tmp_path):
+    from matplotlib.figure import Figure
+
+    from recipe.fire_vla.files import atomic_savefig
+
+    path = tmp_path / "figures" / "curve.png"
+    fig = Figure()
+    fig.add_subplot().plot([0, 1], [1, 0])
+    atomic_savefig(fig, path, dpi=50)
+    old = path.read_bytes()
+    assert old.startswith(b"\x89PNG")
+
+    class Dies(Figure):
+        def savefig(self, fname, **kwargs):   # a kill while matplotlib renders and writes
+            fname.write(b"\x89PNG partial")
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_savefig(Dies(), path, dpi=50)
+    assert path.read_bytes() == old and [p.name for p in path.parent.iterdir()] == ["curve.png"]

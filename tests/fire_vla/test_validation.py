@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,9 @@ REPORTED = [
     ("algorithm.psd_lambda=-1", r"algorithm.psd_lambda: expected a number in \[0.0, inf\), got -1.0"),
     ("rollout.max_response_tokens=0", r"rollout.max_response_tokens: expected an integer in \[1, inf\), got 0"),
     ("trainer.micro_batch_size=0", r"trainer.micro_batch_size: expected an integer in \[1, inf\), got 0"),
-    ("optim.lr=-1", r"optim.lr: expected a number in \(0.0, inf\), got -1.0"),
+    ("optim.lr=-1", r"optim.lr: expected a number in \(0.0, 1.0\], got -1.0"),
+    ("optim.lr=1e30", r"optim.lr: expected a number in \(0.0, 1.0\], got 1e\+30"),
+    ("sft.lr=1e30", r"sft.lr: expected a number in \(0.0, 1.0\], got 1e\+30"),
     ("trainer.keep_checkpoints=0", r"trainer.keep_checkpoints: expected an integer in \[1, inf\), got 0"),
     ("algorithm.jsd_beta=1", r"algorithm.jsd_beta: expected a number in \(0.0, 1.0\), got 1.0"),
     ("algorithm.top_k=0", r"algorithm.top_k: expected an integer in \[1, inf\), got 0"),
@@ -87,3 +90,19 @@ def test_the_entry_exits_with_one_line_before_any_work(tmp_path):
     assert result.returncode == 1
     assert result.stderr.strip().splitlines()[-1] == "config error: trainer.updates: expected an integer in [0, inf), got -1"
     assert "Traceback" not in result.stderr and not (run / "data").exists()
+
+
+def test_a_bad_dataset_row_is_one_line_and_the_traceback_is_behind_a_flag(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "records.jsonl").write_text('{"sample_id": "s0"\n')
+    command = [sys.executable, "-m", "recipe.fire_vla", "preset=smoke", f"run_dir={tmp_path / 'run'}",
+               f"data.root={data}", "data.name=nuscenes"]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"error: RecordError: {data / 'records.jsonl'}: row 1: invalid JSON (Expecting ',' delimiter) "
+        "(FIRE_VLA_TRACEBACK=1 shows the traceback)")
+    shown = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "FIRE_VLA_TRACEBACK": "1"})
+    assert shown.returncode == 1 and "Traceback" in shown.stderr and "RecordError" in shown.stderr

@@ -72,19 +72,39 @@ def test_a_missing_flash_attn_is_named_at_start():
     from hydra import compose, initialize_config_dir
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
     from recipe.fire_vla.hosts.verl import check_attention
+    base = ["data.train_files=t.parquet", "data.val_files=v.parquet", "actor_rollout_ref.model.path=/ckpt/round0"]
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
-        shipped = compose("fire_vla", overrides=["data.train_files=t.parquet", "data.val_files=v.parquet",
-                                                 "actor_rollout_ref.model.path=/ckpt/round0"])
-        cpu = compose("fire_vla", overrides=["data.train_files=t.parquet", "data.val_files=v.parquet",
-                                             "actor_rollout_ref.model.path=/ckpt/round0",
-                                             "actor_rollout_ref.model.use_remove_padding=false",
-                                             "++actor_rollout_ref.model.override_config.attn_implementation=sdpa"])
-    # the shipped config (GPUs): remove-padding with verl's default flash_attention_2
+        shipped = compose("fire_vla", overrides=base)
+        packed = compose("fire_vla", overrides=[*base, "actor_rollout_ref.model.use_remove_padding=true",
+                                                "actor_rollout_ref.model.override_config.attn_implementation="
+                                                "flash_attention_2"])
+    check_attention(shipped, flash_attn_installed=False)      # sdpa without remove-padding: the tested path
     with pytest.raises(ValueError, match=r"use_remove_padding=true and attn_implementation=flash_attention_2 "
-                                         r"need flash-attn, which is not installed: pip install flash-attn"):
-        check_attention(shipped, flash_attn_installed=False)
-    check_attention(shipped, flash_attn_installed=True)
-    check_attention(cpu, flash_attn_installed=False)      # sdpa without remove-padding: the tested CPU path
+                                         r"need flash-attn, which is not installed: pip install 'verl\[fsdp\]==0.9.1'"):
+        check_attention(packed, flash_attn_installed=False)
+    check_attention(packed, flash_attn_installed=True)
+
+
+def test_a_dummy_rollout_start_is_refused_where_vllm_normalises_images_in_the_model():
+    """verl's default load_format=dummy leaves vLLM's in-model image normalisation random (no sync
+    sends it): refused at start where the installed vLLM has it, unless it is turned off."""
+    from hydra import compose, initialize_config_dir
+    pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
+    from recipe.fire_vla.hosts.verl import check_rollout_weights
+    base = ["data.train_files=t.parquet", "data.val_files=v.parquet", "actor_rollout_ref.model.path=/ckpt/round0"]
+    with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
+        shipped = compose("fire_vla", overrides=base)
+        dummy = compose("fire_vla", overrides=[*base, "actor_rollout_ref.rollout.load_format=dummy"])
+        off = compose("fire_vla", overrides=[*base, "actor_rollout_ref.rollout.load_format=dummy",
+                                             "+actor_rollout_ref.rollout.engine_kwargs.vllm.mm_device_do_normalize=false"])
+    assert shipped.actor_rollout_ref.rollout.load_format == "auto"
+    for normalises in (True, False):
+        check_rollout_weights(shipped, normalises_images=normalises)
+        check_rollout_weights(off, normalises_images=normalises)
+    check_rollout_weights(dummy, normalises_images=False)     # vLLM 0.26: the pixels come normalised
+    with pytest.raises(ValueError, match=r"load_format=dummy: this vLLM normalises images inside the model.*"
+                                         r"load_format=auto .*mm_device_do_normalize=false"):
+        check_rollout_weights(dummy, normalises_images=True)
 
 
 def test_gpu_count_is_checked_before_anything_starts():

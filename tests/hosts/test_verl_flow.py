@@ -87,9 +87,6 @@ def _config(tmp: Path, model_path: Path):
             "data.train_batch_size=2", "data.max_prompt_length=1024", f"data.max_response_length={RESPONSE_TOKENS}",
             "data.dataloader_num_workers=0",
             f"actor_rollout_ref.model.path={model_path}",
-            # no flash-attn on CPU, and sdpa cannot keep packed sequences apart: padded micro-batches
-            "++actor_rollout_ref.model.override_config.attn_implementation=sdpa",
-            "actor_rollout_ref.model.use_remove_padding=false",
             "actor_rollout_ref.actor.ppo_mini_batch_size=2", "actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu=2",
             "actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu=2", "actor_rollout_ref.rollout.n=2",
             "actor_rollout_ref.rollout.prompt_length=1024", f"actor_rollout_ref.rollout.response_length={RESPONSE_TOKENS}",

@@ -49,7 +49,7 @@ def test_rollouts_after_an_optimizer_step_sample_the_new_weights(actor, tiny):
             "answer_mask": torch.zeros(len(ids), dtype=torch.bool), "routed": False, "group_id": 0,
             "teacher_ids": None, "teacher_logprobs": None}
     metrics = actor.update([item], {"response_tokens": len(ids), "psd_tokens": 0}, micro_batch_size=1)
-    assert metrics["skipped_step"] == 0.0 and actor.vllm_stale
+    assert actor.vllm_stale
     stepped = hf_greedy(actor, messages)
     assert stepped != before                                    # a skipped push would give `before` below
     assert vllm_greedy(actor, messages) == stepped

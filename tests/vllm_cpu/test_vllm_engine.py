@@ -155,3 +155,39 @@ def test_the_leak_guard_stops_requests_before_the_engine(engine_at_start, hf, ti
         engine_at_start.generate(processor, [student_messages("x " + format_waypoints(future))], GREEDY,
                                  forbidden=[forbidden_content(future)])
     assert reached == []
+
+
+# ---- tied embeddings (Qwen2.5-VL-3B ties them) ------------------------------------------------------
+
+
+def test_a_tied_model_follows_a_pushed_embedding(tiny, tmp_path_factory):
+    """With tie_word_embeddings the output head is the input embedding: a push that changes only
+    the embedding changes vLLM's greedy tokens as it changes HF's."""
+    from engine_utils import corpus
+
+    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
+    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+
+    path = str(build_tiny_model(tmp_path_factory.mktemp("tied") / "m", corpus(tiny[0]), seed=0, vocab_size=512,
+                                max_pixels=56 * 56, min_pixels=28 * 28, tie_word_embeddings=True))
+    model, processor = load_model_and_processor(path, dtype=torch.float32)
+    embedding = model.get_input_embeddings().weight
+    assert model.config.tie_word_embeddings and model.lm_head.weight.data_ptr() == embedding.data_ptr()
+    assert "lm_head.weight" not in json.loads(open(f"{path}/model.safetensors", "rb").read(8 + int.from_bytes(
+        open(f"{path}/model.safetensors", "rb").read(8), "little"))[8:])      # one tensor on disk, as the 3B's
+    engine = VLLMRollout(path, dtype="float32", enforce_eager=True, max_model_len=1024, seed=0,
+                         max_pixels=56 * 56, min_pixels=28 * 28)
+    messages = batch(tiny[0])
+    before = ids(generate(model, processor, messages, GREEDY))
+    assert ids(engine.generate(processor, messages, GREEDY)) == before
+    # a token no prompt holds gets 3x the greedy token's row: its logit h . e is then 3x the top one
+    from recipe.fire_vla.engine.model import chat_inputs
+    seen = set(chat_inputs(processor, messages)["input_ids"].flatten().tolist())
+    top = before[0][0]
+    target = next(t for t in range(embedding.shape[0]) if t not in seen and t != top)
+    with torch.no_grad():
+        embedding[target] = 3 * embedding[top]
+    after = ids(generate(model, processor, messages, GREEDY))
+    assert after != before
+    engine.sync_weights(full_model_state_dict(model).items())
+    assert ids(engine.generate(processor, messages, GREEDY)) == after

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -83,6 +84,27 @@ class DrivingSample:
 
 #: The record type every task shares (the name says where it started).
 Sample = DrivingSample
+
+
+# Qwen2.5(-VL)'s special tokens all read <|name|> (<|im_start|>, <|im_end|>, <|vision_start|>,
+# <|image_pad|>, <|endoftext|>, ...): in a record's text one would open or close a chat turn or
+# fake an image once the template renders it (a second system turn, say), so none may appear.
+SPECIAL_TOKEN = re.compile(r"<\|[^|<>\s]{1,64}\|>")
+
+
+def _special_tokens(value: Any, where: str, name: str) -> None:
+    """RecordError for the first string in ``value`` (a record field, nested) holding a special token."""
+    if isinstance(value, str):
+        hit = SPECIAL_TOKEN.search(value)
+        if hit:
+            raise RecordError(f"{where}: field {name!r} holds {hit.group()!r}, a special token of the model's chat "
+                              "template: text from data must not open, close or fake chat turns or images")
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _special_tokens(item, where, f"{name}.{key}" if name else str(key))
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _special_tokens(item, where, f"{name}[{i}]")
 
 
 def _where(source: str, row: int) -> str:
@@ -185,6 +207,7 @@ def load_records(path_jsonl: str, root: str | None = None,
                 data = json.loads(line)
             except json.JSONDecodeError as err:
                 raise RecordError(f"{where}: invalid JSON ({err.msg})") from None
+            _special_tokens(data, where, "")
             sample = record_from_dict(data, root, where, schema)
             if sample.sample_id in seen:
                 raise RecordError(f"{where}: field 'sample_id' {sample.sample_id!r} duplicates row "

@@ -26,6 +26,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+from ..files import open_rgb
 from .prompts import prompt_text
 from .records import DrivingSample, load_records
 from .splits import SplitManifest, round_prompts
@@ -35,7 +36,12 @@ IMAGE_PLACEHOLDER = "<image>"   # verl's RLHFDataset marker for the next entry o
 
 
 def verl_row(sample: DrivingSample, index: int, split: str) -> dict:
-    """One verl RL row for ``sample`` (module doc), the image embedded as bytes."""
+    """One verl RL row for ``sample`` (module doc), the image embedded as bytes, decoded here first:
+    a file PIL cannot read fails now, naming it and the sample, not in verl's dataset mid-run."""
+    try:
+        open_rgb(sample.image)
+    except ValueError as err:
+        raise ValueError(f"sample {sample.sample_id}: {err}") from None
     with open(sample.image, "rb") as handle:
         image_bytes = handle.read()
     return {

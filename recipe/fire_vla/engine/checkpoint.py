@@ -24,6 +24,7 @@ import errno
 import io
 import json
 import logging
+import math
 import os
 import random
 import re
@@ -285,6 +286,19 @@ def save_training_state(
 
 class CheckpointWriteError(OSError):
     """A checkpoint could not be written; its staging directory is gone, older checkpoints are intact."""
+
+
+class NonFiniteError(ArithmeticError):
+    """A training step met a non-finite loss term or gradient and stopped before applying it: no
+    weight changed and nothing was saved from it (the last checkpoint holds the run so far)."""
+
+
+def check_finite(where: str, terms: dict, hint: str) -> None:
+    """:class:`NonFiniteError` naming ``where`` and the first of ``terms`` (in order) that is not finite."""
+    for name, value in terms.items():
+        value = float(value)
+        if not math.isfinite(value):
+            raise NonFiniteError(f"{where}: {name} is {value}: stopped before the step, nothing applied or saved; {hint}")
 
 
 def _os_errors(err: BaseException):

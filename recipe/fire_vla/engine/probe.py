@@ -12,11 +12,11 @@ ids and their group means), so a resumed round probes exactly what an uninterrup
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from ..files import read_jsonl
 from .sequences import Sampling, group_prompts
 
 FILE = "teacher_probe.json"
@@ -25,10 +25,8 @@ FILE = "teacher_probe.json"
 def routed_prompts(metrics_path: Path) -> dict[str, float]:
     """``{sample_id: student group reward mean}`` over the round's updates, in the order routed."""
     routed: dict[str, float] = {}
-    for line in Path(metrics_path).read_text().splitlines():
-        if line.strip():
-            row = json.loads(line)
-            routed.update(zip(row.get("routed_prompt_ids", []), row.get("routed_reward_mean", [])))
+    for row in read_jsonl(metrics_path, null_as_nan=True):
+        routed.update(zip(row.get("routed_prompt_ids", []), row.get("routed_reward_mean", [])))
     return routed
 
 

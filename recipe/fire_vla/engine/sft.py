@@ -21,7 +21,7 @@ from fire_plugin.privileged import forbidden_content
 from fire_plugin.reward import REWARDS, compute_score
 
 from ..config import JobConfig, save_config
-from ..files import atomic_write_json
+from ..files import atomic_write_json, json_line
 from ..tasks import Task
 from . import checkpoint
 from . import weights
@@ -105,11 +105,13 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
                         [forbidden[i] for i in idx])
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
+        checkpoint.check_finite(f"sft step {step}", {"loss": loss.detach(), "grad_norm": grad_norm},
+                                f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})")
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)
-        log.write(json.dumps({"step": step, "loss": loss.item(), "grad_norm": grad_norm,
-                              "lr": scheduler.get_last_lr()[0]}) + "\n")
+        log.write(json_line({"step": step, "loss": loss.item(), "grad_norm": grad_norm,
+                             "lr": scheduler.get_last_lr()[0]}))
     log.close()
     n_eval = min(len(held_out), sft.eval_samples)
     check = format_validity(model, processor, [task.student_context(s) for s in held_out[:n_eval]],

@@ -25,13 +25,16 @@ from tqdm import tqdm
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.settings import FireSettings
 
-from ..config import JobConfig, TrainerConfig, save_config
-from ..files import atomic_write_json, atomic_write_text, read_json
+from ..config import JobConfig, TrainerConfig, check_resume, save_config
+from ..files import atomic_write_json, atomic_write_text, json_line, read_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .schedule import derive_seed
 from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
+
+# what each resume changed of the settings a resume may change (config.check_resume), in order
+RESUMES_FILE = "resumes.json"
 
 logger = logging.getLogger(__name__)
 
@@ -66,7 +69,7 @@ class MetricsLog:
 
     def write(self, step: int, metrics: dict) -> None:
         with open(self.path, "a") as f:
-            f.write(json.dumps({"update": step, **metrics}) + "\n")
+            f.write(json_line({"update": step, **metrics}))
         for key, value in metrics.items():
             if isinstance(value, (int, float)) and math.isfinite(value):
                 self.writer.add_scalar(key, value, step)
@@ -317,8 +320,15 @@ class Trainer:
 
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
             check_model_dir(path)   # here, in seconds, not inside a worker after minutes of building
-        save_config(self.cfg, out)   # only for a job that runs: a finished job keeps the config it ran with
         resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
+        if resume is not None:   # the run it resumes is the run it continues: same settings (config.check_resume)
+            changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
+            if changed:
+                earlier = read_json(out / RESUMES_FILE) if (out / RESUMES_FILE).exists() else []
+                atomic_write_json(out / RESUMES_FILE, [*earlier, {"checkpoint": str(resume), "changed": changed}])
+                print(f"{self.job.name}: resuming with changed {', '.join(changed)} (recorded in "
+                      f"{out / RESUMES_FILE})", flush=True)
+        save_config(self.cfg, out)   # only for a job that runs: a finished job keeps the config it ran with
         self.check_response_budget()
         factory = self.workers_factory or WorkerGroup
         workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)

@@ -7,12 +7,13 @@ budgets put both methods' last update at the same place.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
+
+from ..files import atomic_savefig, read_jsonl
 
 #: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
 KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss", "teacher_nll_privileged",
@@ -36,7 +37,7 @@ def training_series(run_dir) -> dict[str, dict[str, list]]:
         path = job / "metrics.jsonl"
         if not path.exists():
             continue
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        rows = read_jsonl(path, null_as_nan=True)
         if not rows:
             continue
         start = offset if label.startswith("FIRE") else 0
@@ -70,7 +71,7 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
     reward_ax.legend(fontsize=8)
     fig.tight_layout()
     path = figures_dir / "training_reward.png"
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     out.append((path, "Rollout reward mean and valid-answer rate per update, GRPO and each FIRE-VLA round on "
                       "one update axis (from each job's metrics.jsonl)."))
     fire = {label: s for label, s in series.items() if label.startswith("FIRE")}
@@ -87,7 +88,7 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
         axes[0].legend(fontsize=8)
         fig.tight_layout()
         path = figures_dir / "training_psd.png"
-        fig.savefig(path, dpi=110)
+        atomic_savefig(fig, path, dpi=110)
         out.append((path, "FIRE-VLA per update: prompt groups routed to PSD, routed answer tokens, and the "
                           "token-mean capped JSD on them (the PSD loss before lambda)."))
         out.append(_mechanism_figure(fire, figures_dir / "training_mechanism.png"))
@@ -111,7 +112,7 @@ def _mechanism_figure(fire: dict, path: Path) -> tuple[Path, str]:
     _update_axes((nll_ax, cap_ax))
     nll_ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     return path, ("FIRE-VLA per update: the frozen teacher's teacher-forced NLL of the true answer on the routed "
                   "prompts with its privileged context c^T (solid) and with the student's c^S (dashed), and the "
                   "share of routed answer tokens whose capped JSD is at the cap.")

@@ -43,7 +43,7 @@ from fire_plugin.reward import REWARDS, compute_score
 from fire_plugin.trajectory import parse_waypoints
 
 from ..engine import schedule
-from ..files import atomic_write_json, atomic_write_text
+from ..files import atomic_write_json, atomic_write_text, job_lock
 from ..config import EvalConfig, JobConfig, RolloutConfig, load_run_config
 from .records import read_jsonl, sidecar
 
@@ -164,51 +164,54 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *,
         "prompt_builder": f"{build.__module__}.{build.__qualname__}", "reward": reward, "dtype": str(dtype),
         "config": config or {},
     }
-    started = time.perf_counter()
-    dev = _device(device)
-    model, processor = load_model_and_processor(model_path, dtype=dtype, device=dev,
-                                                max_pixels=max_pixels, min_pixels=min_pixels)
-    model.eval()
-    # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
-    single_sampling, group_sampling = (Sampling(t, top_p, max_new_tokens) for t in (single_temperature, group_temperature))
-    settings["single"] = {"n": 1, **generation_settings(single_sampling, processor.tokenizer)}
-    settings["group"] = {"n": group_size, **generation_settings(group_sampling, processor.tokenizer)}
-    response_budget(processor.tokenizer, [s.future for s in samples], max_new_tokens, f"evaluation {out.name}")
-    config_path, partial = sidecar(out, "config"), out.with_name(out.name + ".partial")
-    same_run = config_path.exists() and json.loads(config_path.read_text()).get("settings") == settings
-    done = _resume_rows(partial, samples, batch_size) if resume and same_run else []
-    atomic_write_json(config_path, {"settings": settings, "versions": {
-        "torch": torch.__version__, "transformers": transformers.__version__}})
-    atomic_write_text(partial, "".join(line + "\n" for line in done))
-    n_batches = -(-len(samples) // batch_size)
-    batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
-    with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
-        for b in tqdm(batches, desc=f"eval {out.parent.name}/{out.stem}", disable=not progress, dynamic_ncols=True):
-            batch = samples[b * batch_size:(b + 1) * batch_size]
-            messages = [build(s) for s in batch]
-            banned = [forbidden_content(s.future) for s in batch]
-            single = generate(model, processor, messages, Sampling(
-                single_temperature, top_p, max_new_tokens, derive_seed(seed, b, "single")), forbidden=banned)
-            group = generate(model, processor, [m for m in messages for _ in range(group_size)], Sampling(
-                group_temperature, top_p, max_new_tokens, derive_seed(seed, b, "group")),
-                forbidden=[f for f in banned for _ in range(group_size)])
-            lines = []
-            for i, sample in enumerate(batch):
-                gt = np.asarray(sample.future, dtype=np.float64)
-                cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids), score_fn)
-                         for r in [single[i], *group[i * group_size:(i + 1) * group_size]]]
-                lines.append(json.dumps({"index": b * batch_size + i, "sample_id": sample.sample_id,
-                                         "scene_id": sample.scene_id, "gt": gt.tolist(),
-                                         "single": cands[0], "group": cands[1:]}))
-            fh.write("".join(line + "\n" for line in lines))
-            fh.flush()
-            os.fsync(fh.fileno())
-    os.replace(partial, out)
-    summary = summarize(read_jsonl(out))
-    summary.update(seconds=round(time.perf_counter() - started, 3), resumed_samples=len(done),
-                   jsonl=str(out), config=str(config_path), device=str(dev))
-    atomic_write_json(sidecar(out, "summary"), summary)
-    return summary
+    # a second evaluation writing this file fails at once, naming the first (files.job_lock)
+    with job_lock(out, f"evaluation of {model_path}"):
+        started = time.perf_counter()
+        dev = _device(device)
+        model, processor = load_model_and_processor(model_path, dtype=dtype, device=dev,
+                                                    max_pixels=max_pixels, min_pixels=min_pixels)
+        model.eval()
+        # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
+        single_sampling, group_sampling = (Sampling(t, top_p, max_new_tokens)
+                                           for t in (single_temperature, group_temperature))
+        settings["single"] = {"n": 1, **generation_settings(single_sampling, processor.tokenizer)}
+        settings["group"] = {"n": group_size, **generation_settings(group_sampling, processor.tokenizer)}
+        response_budget(processor.tokenizer, [s.future for s in samples], max_new_tokens, f"evaluation {out.name}")
+        config_path, partial = sidecar(out, "config"), out.with_name(out.name + ".partial")
+        same_run = config_path.exists() and json.loads(config_path.read_text()).get("settings") == settings
+        done = _resume_rows(partial, samples, batch_size) if resume and same_run else []
+        atomic_write_json(config_path, {"settings": settings, "versions": {
+            "torch": torch.__version__, "transformers": transformers.__version__}})
+        atomic_write_text(partial, "".join(line + "\n" for line in done))
+        n_batches = -(-len(samples) // batch_size)
+        batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
+        with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
+            for b in tqdm(batches, desc=f"eval {out.parent.name}/{out.stem}", disable=not progress, dynamic_ncols=True):
+                batch = samples[b * batch_size:(b + 1) * batch_size]
+                messages = [build(s) for s in batch]
+                banned = [forbidden_content(s.future) for s in batch]
+                single = generate(model, processor, messages, Sampling(
+                    single_temperature, top_p, max_new_tokens, derive_seed(seed, b, "single")), forbidden=banned)
+                group = generate(model, processor, [m for m in messages for _ in range(group_size)], Sampling(
+                    group_temperature, top_p, max_new_tokens, derive_seed(seed, b, "group")),
+                    forbidden=[f for f in banned for _ in range(group_size)])
+                lines = []
+                for i, sample in enumerate(batch):
+                    gt = np.asarray(sample.future, dtype=np.float64)
+                    cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids), score_fn)
+                             for r in [single[i], *group[i * group_size:(i + 1) * group_size]]]
+                    lines.append(json.dumps({"index": b * batch_size + i, "sample_id": sample.sample_id,
+                                             "scene_id": sample.scene_id, "gt": gt.tolist(),
+                                             "single": cands[0], "group": cands[1:]}))
+                fh.write("".join(line + "\n" for line in lines))
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(partial, out)
+        summary = summarize(read_jsonl(out))
+        summary.update(seconds=round(time.perf_counter() - started, 3), resumed_samples=len(done),
+                       jsonl=str(out), config=str(config_path), device=str(dev))
+        atomic_write_json(sidecar(out, "summary"), summary)
+        return summary
 
 
 def summarize(rows: Sequence[dict]) -> dict:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 from ..engine.probe import FILE
+from ..files import read_jsonl
 from .curves import fire_rounds
 from .tables import Table, f4
 
@@ -45,8 +46,7 @@ def teacher_probe_table(run_dir) -> Table | None:
 
 def _round_metrics(run_dir) -> list[tuple[int, list[dict]]]:
     """``[(round, [metrics rows])]`` from each FIRE-VLA round's ``metrics.jsonl``."""
-    return [(r, [json.loads(line) for line in p.read_text().splitlines() if line.strip()])
-            for r, p in fire_rounds(run_dir, "metrics.jsonl")]
+    return [(r, read_jsonl(p, null_as_nan=True)) for r, p in fire_rounds(run_dir, "metrics.jsonl")]
 
 
 def teacher_nll_table(run_dir) -> Table | None:

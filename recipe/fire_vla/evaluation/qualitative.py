@@ -25,6 +25,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from PIL import Image
 
+from ..files import atomic_savefig
 from .tables import ReportData
 
 
@@ -178,5 +179,5 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
             ax.set_ylabel("x (m, forward)", fontsize=7)
     axes[0][1].legend(fontsize=6, loc="best")
     fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
+    atomic_savefig(fig, out_png, dpi=110)
     return True

@@ -13,18 +13,7 @@ import numpy as np
 from fire_plugin.metrics import MethodRecords, apply_fallback
 from fire_plugin.trajectory import MAX_ABS_COORDINATE, plausible_points
 
-
-def read_jsonl(path) -> list[dict]:
-    """Rows of a JSONL file; a malformed line raises ValueError naming file and line."""
-    rows = []
-    with open(path, encoding="utf-8") as fh:
-        for line_no, line in enumerate(fh, start=1):
-            if line.strip():
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f"{path}: line {line_no}: invalid JSON ({exc.msg})") from None
-    return rows
+from ..files import read_jsonl  # noqa: F401  (the evaluation JSONL's reader, re-exported)
 
 
 def sidecar(out_jsonl, kind: str) -> Path:

@@ -29,7 +29,7 @@ from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
 from .mechanism import movement_table, teacher_nll_table, teacher_probe_table
 from ..config import EvalConfig, JobConfig
-from ..files import atomic_write_json, atomic_write_text
+from ..files import atomic_savefig, atomic_write_json, atomic_write_text
 from .evaluate import dataset_of, run_dataset
 from .records import load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
@@ -108,7 +108,7 @@ def error_distribution_figure(data: RT.ReportData, out_png, floor: float | None 
     surv_ax.set_title(f"Tail: survival function (dashed: {data.threshold:g} m)", fontsize=9)
     hist_ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
+    atomic_savefig(fig, out_png, dpi=110)
 
 
 def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int, task: Task | None = None) -> list[str]:

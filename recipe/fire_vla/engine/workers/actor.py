@@ -28,7 +28,8 @@ from ...config import JobConfig, RolloutConfig
 from .. import checkpoint
 from ..schedule import derive_seed, lr_lambda
 from ..model import load_model_and_processor
-from ..sequences import Sampling, generate, grouped_response_logits, token_logprobs, vision_token_ids
+from ..sequences import (Sampling, generate, grouped_response_logits, response_logits, teacher_forced_batch,
+                         token_logprobs, vision_token_ids)
 from .dist import init_process_group, resolve_device, shard_model
 
 
@@ -73,6 +74,17 @@ def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.lon
     return out
 
 
+def enable_checkpointing(model) -> None:
+    """transformers' activation checkpointing of every block, non-reentrant (the variant that works
+    under FSDP2 and with inputs that need no grad); ``activation_checkpointing_enable`` from
+    transformers 5.27, ``gradient_checkpointing_enable`` before (the engines venv's 5.10)."""
+    enable = getattr(model, "activation_checkpointing_enable", None)
+    if enable is not None:
+        enable(activation_checkpointing_kwargs={"use_reentrant": False})
+    else:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+
+
 class ActorWorker:
     def __init__(self, cfg: JobConfig, rank: int, world_size: int, rendezvous: str, model_path: str,
                  total_steps: int, threads: int = 1):
@@ -91,6 +103,9 @@ class ActorWorker:
             model_path, dtype=torch.float32, device=self.device,
             max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels)
         model.config.use_cache = True
+        self.checkpointing = cfg.trainer.gradient_checkpointing
+        if self.checkpointing:   # before FSDP2 wraps the blocks it recomputes
+            enable_checkpointing(model)
         # One CPU rank has nothing to shard, and FSDP2's hooks cost ~0.3 s per demo update (every
         # decode step runs them): it trains the plain module. GPUs keep FSDP2 for bf16 mixed precision.
         self.sharded = world_size > 1 or bf16
@@ -159,10 +174,17 @@ class ActorWorker:
 
     def _micro_loss(self, items: Sequence[dict], totals: dict) -> tuple[torch.Tensor, dict]:
         alg, temperature = self.cfg.algorithm, self.cfg.rollout.temperature
-        # a group's responses share one prompt forward (shared_prompt); gradients as for full sequences
-        logits, ids, mask = grouped_response_logits(self.model, self.processor, [it["messages"] for it in items],
-                                                    [it["response_ids"] for it in items],
-                                                    forbidden=[it.get("forbidden", ()) for it in items])   # [b, R, V]
+        messages, responses = [it["messages"] for it in items], [it["response_ids"] for it in items]
+        forbidden = [it.get("forbidden", ()) for it in items]
+        if self.checkpointing:
+            # full sequences: a checkpointed block keeps no KV cache in training (transformers turns
+            # use_cache off), and the shared prompt forward hands its responses the prompt's cache
+            batch = teacher_forced_batch(self.processor, messages, responses, forbidden=forbidden)
+            logits, ids, mask = response_logits(self.model, batch), batch["response_ids"], batch["response_mask"]
+            ids, mask = ids.to(logits.device), mask.to(logits.device)
+        else:   # a group's responses share one prompt forward (shared_prompt); gradients as for full sequences
+            logits, ids, mask = grouped_response_logits(self.model, self.processor, messages, responses,
+                                                        forbidden=forbidden)   # [b, R, V]
         width = logits.shape[1]
         # the rollout's distribution: tempered softmax without the (suppressed) vision tokens
         logp = token_logprobs(logits, ids, temperature, banned_ids=vision_token_ids(self.processor.tokenizer))
@@ -171,6 +193,7 @@ class ActorWorker:
         # old log-probs are the current ones detached (ratio 1, exactly as a recompute gives).
         loss, metrics = grpo_policy_loss(logp, logp.detach(), adv, mask, clip_ratio=alg.clip_ratio,
                                          kl_coef=alg.kl_coef, normalizer=totals["response_tokens"])
+        metrics["grpo_loss"] = float(loss.detach())   # summed over micro-batches: the update's GRPO term
         if self.loss_terms:
             answer = collate(items, "answer_mask", width, fill=False, dtype=torch.bool).to(logits.device)
             routed = torch.tensor([it["routed"] for it in items], dtype=torch.bool, device=logits.device)
@@ -200,8 +223,13 @@ class ActorWorker:
         self.model.train()
         start = time.perf_counter()
         sums: dict[str, float] = {}
+        where, lr = f"{self.cfg.algorithm.name} update {self.scheduler.last_epoch}", self.scheduler.get_last_lr()[0]
+        hint = f"the learning rate was {lr:g} (optim.lr={self.cfg.optim.lr:g})"
         for lo in range(0, len(items), micro_batch_size):
             loss, metrics = self._micro_loss(items[lo:lo + micro_batch_size], totals)
+            # the first non-finite term of the loss (its parts in the order they were added), then the sum
+            checkpoint.check_finite(where, {**{k: v for k, v in metrics.items() if k.endswith("_loss")},
+                                            "loss": loss.detach()}, hint)
             loss.backward()
             for key, value in metrics.items():
                 weight = float(metrics[TOKEN_MEANS[key]]) if key in TOKEN_MEANS else 1.0
@@ -209,15 +237,14 @@ class ActorWorker:
         fwd_bwd = time.perf_counter() - start
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
         grad_norm = float(grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm)
-        lr = self.scheduler.get_last_lr()[0]
-        if math.isfinite(grad_norm):
-            self.optimizer.step()
-            self.vllm_stale = True
+        checkpoint.check_finite(where, {"grad_norm": grad_norm}, hint)
+        self.optimizer.step()
+        self.vllm_stale = True
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         n_micro = max(1, math.ceil(len(items) / micro_batch_size))
         out = _micro_batch_totals(sums, n_micro)
-        out.update(grad_norm=grad_norm, lr=lr, skipped_step=float(not math.isfinite(grad_norm)),
+        out.update(grad_norm=grad_norm, lr=lr,
                    actor_fwd_bwd_s=fwd_bwd, actor_optimizer_s=time.perf_counter() - start - fwd_bwd,
                    update_s=time.perf_counter() - start)
         return out

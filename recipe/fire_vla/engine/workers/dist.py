@@ -103,6 +103,12 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
     if address:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
         return True
+    # RAY_ADDRESS (common on clusters) would make ray.init join that cluster, or refuse num_cpus:
+    # the private cluster is what this job asked for (trainer.ray_address joins one)
+    ignored = os.environ.pop("RAY_ADDRESS", None)
+    if ignored:
+        print(f"RAY_ADDRESS={ignored} ignored: this job starts its own private Ray cluster "
+              "(trainer.ray_address=... joins a running one)", flush=True)
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")   # Ray's socket paths must stay short
     _PRIVATE_TEMP_DIRS.append(temp)
     ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _temp_dir=temp,

@@ -58,8 +58,7 @@ class WorkerGroup:
         self.writer = f"{os.getpid()}-{secrets.token_hex(4)}"
         gpu = resolve_device(cfg.trainer.device) == "cuda"
         if gpu:   # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
-            check_job_memory(model_path, self.world_size, bool(teacher_path), cfg.rollout.backend,
-                             cfg.rollout.gpu_memory_utilization)
+            check_job_memory(cfg, model_path, bool(teacher_path))
         n_roles = self.world_size + (1 if teacher_path else 0)
         # torch threads: the ranks run together and share the cores; the teacher runs alone, between
         # rollout and update, so it takes them all (a static split left half the machine idle).
