@@ -285,8 +285,8 @@ def resume_differences(saved: dict, cfg: JobConfig) -> tuple[dict, dict]:
     """``(refused, recorded)``: the settings in which ``cfg`` differs from the ``saved`` config of
     the job it resumes (``config.json``), each ``key: (saved, now)``. ``recorded`` holds those of
     :data:`RESUMABLE_KEYS` / :data:`RESUMABLE_SECTIONS`; a key the saved config lacks (a knob added
-    since) counts as the schema's default."""
-    before = _flat(asdict(as_config({k: v for k, v in saved.items() if k != "stage"})))
+    since) counts as the schema's default, one it has that was removed since is dropped."""
+    before = _flat(asdict(as_config(current_keys(saved))))
     now = _flat(asdict(cfg))
     refused, recorded = {}, {}
     for key in sorted(now):
@@ -325,14 +325,18 @@ def run_config(run_dir) -> dict:
 REMOVED_KEYS = {"model": ("dtype",), "data": ("eval_samples",), "trainer": ("log_every",)}
 
 
-def saved_run_config(run_dir) -> dict:
-    """:func:`run_config` less the keys of :data:`REMOVED_KEYS` (and a saved ``stage``: the
-    command names its own)."""
-    saved = {k: v for k, v in run_config(run_dir).items() if k != "stage"}
+def current_keys(saved: dict) -> dict:
+    """A saved config less the keys of :data:`REMOVED_KEYS` and its ``stage`` (the command names its own)."""
+    saved = {k: v for k, v in saved.items() if k != "stage"}
     for section, keys in REMOVED_KEYS.items():
         if isinstance(saved.get(section), dict):
             saved[section] = {k: v for k, v in saved[section].items() if k not in keys}
     return saved
+
+
+def saved_run_config(run_dir) -> dict:
+    """:func:`run_config` through :func:`current_keys`."""
+    return current_keys(run_config(run_dir))
 
 
 def load_run_config(run_dir) -> JobConfig:

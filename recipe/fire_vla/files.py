@@ -67,31 +67,21 @@ def atomic_savefig(fig, path: str | os.PathLike, **kwargs) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def _nulls_for_non_finite(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+def _map_leaves(obj: Any, fn) -> Any:
+    """``obj`` (JSON-like: dicts, lists, tuples) with ``fn`` applied to every other value."""
     if isinstance(obj, dict):
-        return {k: _nulls_for_non_finite(v) for k, v in obj.items()}
+        return {k: _map_leaves(v, fn) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_nulls_for_non_finite(v) for v in obj]
-    return obj
+        return [_map_leaves(v, fn) for v in obj]
+    return fn(obj)
 
 
 def json_line(obj: Any) -> str:
     """One line of a ``.jsonl`` log in strict JSON: a non-finite number (NaN, inf) is written as
     ``null``, which every JSON reader accepts (bare ``NaN`` is a Python extension), and
-    :func:`read_jsonl` reads it back as NaN."""
-    return json.dumps(_nulls_for_non_finite(obj), allow_nan=False) + "\n"
-
-
-def _nan_for_null(obj: Any) -> Any:
-    if obj is None:
-        return math.nan
-    if isinstance(obj, dict):
-        return {k: _nan_for_null(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_nan_for_null(v) for v in obj]
-    return obj
+    ``read_jsonl(path, null_as_nan=True)`` reads it back as NaN."""
+    finite = _map_leaves(obj, lambda v: None if isinstance(v, float) and not math.isfinite(v) else v)
+    return json.dumps(finite, allow_nan=False) + "\n"
 
 
 def read_jsonl(path: str | os.PathLike, null_as_nan: bool = False) -> list[dict]:
@@ -113,7 +103,7 @@ def read_jsonl(path: str | os.PathLike, null_as_nan: bool = False) -> list[dict]
                               stacklevel=2)
                 break
             raise ValueError(f"{path}: line {n} is not a JSON record ({err})") from None
-        rows.append(_nan_for_null(row) if null_as_nan else row)
+        rows.append(_map_leaves(row, lambda v: math.nan if v is None else v) if null_as_nan else row)
     return rows
 
 

@@ -142,3 +142,17 @@ def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_pa
     old = subprocess.run([sys.executable, "-m", "recipe.fire_vla.evaluate", "--run-dir", str(tmp_path)],
                          capture_output=True, text=True)
     assert old.returncode == 1 and "python -m recipe.fire_vla stage=eval run_dir=RUN" in old.stderr
+
+
+def test_a_resume_compares_against_the_saved_config_less_removed_keys():
+    """A config.json saved before a knob was removed (trainer.log_every) resumes like today's."""
+    from dataclasses import asdict
+
+    from recipe.fire_vla.config import as_config, resume_differences
+
+    cfg = as_config({})
+    saved = asdict(cfg)
+    saved["trainer"]["log_every"] = 10
+    assert resume_differences(saved, cfg) == ({}, {})
+    saved["optim"]["lr"] = 1e-3
+    assert resume_differences(saved, cfg)[0] == {"optim.lr": (1e-3, cfg.optim.lr)}

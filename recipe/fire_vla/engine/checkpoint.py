@@ -298,7 +298,8 @@ def check_finite(where: str, terms: dict, hint: str) -> None:
     for name, value in terms.items():
         value = float(value)
         if not math.isfinite(value):
-            raise NonFiniteError(f"{where}: {name} is {value}: stopped before the step, nothing applied or saved; {hint}")
+            raise NonFiniteError(f"{where}: {name} is {value}: stopped before the step, nothing applied or "
+                                 f"saved; {hint}")
 
 
 def _os_errors(err: BaseException):
