@@ -42,9 +42,9 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 
 
 def train(c: JobConfig) -> dict:
-    from .engine.trainer import Trainer
+    from .engine.trainer import Trainer, num_updates
     from .files import job_lock
-    from .pipeline import RunLayout, prepare_data, rl_job, run_sft_stage, starts_from_missing_sft
+    from .pipeline import RunLayout, prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
     from .tasks import make_task
 
     layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch
@@ -52,6 +52,7 @@ def train(c: JobConfig) -> dict:
         data = prepare_data(c, layout, task)
         if c.stage == "sft":
             return run_sft_stage(c, layout, task, data)   # each stage writes its config.json when it starts training
+        num_updates(c.trainer, len(rl_prompt_ids(c, data[1])))   # an update count the data cannot fill: refused now
         if starts_from_missing_sft(c, layout):
             # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
             print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)

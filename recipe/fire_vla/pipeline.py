@@ -141,6 +141,13 @@ def _first_teacher(layout: RunLayout) -> str:
     return teacher
 
 
+def rl_prompt_ids(cfg: JobConfig, manifest: SplitManifest) -> list:
+    """The prompts an RL job trains on: every RL prompt for GRPO, round k's subset for FIRE-VLA."""
+    if cfg.algorithm.name == "grpo":
+        return manifest.samples("rl_prompts")
+    return round_prompts(manifest, cfg.round or 1, cfg.rounds)
+
+
 def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = None) -> Job:
     """The GRPO baseline (all RL prompts, one shuffle) or FIRE-VLA round k (its prompt subset,
     starting from round k-1's merged weights with a teacher frozen from the same weights), on
@@ -159,14 +166,14 @@ def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = N
                                     f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)")
     records, manifest = data or prepare_data(cfg, layout, task)
     if cfg.algorithm.name == "grpo":
-        ids = manifest.samples("rl_prompts")
+        ids = rl_prompt_ids(cfg, manifest)
         return Job(name="grpo", out_dir=layout.grpo, task=task, samples=[records[i] for i in ids],
                    init_path=init, teacher_path=None, shuffle_seed=cfg.trainer.seed,
                    provenance={"algorithm": "grpo", "task": task.name})
     # Round-start teacher: the frozen copy of the same weights the student starts from (teacher
     # promotion, the paper's); algorithm.teacher_promotion=false keeps every round's teacher at SFT.
     teacher = init if cfg.algorithm.teacher_promotion or k == 1 else _first_teacher(layout)
-    ids = round_prompts(manifest, k, cfg.rounds)
+    ids = rl_prompt_ids(cfg, manifest)
     return Job(name=f"fire/round{k}", out_dir=layout.fire_round(k), task=task, samples=[records[i] for i in ids],
                init_path=init, teacher_path=teacher, shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
                provenance={"algorithm": "fire", "round": k, "task": task.name, "teacher_path": teacher})

@@ -13,7 +13,7 @@ from recipe.fire_vla.engine import weights
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict
 from recipe.fire_vla.engine.sft import target_ids
 from recipe.fire_vla.engine.sequences import Response
-from recipe.fire_vla.engine.trainer import Job, MetricsLog, Trainer, update_order
+from recipe.fire_vla.engine.trainer import Job, MetricsLog, Trainer, num_updates, update_order
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup
@@ -48,8 +48,13 @@ def test_update_order_is_one_epoch_without_replacement():
     order = update_order(12, 4, 3, seed=42)
     assert sorted(order.ravel().tolist()) == list(range(12))
     assert (order == update_order(12, 4, 3, seed=42)).all()
-    with pytest.raises(ValueError, match="exceeds"):
-        update_order(12, 4, 4, seed=0)
+    from recipe.fire_vla.config import TrainerConfig
+
+    assert num_updates(TrainerConfig(prompts_per_update=4), 12) == 3   # 0: one epoch
+    with pytest.raises(ValueError, match=r"trainer.updates=4 x trainer.prompts_per_update=4 exceeds the 12 prompts"):
+        num_updates(TrainerConfig(updates=4, prompts_per_update=4), 12)
+    with pytest.raises(ValueError, match=r"trainer.prompts_per_update=16 exceeds the 12 prompts of this job"):
+        num_updates(TrainerConfig(prompts_per_update=16), 12)
 
 
 def test_lr_schedule_warmup_then_constant():
@@ -69,6 +74,14 @@ def test_metrics_log_truncation(tmp_path):
     assert [json.loads(line)["update"] for line in log.path.read_text().splitlines()] == [0, 1]
     log.truncate_after(-1)                          # a run that starts over
     assert log.path.read_text() == ""
+    for step in range(3):
+        log.write(step, {"reward_mean": 0.5})
+    with open(log.path, "a") as f:
+        f.write('{"update": 3, "rew')              # cut, though the checkpoint covers update 3
+    with pytest.warns(RuntimeWarning, match=r"metrics\.jsonl: the checkpoint covers updates 0-3, but updates "
+                                            r"\[3\] have no metrics record"):
+        log.truncate_after(3)
+    assert [json.loads(line)["update"] for line in log.path.read_text().splitlines()] == [0, 1, 2]
     log.path.write_text('{"update": 0}\nnot json\n{"update": 1}\n')
     with pytest.raises(ValueError, match=r"metrics\.jsonl: line 2 is not a metrics record"):
         log.truncate_after(5)
@@ -321,3 +334,15 @@ def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkey
     with pytest.raises(NonFiniteError, match=r"^sft step 1: loss is nan: stopped before the step"):
         sft.run_sft(cfg, fake_task(), path, tmp_path / "sft", samples[:4], samples[4:])
     assert not (tmp_path / "sft" / "model").exists() and not (tmp_path / "sft" / "done.json").exists()
+
+
+def test_an_update_count_the_data_cannot_fill_is_refused_before_sft(tmp_path):
+    """``trainer.updates`` past one epoch: one ValueError once the data is read, before the SFT stage
+    that an empty run dir would run first (it failed inside the trainer, after SFT)."""
+    from recipe.fire_vla.__main__ import run_command
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"^trainer.updates=100 x trainer.prompts_per_update=\d+ exceeds the \d+ "
+                                         r"prompts of this job \(one epoch without replacement\)$"):
+        run_command(["preset=smoke", "algorithm=grpo", f"run_dir={run_dir}", "trainer.updates=100"])
+    assert (run_dir / "data" / "records.jsonl").exists() and not (run_dir / "sft").exists()

@@ -3,6 +3,7 @@ response offsets -> answer-token mask, privileged-marker ids, and a real-Qwen-la
 
 import json
 import random
+import re
 import shutil
 
 import pytest
@@ -295,6 +296,17 @@ def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_bui
     (empty / "model.safetensors").unlink()
     with pytest.raises(ValueError, match=rf"{empty}: no weights"):
         M.load_model_and_processor(empty)
+    diverged = copy("diverged")   # one NaN tensor, as a run at lr 1e30 saved it before the finite guard
+    from safetensors.torch import load_file, save_file
+
+    tensors = load_file(diverged / "model.safetensors")
+    key = sorted(tensors)[3]
+    tensors[key] = tensors[key].clone()
+    tensors[key].view(-1)[:2] = float("nan")
+    save_file(tensors, diverged / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(ValueError, match=rf"{diverged / 'model.safetensors'}: tensor {re.escape(key)} holds 2 "
+                                         r"non-finite \(NaN/inf\) values of \d+: not a usable model"):
+        M.load_model_and_processor(diverged)
     M.check_model_dir(tiny[0])   # the intact directory passes
 
 

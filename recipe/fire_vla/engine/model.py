@@ -161,11 +161,12 @@ MODEL_TYPE = "qwen2_5_vl"
 
 
 def check_model_dir(path) -> str:
-    """``path`` as a Qwen2.5-VL directory, checked from its files in milliseconds, before anything
-    is built: ``config.json`` names the Qwen2.5-VL architecture (another one would build a
+    """``path`` as a Qwen2.5-VL directory, checked from its files before anything is built: ``config.json`` names the Qwen2.5-VL architecture (another one would build a
     default-size vision tower before transformers refuses the weights), the tokenizer files are
     there (without them a one-token tokenizer loads silently) and every safetensors file's header
-    reads and covers its tensors. Each problem is one ValueError naming the directory or the file."""
+    reads and covers its tensors, and every tensor is finite (a diverged run's NaN weights would
+    otherwise load and fail only in sampling, as torch's "probability tensor contains ... nan").
+    Each problem is one ValueError naming the directory or the file (and the tensor)."""
     path = _local_dir(path)
     config_file = os.path.join(path, "config.json")
     config = read_json(config_file)
@@ -183,7 +184,23 @@ def check_model_dir(path) -> str:
         raise ValueError(f"{path}: no weights (*.safetensors)")
     for name in weights:
         check_safetensors_header(os.path.join(path, name))
+    for name in weights:
+        check_finite_tensors(os.path.join(path, name))
     return path
+
+
+def check_finite_tensors(file) -> None:
+    """Every tensor of a safetensors ``file`` finite, read one at a time (memory-mapped: one pass over
+    the file, seconds for a 3B model, whose pages the load that follows then reads from the cache)."""
+    from safetensors import safe_open
+
+    with safe_open(file, framework="pt") as f:
+        for key in f.keys():
+            tensor = f.get_tensor(key)
+            if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+                bad = int((~torch.isfinite(tensor)).sum())
+                raise ValueError(f"{file}: tensor {key} holds {bad} non-finite (NaN/inf) values of "
+                                 f"{tensor.numel()}: not a usable model (a diverged run or a damaged file)")
 
 
 def check_safetensors_header(file) -> None:

@@ -15,6 +15,7 @@ import json
 import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,11 +78,13 @@ class MetricsLog:
 
     def truncate_after(self, step: int) -> None:
         """Drop lines of updates a resumed run will redo (they were lost with the kill); ``-1``
-        empties the log for a run that starts over. A last line cut by the kill is dropped too."""
+        empties the log for a run that starts over. A last line cut by the kill is dropped too; when
+        the checkpoint covers an update whose line is gone (the disk filled mid-line), one warning
+        names the updates that keep no metrics record."""
         if not self.path.exists():
             return
         lines = [line for line in self.path.read_text().splitlines() if line.strip()]
-        keep = []
+        keep, kept = [], set()
         for n, line in enumerate(lines, start=1):
             try:
                 update = json.loads(line)["update"]
@@ -91,19 +94,30 @@ class MetricsLog:
                 raise ValueError(f"{self.path}: line {n} is not a metrics record") from None
             if update <= step:
                 keep.append(line)
+                kept.add(update)
         atomic_write_text(self.path, "".join(line + "\n" for line in keep))
+        if lost := sorted(set(range(step + 1)) - kept):
+            warnings.warn(f"{self.path}: the checkpoint covers updates 0-{step}, but updates {lost} have no "
+                          "metrics record (a line cut by a kill or a full disk): resuming without them",
+                          RuntimeWarning, stacklevel=2)
 
 
 def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: int) -> np.ndarray:
     """Seeded shuffle without replacement; one epoch = every prompt once (App. B schedule)."""
     order = np.random.default_rng(seed).permutation(num_samples)
-    if updates * prompts_per_update > num_samples:
-        raise ValueError(f"trainer.updates={updates} x {prompts_per_update} prompts exceeds the "
-                         f"{num_samples} prompts of this job (one epoch without replacement)")
     return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
 
 
 def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
+    """The job's update count: ``trainer.updates``, or 0 for one epoch; more than one epoch's
+    worth is refused (the entry calls this as soon as the data is read, before SFT or any worker)."""
+    if trainer.updates * trainer.prompts_per_update > num_samples:
+        raise ValueError(f"trainer.updates={trainer.updates} x trainer.prompts_per_update="
+                         f"{trainer.prompts_per_update} exceeds the {num_samples} prompts of this job "
+                         "(one epoch without replacement)")
+    if num_samples < trainer.prompts_per_update:
+        raise ValueError(f"trainer.prompts_per_update={trainer.prompts_per_update} exceeds the {num_samples} "
+                         "prompts of this job")
     return trainer.updates or num_samples // trainer.prompts_per_update
 
 
