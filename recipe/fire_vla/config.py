@@ -106,8 +106,10 @@ class AlgorithmConfig:
     jsd_beta: float = PAPER.jsd_beta
     jsd_cap: float = PAPER.jsd_cap
     psd_lambda: float = PAPER.psd_lambda
-    clip_ratio: float = knob(0.2, 0.0, open_low=True)
-    kl_coef: float = knob(0.0, 0.0)     # GRPO KL penalty disabled (App. B)
+    clip_ratio: float = knob(0.2, 0.0, 1.0, open_low=True, open_high=True)   # the ratio's clip range (1 +- eps)
+    # GRPO's KL penalty: off in the paper (App. B). A value > 0 is refused at the door: the recipe keeps
+    # no reference policy to take log-probs from (validation.py says so in its error).
+    kl_coef: float = knob(0.0, 0.0)
     # Ablations of what the teacher is (docs/design.md, "Ablations"): its context, the privileged c^T
     # (the paper) or the student's own c^S (same weights, no hidden future: the noisy-teacher
     # control); and teacher promotion, each round's teacher frozen from that round's start weights
@@ -241,15 +243,18 @@ class JobConfig(FireVLAConfig):
 
 
 def round_index(cfg: Any) -> int:
-    """The `+round=k` value (0 when the job is not a round job, e.g. the GRPO baseline)."""
+    """The `+round=k` value, 0 when the job is not a round job (e.g. the GRPO baseline), checked here
+    only: on the composed config the key is absent unless given; on a typed object or a saved
+    ``config.json`` (a dict) 0 means absent."""
     if isinstance(cfg, FireVLAConfig):
-        value, rounds = getattr(cfg, "round", 0), cfg.rounds
+        value, rounds = getattr(cfg, "round", 0) or None, cfg.rounds
     else:
-        value, rounds = cfg.get("round", 0), cfg.get("rounds", FireVLAConfig.rounds)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"round: expected a positive integer (`+round=1`), got {value!r}")
-    if value > rounds:
-        raise ValueError(f"round: {value} exceeds rounds={rounds}")
+        value, rounds = cfg.get("round"), cfg.get("rounds", FireVLAConfig.rounds)
+        value = (value or None) if isinstance(cfg, dict) else value
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= rounds:
+        raise ValueError(f"round: expected an integer in [1, rounds={rounds}] (`+round=1`), got {value!r}")
     return value
 
 

@@ -14,7 +14,7 @@ from dataclasses import fields, is_dataclass
 
 from fire_plugin.settings import FireSettings, check_range
 
-from .config import FireVLAConfig
+from .config import FireVLAConfig, round_index
 
 
 def schema_fields(section=FireVLAConfig, prefix: str = ""):
@@ -70,7 +70,11 @@ def validate_config(cfg, cpus: int | None = None) -> None:
         raise ValueError(f"eval.names: expected three distinct labels [reference, baseline, method], got {names}")
     if cfg.trainer.resume not in ("auto", "never") and not cfg.trainer.resume:
         raise ValueError("trainer.resume: expected auto, never or a checkpoint directory, got ''")
-    _check_round(cfg)
+    round_index(cfg)
+    if cfg.algorithm.kl_coef > 0:
+        raise ValueError(f"algorithm.kl_coef: {cfg.algorithm.kl_coef} needs a frozen reference policy's log-probs, "
+                         "which this recipe does not keep (App. B trains without the KL term): set it to 0, "
+                         "or run verl's host (actor_rollout_ref.actor.use_kl_loss with its reference worker)")
     _check_ablations(cfg)
     _check_world(cfg, (os.cpu_count() or 1) if cpus is None else cpus)
 
@@ -81,16 +85,6 @@ def exit_on_invalid(cfg) -> None:
         validate_config(cfg)
     except ValueError as err:
         raise SystemExit(f"config error: {err}") from None
-
-
-def _check_round(cfg) -> None:
-    """``+round=k`` (absent from the schema on purpose, see config.FireVLAConfig): 1 <= k <= rounds."""
-    # On the composed DictConfig the key is absent unless given; on a typed object 0 means absent.
-    value = cfg.get("round") if hasattr(cfg, "get") else (getattr(cfg, "round", 0) or None)
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= cfg.rounds:
-        raise ValueError(f"round: expected an integer in [1, rounds={cfg.rounds}] (`+round=1`), got {value!r}")
 
 
 def ablations(cfg) -> dict[str, object]:

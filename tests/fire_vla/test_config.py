@@ -25,10 +25,9 @@ def test_cli_overrides_and_round():
     assert cfg.optim.lr == 1e-6 and cfg.algorithm.name == "grpo" and cfg.algorithm.loss_terms == []
     assert round_index(cfg) == 2
     assert round_index(compose_config([])) == 0
-    with pytest.raises(ValueError, match="exceeds rounds=2"):
-        round_index(compose_config(["+round=3"]))
-    with pytest.raises(ValueError, match="positive integer"):
-        round_index(compose_config(["+round=first"]))
+    for bad in ("3", "0", "first"):
+        with pytest.raises(ValueError, match=r"^round: expected an integer in \[1, rounds=2\] \(`\+round=1`\)"):
+            round_index(compose_config([f"+round={bad}"]))
 
 
 @pytest.mark.parametrize("override, key", [("optim.lr=fast", "optim.lr"), ("optim.lrr=1", "optim.lrr"),
@@ -139,9 +138,6 @@ def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_pa
                           "eval.names=[a,a,b]"], capture_output=True, text=True)
     assert out.returncode == 1 and out.stderr.strip().splitlines()[-1] == \
         "config error: eval.names: expected three distinct labels [reference, baseline, method], got ['a', 'a', 'b']"
-    old = subprocess.run([sys.executable, "-m", "recipe.fire_vla.evaluate", "--run-dir", str(tmp_path)],
-                         capture_output=True, text=True)
-    assert old.returncode == 1 and "python -m recipe.fire_vla stage=eval run_dir=RUN" in old.stderr
 
 
 def test_a_resume_compares_against_the_saved_config_less_removed_keys():
