@@ -16,13 +16,13 @@ Another task registers its own reward and keeps the rest.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import torch
 
 from .groups import GroupStats, group_stats, grpo_advantages
 from .losses import hybrid_loss
-from .psd import capped_jsd, compact_from_topk, psd_loss
+from .psd import PSDBatch, capped_jsd, compact_from_topk, psd_loss
 from .registry import Registry
 from .reward import REWARDS
 from .router import route_groups
@@ -110,40 +110,31 @@ class FireAdvantage(GRPOAdvantage):
 # ---- 3. actor-loss term ----------------------------------------------------------------------
 
 class ActorLossTerm(Protocol):
-    #: batch keys the host must supply (besides the student logits)
-    requires: tuple[str, ...]
-
     def __call__(self, policy_loss: torch.Tensor, answer_logits: torch.Tensor,
-                 batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict]: ...
+                 batch: PSDBatch) -> tuple[torch.Tensor, dict]: ...
 
 
 class PSDLossTerm:
     """Routed privileged self-distillation added to the GRPO loss (Eq. 6-8).
 
-    ``answer_logits [n, V]``: the student's temperature-1 logits at the answer-mask positions
-    of the routed responses of this micro-batch, in row-major order. ``batch`` supplies the
-    teacher's saved top-k ids/log-probs for exactly those positions (``teacher_ids``,
-    ``teacher_logprobs`` [n, k]), ``answer_mask [B, T]``, ``routed [B]``, ``group_ids [B]``,
-    ``psd_normalizer`` (D_B over the whole actor minibatch) and ``any_routed`` (D_B > 0).
-    Reads ``settings.psd_lambda``, ``jsd_beta`` and ``jsd_cap``.
+    ``answer_logits [n, V]``: the student's temperature-1 logits at ``batch.mask`` (the routed
+    answer tokens of this micro-batch), in row-major order; ``batch`` (:class:`~fire_plugin.psd.PSDBatch`)
+    carries the teacher's top-k at exactly those tokens and D_B. Reads ``settings.psd_lambda``,
+    ``jsd_beta`` and ``jsd_cap``.
     """
-
-    requires = ("teacher_ids", "teacher_logprobs", "answer_mask", "routed", "group_ids",
-                "psd_normalizer", "any_routed")
 
     def __init__(self, settings: FireSettings = PAPER):
         self.settings = settings
 
-    def __call__(self, policy_loss, answer_logits, batch) -> tuple[torch.Tensor, dict]:
-        mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None]
-        n = int(mask.sum())
-        if answer_logits.shape[0] != n or batch["teacher_ids"].shape[0] != n:
-            raise ValueError(f"PSD term: {n} routed answer tokens but {answer_logits.shape[0]} student rows "
-                             f"and {batch['teacher_ids'].shape[0]} teacher rows")
-        token_div = answer_logits.new_zeros(mask.shape)
-        if n:
-            div = self.token_divergence(answer_logits, batch["teacher_ids"], batch["teacher_logprobs"])
-            token_div = token_div.masked_scatter(mask, div.to(token_div.dtype))
+    def __call__(self, policy_loss, answer_logits, batch: PSDBatch) -> tuple[torch.Tensor, dict]:
+        if batch.teacher_ids is None:
+            raise ValueError("PSD term: the batch carries no teacher top-k (PSDBatch.teacher_ids)")
+        if answer_logits.shape[0] != batch.tokens:
+            raise ValueError(f"PSD term: {batch.tokens} routed answer tokens but {answer_logits.shape[0]} student rows")
+        token_div = answer_logits.new_zeros(batch.mask.shape)
+        if batch.tokens:
+            div = self.token_divergence(answer_logits, batch.teacher_ids, batch.teacher_logprobs)
+            token_div = token_div.masked_scatter(batch.mask.to(token_div.device), div.to(token_div.dtype))
         else:
             # keep the student graph attached so every rank runs the same backward
             token_div = token_div + answer_logits.sum() * 0.0
@@ -155,20 +146,18 @@ class PSDLossTerm:
         p_s, p_t = compact_from_topk(answer_logits, teacher_ids, teacher_logprobs)
         return capped_jsd(p_s, p_t, beta=self.settings.jsd_beta, cap=self.settings.jsd_cap)
 
-    def aggregate(self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: Mapping[str, Any],
+    def aggregate(self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: PSDBatch,
                   scale: float = 1.0) -> tuple[torch.Tensor, dict]:
-        """Eq. 7-8 from per-token divergences ``token_div [B, T]`` (zero off the routed answer mask).
+        """Eq. 7-8 from per-token divergences ``token_div [B, T]`` (zero off ``batch.mask``).
 
         ``scale`` multiplies the PSD term before Eq. 8; a host whose optimiser averages
         gradients over DP ranks passes the DP size so the sum over ranks stays Eq. 7.
         """
-        mask = batch["answer_mask"].bool() & batch["routed"].bool()[:, None].to(batch["answer_mask"].device)
-        psd = psd_loss(token_div, batch["answer_mask"], batch["group_ids"], batch["routed"],
-                       normalizer=batch["psd_normalizer"])
-        loss = hybrid_loss(policy_loss, psd * scale, lam=self.settings.psd_lambda, any_routed=bool(batch["any_routed"]))
-        n = int(mask.sum())
-        capped = float((token_div.detach()[mask] >= self.settings.jsd_cap).float().mean()) if n else 0.0
-        return loss, {"psd_loss": float(psd.detach()), "psd_tokens": n, "psd_capped_fraction": capped}
+        psd = psd_loss(token_div, batch)
+        loss = hybrid_loss(policy_loss, psd * scale, lam=self.settings.psd_lambda, any_routed=batch.any_routed)
+        mask = batch.mask.to(token_div.device)
+        capped = float((token_div.detach()[mask] >= self.settings.jsd_cap).float().mean()) if batch.tokens else 0.0
+        return loss, {"psd_loss": float(psd.detach()), "psd_tokens": batch.tokens, "psd_capped_fraction": capped}
 
 
 # ---- registries --------------------------------------------------------------------------------

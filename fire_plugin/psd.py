@@ -13,6 +13,9 @@ kept beyond one teacher micro-batch.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from typing import Sequence
+
 import torch
 
 from .settings import PAPER
@@ -137,39 +140,98 @@ def capped_jsd(p_s: torch.Tensor, p_t: torch.Tensor, beta: float = PAPER.jsd_bet
     return jsd.clamp(max=cap)
 
 
-def _routed_answer_mask(answer_mask: torch.Tensor, group_ids: torch.Tensor, routed: torch.Tensor,
-                        token_div: torch.Tensor) -> torch.Tensor:
-    """Bool [B, T]: answer tokens of routed responses, after checking shapes and routing per group."""
-    if token_div.ndim != 2:
-        raise ValueError(f"token_div: expected shape [B, T], got {tuple(token_div.shape)}")
-    batch = token_div.shape[0]
-    if tuple(answer_mask.shape) != tuple(token_div.shape):
-        raise ValueError(f"answer_mask: shape {tuple(answer_mask.shape)} differs from token_div {tuple(token_div.shape)}")
-    if tuple(routed.shape) != (batch,) or tuple(group_ids.shape) != (batch,):
-        raise ValueError(f"routed {tuple(routed.shape)} and group_ids {tuple(group_ids.shape)} must have shape [B={batch}]")
-    routed = routed.to(device=token_div.device).bool()
-    group_ids = group_ids.to(device=token_div.device)
-    for gid in torch.unique(group_ids):
-        members = routed[group_ids == gid]
-        if bool(members.any()) != bool(members.all()):
-            raise ValueError(f"routed: responses of group {gid.item()} disagree; z_i is one flag per group")
-    return answer_mask.to(device=token_div.device).bool() & routed[:, None]
+def routed_answer_tokens(answer_masks: Sequence[torch.Tensor], routed: Sequence[bool]) -> int:
+    """D_B (Eq. 7): the answer tokens of routed responses, summed over the given responses. Count it
+    over one actor minibatch (every rank and micro-batch) and hand it to each :class:`PSDBatch`,
+    so the micro-batch losses add up to the minibatch's Eq. 7. Both hosts count D_B here."""
+    if len(answer_masks) != len(routed):
+        raise ValueError(f"routed_answer_tokens: {len(answer_masks)} answer masks but {len(routed)} route flags")
+    return int(sum(int(mask.bool().sum()) for mask, z in zip(answer_masks, routed) if bool(z)))
 
 
-def psd_token_count(answer_mask: torch.Tensor, routed: torch.Tensor) -> int:
-    """Number of answer tokens in routed responses (this rank/micro-batch's share of D_B).
+@dataclass(frozen=True)
+class PSDBatch:
+    """One micro-batch's inputs to the PSD term (Eq. 6-7), checked once when it is built.
 
-    Sum it over the micro-batches and ranks of one actor minibatch to get the Eq. 7
-    normaliser ``D_B`` passed to :func:`psd_loss`.
+    ``answer_mask [B, T]`` bool: the answer tokens of each response (padding False); ``routed [B]``
+    bool: z_i broadcast to its group's responses (checked constant per ``group_ids [B]``);
+    ``normalizer``: D_B of the whole actor minibatch (:func:`routed_answer_tokens`);
+    ``teacher_ids`` / ``teacher_logprobs [n, k]``: the teacher's top-k at the n routed answer tokens
+    in row-major order, or None where the host computes the divergence in its own logits pass
+    (verl's). ``mask`` (the routed answer tokens) and ``tokens`` (n) are derived here, once.
+    Build it with :meth:`of_responses` from per-response masks.
     """
-    if answer_mask.ndim != 2 or tuple(routed.shape) != (answer_mask.shape[0],):
-        raise ValueError(f"psd_token_count: expected answer_mask [B, T] and routed [B], got "
-                         f"{tuple(answer_mask.shape)} and {tuple(routed.shape)}")
-    return int((answer_mask.bool() & routed.to(answer_mask.device).bool()[:, None]).sum())
+    answer_mask: torch.Tensor
+    routed: torch.Tensor
+    group_ids: torch.Tensor
+    normalizer: float
+    teacher_ids: torch.Tensor | None = None
+    teacher_logprobs: torch.Tensor | None = None
+    mask: torch.Tensor = field(init=False, repr=False)
+    tokens: int = field(init=False)
+
+    def __post_init__(self):
+        answer, batch = self.answer_mask, self.answer_mask.shape[0] if self.answer_mask.ndim else 0
+        if answer.ndim != 2:
+            raise ValueError(f"PSDBatch: answer_mask: expected shape [B, T], got {tuple(answer.shape)}")
+        if tuple(self.routed.shape) != (batch,) or tuple(self.group_ids.shape) != (batch,):
+            raise ValueError(f"PSDBatch: routed {tuple(self.routed.shape)} and group_ids "
+                             f"{tuple(self.group_ids.shape)} must have shape [B={batch}]")
+        routed = self.routed.to(answer.device).bool()
+        groups = self.group_ids.to(answer.device)
+        for gid in torch.unique(groups):
+            members = routed[groups == gid]
+            if bool(members.any()) != bool(members.all()):
+                raise ValueError(f"PSDBatch: routed: responses of group {gid.item()} disagree; z_i is one flag per group")
+        mask = answer.bool() & routed[:, None]
+        tokens = int(mask.sum())
+        if self.normalizer < tokens or (self.normalizer == 0 and tokens > 0):
+            raise ValueError(f"PSDBatch: normalizer {self.normalizer} is smaller than this micro-batch's "
+                             f"{tokens} routed answer tokens")
+        if (self.teacher_ids is None) != (self.teacher_logprobs is None):
+            raise ValueError("PSDBatch: teacher_ids and teacher_logprobs come together")
+        if self.teacher_ids is not None and (self.teacher_ids.shape[0] != tokens
+                                             or self.teacher_logprobs.shape != self.teacher_ids.shape):
+            raise ValueError(f"PSDBatch: {tokens} routed answer tokens but teacher_ids "
+                             f"{tuple(self.teacher_ids.shape)} and teacher_logprobs "
+                             f"{tuple(self.teacher_logprobs.shape)} (expected [{tokens}, k] each)")
+        object.__setattr__(self, "routed", routed)
+        object.__setattr__(self, "group_ids", groups)
+        object.__setattr__(self, "normalizer", float(self.normalizer))
+        object.__setattr__(self, "mask", mask)
+        object.__setattr__(self, "tokens", tokens)
+
+    @property
+    def any_routed(self) -> bool:
+        """z_B of Eq. 8: the minibatch has routed answer tokens (D_B > 0)."""
+        return self.normalizer > 0
+
+    @classmethod
+    def of_responses(cls, answer_masks: Sequence[torch.Tensor], routed: Sequence[bool],
+                     group_ids: Sequence[int] | torch.Tensor, normalizer: float, width: int | None = None,
+                     teacher: Sequence[tuple[torch.Tensor, torch.Tensor] | None] | None = None,
+                     top_k: int = PAPER.top_k, device: torch.device | str | None = None) -> "PSDBatch":
+        """From per-response answer masks ``[R_i]`` (padded here to ``width``, default the longest)
+        and, when the host ships them, each routed response's teacher top-k ``(ids, logprobs)``
+        ``[answer tokens, k]`` (None for an unrouted response or one without answer tokens)."""
+        width = max((int(m.shape[0]) for m in answer_masks), default=0) if width is None else width
+        answer = torch.zeros((len(answer_masks), width), dtype=torch.bool, device=device)
+        for i, m in enumerate(answer_masks):
+            if m.shape[0] > width:
+                raise ValueError(f"PSDBatch: response {i} has {m.shape[0]} mask entries for width {width}")
+            answer[i, :m.shape[0]] = m.to(answer.device).bool()
+        ids = logprobs = None
+        if teacher is not None:
+            rows = [t for t, z in zip(teacher, routed) if z and t is not None]
+            ids = torch.cat([r[0] for r in rows]).to(answer.device) if rows else \
+                torch.zeros((0, top_k), dtype=torch.long, device=answer.device)
+            logprobs = torch.cat([r[1] for r in rows]).to(answer.device) if rows else \
+                torch.zeros((0, top_k), device=answer.device)
+        return cls(answer, torch.as_tensor(list(routed), dtype=torch.bool, device=answer.device),
+                   torch.as_tensor(group_ids, device=answer.device), normalizer, ids, logprobs)
 
 
-def psd_loss(token_div: torch.Tensor, answer_mask: torch.Tensor, group_ids: torch.Tensor,
-             routed: torch.Tensor, normalizer: int | float | torch.Tensor | None = None) -> torch.Tensor:
+def psd_loss(token_div: torch.Tensor, batch: PSDBatch) -> torch.Tensor:
     """Eq. 7: answer-token-weighted mean of the capped token divergence over routed responses.
 
     Eq. 7 nests per-response and per-group means, ``l_ig = N_ig^-1 sum_t m d`` and
@@ -178,19 +240,16 @@ def psd_loss(token_div: torch.Tensor, answer_mask: torch.Tensor, group_ids: torc
     of ``m * d`` over routed responses divided by ``D_B`` = number of routed answer tokens;
     long answers weigh more, responses are NOT averaged first.
 
-    ``routed[B]`` is z_i broadcast to the group's responses (checked constant per
-    ``group_ids``). ``normalizer``: ``D_B`` over the whole actor minibatch (all ranks and
-    micro-batches, see :func:`psd_token_count`), so micro-batch losses sum to the minibatch
-    loss; default: this call's own count. With ``D_B == 0`` the result is an exact 0 that
-    stays in the autograd graph, so every FSDP rank runs the same backward.
+    ``token_div [B, T]`` on ``batch.mask``; ``batch.normalizer`` is D_B over the whole actor
+    minibatch, so micro-batch losses sum to the minibatch loss. With ``D_B == 0`` the result is an
+    exact 0 that stays in the autograd graph, so every FSDP rank runs the same backward.
     """
-    weights = _routed_answer_mask(answer_mask, group_ids, routed, token_div)
-    local = int(weights.sum())
-    total = local if normalizer is None else float(normalizer)
-    if total < local or (total == 0 and local > 0):
-        raise ValueError(f"normalizer: {total} is smaller than this micro-batch's {local} routed answer tokens")
+    if tuple(token_div.shape) != tuple(batch.mask.shape):
+        raise ValueError(f"psd_loss: token_div {tuple(token_div.shape)} differs from the batch's answer mask "
+                         f"{tuple(batch.mask.shape)}")
+    weights = batch.mask.to(token_div.device)
     # where, not multiply: padding positions may hold non-finite values and must not leak in
     summed = torch.where(weights, token_div, torch.zeros_like(token_div)).sum()
-    if total == 0:
+    if batch.normalizer == 0:
         return summed * 0.0
-    return summed / total
+    return summed / batch.normalizer

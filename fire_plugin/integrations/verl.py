@@ -40,6 +40,7 @@ from verl.workers.utils.padding import no_padding_2_padding
 from .. import settings
 from ..hooks import FireAdvantage, PSDLossTerm, ScoreFunctionReward
 from ..privileged import assert_no_leak, privileged_text
+from ..psd import PSDBatch
 from ..reward import as_waypoints
 
 ESTIMATOR = "fire_grpo"
@@ -307,12 +308,8 @@ class FireActorLoss:
             raise ValueError(f"FIRE actor loss: the batch lacks {NORMALIZER_KEY!r} (D_B of the minibatch)")
         token_div = no_padding_2_padding(model_output[PSD_DIV_KEY], data)
         answers, routed, _ = _routed_answer_rows(data)
-        answer_mask = torch.zeros(token_div.shape, dtype=torch.bool, device=token_div.device)
-        for i, mask in enumerate(answers):
-            answer_mask[i, :mask.shape[0]] = mask.to(token_div.device)
-        batch = {"answer_mask": answer_mask, "routed": routed.to(token_div.device),
-                 "group_ids": _group_ids(data, len(answers)).to(token_div.device),
-                 "psd_normalizer": float(normalizer), "any_routed": float(normalizer) > 0}
+        batch = PSDBatch.of_responses(answers, routed.tolist(), _group_ids(data, len(answers)), float(normalizer),
+                                      width=token_div.shape[1], device=token_div.device)
         dp_size = int(tu.get_non_tensor_data(data=data, key="dp_size", default=1))
         loss, psd = self.term.aggregate(policy_loss, token_div, batch, scale=float(dp_size))
         metrics["actor/fire_psd_loss"] = Metric(value=psd["psd_loss"] * dp_size, aggregation=AggregationType.SUM)
@@ -320,13 +317,6 @@ class FireActorLoss:
         metrics["actor/fire_psd_capped_fraction"] = Metric(value=psd["psd_capped_fraction"],
                                                            aggregation=AggregationType.MEAN)
         return loss, metrics
-
-
-def routed_answer_tokens(answer_masks: Sequence[torch.Tensor], routed: Sequence[bool]) -> int:
-    """D_B (Eq. 7): answer tokens of routed responses, summed over the given responses."""
-    if len(answer_masks) != len(routed):
-        raise ValueError(f"routed_answer_tokens: {len(answer_masks)} answer masks but {len(routed)} route flags")
-    return int(sum(int(mask.bool().sum()) for mask, z in zip(answer_masks, routed) if bool(z)))
 
 
 # ---- privileged teacher sequence (Eq. 5) for verl's teacher scoring ---------------------------

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from fire_plugin.hooks import ADVANTAGES, LOSS_TERMS, REWARD_HOOKS, PSDLossTerm
+from fire_plugin.psd import PSDBatch
 from fire_plugin.psd import teacher_topk
 from fire_plugin.reward import REWARDS
 from fire_plugin.settings import FireSettings
@@ -57,9 +58,7 @@ def test_psd_term_adds_lambda_times_psd_only_for_routed_tokens():
     ids, logp = teacher_topk(teacher[answer], k)
     term = LOSS_TERMS.get("psd")(FireSettings(psd_lambda=0.1, jsd_beta=0.5, jsd_cap=10.0))   # cap off: plain JSD
     policy = torch.tensor(2.0)
-    loss, metrics = term(policy, student[answer], {
-        "teacher_ids": ids, "teacher_logprobs": logp, "answer_mask": answer, "routed": routed,
-        "group_ids": torch.tensor([0, 0]), "psd_normalizer": 3, "any_routed": True})
+    loss, metrics = term(policy, student[answer], PSDBatch(answer, routed, torch.tensor([0, 0]), 3, ids, logp))
     # V = 17 with top-16 + residual is exact: the full-vocabulary JSD, averaged over 3 tokens
     ps, pt = torch.softmax(student[answer], -1), torch.softmax(teacher[answer], -1)
     m = 0.5 * ps + 0.5 * pt
@@ -74,10 +73,9 @@ def test_psd_term_with_nothing_routed_is_the_policy_loss_with_graph():
     student = torch.randn(2, 0, 5, requires_grad=True).reshape(0, 5)
     term = PSDLossTerm()
     policy = torch.tensor(1.5, requires_grad=True)
-    loss, metrics = term(policy, student, {
-        "teacher_ids": torch.zeros(0, 16, dtype=torch.long), "teacher_logprobs": torch.zeros(0, 16),
-        "answer_mask": torch.zeros(2, 3, dtype=torch.bool), "routed": torch.tensor([False, False]),
-        "group_ids": torch.tensor([0, 1]), "psd_normalizer": 0, "any_routed": False})
+    loss, metrics = term(policy, student, PSDBatch(
+        torch.zeros(2, 3, dtype=torch.bool), torch.tensor([False, False]), torch.tensor([0, 1]), 0,
+        torch.zeros(0, 16, dtype=torch.long), torch.zeros(0, 16)))
     assert loss.item() == 1.5 and metrics["psd_tokens"] == 0
     loss.backward()
     assert policy.grad.item() == 1.0

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from fire_plugin.psd import (capped_jsd, compact_distributions, compact_from_topk, psd_loss,
-                             psd_token_count, teacher_topk)
+from fire_plugin.psd import (PSDBatch, capped_jsd, compact_distributions, compact_from_topk, psd_loss,
+                             routed_answer_tokens, teacher_topk)
 
 LN2 = math.log(2.0)
 
@@ -203,34 +203,40 @@ def psd_inputs(requires_grad=False):
             torch.tensor(MASK, dtype=torch.bool), torch.tensor(GROUPS), torch.tensor(ROUTED))
 
 
+def batch(mask, groups, routed, normalizer=None):
+    """The typed batch over these rows; D_B defaults to their own routed answer tokens."""
+    own = routed_answer_tokens(list(mask), routed.tolist())
+    return PSDBatch(mask, routed, groups, own if normalizer is None else normalizer)
+
+
 def test_psd_loss_hand_example_is_token_weighted():
     # Routed answer tokens: response 0 -> .02 + .03 + .04 = .09 (3 tokens), response 1 ->
     # .05 + .05 = .10 (2 tokens); response 2 is not routed. D_B = 5, L = .19 / 5 = .038.
     # Eq. 7 nested: l_00 = .03, l_01 = .05, l_0 = (3 * .03 + 2 * .05) / 5 = .038, L = 5 * .038 / 5.
     # Averaging per response first would give (.03 + .05) / 2 = .04 instead.
     div, mask, groups, routed = psd_inputs(requires_grad=True)
-    loss = psd_loss(div, mask, groups, routed)
+    loss = psd_loss(div, batch(mask, groups, routed))
     assert loss.item() == pytest.approx(0.038, abs=1e-12)
     assert loss.item() != pytest.approx(0.04, abs=1e-6)
     loss.backward()
     # each routed answer token has weight 1 / D_B = .2, everything else 0
     expected = [[0, 0.2, 0.2, 0.2], [0.2, 0.2, 0, 0], [0, 0, 0, 0]]
     assert torch.allclose(div.grad, torch.tensor(expected, dtype=torch.float64), atol=1e-15)
-    assert psd_token_count(mask, routed) == 5
+    assert routed_answer_tokens(list(mask), routed.tolist()) == 5 and batch(mask, groups, routed).tokens == 5
 
 
 def test_micro_batches_with_global_normalizer_sum_to_minibatch_loss():
-    # Split: [response 0] and [responses 1, 2]; D_B = 3 + 2 = 5 from psd_token_count.
+    # Split: [response 0] and [responses 1, 2]; D_B = 3 + 2 = 5 from routed_answer_tokens.
     # .09 / 5 + .10 / 5 = .018 + .020 = .038.
     div, mask, groups, routed = psd_inputs()
     parts = [slice(0, 1), slice(1, 3)]
-    total = sum(psd_token_count(mask[s], routed[s]) for s in parts)
+    total = sum(routed_answer_tokens(list(mask[s]), routed[s].tolist()) for s in parts)
     assert total == 5
-    losses = [psd_loss(div[s], mask[s], groups[s], routed[s], normalizer=total) for s in parts]
+    losses = [psd_loss(div[s], batch(mask[s], groups[s], routed[s], normalizer=total)) for s in parts]
     assert [x.item() for x in losses] == pytest.approx([0.018, 0.020], abs=1e-12)
-    assert sum(losses).item() == pytest.approx(psd_loss(div, mask, groups, routed).item(), abs=1e-12)
+    assert sum(losses).item() == pytest.approx(psd_loss(div, batch(mask, groups, routed)).item(), abs=1e-12)
     # a micro-batch with no routed tokens still returns a 0 in the graph
-    assert psd_loss(div[2:], mask[2:], groups[2:], routed[2:], normalizer=total).item() == 0.0
+    assert psd_loss(div[2:], batch(mask[2:], groups[2:], routed[2:], normalizer=total)).item() == 0.0
 
 
 def test_no_routed_response_gives_zero_with_graph_intact():
@@ -238,7 +244,7 @@ def test_no_routed_response_gives_zero_with_graph_intact():
     with torch.no_grad():
         div[2, 0] = math.nan  # garbage outside the mask must not leak in
     mask[2, 0] = False
-    loss = psd_loss(div, mask, groups, torch.zeros(3, dtype=torch.bool))
+    loss = psd_loss(div, batch(mask, groups, torch.zeros(3, dtype=torch.bool)))
     assert loss.item() == 0.0 and loss.requires_grad
     loss.backward()
     assert torch.equal(div.grad, torch.zeros(3, 4, dtype=torch.float64))
@@ -247,10 +253,24 @@ def test_no_routed_response_gives_zero_with_graph_intact():
 def test_psd_loss_bad_input():
     div, mask, groups, routed = psd_inputs()
     with pytest.raises(ValueError, match="group 0 disagree"):
-        psd_loss(div, mask, groups, torch.tensor([True, False, False]))
-    with pytest.raises(ValueError, match="normalizer"):
-        psd_loss(div, mask, groups, routed, normalizer=4)
-    with pytest.raises(ValueError, match="answer_mask"):
-        psd_loss(div, mask[:, :3], groups, routed)
+        batch(mask, groups, torch.tensor([True, False, False]))
+    with pytest.raises(ValueError, match="normalizer 4 is smaller than this micro-batch's 5 routed answer tokens"):
+        batch(mask, groups, routed, normalizer=4)
+    with pytest.raises(ValueError, match=r"psd_loss: token_div \(3, 4\) differs from the batch's answer mask \(3, 3\)"):
+        psd_loss(div, batch(mask[:, :3], groups, routed))
     with pytest.raises(ValueError, match=r"shape \[B=3\]"):
-        psd_loss(div, mask, groups[:2], routed)
+        batch(mask, groups[:2], routed)
+    with pytest.raises(ValueError, match=r"5 routed answer tokens but teacher_ids \(4, 2\)"):
+        PSDBatch(mask, routed, groups, 5, torch.zeros(4, 2, dtype=torch.long), torch.zeros(4, 2))
+
+
+def test_psd_batch_of_responses_pads_masks_and_gathers_routed_teacher_rows():
+    """Per-response masks of different lengths, teacher rows only for the routed responses."""
+    masks = [torch.tensor([0, 1, 1]), torch.tensor([1, 1]), torch.tensor([1, 0, 0, 1])]
+    top = [(torch.full((2, 2), i), torch.full((2, 2), -float(i))) for i in (1, 2)]
+    b = PSDBatch.of_responses(masks, [True, True, False], [0, 0, 1], 4, teacher=[*top, None], top_k=2)
+    assert b.mask.tolist() == [[False, True, True, False], [True, True, False, False], [False] * 4]
+    assert b.tokens == 4 and b.any_routed and b.teacher_ids[:, 0].tolist() == [1, 1, 2, 2]
+    empty = PSDBatch.of_responses(masks, [False] * 3, [0, 0, 1], 0, width=5, teacher=[None] * 3, top_k=2)
+    assert empty.mask.shape == (3, 5) and empty.tokens == 0 and not empty.any_routed
+    assert tuple(empty.teacher_ids.shape) == (0, 2)

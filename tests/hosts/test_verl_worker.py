@@ -11,6 +11,7 @@ pytest.importorskip("verl", reason="verl is not installed (pip install -e '.[ver
 from omegaconf import OmegaConf  # noqa: E402
 
 from fire_plugin.integrations import verl as fv  # noqa: E402
+from fire_plugin.psd import routed_answer_tokens  # noqa: E402
 
 GT = [[0.0, 0.0]] * 6
 
@@ -74,4 +75,4 @@ def test_answer_masks_and_normaliser_for_the_actor_update():
     # the 12 between the tags overlap the content span; the truncated answer keeps its 5 (App. B)
     assert masks[0].int().tolist() == [0, 0, 0] + [1] * 12 + [0]
     assert masks[1].int().tolist() == [0, 0, 0, 1, 1, 1, 1, 1] and not masks[2].any()
-    assert fv.routed_answer_tokens(masks, [True, False, True]) == int(masks[0].sum())
+    assert routed_answer_tokens(masks, [True, False, True]) == int(masks[0].sum())

@@ -19,6 +19,7 @@ from verl import DataProto  # noqa: E402
 from verl.utils import tensordict_utils as tu  # noqa: E402
 
 from fire_plugin.hooks import FireAdvantage, PSDLossTerm  # noqa: E402
+from fire_plugin.psd import PSDBatch  # noqa: E402
 from fire_plugin.settings import FireSettings  # noqa: E402
 from fire_plugin.integrations import verl as fv  # noqa: E402
 from fire_plugin.reward import compute_score as core_compute_score  # noqa: E402
@@ -239,10 +240,8 @@ def test_fire_loss_hand_computed():
     assert float(loss.detach()) == pytest.approx(-0.1958088962, abs=1e-7)
     # the plugin core on the same inputs: PSDLossTerm over the two routed answer rows
     core, _ = PSDLossTerm()(torch.tensor(-0.2), logits.detach()[[3, 4]],
-                            {"teacher_ids": torch.tensor([[2], [2]]), "teacher_logprobs": lp[[3, 4]],
-                             "answer_mask": torch.tensor([[0, 1, 1], [0, 0, 0]]).bool(),
-                             "routed": torch.tensor([True, False]), "group_ids": torch.tensor([0, 1]),
-                             "psd_normalizer": 2, "any_routed": True})
+                            PSDBatch(torch.tensor([[0, 1, 1], [0, 0, 0]]).bool(), torch.tensor([True, False]),
+                                     torch.tensor([0, 1]), 2, torch.tensor([[2], [2]]), lp[[3, 4]]))
     assert float(loss.detach()) == pytest.approx(float(core), abs=1e-7)
 
 

@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
+from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, check_resume, save_config
@@ -184,7 +185,8 @@ class Trainer:
                           "routed": routed, "group_id": i // self.G,
                           "teacher_ids": top[0], "teacher_logprobs": top[1]})
         totals = {"response_tokens": sum(len(r.token_ids) for r in responses),
-                  "psd_tokens": sum(int(it["answer_mask"].sum()) for it in items if it["routed"])}
+                  "psd_tokens": routed_answer_tokens([it["answer_mask"] for it in items],
+                                                     [it["routed"] for it in items])}
         actor = workers.update(items, totals, self.cfg.trainer.micro_batch_size)
         t_upd = time.perf_counter()
         l2 = [x for x in reward.extras.get("l2", []) if x == x]

@@ -36,9 +36,9 @@ from verl.utils.config import omega_conf_to_dataclass
 
 from fire_plugin.integrations.verl import (ANSWER_MASK_FIELD, ESTIMATOR, NORMALIZER_KEY, PSD_LOSS_MODE, ROUTE_FIELD,
                                            FireActorLoss, FireSettings, align_teacher_to_student,
-                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt_text,
-                                           routed_answer_tokens)
+                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt_text)
 from fire_plugin.privileged import PrivilegedLeakError, forbidden_content
+from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.reward import as_waypoints
 from fire_plugin.trajectory import answer_span, answer_token_mask
 

@@ -22,6 +22,7 @@ import torch
 
 from fire_plugin.hooks import LOSS_TERMS
 from fire_plugin.losses import grpo_policy_loss
+from fire_plugin.psd import PSDBatch
 from fire_plugin.settings import FireSettings
 
 from ...config import JobConfig, RolloutConfig
@@ -64,14 +65,6 @@ def rollout_backend(rollout: RolloutConfig, world_size: int) -> str:
 
         require_vllm()
     return rollout.backend
-
-
-def collate(items: Sequence[dict], key: str, width: int, fill=0, dtype=torch.long) -> torch.Tensor:
-    out = torch.full((len(items), width), fill, dtype=dtype)
-    for i, item in enumerate(items):
-        value = torch.as_tensor(item[key], dtype=dtype)
-        out[i, :len(value)] = value
-    return out
 
 
 def enable_checkpointing(model) -> None:
@@ -195,22 +188,13 @@ class ActorWorker:
                                          kl_coef=alg.kl_coef, normalizer=totals["response_tokens"])
         metrics["grpo_loss"] = float(loss.detach())   # summed over micro-batches: the update's GRPO term
         if self.loss_terms:
-            answer = collate(items, "answer_mask", width, fill=False, dtype=torch.bool).to(logits.device)
-            routed = torch.tensor([it["routed"] for it in items], dtype=torch.bool, device=logits.device)
-            sel = answer & routed[:, None]
-            k = alg.top_k
-            teacher = [it for it in items if it["routed"] and it["teacher_ids"] is not None]
-            term_batch = {
-                "answer_mask": answer, "routed": routed,
-                "group_ids": torch.tensor([it["group_id"] for it in items], device=logits.device),
-                "teacher_ids": torch.cat([it["teacher_ids"] for it in teacher]).to(logits.device)
-                if teacher else torch.zeros((0, k), dtype=torch.long, device=logits.device),
-                "teacher_logprobs": torch.cat([it["teacher_logprobs"] for it in teacher]).to(logits.device)
-                if teacher else torch.zeros((0, k), device=logits.device),
-                "psd_normalizer": totals["psd_tokens"], "any_routed": totals["psd_tokens"] > 0,
-            }
+            batch = PSDBatch.of_responses(
+                [it["answer_mask"] for it in items], [it["routed"] for it in items],
+                [it["group_id"] for it in items], totals["psd_tokens"], width=width,
+                teacher=[(it["teacher_ids"], it["teacher_logprobs"]) if it["teacher_ids"] is not None else None
+                         for it in items], top_k=alg.top_k, device=logits.device)
             for term in self.loss_terms:
-                loss, term_metrics = term(loss, logits[sel].float(), term_batch)   # temperature-1 logits
+                loss, term_metrics = term(loss, logits[batch.mask].float(), batch)   # temperature-1 logits
                 metrics.update(term_metrics)
         # FSDP averages gradients over ranks; the normalisers are global, so undo the mean.
         return loss * self.world_size, metrics
