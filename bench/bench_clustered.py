@@ -99,7 +99,7 @@ def main():
 
     start = time.perf_counter()
     table = tab_clustered(method, baseline, gt, scene_ids, ref_persistent, n_boot=args.boot,
-                          seed=args.seed, names=("method", "baseline"), **DETECTOR)
+                          seed=args.seed, names=("method", "baseline"), threshold=10.0, **DETECTOR)
     t_vec = time.perf_counter() - start
 
     kw = dict(DETECTOR, threshold=10.0)

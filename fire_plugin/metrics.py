@@ -1,9 +1,11 @@
 """Evaluation statistics on per-sample records (paper Sec. 4, Tables tab:all_models,
 tab:robustness, App. C/E; docs/design.md, "Metric conventions").
 
-Shapes: ``S`` samples, ``G`` candidates per sample, ``T`` waypoints, ``D`` coordinates.
-Waypoints are 0.5 s apart (``T = 6`` covers 3 s); horizons are named indices into ``T`` so
-another task can use other rates/horizons.
+Shapes: ``S`` samples, ``G`` candidates per sample, ``T`` waypoints, ``D`` coordinates. The
+task's facts (``T``, ``D``, the named horizons as indices into ``T``, the severe-error threshold,
+the winsorizing caps) are the caller's: each task's config (the recipe's conf/task/*.yaml) gives
+them, so nothing here names a task (driving: 6 x 2-D waypoints 0.5 s apart, horizons {1s: 1, 2s: 3,
+3s: 5}, 10 m, caps 3/5/10/20 m).
 
 Conventions (fixed by the paper's numbers, see docs/design.md, "Metric conventions"):
 
@@ -33,15 +35,8 @@ from .bootstrap import (BootstrapResult, CandidateCVaR, CandidateQuantile, Sampl
                         SampleRatio, Statistic, clustered_paired_bootstrap)
 from .trajectory import MAX_ABS_COORDINATE, plausible_points
 
-#: Horizon name -> waypoint index for 6 waypoints at 0.5 s (index 1 = 1.0 s, 3 = 2.0 s, 5 = 3.0 s).
-DEFAULT_HORIZONS: dict[str, int] = {"1s": 1, "2s": 3, "3s": 5}
-
 #: Quantiles reported for the candidate Avg L2 distribution (App. C).
 CANDIDATE_QUANTILES: dict[str, float] = {"median": 0.5, "p90": 0.9, "p95": 0.95, "p99": 0.99}
-
-#: Winsorizing caps in metres (App. E).
-WINSOR_CAPS: tuple[float, ...] = (3.0, 5.0, 10.0, 20.0)
-
 
 def _array(x, name: str, ndim: int, dtype=np.float64) -> np.ndarray:
     arr = np.asarray(x, dtype=dtype)
@@ -53,7 +48,7 @@ def _array(x, name: str, ndim: int, dtype=np.float64) -> np.ndarray:
 
 
 def apply_fallback(candidates: Sequence[Sequence[np.ndarray | None]], fallback="zeros",
-                   num_points: int = 6, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                   *, num_points: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Stack parsed candidates ``[S][G]`` (array ``[T, D]`` or None) into ``pred[S, G, T, D]``.
 
     Returns ``(pred, valid[S, G])``. A None, non-finite or absurd candidate (a coordinate beyond
@@ -112,14 +107,13 @@ def candidate_avg_l2(e: np.ndarray) -> np.ndarray:
     return _array(e, "e [S, G, T]", 3).mean(axis=-1)
 
 
-def l2_per_sample(e: np.ndarray, horizons: Mapping[str, int] | None = None) -> dict[str, np.ndarray]:
+def l2_per_sample(e: np.ndarray, horizons: Mapping[str, int]) -> dict[str, np.ndarray]:
     """Per-sample L2 metrics ``{name: [S]}``, each computed per candidate then averaged over G.
 
     Keys: ``avg_l2``; ``l2@<h>`` = error AT waypoint index ``horizons[h]`` (the paper's
     convention); ``l2_cum@<h>`` = mean of ``e`` over waypoints ``0..horizons[h]`` (ST-P3/VAD).
     """
     e = _array(e, "e [S, G, T]", 3)
-    horizons = DEFAULT_HORIZONS if horizons is None else horizons
     out = {"avg_l2": e.mean(axis=-1).mean(axis=1)}
     for name, k in horizons.items():
         if not 0 <= int(k) < e.shape[-1]:
@@ -130,7 +124,7 @@ def l2_per_sample(e: np.ndarray, horizons: Mapping[str, int] | None = None) -> d
     return out
 
 
-def l2_metrics(e: np.ndarray, horizons: Mapping[str, int] | None = None) -> dict[str, float]:
+def l2_metrics(e: np.ndarray, horizons: Mapping[str, int]) -> dict[str, float]:
     """Dataset L2 metrics (tab:all_models): the across-sample mean of :func:`l2_per_sample`."""
     return {name: float(v.mean()) for name, v in l2_per_sample(e, horizons).items()}
 
@@ -168,7 +162,7 @@ def within_sample_std(cand_l2: np.ndarray) -> np.ndarray:
     return _array(cand_l2, "cand_l2 [S, G]", 2).std(axis=1)
 
 
-def any_above(cand_l2: np.ndarray, threshold: float = 10.0) -> np.ndarray:
+def any_above(cand_l2: np.ndarray, threshold: float) -> np.ndarray:
     """Per-sample flag: some candidate's Avg L2 ``> threshold`` metres, ``bool[S]``."""
     return (_array(cand_l2, "cand_l2 [S, G]", 2) > threshold).any(axis=1)
 
@@ -178,8 +172,7 @@ def winsorized(cand_l2: np.ndarray, cap: float) -> np.ndarray:
     return np.minimum(_array(cand_l2, "cand_l2 [S, G]", 2), cap).mean(axis=1)
 
 
-def distribution_summary(cand_l2: np.ndarray, threshold: float = 10.0,
-                         caps: Sequence[float] = WINSOR_CAPS) -> dict[str, float]:
+def distribution_summary(cand_l2: np.ndarray, threshold: float, caps: Sequence[float] = ()) -> dict[str, float]:
     """Tail statistics of candidate Avg L2 ``[S, G]`` (tab:robustness, App. C and E).
 
     Percentiles and CVaR pool all ``S * G`` candidates; worst-of-G, within-sample std,
@@ -295,7 +288,7 @@ class MethodRecords:
 
 
 def method_columns(records: MethodRecords, gt: np.ndarray, reference_persistent: np.ndarray, *,
-                   mean_max: float, std_max: float, min_valid: float, threshold: float = 10.0,
+                   mean_max: float, std_max: float, min_valid: float, threshold: float,
                    caps: Sequence[float] = ()) -> dict[str, np.ndarray]:
     """Per-sample columns the tab:clustered statistics read (bootstrap data, module bootstrap)."""
     cand = candidate_avg_l2(waypoint_errors(records.pred, gt))
@@ -319,8 +312,7 @@ def method_columns(records: MethodRecords, gt: np.ndarray, reference_persistent:
     return cols
 
 
-def clustered_rows(group_size: int = 4, caps: Sequence[float] = (),
-                   threshold: float = 10.0) -> dict[str, Statistic]:
+def clustered_rows(group_size: int, caps: Sequence[float], threshold: float) -> dict[str, Statistic]:
     """The 13 rows of tab:clustered (plus optional winsorized means) as bootstrap statistics;
     ``threshold`` (m) names the severe-error rate row (``Any >10m rate`` at the paper's 10 m)."""
     g = group_size
@@ -348,7 +340,7 @@ def tab_clustered(method: MethodRecords, baseline: MethodRecords, gt: np.ndarray
                   reference_persistent: np.ndarray, *, mean_max: float, std_max: float,
                   min_valid: float, n_boot: int = 10000, seed: int = 0,
                   names=("FIRE-VLA", "Standard GRPO"), caps: Sequence[float] = (),
-                  threshold: float = 10.0) -> dict[str, BootstrapResult]:
+                  threshold: float) -> dict[str, BootstrapResult]:
     """tab:clustered: every row's paired delta (method - baseline), percentile CI and verdict.
 
     Rates (any>threshold, persistent, recovery) are fractions; the report prints them in pp.

@@ -197,7 +197,7 @@ def test_identical_methods_give_zero_and_inconclusive():
     rec = _records(rng, gt)
     scene_ids = rng.integers(0, 8, 60)
     ref = M.persistent(rec.reward, rec.valid, **DET) | (rng.random(60) < 0.3)
-    table = M.tab_clustered(rec, rec, gt, scene_ids, ref, n_boot=200, **DET)
+    table = M.tab_clustered(rec, rec, gt, scene_ids, ref, n_boot=200, threshold=10.0, **DET)
     assert list(table) == ROWS
     for name, r in table.items():
         assert (r.delta, r.ci_low, r.ci_high) == (0.0, 0.0, 0.0), name
@@ -211,13 +211,13 @@ def test_tab_clustered_point_deltas_are_the_dataset_metrics():
     scene_ids = rng.integers(0, 10, 80)
     ref = rng.random(80) < 0.4
     table = M.tab_clustered(rec_m, rec_b, gt, scene_ids, ref, n_boot=300, caps=(3.0,),
-                            names=("FIRE-VLA", "Standard GRPO"), **DET)
+                            names=("FIRE-VLA", "Standard GRPO"), threshold=10.0, **DET)
 
     def summary(rec):
         cand = M.candidate_avg_l2(M.waypoint_errors(rec.pred, gt))
-        d = M.distribution_summary(cand, caps=(3.0,))
+        d = M.distribution_summary(cand, 10.0, caps=(3.0,))
         now = M.persistent(rec.reward, rec.valid, **DET)
-        single = M.l2_metrics(M.waypoint_errors(rec.pred_single, gt))["avg_l2"]
+        single = M.l2_metrics(M.waypoint_errors(rec.pred_single, gt), {})["avg_l2"]
         return {"Single-sample Avg. L2": single, "G=4 Avg. L2": d["mean"],
                 "G=4 reward": M.sample_group_stats(rec.reward, rec.valid)[0].mean(),
                 "Candidate P90": d["p90"], "Candidate P95": d["p95"], "Candidate P99": d["p99"],

@@ -33,15 +33,15 @@ def test_apply_fallback_marks_absurd_candidates_invalid():
     np.testing.assert_array_equal(pred[0, :3], np.zeros((3, 2, 2)))
     assert np.all(np.isfinite(M.waypoint_errors(pred, np.zeros((1, 2, 2)))))
     with pytest.raises(ValueError, match="fallback must be finite"):
-        M.apply_fallback([[None]], fallback=np.full((2, 2), 1e200), num_points=2)
+        M.apply_fallback([[None]], fallback=np.full((2, 2), 1e200), num_points=2, dim=2)
 
 
 def test_apply_fallback_explicit_trajectories():
     shared = np.array([[1.0, 0.0], [2.0, 0.0]])
-    pred, _ = M.apply_fallback([[None], [None]], fallback=shared, num_points=2)
+    pred, _ = M.apply_fallback([[None], [None]], fallback=shared, num_points=2, dim=2)
     np.testing.assert_array_equal(pred[:, 0], [shared, shared])
     per_sample = np.stack([shared, -shared])
-    pred, _ = M.apply_fallback([[None], [None]], fallback=per_sample, num_points=2)
+    pred, _ = M.apply_fallback([[None], [None]], fallback=per_sample, num_points=2, dim=2)
     np.testing.assert_array_equal(pred[1, 0], -shared)
 
 
@@ -54,7 +54,7 @@ def test_apply_fallback_explicit_trajectories():
 ])
 def test_apply_fallback_bad_input(candidates, kw, match):
     with pytest.raises(ValueError, match=match):
-        M.apply_fallback(candidates, **kw)
+        M.apply_fallback(candidates, **kw, num_points=6, dim=2)
 
 
 def test_waypoint_errors_euclidean():
@@ -80,15 +80,19 @@ def test_candidate_avg_l2():
     np.testing.assert_allclose(M.candidate_avg_l2(E), [[3.5, 1.0], [2.0, 1.0]])
 
 
+#: conf/task/driving.yaml's horizons (the plugin names no task: the caller passes them)
+DRIVING_HORIZONS = {"1s": 1, "2s": 3, "3s": 5}
+
+
 def test_l2_at_waypoint_vs_cumulative():
-    per = M.l2_per_sample(E)
+    per = M.l2_per_sample(E, DRIVING_HORIZONS)
     # avg: sample 0 (3.5 + 1)/2 = 2.25, sample 1 (2 + 1)/2 = 1.5
     np.testing.assert_allclose(per["avg_l2"], [2.25, 1.5])
     # AT 1 s = index 1: sample 0 (2 + 0)/2 = 1, sample 1 (2 + 2)/2 = 2
     np.testing.assert_allclose(per["l2@1s"], [1.0, 2.0])
     # cumulative 1 s = mean of indices 0..1: sample 0 ((1+2)/2 + 0)/2 = 0.75, sample 1 (2 + 1)/2
     np.testing.assert_allclose(per["l2_cum@1s"], [0.75, 1.5])
-    out = M.l2_metrics(E)
+    out = M.l2_metrics(E, DRIVING_HORIZONS)
     assert out["avg_l2"] == pytest.approx(1.875)
     assert out["l2@1s"] == pytest.approx(1.5) and out["l2_cum@1s"] == pytest.approx(1.125)
     # index 3: s0 (4 + 0)/2 = 2, s1 2 -> 2; cumulative 0..3: s0 (2.5 + 0)/2, s1 (2 + 1)/2 -> 1.375
@@ -132,7 +136,7 @@ def test_cvar_definition_includes_ties_at_the_quantile():
 def test_per_sample_tail_statistics():
     np.testing.assert_allclose(M.worst_of_g(CAND), [2.0, 10.0])
     np.testing.assert_allclose(M.within_sample_std(CAND), [0.5, 3.5])   # |a - b| / 2, ddof=0
-    assert M.any_above(CAND).tolist() == [False, False]                 # 10 is not > 10
+    assert M.any_above(CAND, 10.0).tolist() == [False, False]           # 10 is not > 10
     assert M.any_above(CAND, 5.0).tolist() == [False, True]
     np.testing.assert_allclose(M.winsorized(CAND, 3.0), [1.5, 3.0])     # 10 -> 3
     np.testing.assert_allclose(M.winsorized(CAND, 5.0), [1.5, 4.0])     # (3 + 5) / 2

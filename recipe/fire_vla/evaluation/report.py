@@ -47,11 +47,11 @@ def _settings(path) -> dict | None:
     return json.loads(cfg.read_text())["settings"] if cfg.exists() else None
 
 
-def load_report_data(paths: dict, detector, threshold: float = 10.0, horizons: dict | None = None,
-                     caps=None) -> tuple[RT.ReportData, dict]:
+def load_report_data(paths: dict, detector, threshold: float, horizons: dict,
+                     caps) -> tuple[RT.ReportData, dict]:
     """Load ``{name: jsonl}`` (ordered reference, baseline, method), check that they hold the same
     ordered samples, ground truth and sampling settings; returns ``(data, settings by name)``.
-    ``horizons`` and ``caps`` default to driving's (metrics.DEFAULT_HORIZONS, WINSOR_CAPS)."""
+    ``threshold``, ``horizons`` and ``caps`` are the task's (conf/task)."""
     if len(paths) != 3:
         raise ValueError(f"report: expected 3 methods (reference, baseline, method), got {list(paths)}")
     loaded, settings = {}, {}
@@ -78,8 +78,7 @@ def load_report_data(paths: dict, detector, threshold: float = 10.0, horizons: d
             raise ValueError(f"report: {name!r} was evaluated with different settings ({', '.join(diff)})")
     det = detector if isinstance(detector, FrozenDetector) else FrozenDetector.load(detector)
     data = RT.ReportData(ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold,
-                         **({"horizons": dict(horizons)} if horizons else {}),
-                         **({"caps": tuple(caps)} if caps is not None else {}))
+                         dict(horizons), tuple(caps))
     return data, settings
 
 

@@ -44,9 +44,9 @@ class ReportData:
     records: dict  # name -> records.EvalRecords
     names: tuple[str, str, str]
     detector: FrozenDetector
-    threshold: float = 10.0
-    horizons: dict = field(default_factory=lambda: dict(M.DEFAULT_HORIZONS))
-    caps: tuple = M.WINSOR_CAPS
+    threshold: float      # the task's facts (conf/task): severe-error threshold, horizons, winsor caps
+    horizons: dict
+    caps: tuple
 
     @property
     def size(self) -> int:
