@@ -81,9 +81,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--rl-prompts", type=int, default=8, help="training prompts (train.parquet rows)")
     args = p.parse_args(argv)
     out = Path(args.out)
-    synthetic.main(["--out", str(out / "data"), "--scenes", "8", "--samples-per-scene", "4", "--eval-scenes", "1",
-                    "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", str(args.rl_prompts),
-                    "--num-rounds", "1"])
+    synthetic.main([f"data.root={out / 'data'}", "data.num_scenes=8", "data.samples_per_scene=4", "data.eval_scenes=1",
+                    "data.calib_scenes=1", "data.calib_samples=2", f"data.rl_prompts={args.rl_prompts}",
+                    "rounds=1", "trainer.seed=0"])
     counts = to_verl.convert(out / "data", out / "parquet", round_index=1, val_samples=4)
     records = {s.sample_id: s for s in load_records(str(out / "data/records.jsonl"))}
     manifest = SplitManifest.load(str(out / "data/splits.json"))

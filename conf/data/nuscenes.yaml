@@ -1,4 +1,4 @@
-# nuScenes converted by `python -m recipe.fire_vla.data.nuscenes --dataroot D --out DIR`:
+# nuScenes converted by `python -m recipe.fire_vla.data.nuscenes data.image_root=D data.root=DIR`:
 # root = DIR (records.jsonl + splits.json), image_root = D (the nuScenes dataroot).
 name: nuscenes
 root: ???

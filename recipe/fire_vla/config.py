@@ -58,6 +58,17 @@ class ModelConfig:
 
 
 @dataclass
+class NuScenesConfig:
+    """What ``python -m recipe.fire_vla.data.nuscenes`` converts (``data=nuscenes``): the tables'
+    version and the scene lists of evaluation and training (names in a JSON file of lists, or
+    nuscenes-devkit's official lists when ``scene_lists`` is empty)."""
+    version: str = "v1.0-trainval"
+    scene_lists: str = ""
+    eval_list: str = "val"
+    train_list: str = "train"
+
+
+@dataclass
 class DataConfig:
     name: str = "synthetic"
     root: str = ""                      # dataset dir (records.jsonl + splits.json); synthetic: generated
@@ -71,6 +82,7 @@ class DataConfig:
     eval_scenes: int = knob(150, 1)
     split_seed: int = knob(42, 0)       # seed of the scene-disjoint splits of a generated dataset
     max_prompt_tokens: int = knob(3072, 1)
+    nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
 
 
 @dataclass

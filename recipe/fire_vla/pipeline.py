@@ -59,8 +59,8 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
     if not (root / "records.jsonl").exists():
         if d.name != "synthetic":
             raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
-                                    "`python -m recipe.fire_vla.data.nuscenes --dataroot D --out DIR` "
-                                    "and set data.root=DIR data.image_root=D")
+                                    "`python -m recipe.fire_vla.data.nuscenes data.image_root=D data.root=DIR` "
+                                    "and train with the same data.root=DIR data.image_root=D")
         with job_lock(root, "dataset writer", wait=True):   # two jobs starting at once: one writes it
             if not (root / "records.jsonl").exists():
                 summary = task.write_synthetic(cfg, str(root))

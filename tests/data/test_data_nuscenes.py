@@ -165,10 +165,13 @@ def test_cli_splits_by_scene_lists(dataroot, tmp_path, capsys):
     lists = tmp_path / "lists.json"
     lists.write_text(json.dumps({"train": ["scene-0002", "scene-0003"], "val": ["scene-0001", "scene-0999"]}))
     out = tmp_path / "converted"
-    main(["--dataroot", str(dataroot), "--version", VERSION, "--out", str(out), "--scene-lists", str(lists),
-          "--calib-scenes", "1", "--calib-samples", "1", "--rl-prompts", "2", "--num-rounds", "2"])
+    main([f"data.image_root={dataroot}", f"data.nuscenes.version={VERSION}", f"data.root={out}",
+          f"data.nuscenes.scene_lists={lists}", "data.calib_scenes=1", "data.calib_samples=1",
+          "data.rl_prompts=2", "rounds=2"])
     summary = json.loads(capsys.readouterr().out)
     assert summary["source_report"]["dropped_short_future"] == 18
+    with pytest.raises(ValueError, match=r"data.root: required \(data.image_root=DATAROOT"):
+        main([f"data.image_root={dataroot}"])
     assert summary["source_report"]["eval_scenes_not_in_records"] == 1
     manifest = SplitManifest.load(str(out / "splits.json"))
     assert manifest.scenes("evaluation") == ["scene-0001"]
@@ -253,7 +256,8 @@ def test_failed_conversion_leaves_no_partial_output(dataroot, tmp_path):
     (out / "records.jsonl").write_text("an earlier conversion\n")
     # 200 RL prompts cannot come from 4 training samples: the splits fail after the records are built
     with pytest.raises(ValueError, match="RL prompts"):
-        main(["--dataroot", str(dataroot), "--version", VERSION, "--out", str(out), "--scene-lists", str(lists),
-              "--calib-scenes", "1", "--calib-samples", "1", "--rl-prompts", "200", "--num-rounds", "2"])
+        main([f"data.image_root={dataroot}", f"data.nuscenes.version={VERSION}", f"data.root={out}",
+              f"data.nuscenes.scene_lists={lists}", "data.calib_scenes=1", "data.calib_samples=1",
+              "data.rl_prompts=200", "rounds=2"])
     assert sorted(p.name for p in out.iterdir()) == ["records.jsonl"]
     assert (out / "records.jsonl").read_text() == "an earlier conversion\n"

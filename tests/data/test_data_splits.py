@@ -14,7 +14,7 @@ PAPER = {"eval_scenes": 20, "calib_scenes": 37, "calib_samples": 256, "rl_prompt
 
 @pytest.fixture(scope="module")
 def paper():
-    return make_splits(POOL, **PAPER)
+    return make_splits(POOL, **PAPER, seed=42)
 
 
 def test_sizes_and_disjointness(paper):
@@ -44,7 +44,7 @@ def test_rl_prompts_are_the_seed_42_draw_split_by_position(paper):
     assert len(first) == len(second) == 600 and not set(first) & set(second)
     assert first + second == paper.samples("rl_prompts")
     assert round_prompts(paper, 1, num_rounds=1) == paper.samples("rl_prompts")  # GRPO's whole set
-    again = make_splits(POOL, **PAPER)
+    again = make_splits(POOL, **PAPER, seed=42)
     assert again.to_dict() == paper.to_dict()
     other = make_splits(POOL, **PAPER, seed=43)
     assert other.samples("rl_prompts") != paper.samples("rl_prompts")
@@ -53,8 +53,8 @@ def test_rl_prompts_are_the_seed_42_draw_split_by_position(paper):
 def test_rl_draw_does_not_depend_on_calibration_size():
     # Independent streams: a different calibration size keeps the eval/calibration scenes and the
     # RL draw's seed; only calibration membership changes.
-    a = make_splits(POOL, **{**PAPER, "calib_samples": 256})
-    b = make_splits(POOL, **{**PAPER, "calib_samples": 100})
+    a = make_splits(POOL, **{**PAPER, "calib_samples": 256}, seed=42)
+    b = make_splits(POOL, **{**PAPER, "calib_samples": 100}, seed=42)
     assert a.scenes("calibration") == b.scenes("calibration")
     assert a.samples("rl_prompts") == b.samples("rl_prompts")
 
@@ -69,7 +69,7 @@ def test_round_prompts_rejects_bad_rounds(paper):
 
 def test_demo_scale_same_structure():
     pool = [(f"d{s:02d}-{k}", f"d{s:02d}") for s in range(48) for k in range(8)]
-    demo = make_splits(pool, eval_scenes=8, calib_scenes=4, calib_samples=32, rl_prompts=48, num_rounds=2)
+    demo = make_splits(pool, eval_scenes=8, calib_scenes=4, calib_samples=32, rl_prompts=48, num_rounds=2, seed=42)
     assert [len(round_prompts(demo, k)) for k in (1, 2)] == [24, 24]
     assert len(demo.samples("calibration")) == 32 and len(demo.scenes("sft_train")) == 36
 
@@ -78,14 +78,14 @@ def test_explicit_scene_lists_and_rl_only_scenes():
     val = [f"sc{s:03d}" for s in range(100, 120)]
     train = [f"sc{s:03d}" for s in range(0, 90)]  # scenes 90..99 are in neither list: unused
     manifest = make_splits(POOL, eval_scenes=val, train_scenes=train, calib_scenes=10, calib_samples=50,
-                           rl_prompts=100, rl_scenes=20)
+                           rl_prompts=100, num_rounds=2, rl_scenes=20, seed=42)
     assert manifest.scenes("evaluation") == val
     used = set().union(*(manifest.scenes(n) for n in ("sft_train", "calibration", "rl_prompts")))
     assert used <= set(train)
     assert len(manifest.scenes("sft_train")) == 60 and not manifest.rl_shares_sft_scenes
     assert not set(manifest.scenes("rl_prompts")) & set(manifest.scenes("sft_train"))
     with pytest.raises(SplitError, match="train scenes overlap evaluation scenes"):
-        make_splits(POOL, eval_scenes=val, train_scenes=val[:1] + train)
+        make_splits(POOL, train_scenes=val[:1] + train, **{**PAPER, "eval_scenes": val}, seed=42)
 
 
 def test_save_load_round_trip(paper, tmp_path):
@@ -130,10 +130,10 @@ def test_check_splits_names_the_overlap(paper):
 
 def test_sizes_that_do_not_fit():
     with pytest.raises(SplitError, match="1200 RL prompts requested, the RL pool has 1075"):
-        make_splits(POOL, **{**PAPER, "eval_scenes": 40})  # 120 - 40 - 37 = 43 scenes = 1075 samples
+        make_splits(POOL, **{**PAPER, "eval_scenes": 40}, seed=42)  # 120 - 40 - 37 = 43 scenes = 1075 samples
     with pytest.raises(SplitError, match="calibration needs 37 scenes, only 30 available"):
-        make_splits(POOL, **{**PAPER, "eval_scenes": 90})
+        make_splits(POOL, **{**PAPER, "eval_scenes": 90}, seed=42)
     with pytest.raises(SplitError, match="do not split into 2 equal rounds"):
-        make_splits(POOL, **{**PAPER, "rl_prompts": 1201})
+        make_splits(POOL, **{**PAPER, "rl_prompts": 1201}, seed=42)
     with pytest.raises(SplitError, match="duplicate sample id"):
-        make_splits(POOL + POOL[:1], **PAPER)
+        make_splits(POOL + POOL[:1], **PAPER, seed=42)

@@ -32,9 +32,8 @@ def _files(directory):
 
 
 def test_same_seed_gives_identical_bytes(tmp_path):
-    write_dataset(str(tmp_path / "a"), 4, seed=7, split_sizes=SMALL_SPLITS)
-    write_dataset(str(tmp_path / "b"), 4, seed=7, split_sizes=SMALL_SPLITS)
-    write_dataset(str(tmp_path / "c"), 4, seed=8, split_sizes=SMALL_SPLITS)
+    for name, seed in (("a", 7), ("b", 7), ("c", 8)):
+        write_dataset(str(tmp_path / name), 4, seed, SyntheticConfig(), SMALL_SPLITS, split_seed=42)
     a, b, c = (_files(tmp_path / d) for d in "abc")
     assert len([p for p in a if p.endswith(".png")]) == 32  # 4 scenes x 8 samples
     assert a == b  # JSONL, every PNG and the split manifest
@@ -156,14 +155,16 @@ def test_constant_velocity_yaw_rate_on_hand_cases():
 
 def test_cli_writes_a_loadable_dataset(tmp_path, capsys):
     out = tmp_path / "synth"
-    summary = main(["--out", str(out), "--scenes", "6", "--seed", "1", "--eval-scenes", "2",
-                    "--calib-scenes", "1", "--calib-samples", "8", "--rl-prompts", "6"])
+    summary = main([f"data.root={out}", "data.num_scenes=6", "data.samples_per_scene=8", "trainer.seed=1",
+                    "data.eval_scenes=2", "data.calib_scenes=1", "data.calib_samples=8", "data.rl_prompts=6"])
     assert json.loads(capsys.readouterr().out)["samples"] == 48
     records = load_records(str(out / "records.jsonl"))
     assert len(records) == 48 and records[0].load_image().size == (112, 112)
     manifest = SplitManifest.load(str(out / "splits.json"))
     assert summary["splits"]["rounds"] == [3, 3]
     assert len(manifest.samples("evaluation")) == 16 and len(manifest.samples("sft_train")) == 24
+    with pytest.raises(ValueError, match="data.root: expected the directory to write the dataset to"):
+        main(["data.num_scenes=6"])
 
 
 def test_config_and_size_errors():

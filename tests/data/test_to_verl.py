@@ -22,8 +22,8 @@ def converted(tmp_path_factory):
     from recipe.fire_vla.data import synthetic
 
     tmp = tmp_path_factory.mktemp("to_verl")
-    synthetic.main(["--out", str(tmp / "data"), "--scenes", "6", "--samples-per-scene", "4", "--eval-scenes", "1",
-                    "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", "4"])
+    synthetic.main([f"data.root={tmp / 'data'}", "data.num_scenes=6", "data.samples_per_scene=4", "data.eval_scenes=1",
+                    "data.calib_scenes=1", "data.calib_samples=2", "data.rl_prompts=4", "trainer.seed=0"])
     out = subprocess.run([sys.executable, "-m", "recipe.fire_vla.data.to_verl", "--data", str(tmp / "data"),
                           "--out", str(tmp / "verl")], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -55,8 +55,8 @@ def _dataset(tmp: Path) -> list:
     from recipe.fire_vla.data.splits import SplitManifest, round_prompts
 
     data = tmp / "data"
-    synthetic.main(["--out", str(data), "--scenes", "6", "--samples-per-scene", "4", "--eval-scenes", "1",
-                    "--calib-scenes", "1", "--calib-samples", "2", "--rl-prompts", "2", "--num-rounds", "1"])
+    synthetic.main([f"data.root={data}", "data.num_scenes=6", "data.samples_per_scene=4", "data.eval_scenes=1",
+                    "data.calib_scenes=1", "data.calib_samples=2", "data.rl_prompts=2", "rounds=1", "trainer.seed=0"])
     to_verl.convert(data, tmp, round_index=1, val_samples=2)
     records = {s.sample_id: s for s in load_records(str(data / "records.jsonl"))}
     return [records[i] for i in round_prompts(SplitManifest.load(str(data / "splits.json")), 1, 1)]

@@ -132,7 +132,7 @@ def test_scenes_are_deterministic_and_consistent():
 
 def test_reaching_records_round_trip_with_their_schema(tmp_path):
     summary = RCH.write_dataset(str(tmp_path), 4, seed=0, cfg=RCH.ReachingConfig(3, 56), split_sizes={
-        "eval_scenes": 1, "calib_scenes": 1, "calib_samples": 2, "rl_prompts": 2, "num_rounds": 1})
+        "eval_scenes": 1, "calib_scenes": 1, "calib_samples": 2, "rl_prompts": 2, "num_rounds": 1}, split_seed=42)
     assert summary["samples"] == 12
     task = make_task(REACHING)
     records = load_records(str(tmp_path / "records.jsonl"), schema=task.schema)

@@ -9,10 +9,10 @@ loader are not imported here so that ``python -m recipe.fire_vla.data.synthetic`
 
 from .prompts import prompt_text, sft_target, student_context, teacher_context, text_corpus
 from .records import DRIVING_SCHEMA, DrivingSample, RecordError, RecordSchema, Sample, load_records, write_records
-from .splits import PAPER_SPLIT_SIZES, SplitError, SplitManifest, check_splits, make_splits, round_prompts
+from .splits import SplitError, SplitManifest, check_splits, make_splits, round_prompts
 
 __all__ = [
     "DRIVING_SCHEMA", "DrivingSample", "RecordError", "RecordSchema", "Sample", "load_records", "write_records",
-    "PAPER_SPLIT_SIZES", "SplitError", "SplitManifest", "check_splits", "make_splits", "round_prompts",
+    "SplitError", "SplitManifest", "check_splits", "make_splits", "round_prompts",
     "prompt_text", "sft_target", "student_context", "teacher_context", "text_corpus",
 ]

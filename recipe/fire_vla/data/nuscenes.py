@@ -20,17 +20,20 @@ A broken table raises one ValueError naming the table file, the row's token and 
 missing field, a wrong value, or a dangling token that names no row); a truncated table names its
 file. The CLI writes ``records.jsonl`` and ``splits.json`` atomically, after both are built.
 
-CLI: ``python -m recipe.fire_vla.data.nuscenes --dataroot D --version v1.0-trainval --out OUT``.
+CLI, on the job's grammar (the keys the job then trains with):
+``python -m recipe.fire_vla.data.nuscenes data.image_root=DATAROOT data.root=OUT [data.nuscenes.version=v1.0-mini]``;
+the split sizes are the config's (``data.rl_prompts``, ``data.calib_*``, ``rounds``, ``data.split_seed``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
+import sys
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from .records import NUM_WAYPOINTS, DrivingSample, write_records
 
@@ -233,35 +236,39 @@ def scene_lists(path: str | None = None) -> dict[str, list[str]]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from .splits import PAPER_SPLIT_SIZES, make_splits
+    """Convert ``data.image_root`` (the nuScenes dataroot) into ``data.root``, split by the config's
+    sizes (module doc): ``data=nuscenes`` composed with the command's ``key=value`` overrides."""
+    from ..config import as_config, compose_config
+    from ..validation import validate_config
+    from .splits import make_splits, split_sizes
 
-    parser = argparse.ArgumentParser(description="Convert nuScenes CAM_FRONT key frames to FIRE-VLA records.")
-    parser.add_argument("--dataroot", required=True)
-    parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--out", required=True, help="directory for records.jsonl and splits.json")
-    parser.add_argument("--scene-lists", default=None, help="JSON scene lists (default: nuscenes-devkit's)")
-    parser.add_argument("--eval-list", default="val", help="scene list used for evaluation")
-    parser.add_argument("--train-list", default="train", help="scene list for SFT / RL / calibration")
-    for key, value in PAPER_SPLIT_SIZES.items():
-        if key != "eval_scenes":
-            parser.add_argument("--" + key.replace("_", "-"), type=int, default=value)
-    args = parser.parse_args(argv)
-    records, report = load_nuscenes(args.dataroot, args.version)
-    lists = scene_lists(args.scene_lists)
-    for name in (args.eval_list, args.train_list):
+    composed = compose_config(["data=nuscenes", *(sys.argv[1:] if argv is None else argv)])
+    for key in ("root", "image_root"):
+        if OmegaConf.is_missing(composed.data, key) or not composed.data[key]:
+            raise ValueError(f"data.{key}: required (data.image_root=DATAROOT: the nuScenes download; "
+                             "data.root=OUT: where records.jsonl and splits.json go)")
+    validate_config(composed)
+    cfg = as_config(composed)
+    d, source = cfg.data, cfg.data.nuscenes
+    records, report = load_nuscenes(d.image_root, source.version)
+    lists = scene_lists(source.scene_lists or None)
+    for key, name in (("eval_list", source.eval_list), ("train_list", source.train_list)):
         if name not in lists:
-            raise ValueError(f"scene list {name!r} not found; available: {sorted(lists)}")
+            raise ValueError(f"data.nuscenes.{key}: scene list {name!r} not found; available: {sorted(lists)}")
+    sizes = {k: v for k, v in split_sizes(d, cfg.rounds).items() if k != "eval_scenes"}   # eval: the list
     # Splits first, then both files atomically: a failed conversion leaves no partial output.
-    manifest = make_splits(records, eval_scenes=lists[args.eval_list], train_scenes=lists[args.train_list],
-                           calib_scenes=args.calib_scenes, calib_samples=args.calib_samples,
-                           rl_prompts=args.rl_prompts, num_rounds=args.num_rounds, source_report=report)
-    write_records(records, os.path.join(args.out, "records.jsonl"), root=args.dataroot)
-    manifest.save(os.path.join(args.out, "splits.json"))
-    summary = {"records": os.path.join(args.out, "records.jsonl"), "image_root": os.path.abspath(args.dataroot),
+    manifest = make_splits(records, eval_scenes=lists[source.eval_list], train_scenes=lists[source.train_list],
+                           seed=d.split_seed, source_report=report, **sizes)
+    write_records(records, os.path.join(d.root, "records.jsonl"), root=d.image_root)
+    manifest.save(os.path.join(d.root, "splits.json"))
+    summary = {"records": os.path.join(d.root, "records.jsonl"), "image_root": os.path.abspath(d.image_root),
                **manifest.summary()}
     print(json.dumps(summary, indent=2))
     return summary
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ValueError as err:   # a bad key, value or table: one line, as the job's entry says it
+        raise SystemExit(f"error: {err}") from None

@@ -32,8 +32,6 @@ from ..config import DataConfig
 from ..files import atomic_write_text
 
 SPLIT_NAMES = ("sft_train", "rl_prompts", "calibration", "evaluation")
-PAPER_SPLIT_SIZES = {"eval_scenes": 150, "calib_scenes": 37, "calib_samples": 256, "rl_prompts": 1200,
-                     "num_rounds": 2}
 
 
 class SplitError(ValueError):
@@ -118,12 +116,14 @@ def _round_robin(by_scene: dict, scenes: Sequence[str], count: int, rng: np.rand
     return picked
 
 
-def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str] = 150, calib_scenes: int = 37,
-                calib_samples: int = 256, rl_prompts: int = 1200, num_rounds: int = 2,
-                train_scenes: Sequence[str] | None = None, rl_scenes: int | None = None, seed: int = 42,
+def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str], calib_scenes: int,
+                calib_samples: int, rl_prompts: int, num_rounds: int,
+                train_scenes: Sequence[str] | None = None, rl_scenes: int | None = None, seed: int,
                 source_report: dict | None = None) -> SplitManifest:
     """Build the four splits (module doc). ``records`` are samples (``.sample_id``, ``.scene_id``)
-    or ``(sample_id, scene_id)`` pairs. ``eval_scenes``: a count drawn from all scenes, or explicit
+    or ``(sample_id, scene_id)`` pairs. The sizes and the seed come from the run's ``data`` section
+    (:func:`split_sizes`, ``data.split_seed``: the one home of the paper's sizes is config.DataConfig).
+    ``eval_scenes``: a count drawn from all scenes, or explicit
     scene ids (nuScenes: the official val list). ``train_scenes``: restrict the non-evaluation
     splits to these scenes (nuScenes: the official train list); default: every other scene."""
     by_scene: dict[str, list[str]] = {}

@@ -9,21 +9,21 @@ before they show up in the motion, so the history alone cannot tell what comes n
 
 Scene ``i`` depends only on ``(seed, i)``: adding scenes never changes the earlier ones.
 
-CLI: ``python -m recipe.fire_vla.data.synthetic --out DIR --scenes 48 --seed 0`` writes
-``DIR/records.jsonl``, ``DIR/images/*.png`` and ``DIR/splits.json`` and prints a summary.
+CLI, on the job's grammar: ``python -m recipe.fire_vla.data.synthetic data.root=DIR data.num_scenes=48``
+writes ``DIR/records.jsonl``, ``DIR/images/*.png`` and ``DIR/splits.json`` (the dataset a job with
+the same keys generates) and prints a summary.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import DataConfig
 from .records import NUM_WAYPOINTS, WAYPOINT_DT, DrivingSample, write_records
 from .render import ROAD_STEP, Camera, RoadView, render_front_view
 
@@ -190,15 +190,16 @@ def generate_scenes(num_scenes: int, seed: int = 0, cfg: SyntheticConfig = Synth
     return [sample for i in range(num_scenes) for sample in scene_samples(i, seed, cfg)]
 
 
-def write_dataset(out_dir: str, num_scenes: int, seed: int = 0, cfg: SyntheticConfig = SyntheticConfig(),
-                  split_sizes: dict | None = None, split_seed: int = DataConfig.split_seed) -> dict:
-    """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary."""
+def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: SyntheticConfig, split_sizes: dict,
+                  split_seed: int) -> dict:
+    """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary.
+    ``split_sizes``: :func:`~recipe.fire_vla.data.splits.split_sizes` of the run's ``data`` section."""
     from .splits import make_splits  # local: splits is independent of the generator
 
     records = generate_scenes(num_scenes, seed, cfg)
     os.makedirs(out_dir, exist_ok=True)
     write_records(records, os.path.join(out_dir, "records.jsonl"), root=out_dir)
-    manifest = make_splits(records, seed=split_seed, **(split_sizes or DEMO_SPLIT_SIZES),
+    manifest = make_splits(records, seed=split_seed, **split_sizes,
                            source_report={"source": "synthetic", "seed": seed, "dropped_short_future": 0})
     manifest.save(os.path.join(out_dir, "splits.json"))
     events = [r.meta["event"] for r in records]
@@ -209,28 +210,30 @@ def write_dataset(out_dir: str, num_scenes: int, seed: int = 0, cfg: SyntheticCo
             "splits": manifest.summary()}
 
 
-# Same structure as the paper's splits at CPU-demo scale (see splits.py for the paper's sizes).
-DEMO_SPLIT_SIZES = {"eval_scenes": 8, "calib_scenes": 4, "calib_samples": 32, "rl_prompts": 48, "num_rounds": 2}
-
-
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description="Write a synthetic FIRE-VLA driving dataset.")
-    parser.add_argument("--out", required=True, help="output dataset directory")
-    parser.add_argument("--scenes", type=int, default=48)
-    parser.add_argument("--seed", type=int, default=0, help="generator seed (the split seed stays data.split_seed)")
-    parser.add_argument("--samples-per-scene", type=int, default=SyntheticConfig.samples_per_scene)
-    parser.add_argument("--image-size", type=int, default=SyntheticConfig.image_size)
-    for key, value in DEMO_SPLIT_SIZES.items():
-        parser.add_argument("--" + key.replace("_", "-"), type=int, default=value)
-    args = parser.parse_args(argv)
-    cfg = SyntheticConfig(samples_per_scene=args.samples_per_scene, image_size=args.image_size)
+    """``python -m recipe.fire_vla.data.synthetic data.root=OUT [key=value ...]``: the dataset that a job
+    with the same keys generates under its run dir (``task``'s scenes sized by ``data.*``, generated
+    from ``trainer.seed``, split by ``data.split_seed`` into ``rounds``), on the job's own grammar."""
+    from ..config import as_config, compose_config
+    from ..tasks import make_task
+    from ..validation import validate_config
+
+    overrides = sys.argv[1:] if argv is None else list(argv)
+    composed = compose_config(overrides)
+    validate_config(composed)
+    cfg = as_config(composed)
+    if not cfg.data.root:
+        raise ValueError("data.root: expected the directory to write the dataset to (records.jsonl, images/, "
+                         "splits.json)")
     started = time.perf_counter()
-    summary = write_dataset(args.out, args.scenes, args.seed, cfg,
-                            {key: getattr(args, key) for key in DEMO_SPLIT_SIZES})
+    summary = make_task(cfg.task).write_synthetic(cfg, cfg.data.root)
     summary["seconds"] = round(time.perf_counter() - started, 2)
     print(json.dumps(summary, indent=2))
     return summary
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ValueError as err:   # a bad key or value: one line, as the job's entry says it
+        raise SystemExit(f"error: {err}") from None

@@ -30,7 +30,7 @@ from fire_plugin.trajectory import format_answer, format_number, parse_waypoints
 
 from ..data.records import RecordSchema, Sample, write_records
 from ..data.splits import make_splits, split_sizes
-from ..config import DataConfig, JobConfig, TaskConfig
+from ..config import JobConfig, TaskConfig
 from . import TASKS, Task
 from .reaching_render import COLOURS, Block, render_table_view
 
@@ -151,17 +151,16 @@ def scene_samples(index: int, seed: int, cfg: ReachingConfig = ReachingConfig())
     return samples
 
 
-def write_dataset(out_dir: str, num_scenes: int, seed: int = 0, cfg: ReachingConfig = ReachingConfig(),
-                  split_sizes: dict | None = None, split_seed: int = DataConfig.split_seed) -> dict:
-    """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary."""
-    from ..data.synthetic import DEMO_SPLIT_SIZES
-
+def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: ReachingConfig, split_sizes: dict,
+                  split_seed: int) -> dict:
+    """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary.
+    ``split_sizes``: :func:`~recipe.fire_vla.data.splits.split_sizes` of the run's ``data`` section."""
     if num_scenes < 1:
         raise ValueError(f"reaching: num_scenes must be >= 1, got {num_scenes}")
     records = [s for i in range(num_scenes) for s in scene_samples(i, seed, cfg)]
     os.makedirs(out_dir, exist_ok=True)
     write_records(records, os.path.join(out_dir, "records.jsonl"), root=out_dir, schema=cfg.schema)
-    manifest = make_splits(records, seed=split_seed, **(split_sizes or DEMO_SPLIT_SIZES),
+    manifest = make_splits(records, seed=split_seed, **split_sizes,
                            source_report={"source": "synthetic-reaching", "seed": seed})
     manifest.save(os.path.join(out_dir, "splits.json"))
     phases = [r.meta["phase"] for r in records]
