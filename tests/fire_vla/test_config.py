@@ -71,9 +71,10 @@ def test_a_real_model_without_a_path_is_one_clear_error(tmp_path):
         prepare_base_model(cfg, RunLayout(str(tmp_path)), make_task(cfg.task), {})
 
 
-def test_the_verl_example_config_spells_out_the_schema_defaults_exactly():
-    """conf/verl/fire_vla.yaml writes the paper's values out for a verl reader; every one of them is
-    checked here against its single source (``fire_plugin.settings.PAPER`` and the recipe schema)."""
+def test_the_verl_config_takes_the_schema_values_from_the_generated_file():
+    """conf/verl/fire_schema.yaml is what ``python -m recipe.fire_vla.hosts.verl_conf`` writes from the
+    schema (rerun it after a default changes), fire_vla.yaml composes it and repeats none of its keys,
+    and the values are the schema's single sources (``fire_plugin.settings.PAPER``, the recipe schema)."""
     from dataclasses import fields
     from pathlib import Path
 
@@ -81,35 +82,25 @@ def test_the_verl_example_config_spells_out_the_schema_defaults_exactly():
 
     from fire_plugin.settings import PAPER, FireSettings
     from recipe.fire_vla.config import FireVLAConfig
+    from recipe.fire_vla.hosts import verl_conf
 
-    verl = OmegaConf.load(Path(__file__).resolve().parents[2] / "conf/verl/fire_vla.yaml")
-    fire = verl.algorithm.fire
+    assert verl_conf.PATH.read_text() == verl_conf.render(), "run: python -m recipe.fire_vla.hosts.verl_conf"
+    generated = OmegaConf.load(verl_conf.PATH)
     for f in fields(FireSettings):
         if f.name != "top_k":          # verl's own key: distillation.distillation_loss.topk
-            assert fire[f.name] == getattr(PAPER, f.name), f.name
+            assert generated.algorithm.fire[f.name] == getattr(PAPER, f.name), f.name
     s = FireVLAConfig()
-    actor, rollout = verl.actor_rollout_ref.actor, verl.actor_rollout_ref.rollout
-    same = {
-        "distillation.distillation_loss.topk": (verl.distillation.distillation_loss.topk, PAPER.top_k),
-        "data.train_batch_size": (verl.data.train_batch_size, s.trainer.prompts_per_update),
-        "data.max_prompt_length": (verl.data.max_prompt_length, s.data.max_prompt_tokens),
-        "data.max_response_length": (verl.data.max_response_length, s.rollout.max_response_tokens),
-        "rollout.response_length": (rollout.response_length, s.rollout.max_response_tokens),
-        "rollout.prompt_length": (rollout.prompt_length, s.data.max_prompt_tokens),
-        "rollout.n": (rollout.n, s.algorithm.group_size),
-        "rollout.temperature": (rollout.temperature, s.rollout.temperature),
-        "rollout.top_p": (rollout.top_p, s.rollout.top_p),
-        "rollout.val_kwargs.temperature": (rollout.val_kwargs.temperature, s.rollout.eval_single_temperature),
-        "actor.clip_ratio": (actor.clip_ratio, s.algorithm.clip_ratio),
-        "actor.grad_clip": (actor.grad_clip, s.optim.grad_clip),
-        "actor.optim.clip_grad": (actor.optim.clip_grad, s.optim.grad_clip),
-        "actor.optim.lr": (actor.optim.lr, s.optim.lr),
-        "actor.optim.weight_decay": (actor.optim.weight_decay, s.optim.weight_decay),
-        "actor.optim.lr_warmup_steps_ratio": (actor.optim.lr_warmup_steps_ratio, s.optim.warmup_ratio),
-        "trainer.total_training_steps": (verl.trainer.total_training_steps,
-                                         s.data.rl_prompts // s.rounds // s.trainer.prompts_per_update),
-    }
-    assert {key: pair[0] for key, pair in same.items()} == {key: pair[1] for key, pair in same.items()}
+    assert generated.distillation.distillation_loss.topk == PAPER.top_k
+    assert generated.actor_rollout_ref.actor.optim.lr == s.optim.lr and generated.trainer.total_training_steps == 75
+    main = OmegaConf.load(Path(__file__).resolve().parents[2] / "conf/verl/fire_vla.yaml")
+    assert list(main.defaults) == ["ppo_trainer", "fire_schema", "_self_"]
+
+    def leaves(cfg, prefix=""):
+        for key, value in cfg.items():
+            yield from leaves(value, f"{prefix}{key}.") if isinstance(value, dict) else [prefix + key]
+
+    mine = set(leaves(OmegaConf.to_container(main)))
+    assert not mine & set(leaves(OmegaConf.to_container(generated)))   # one home per value
 
 
 def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_path):
