@@ -74,7 +74,8 @@ def bench_config(args, overrides, algorithm: str):
 
 
 def grpo_job(cfg):
-    from recipe.fire_vla.pipeline import RunLayout, rl_job
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import rl_job
     from recipe.fire_vla.tasks import make_task
 
     return rl_job(cfg, RunLayout(cfg.run_dir), make_task(cfg.task))
@@ -242,7 +243,8 @@ def span(values) -> str:
 
 def prepare_start(cfg) -> str:
     """Build (once per run dir) what both arms start from; returns a line saying what it is."""
-    from recipe.fire_vla.pipeline import RunLayout, prepare_data, run_sft_stage
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import prepare_data, run_sft_stage
     from recipe.fire_vla.tasks import make_task
 
     layout, task = RunLayout(cfg.run_dir), make_task(cfg.task)

@@ -71,6 +71,15 @@ def config(overrides=()):
     return as_config(compose_config(overrides))
 
 
+def run_view(run_dir, *overrides):
+    """The read stages' view of ``run_dir`` (``RunView``): its saved config with ``overrides`` on
+    top, as ``python -m recipe.fire_vla stage=eval|calibrate|report`` builds it."""
+    from recipe.fire_vla.config import stage_config
+    from recipe.fire_vla.evaluation.view import RunView
+
+    return RunView.of(stage_config([f"run_dir={run_dir}", *overrides])[0])
+
+
 def build_tiny(out_dir, samples) -> str:
     from recipe.fire_vla.engine.tiny_model import build_tiny_model
 

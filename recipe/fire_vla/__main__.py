@@ -44,7 +44,8 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 def train(c: JobConfig) -> dict:
     from .engine.trainer import Trainer, num_updates
     from .files import job_lock
-    from .pipeline import RunLayout, prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
+    from .layout import RunLayout
+    from .pipeline import prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
     from .tasks import make_task
 
     layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch

@@ -20,6 +20,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from fire_plugin.settings import PAPER, ROUTES
 
+from .layout import RunLayout
+
 
 def knob(default, low=None, high=None, *, open_low: bool = False, open_high: bool = False):
     """A numeric field with its allowed range: ``[low, high]`` (``None``: unbounded; ``open_*``
@@ -331,8 +333,8 @@ def run_config(run_dir) -> dict:
     """The resolved config a run's jobs were launched with (``{}`` when none is there): the SFT
     stage's, else the GRPO job's, else round 1's (a run started from ``init_checkpoint`` has no
     SFT stage). Evaluation, calibration and the report read the task and dataset from it."""
-    for job in ("sft", "grpo", "fire/round1"):
-        path = Path(run_dir) / job / "config.json"
+    for job in RunLayout(run_dir).config_jobs:
+        path = job / "config.json"
         if path.exists():
             return json.loads(path.read_text())
     return {}

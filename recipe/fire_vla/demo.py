@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 
 from .config import compose_config
+from .evaluation.records import sidecar
+from .layout import RunLayout
 from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
@@ -36,7 +38,7 @@ def answer_budget_problem(cfg) -> str | None:
     from .config import as_config
     from .engine.model import load_tokenizer
     from .engine.sequences import response_budget
-    from .pipeline import RunLayout, prepare_base_model, prepare_data
+    from .pipeline import prepare_base_model, prepare_data
     from .tasks import make_task
 
     c = as_config(cfg)
@@ -62,20 +64,20 @@ def run_demo(overrides: list[str]) -> Path:
     problem = answer_budget_problem(cfg)
     if problem:
         raise SystemExit(f"demo: {problem}")
-    run = Path(cfg.run_dir)
+    layout = RunLayout(cfg.run_dir)
     _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
     _stage("standard GRPO baseline", ["recipe.fire_vla", "algorithm=grpo", *overrides])
     _stage(f"FIRE-VLA, {cfg.rounds} self-evolution rounds", ["recipe.fire_vla.rounds", *overrides])
     evals = [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]
     for name, split in evals:
-        if not (run / "eval" / name / f"{split}.summary.json").exists():
+        if not sidecar(layout.eval_records(name, split), "summary").exists():
             _stage(f"evaluate {name} on {split}",
                    ["recipe.fire_vla", "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides])
-        if split == "calibration" and not (run / "eval" / "detector.json").exists():
+        if split == "calibration" and not layout.detector.exists():
             _stage("calibrate the frozen detector on SFT G=4 records",
                    ["recipe.fire_vla", "stage=calibrate", *overrides])
     _stage("report", ["recipe.fire_vla", "stage=report", *overrides])
-    report = run / "report" / "report.md"
+    report = layout.report / "report.md"
     print(f"\nreport: {report} (and report.html)")
     return report
 

@@ -1,14 +1,4 @@
-"""Run-directory conventions and the stages that feed the trainer: data, base model, SFT, jobs.
-
-Everything a run writes lives under ``run_dir``::
-
-    data/                 dataset (records.jsonl, images/) + splits.json  (synthetic: generated)
-    base_model/           tiny random Qwen2.5-VL (model.name=tiny) built offline
-    sft/model/            the common initial checkpoint (merged HF dir)
-    grpo/                 the GRPO baseline job (checkpoints/, model/, metrics.jsonl, done.json)
-    fire/round1/, ...     FIRE-VLA rounds; round k starts from fire/round{k-1}/model
-    eval/, report/        evaluation records and the report
-"""
+"""The stages that feed the trainer: data, base model, SFT, jobs (the run layout: layout.py)."""
 
 from __future__ import annotations
 
@@ -18,33 +8,10 @@ from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
 from .files import job_lock, read_json
+from .layout import RunLayout
 from .tasks import Task
 from .engine.schedule import derive_seed
 from .engine.trainer import Job
-
-
-class RunLayout:
-    def __init__(self, run_dir: str | Path):
-        self.root = Path(run_dir)
-
-    data = property(lambda self: self.root / "data")
-    base_model = property(lambda self: self.root / "base_model")
-    sft = property(lambda self: self.root / "sft")
-    grpo = property(lambda self: self.root / "grpo")
-    eval = property(lambda self: self.root / "eval")
-    report = property(lambda self: self.root / "report")
-
-    def fire_round(self, k: int) -> Path:
-        return self.root / "fire" / f"round{k}"
-
-    def merged(self, job_dir: Path) -> Path:
-        return job_dir / "model"
-
-    def job(self, cfg: JobConfig) -> Path:
-        """The directory the job of ``cfg`` writes: sft/, grpo/ or fire/round{k}/."""
-        if cfg.stage == "sft":
-            return self.sft
-        return self.grpo if cfg.algorithm.name == "grpo" else self.fire_round(cfg.round or 1)
 
 
 def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
@@ -55,7 +22,7 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
     (``data.root``) with images under the nuScenes dataroot (``data.image_root``).
     """
     d = cfg.data
-    root = Path(d.root) if d.root else layout.data
+    root, image_root = layout.dataset(d)
     if not (root / "records.jsonl").exists():
         if d.name != "synthetic":
             raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
@@ -66,7 +33,7 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
                 summary = task.write_synthetic(cfg, str(root))
                 print(f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} "
                       f"scenes -> {root}")
-    records = load_records(str(root / "records.jsonl"), d.image_root or str(root), schema=task.schema)
+    records = load_records(str(root / "records.jsonl"), image_root, schema=task.schema)
     manifest = SplitManifest.load(str(root / "splits.json"))
     return {r.sample_id: r for r in records}, manifest
 

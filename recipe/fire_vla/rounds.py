@@ -17,7 +17,7 @@ import sys
 from .config import compose_config
 from .engine import weights
 from .files import atomic_write_json, read_json
-from .pipeline import RunLayout
+from .layout import RunLayout
 from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
@@ -58,7 +58,7 @@ def run_rounds(overrides: list[str]) -> dict:
         if code:
             raise SystemExit(f"round {k}: its job exited with status {code}")
     provenance = round_provenance(layout, cfg.rounds)
-    atomic_write_json(layout.root / "fire" / "rounds.json", provenance)
+    atomic_write_json(layout.rounds_file, provenance)
     return provenance
 
 

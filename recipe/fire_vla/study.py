@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import compose_config
+from .evaluation.records import sidecar
 from .files import atomic_write_json, atomic_write_text
+from .layout import RunLayout
 from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
@@ -150,8 +152,8 @@ def run_study(overrides: list[str]) -> dict:
                 _stage(f"{arm}, seed {seed}", "recipe.fire_vla", args)
             else:
                 _stage(f"{arm}, seed {seed}: {cfg.rounds} rounds", "recipe.fire_vla.rounds", args)
-            records = run / "eval" / name / "evaluation.jsonl"
-            if not (run / "eval" / name / "evaluation.summary.json").exists():
+            records = RunLayout(run).eval_records(name, "evaluation")
+            if not sidecar(records, "summary").exists():
                 _stage(f"evaluate {arm}, seed {seed}", "recipe.fire_vla",
                        ["stage=eval", f"eval.name={name}", "eval.split=evaluation", *args])
             rows = [json.loads(line) for line in records.read_text().splitlines() if line.strip()]

@@ -163,7 +163,8 @@ def test_ablations_that_change_nothing_are_refused(overrides, message):
 
 
 def test_teacher_promotion_off_keeps_round_one_teacher(tmp_path, monkeypatch):
-    from recipe.fire_vla.pipeline import RunLayout, rl_job
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import rl_job
 
     cfg = lambda *o: as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "+round=2", *o]))
     layout = RunLayout(tmp_path)

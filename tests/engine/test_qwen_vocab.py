@@ -25,7 +25,7 @@ from recipe.fire_vla.engine.sequences import (Sampling, generate, response_budge
                                        teacher_forced_batch, token_logprobs, vision_token_ids)
 from recipe.fire_vla.engine.sft import target_ids
 
-from engine_utils import config
+from engine_utils import config, run_view
 from qwen_vocab import IDS, VOCAB_ROWS
 
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}   # a 56 x 56 image -> 4 image tokens
@@ -260,9 +260,10 @@ def test_evaluation_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
     from recipe.fire_vla.evaluation.evaluate import evaluate_checkpoint, read_jsonl, sidecar
 
     out = tmp_path / "evaluation.jsonl"
+    view = run_view(tmp_path, "rollout.eval_group_size=2", "rollout.max_response_tokens=6", "eval.batch_size=2",
+                    *(f"model.{k}={v}" for k, v in PIXELS.items()))
     with pytest.warns(RuntimeWarning, match="max_response_tokens=6 cannot hold a valid answer"):
-        summary = evaluate_checkpoint(qwen_vocab_dir, samples[:2], out, group_size=2, max_new_tokens=6, batch_size=2,
-                                      **PIXELS)
+        summary = evaluate_checkpoint(view, qwen_vocab_dir, samples[:2], out, pixels=view.config.model)
     assert summary["samples"] == 2 and summary["group"]["candidates"] == 4
     rows = read_jsonl(out)
     assert all(c["num_tokens"] <= 6 and c["reward"] == 0.0 for r in rows for c in [r["single"], *r["group"]])

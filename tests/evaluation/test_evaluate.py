@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from fire_plugin.reward import compute_score
 from fire_plugin.router import FrozenDetector
 from recipe.fire_vla.__main__ import run_command
 from recipe.fire_vla.evaluation import calibrate as C
@@ -15,6 +16,9 @@ from recipe.fire_vla.data.records import write_records
 from recipe.fire_vla.data.splits import SplitManifest
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes, scene_samples
 from recipe.fire_vla.engine.tiny_model import build_tiny_model
+from recipe.fire_vla.layout import RunLayout
+
+from engine_utils import run_view
 
 GT = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]])
 CANDIDATE_KEYS = {"text", "finished", "num_tokens", "waypoints", "valid", "reward", "l2", "avg_l2"}
@@ -28,29 +32,30 @@ def tiny(tmp_path_factory):
     return path, samples
 
 
-def _run(tiny, out, samples=None, **kw):
+def _run(tiny, out, samples=None, *overrides):
+    """One evaluation of the tiny model, sampled as a run with ``overrides`` on the demo's defaults."""
     path, all_samples = tiny
-    kw = {"max_new_tokens": 6, "batch_size": 4, "seed": 0, **kw}
-    return E.evaluate_checkpoint(path, all_samples if samples is None else samples, out, **kw)
+    view = run_view(out.parent, "rollout.max_response_tokens=6", "eval.batch_size=4", "eval.seed=0", *overrides)
+    return E.evaluate_checkpoint(view, path, all_samples if samples is None else samples, out)
 
 
 # --- scoring one response (hand-computed) ---------------------------------------------------
 
 def test_score_candidate_valid_invalid_truncated():
     text = "ok <answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 3)</answer>"
-    c = E.score_candidate(text, GT, np.zeros((6, 2)), finished=True, num_tokens=7)
+    c = E.score_candidate(text, GT, np.zeros((6, 2)), compute_score, finished=True, num_tokens=7)
     assert set(c) == CANDIDATE_KEYS and c["valid"] and c["num_tokens"] == 7
     assert c["l2"] == [0, 0, 0, 0, 0, 3.0]
     assert c["avg_l2"] == pytest.approx(0.5)            # 3 / 6
     assert c["reward"] == pytest.approx(0.4)            # 1 / (1 + 9/6)
     for bad in ("<answer>(1, 0), (2, 0)</answer>",        # 2 pairs, not 6
                 "<answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0)"):  # truncated: no closing tag
-        c = E.score_candidate(bad, GT, np.zeros((6, 2)), finished=False)
+        c = E.score_candidate(bad, GT, np.zeros((6, 2)), compute_score, finished=False)
         # kept: reward 0, no waypoints, L2 from the all-zero fallback = |gt_t| = 1..6, mean 3.5
         assert not c["valid"] and c["waypoints"] is None and c["reward"] == 0.0
         assert c["l2"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and c["avg_l2"] == pytest.approx(3.5)
     # an explicit fallback trajectory (all at x=1): errors 0..5, mean 2.5
-    c = E.score_candidate("no answer", GT, np.tile([1.0, 0.0], (6, 1)))
+    c = E.score_candidate("no answer", GT, np.tile([1.0, 0.0], (6, 1)), compute_score)
     assert c["avg_l2"] == pytest.approx(2.5)
 
 
@@ -58,7 +63,7 @@ def test_score_candidate_valid_invalid_truncated():
 def test_score_candidate_absurd_answer_is_invalid(value):
     # finite literals whose error overflows (or is absurd): invalid, reward 0, fallback L2
     text = "<answer>" + ", ".join([f"({value})"] * 6) + "</answer>"
-    c = E.score_candidate(text, GT, np.zeros((6, 2)))
+    c = E.score_candidate(text, GT, np.zeros((6, 2)), compute_score)
     assert not c["valid"] and c["waypoints"] is None and c["reward"] == 0.0
     assert c["l2"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] and c["avg_l2"] == pytest.approx(3.5)
     assert E.summarize([{"single": c, "group": [c, c]}])["group"]["invalid"] == 2
@@ -76,7 +81,7 @@ def test_derive_seed_depends_on_seed_batch_mode_only():
 
 def test_jsonl_schema_fallback_and_determinism(tiny, tmp_path):
     _, samples = tiny
-    summary = _run(tiny, tmp_path / "a" / "evaluation.jsonl", split="evaluation")
+    summary = _run(tiny, tmp_path / "a" / "evaluation.jsonl")
     rows = E.read_jsonl(tmp_path / "a" / "evaluation.jsonl")
     assert [r["sample_id"] for r in rows] == [s.sample_id for s in samples]   # same ordered samples
     assert [r["index"] for r in rows] == list(range(6))
@@ -102,10 +107,10 @@ def test_jsonl_schema_fallback_and_determinism(tiny, tmp_path):
     assert settings["fallback"] == "zeros" and settings["batch_size"] == 4
     assert (tmp_path / "a" / "evaluation.summary.json").exists()
     # the same checkpoint, samples and seed give byte-identical records; another seed does not
-    _run(tiny, tmp_path / "b" / "evaluation.jsonl", split="evaluation")
+    _run(tiny, tmp_path / "b" / "evaluation.jsonl")
     first = (tmp_path / "a" / "evaluation.jsonl").read_bytes()
     assert (tmp_path / "b" / "evaluation.jsonl").read_bytes() == first
-    _run(tiny, tmp_path / "c" / "evaluation.jsonl", samples[:4], split="evaluation", seed=1)
+    _run(tiny, tmp_path / "c" / "evaluation.jsonl", samples[:4], "eval.seed=1")
     texts = lambda rows: [[c["text"] for c in [r["single"], *r["group"]]] for r in rows]  # noqa: E731
     assert texts(E.read_jsonl(tmp_path / "c" / "evaluation.jsonl")) != texts(rows[:4])
     # resume: an interrupted run kept batch 0 (4 samples) and half a line; rerun finishes identically
@@ -113,16 +118,14 @@ def test_jsonl_schema_fallback_and_determinism(tiny, tmp_path):
     lines = first.decode().splitlines(keepends=True)
     (tmp_path / "b" / "evaluation.jsonl.partial").write_text("".join(lines[:4]) + lines[4][:30])
     out.unlink()
-    summary = _run(tiny, out, split="evaluation")
+    summary = _run(tiny, out)
     assert summary["resumed_samples"] == 4 and out.read_bytes() == first
     assert not (tmp_path / "b" / "evaluation.jsonl.partial").exists()
 
 
 def test_evaluate_bad_input(tiny, tmp_path):
     with pytest.raises(ValueError, match="no samples"):
-        E.evaluate_checkpoint(tiny[0], [], tmp_path / "x.jsonl", max_new_tokens=4)
-    with pytest.raises(ValueError, match="fallback"):
-        E.evaluate_checkpoint(tiny[0], tiny[1], tmp_path / "x.jsonl", max_new_tokens=4, fallback="last")
+        E.evaluate_checkpoint(run_view(tmp_path), tiny[0], [], tmp_path / "x.jsonl")
 
 
 def test_a_second_evaluation_of_one_file_fails_at_once(tiny, tmp_path):
@@ -132,9 +135,9 @@ def test_a_second_evaluation_of_one_file_fails_at_once(tiny, tmp_path):
     out = tmp_path / "eval" / "sft" / "evaluation.jsonl"
     with job_lock(out, "evaluation of another checkpoint"):
         with pytest.raises(JobLockedError, match=r"evaluation.jsonl: another evaluation of .* is running on it"):
-            E.evaluate_checkpoint(tiny[0], tiny[1], out, max_new_tokens=4)
+            _run(tiny, out)
     assert not out.exists() and not out.with_name("evaluation.jsonl.partial").exists()
-    E.evaluate_checkpoint(tiny[0], tiny[1][:2], out, max_new_tokens=4, group_size=2)   # free again
+    _run(tiny, out, tiny[1][:2], "rollout.eval_group_size=2")   # free again
     assert len(E.read_jsonl(out)) == 2
 
 
@@ -170,8 +173,8 @@ def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
     # --model omitted: the run layout decides; fire = the last round (round10 after round2)
     for k in (1, 2, 10):
         (run / "fire" / f"round{k}" / "model").mkdir(parents=True)
-    assert E.default_model(run, "fire") == run / "fire" / "round10" / "model"
-    assert E.default_model(run, "grpo") == run / "grpo" / "model"
+    assert RunLayout(run).method_model("fire") == run / "fire" / "round10" / "model"
+    assert RunLayout(run).method_model("grpo") == run / "grpo" / "model"
 
 
 def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):
@@ -184,9 +187,9 @@ def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):
     (run / "sft").mkdir(parents=True)
     (run / "sft" / "config.json").write_text(json.dumps(
         {"data": {"name": "nuscenes", "root": str(dataset), "image_root": str(dataroot)}}))
-    assert E.run_dataset(run) == (dataset, str(dataroot))
-    assert E.run_dataset(run, data_dir=tmp_path / "d", image_root="/i") == (tmp_path / "d", "/i")
-    assert E.run_dataset(tmp_path / "plain") == (tmp_path / "plain" / "data", str(tmp_path / "plain" / "data"))
+    assert run_view(run).dataset() == (dataset, str(dataroot))
+    assert run_view(run, f"data.root={tmp_path / 'd'}", "data.image_root=/i").dataset() == (tmp_path / "d", "/i")
+    assert run_view(tmp_path / "plain").dataset() == (tmp_path / "plain" / "data", str(tmp_path / "plain" / "data"))
     run_command(["stage=eval", f"run_dir={run}", "eval.name=sft", f"eval.model={path}", "eval.split=calibration",
                  "eval.batch_size=3", "rollout.max_response_tokens=3"])
     rows = E.read_jsonl(run / "eval" / "sft" / "calibration.jsonl")

@@ -21,6 +21,8 @@ from recipe.fire_vla.evaluation.calibrate import CalibrationOverlapError
 from recipe.fire_vla.data.records import DrivingSample, write_records
 from recipe.fire_vla.evaluation.qualitative import QualitativeCriteria
 
+from engine_utils import run_view
+
 GT = np.stack([2.0 * np.arange(1, 7), np.zeros(6)], axis=-1)
 IDS = [f"s{i:02d}" for i in range(12)]
 SCENES = [c for c in "ABCD" for _ in range(3)]
@@ -73,7 +75,7 @@ def run(tmp_path_factory):
     samples = [DrivingSample(sid, scene, Image.new("RGB", (56, 56), (20 * i, 90, 160)), history, GT)
                for i, (sid, scene) in enumerate(zip(IDS, SCENES))]
     write_records(samples, str(root / "data" / "records.jsonl"))
-    result = R.write_report(root, n_boot=200, seed=0)
+    result = R.write_report(run_view(root, "eval.n_boot=200", "eval.seed=0"))
     return root, result
 
 
@@ -150,7 +152,8 @@ def test_absurd_answers_count_as_invalid_and_the_report_completes(run, tmp_path)
                            "avg_l2": inf}
     paths["fire"] = tmp_path / "fire.jsonl"
     paths["fire"].write_text("".join(json.dumps(r) + "\n" for r in rows))
-    result = R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "out", n_boot=10)
+    result = R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
+                            out_dir=tmp_path / "out")
     md = result["markdown"].read_text()
     # FIRE single: 11 answers 0.4 m off + s05 invalid (fallback errors 2, 4, ..., 12):
     #   reward 11 / 1.16 / 12 = 0.7902; L2@1s (4.4 + 4) / 12 = 0.7000; L2@2s 12.4 / 12 = 1.0333;
@@ -171,7 +174,7 @@ def test_qualitative_protocol_picks_and_distinct_scenes(run):
 
 def test_missing_category_is_reported_without_panel(run, tmp_path):
     root, _ = run
-    result = R.write_report(root, out_dir=tmp_path / "rep", n_boot=50,
+    result = R.write_report(run_view(root, "eval.n_boot=50"), out_dir=tmp_path / "rep",
                             criteria=QualitativeCriteria(std_min=100.0))
     md = result["markdown"].read_text()
     assert "(c) Non-catastrophic stochastic instability" in md
@@ -201,7 +204,7 @@ def test_front_images_come_from_the_runs_dataset(run, tmp_path, monkeypatch):
         return False
 
     monkeypatch.setattr(R, "bev_figure", spy)
-    R.write_report(other, n_boot=10)
+    R.write_report(run_view(other, "eval.n_boot=10"))
     assert sorted(seen) == IDS and all(Path(seen[i]).parent == dataroot / "images" for i in IDS)
     # checkpoints trained elsewhere: no run config, the dataset named on the command line
     (other / "sft" / "config.json").unlink()
@@ -215,13 +218,13 @@ def test_report_refuses_misaligned_or_overlapping_inputs(run, tmp_path):
     root, _ = run
     shuffled = _write_method(tmp_path / "fire.jsonl", "fire", order=[1, 0, *range(2, 12)])
     with pytest.raises(ValueError, match="same ordered samples"):
-        R.write_report(root, fire=shuffled, out_dir=tmp_path / "x", n_boot=10)
+        R.write_report(run_view(root, "eval.n_boot=10"), fire=shuffled, out_dir=tmp_path / "x")
     bad = tmp_path / "detector.json"
     bad.write_text(json.dumps({**DETECTOR.to_dict(), "calibration_scenes": ["B"]}))
     with pytest.raises(CalibrationOverlapError, match="'B'"):
-        R.write_report(root, detector=bad, out_dir=tmp_path / "x", n_boot=10)
+        R.write_report(run_view(root, "eval.n_boot=10"), detector=bad, out_dir=tmp_path / "x")
     with pytest.raises(FileNotFoundError, match="calibrate"):
-        R.write_report(root, detector=tmp_path / "none.json", out_dir=tmp_path / "x", n_boot=10)
+        R.write_report(run_view(root, "eval.n_boot=10"), detector=tmp_path / "none.json", out_dir=tmp_path / "x")
 
 
 def test_sampling_settings_must_match(run, tmp_path):
@@ -234,12 +237,14 @@ def test_sampling_settings_must_match(run, tmp_path):
     for key in ("sft", "grpo", "fire"):
         paths[key] = _write_method(tmp_path / key / "evaluation.jsonl", key)
         (tmp_path / key / "evaluation.config.json").write_text(json.dumps({"settings": settings}))
-    result = R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "ok", n_boot=10)
+    result = R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
+                            out_dir=tmp_path / "ok")
     assert "G=4 at temperature 0.8" in result["markdown"].read_text()
     hotter = {**settings, "group": {**settings["group"], "temperature": 1.0}}
     (tmp_path / "fire" / "evaluation.config.json").write_text(json.dumps({"settings": hotter}))
     with pytest.raises(ValueError, match="different settings \\(group\\)"):
-        R.write_report(**paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "bad", n_boot=10)
+        R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
+                       out_dir=tmp_path / "bad")
 
 
 def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):

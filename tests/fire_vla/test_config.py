@@ -63,7 +63,8 @@ def test_a_real_model_without_a_path_is_one_clear_error(tmp_path):
     # an empty model.path (`model=qwen2_5_vl_3b model.path=`) used to fail formatting its message:
     # TypeError: 'ModelConfig' object is not subscriptable
     from recipe.fire_vla.config import as_config
-    from recipe.fire_vla.pipeline import RunLayout, prepare_base_model
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import prepare_base_model
     from recipe.fire_vla.tasks import make_task
 
     cfg = as_config(compose_config(["model=qwen2_5_vl_3b", "model.path="]))

@@ -135,7 +135,8 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
 
 def _job(overrides):
     from recipe.fire_vla.config import as_config, compose_config
-    from recipe.fire_vla.pipeline import RunLayout, rl_job
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import rl_job
     from recipe.fire_vla.tasks import make_task
 
     cfg = as_config(compose_config(overrides))

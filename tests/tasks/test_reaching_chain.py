@@ -18,6 +18,8 @@ from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.evaluation import report as R
 from recipe.fire_vla.tasks.reaching import reaching_score
 
+from engine_utils import run_view
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -66,9 +68,9 @@ def test_evaluation_scores_with_the_reaching_reward(run):
 def test_report_uses_the_task_horizons_and_scale(run, tmp_path):
     # a smoke model answers nothing valid, so no detector can be calibrated: pass one; the
     # baseline column reuses the SFT records (the chain ran no GRPO job)
-    result = R.write_report(run, grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
-                            detector=FrozenDetector(0.5, 0.05, 0.5), n_boot=20,
-                            names=("Common SFT", "SFT again", "FIRE-VLA"))
+    result = R.write_report(run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
+                            grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
+                            detector=FrozenDetector(0.5, 0.05, 0.5))
     md = result["markdown"].read_text()
     assert "| Method | Reward | L2@0.5s | L2@1s | L2@2s | Avg. L2 | Invalid |" in md
     assert "| Any >0.1m rate |" in md and "end-effector waypoint" in md and "reaching_3d" in md
@@ -81,9 +83,9 @@ def test_report_draws_the_training_curves_from_the_metrics_files(run, tmp_path):
     """Issue 23: the report's training curves are each job's metrics.jsonl, update by update."""
     from recipe.fire_vla.evaluation.curves import KEYS
 
-    result = R.write_report(run, grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
-                            detector=FrozenDetector(0.5, 0.05, 0.5), n_boot=20,
-                            names=("Common SFT", "SFT again", "FIRE-VLA"))
+    result = R.write_report(run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
+                            grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
+                            detector=FrozenDetector(0.5, 0.05, 0.5))
     written = {p.name: p for p in result["figures"]}
     assert {"training_reward.png", "training_psd.png"} <= set(written)
     assert all(written[name].stat().st_size > 0 for name in ("training_reward.png", "training_psd.png"))

@@ -92,10 +92,10 @@ def test_reaching_reward_hand_computed_and_registered():
 
 def test_score_candidate_uses_the_given_reward():
     gt = np.tile([0.10, 0.20, 0.05], (8, 1))
-    c = E.score_candidate(_answer(gt + [0.03, 0.04, 0.0]), gt, np.zeros((8, 3)), score_fn=RCH.reaching_score)
+    c = E.score_candidate(_answer(gt + [0.03, 0.04, 0.0]), gt, np.zeros((8, 3)), RCH.reaching_score)
     assert c["valid"] and c["reward"] == pytest.approx(0.5) and c["avg_l2"] == pytest.approx(0.05)
     # invalid: reward 0, L2 from the all-zero fallback = |gt_t| = sqrt(0.01 + 0.04 + 0.0025)
-    c = E.score_candidate(_answer(gt[:, :2]), gt, np.zeros((8, 3)), score_fn=RCH.reaching_score)
+    c = E.score_candidate(_answer(gt[:, :2]), gt, np.zeros((8, 3)), RCH.reaching_score)
     assert not c["valid"] and c["reward"] == 0.0 and c["avg_l2"] == pytest.approx(0.0525 ** 0.5)
 
 

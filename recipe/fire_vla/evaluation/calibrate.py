@@ -24,8 +24,8 @@ from fire_plugin.settings import PAPER
 from ..config import JobConfig
 from ..data.splits import SplitManifest
 from ..files import atomic_write_json
-from .evaluate import dataset_of
 from .records import load_eval_records
+from .view import RunView
 
 
 class CalibrationOverlapError(ValueError):
@@ -110,9 +110,9 @@ def run_calibrate(cfg: JobConfig) -> dict:
     """``stage=calibrate``: freeze ``RUN/eval/detector.json`` from the SFT G=4 records on the
     calibration split (``RUN/eval/sft/calibration.jsonl``) with the run's ``algorithm.route_quantile``
     and ``route_min_valid``; ``cfg`` comes from :func:`config.stage_config`."""
-    run = Path(cfg.run_dir)
-    result = calibrate_detector(run / "eval" / "sft" / "calibration.jsonl", dataset_of(cfg)[0] / "splits.json",
-                                run / "eval" / "detector.json", quantile=cfg.algorithm.route_quantile,
+    view = RunView.of(cfg)
+    result = calibrate_detector(view.layout.eval_records("sft", "calibration"), view.dataset()[0] / "splits.json",
+                                view.layout.detector, quantile=cfg.algorithm.route_quantile,
                                 min_valid=cfg.algorithm.route_min_valid)
     print(json.dumps({k: v for k, v in result.items() if k != "calibration_scenes"}, indent=1))
     return result

@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from ..files import atomic_savefig, read_jsonl
+from ..layout import RunLayout
 
 #: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
 KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss", "teacher_nll_privileged",
@@ -30,7 +31,7 @@ def training_series(run_dir) -> dict[str, dict[str, list]]:
     """``{job label: {"update": [...], key: [...]}}`` for GRPO and each FIRE-VLA round that has a
     metrics file, in order; the rounds' ``update`` continues across rounds. NaNs stay NaN."""
     run = Path(run_dir)
-    jobs = [("GRPO", run / "grpo")]
+    jobs = [("GRPO", RunLayout(run).grpo)]
     jobs += [(f"FIRE-VLA round {r}", p.parent) for r, p in fire_rounds(run, "metrics.jsonl")]
     series, offset = {}, 0
     for label, job in jobs:

@@ -32,24 +32,25 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from fire_plugin.reward import REWARDS, compute_score
+from fire_plugin.reward import REWARDS
 from fire_plugin.trajectory import parse_waypoints
 
+from ..config import JobConfig
 from ..engine import schedule
 from ..files import atomic_write_json, atomic_write_text, job_lock
-from ..config import EvalConfig, JobConfig, RolloutConfig, load_run_config
 from .records import read_jsonl, sidecar
+from .view import RunView
 
 MODES = ("single", "group")
-EVAL_BATCH_SIZE = EvalConfig.batch_size
 SCHEMA_VERSION = 1
+#: what an invalid candidate's L2 is measured from: all-zero waypoints (the ego stays put)
+FALLBACK = "zeros"
 
 
 # --- scoring ---------------------------------------------------------------------------------
@@ -62,8 +63,8 @@ def derive_seed(seed: int, batch_index: int, mode: str) -> int:
     return schedule.derive_seed(int(seed), step=int(batch_index), rank=MODES.index(mode))
 
 
-def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, finished: bool = True,
-                    num_tokens: int = 0, score_fn: Callable = compute_score) -> dict:
+def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, score_fn: Callable, finished: bool = True,
+                    num_tokens: int = 0) -> dict:
     """The JSONL candidate record of one response (see module docstring); ``score_fn`` is the
     task's reward (verl's ``compute_score`` signature), valid only when the answer also parses."""
     gt = np.asarray(gt, dtype=np.float64)
@@ -75,17 +76,6 @@ def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, finished: b
     return {"text": text, "finished": bool(finished), "num_tokens": int(num_tokens),
             "waypoints": pred.tolist() if valid else None, "valid": valid,
             "reward": float(scored["score"]) if valid else 0.0, "l2": l2.tolist(), "avg_l2": float(l2.mean())}
-
-
-def _fallback_array(fallback, shape) -> np.ndarray:
-    if isinstance(fallback, str):
-        if fallback != "zeros":
-            raise ValueError(f"fallback: expected 'zeros' or a [T, D] list, got {fallback!r}")
-        return np.zeros(shape)
-    arr = np.asarray(fallback, dtype=np.float64)
-    if arr.shape != tuple(shape) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"fallback: expected a finite {tuple(shape)} trajectory, got shape {arr.shape}")
-    return arr
 
 
 # --- the runner ------------------------------------------------------------------------------
@@ -119,64 +109,57 @@ def _device(device):
     return device
 
 
-def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *,
-                        single_temperature: float = RolloutConfig.eval_single_temperature,
-                        group_temperature: float = RolloutConfig.eval_group_temperature,
-                        group_size: int = RolloutConfig.eval_group_size, max_new_tokens: int,
-                        seed: int = 0, batch_size: int = EVAL_BATCH_SIZE, max_pixels: int | None = None,
-                        min_pixels: int | None = None, config: dict | None = None, top_p: float = 1.0,
-                        fallback="zeros", device=None, dtype=None, split: str = "",
-                        prompt_builder: Callable | None = None, reward: str = "trajectory",
-                        resume: bool = True, progress: bool = False) -> dict:
+def eval_settings(view: RunView, model_path, samples: Sequence, pixels=None, config: dict | None = None) -> dict:
+    """What one evaluation of ``model_path`` on ``samples`` is, before any model is loaded: the
+    run's ``rollout.eval_*`` sampling and ``eval.*`` batching, the task's prompt and reward
+    (``view``), ``pixels`` (a ``model`` section whose limits override the checkpoint processor's)."""
+    cfg, task = view.config, view.task
+    build = task.student_context
+    return {
+        "schema_version": SCHEMA_VERSION, "model_path": os.path.abspath(os.fspath(model_path)),
+        "split": cfg.eval.split, "num_samples": len(samples), "sample_ids_sha256": _sample_ids_digest(samples),
+        "seed": cfg.eval.seed, "seed_rule": "seed + 100003 * batch_index + 7919 * mode (0=single, 1=group)",
+        "batch_size": cfg.eval.batch_size, "max_pixels": pixels and pixels.max_pixels,
+        "min_pixels": pixels and pixels.min_pixels, "fallback": FALLBACK,
+        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "reward": task.reward, "dtype": "None",
+        "config": config or {},
+    }
+
+
+def evaluate_checkpoint(view: RunView, model_path, samples: Sequence, out_jsonl, *, pixels=None,
+                        config: dict | None = None, resume: bool = True, progress: bool = False) -> dict:
     """Generate and score single-sample and G-sample responses for ``samples``; write the JSONL.
 
-    ``samples`` are task records (``future`` = ground truth) in the evaluation order;
-    ``prompt_builder`` is the task's student context (default: driving's) and ``reward`` its
-    score function's name in ``REWARDS``; ``batch_size`` samples share one generate call per mode (the group call
-    holds ``batch_size * group_size`` responses). ``config`` (e.g. the resolved run config) is
-    stored in the config sidecar. Returns the summary (also written as ``<split>.summary.json``).
+    ``samples`` are task records (``future`` = ground truth) in the evaluation order, sampled and
+    scored as :func:`eval_settings` says; ``eval.batch_size`` samples share one generate call per
+    mode (the group call holds ``batch_size * G`` responses). ``config`` (e.g. the run's name and
+    limit) is stored in the config sidecar. Returns the summary (also ``<split>.summary.json``).
     """
     import torch
     import transformers
 
-    from ..data.prompts import student_context
     from ..engine.model import load_model_and_processor
-    from fire_plugin.privileged import forbidden_content
+    from ..engine.sequences import Sampling, generation_settings, response_budget
 
-    from ..engine.sequences import Sampling, generate, generation_settings, response_budget
-
+    roll, batch_size = view.config.rollout, view.config.eval.batch_size
     if not samples:
         raise ValueError("evaluate_checkpoint: no samples")
-    if group_size < 1 or batch_size < 1 or max_new_tokens < 1:
-        raise ValueError(f"evaluate_checkpoint: group_size, batch_size, max_new_tokens must be >= 1, "
-                         f"got {group_size}, {batch_size}, {max_new_tokens}")
-    build = prompt_builder or student_context
-    score_fn = REWARDS.get(reward)
-    gt_shape = np.asarray(samples[0].future).shape
-    fill = _fallback_array(fallback, gt_shape)
     out = Path(out_jsonl)
-    settings = {
-        "schema_version": SCHEMA_VERSION, "model_path": os.path.abspath(os.fspath(model_path)),
-        "split": split, "num_samples": len(samples), "sample_ids_sha256": _sample_ids_digest(samples),
-        "seed": seed, "seed_rule": "seed + 100003 * batch_index + 7919 * mode (0=single, 1=group)",
-        "batch_size": batch_size, "max_pixels": max_pixels, "min_pixels": min_pixels,
-        "fallback": fallback if isinstance(fallback, str) else fill.tolist(),
-        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "reward": reward, "dtype": str(dtype),
-        "config": config or {},
-    }
+    settings = eval_settings(view, model_path, samples, pixels, config)
     # a second evaluation writing this file fails at once, naming the first (files.job_lock)
     with job_lock(out, f"evaluation of {model_path}"):
         started = time.perf_counter()
-        dev = _device(device)
-        model, processor = load_model_and_processor(model_path, dtype=dtype, device=dev,
-                                                    max_pixels=max_pixels, min_pixels=min_pixels)
+        dev = _device(view.config.trainer.device)
+        model, processor = load_model_and_processor(model_path, device=dev, max_pixels=settings["max_pixels"],
+                                                    min_pixels=settings["min_pixels"])
         model.eval()
         # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
-        single_sampling, group_sampling = (Sampling(t, top_p, max_new_tokens)
-                                           for t in (single_temperature, group_temperature))
-        settings["single"] = {"n": 1, **generation_settings(single_sampling, processor.tokenizer)}
-        settings["group"] = {"n": group_size, **generation_settings(group_sampling, processor.tokenizer)}
-        response_budget(processor.tokenizer, [s.future for s in samples], max_new_tokens, f"evaluation {out.name}")
+        sampling = {mode: Sampling(t, roll.top_p, roll.max_response_tokens) for mode, t in
+                    (("single", roll.eval_single_temperature), ("group", roll.eval_group_temperature))}
+        for mode, n in (("single", 1), ("group", roll.eval_group_size)):
+            settings[mode] = {"n": n, **generation_settings(sampling[mode], processor.tokenizer)}
+        response_budget(processor.tokenizer, [s.future for s in samples], roll.max_response_tokens,
+                        f"evaluation {out.name}")
         config_path, partial = sidecar(out, "config"), out.with_name(out.name + ".partial")
         same_run = config_path.exists() and json.loads(config_path.read_text()).get("settings") == settings
         done = _resume_rows(partial, samples, batch_size) if resume and same_run else []
@@ -187,22 +170,7 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *,
         batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
         with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
             for b in tqdm(batches, desc=f"eval {out.parent.name}/{out.stem}", disable=not progress, dynamic_ncols=True):
-                batch = samples[b * batch_size:(b + 1) * batch_size]
-                messages = [build(s) for s in batch]
-                banned = [forbidden_content(s.future) for s in batch]
-                single = generate(model, processor, messages, Sampling(
-                    single_temperature, top_p, max_new_tokens, derive_seed(seed, b, "single")), forbidden=banned)
-                group = generate(model, processor, [m for m in messages for _ in range(group_size)], Sampling(
-                    group_temperature, top_p, max_new_tokens, derive_seed(seed, b, "group")),
-                    forbidden=[f for f in banned for _ in range(group_size)])
-                lines = []
-                for i, sample in enumerate(batch):
-                    gt = np.asarray(sample.future, dtype=np.float64)
-                    cands = [score_candidate(r.text, gt, fill, r.finished, len(r.token_ids), score_fn)
-                             for r in [single[i], *group[i * group_size:(i + 1) * group_size]]]
-                    lines.append(json.dumps({"index": b * batch_size + i, "sample_id": sample.sample_id,
-                                             "scene_id": sample.scene_id, "gt": gt.tolist(),
-                                             "single": cands[0], "group": cands[1:]}))
+                lines = _batch_lines(view, model, processor, samples, b, sampling)
                 fh.write("".join(line + "\n" for line in lines))
                 fh.flush()
                 os.fsync(fh.fileno())
@@ -212,6 +180,32 @@ def evaluate_checkpoint(model_path, samples: Sequence, out_jsonl, *,
                        jsonl=str(out), config=str(config_path), device=str(dev))
         atomic_write_json(sidecar(out, "summary"), summary)
         return summary
+
+
+def _batch_lines(view: RunView, model, processor, samples: Sequence, b: int, sampling: dict) -> list[str]:
+    """The JSON lines of batch ``b``: one single-sample and G group responses per sample, scored."""
+    from fire_plugin.privileged import forbidden_content
+
+    from ..engine.sequences import Sampling, generate
+
+    size, G, seed = view.config.eval.batch_size, view.config.rollout.eval_group_size, view.config.eval.seed
+    batch = samples[b * size:(b + 1) * size]
+    messages = [view.task.student_context(s) for s in batch]
+    banned = [forbidden_content(s.future) for s in batch]
+    seeded = {mode: Sampling(sp.temperature, sp.top_p, sp.max_new_tokens, derive_seed(seed, b, mode))
+              for mode, sp in sampling.items()}
+    single = generate(model, processor, messages, seeded["single"], forbidden=banned)
+    group = generate(model, processor, [m for m in messages for _ in range(G)], seeded["group"],
+                     forbidden=[f for f in banned for _ in range(G)])
+    score_fn, lines = REWARDS.get(view.task.reward), []
+    for i, sample in enumerate(batch):
+        gt = np.asarray(sample.future, dtype=np.float64)
+        fill = np.zeros(gt.shape)   # FALLBACK: the ego stays put
+        cands = [score_candidate(r.text, gt, fill, score_fn, r.finished, len(r.token_ids))
+                 for r in [single[i], *group[i * G:(i + 1) * G]]]
+        lines.append(json.dumps({"index": b * size + i, "sample_id": sample.sample_id, "scene_id": sample.scene_id,
+                                 "gt": gt.tolist(), "single": cands[0], "group": cands[1:]}))
+    return lines
 
 
 def summarize(rows: Sequence[dict]) -> dict:
@@ -229,61 +223,28 @@ def summarize(rows: Sequence[dict]) -> dict:
 
 # --- the stage -------------------------------------------------------------------------------------
 
-def default_model(run_dir: Path, name: str) -> Path:
-    """The checkpoint a method name refers to in the run layout (fire = the last round)."""
-    if name == "fire":
-        rounds = sorted((run_dir / "fire").glob("round*/model"), key=lambda p: int(p.parent.name[5:] or 0))
-        if not rounds:
-            raise FileNotFoundError(f"no FIRE-VLA round model under {run_dir / 'fire'}; pass eval.model=DIR")
-        return rounds[-1]
-    return run_dir / name / "model"
-
-
-def dataset_of(cfg: JobConfig) -> tuple[Path, str]:
-    """``(dataset dir, image root)`` of a run's config: ``data.root`` / ``data.image_root`` (a
-    nuScenes run keeps its records outside the run dir and its images under the dataroot; a
-    relative ``data.root`` is relative to the working directory, as in training), else
-    ``RUN/data`` with images relative to the dataset dir."""
-    root = Path(cfg.data.root or Path(cfg.run_dir) / "data")
-    return root, str(cfg.data.image_root or root)
-
-
-def run_dataset(run_dir, data_dir=None, image_root=None) -> tuple[Path, str]:
-    """:func:`dataset_of` the run's saved config (:func:`config.load_run_config`); each given
-    argument wins on its own."""
-    cfg = load_run_config(run_dir)
-    data = replace(cfg.data, root=str(data_dir or cfg.data.root), image_root=str(image_root or cfg.data.image_root))
-    return dataset_of(replace(cfg, run_dir=str(run_dir), data=data))
-
-
 def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     """``stage=eval``: one checkpoint (``eval.model``, else the run layout's for ``eval.name``) on
     ``eval.split`` of the run's dataset, sampled with the run's ``rollout.eval_*`` settings.
     ``cfg`` comes from :func:`config.stage_config`; ``given``: the keys the run or the command set."""
     from ..data.records import load_records
     from ..data.splits import SplitManifest
-    from ..tasks import make_task
 
-    run_dir, e, rollout, task = Path(cfg.run_dir), cfg.eval, cfg.rollout, make_task(cfg.task)
+    view = RunView.of(cfg)
+    e, layout = cfg.eval, view.layout
     # Pixel limits: the run's or the command's, else the checkpoint processor's own (a run dir
     # without a config, checkpoints trained elsewhere)
     pixels = cfg.model if any(k.startswith("model.") for k in given) else None
-    data_dir, image_root = dataset_of(cfg)
-    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), image_root, task.schema)}
+    data_dir, image_root = view.dataset()
+    records = {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), image_root, view.task.schema)}
     manifest = SplitManifest.load(str(data_dir / "splits.json"))
     if e.split not in manifest.splits:
         raise ValueError(f"eval.split: {e.split!r} not in {sorted(manifest.splits)}")
     ids = manifest.samples(e.split)
     samples = [records[i] for i in (ids[:e.limit] if e.limit else ids)]
-    summary = evaluate_checkpoint(
-        Path(e.model) if e.model else default_model(run_dir, e.name), samples,
-        run_dir / "eval" / e.name / f"{e.split}.jsonl",
-        single_temperature=rollout.eval_single_temperature, group_temperature=rollout.eval_group_temperature,
-        group_size=rollout.eval_group_size, max_new_tokens=rollout.max_response_tokens,
-        top_p=rollout.top_p, seed=e.seed, batch_size=e.batch_size,
-        max_pixels=pixels and pixels.max_pixels, min_pixels=pixels and pixels.min_pixels,
-        config={"run_dir": str(run_dir), "name": e.name, "limit": e.limit},
-        device=cfg.trainer.device, split=e.split, prompt_builder=task.student_context,
-        reward=task.reward, progress=True)
+    summary = evaluate_checkpoint(view, Path(e.model) if e.model else layout.method_model(e.name), samples,
+                                  layout.eval_records(e.name, e.split), pixels=pixels,
+                                  config={"run_dir": str(layout.root), "name": e.name, "limit": e.limit},
+                                  progress=True)
     print(json.dumps(summary, indent=1))
     return summary

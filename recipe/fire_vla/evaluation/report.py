@@ -3,8 +3,8 @@
 Inputs: the evaluation-split JSONLs of the reference (SFT), the baseline (GRPO) and the method
 (FIRE-VLA) written by :mod:`recipe.fire_vla.evaluation.evaluate`, the frozen detector JSON written by
 :mod:`recipe.fire_vla.evaluation.calibrate` (loaded unchanged), and the dataset records (front images).
-The task (``RUN/sft/config.json``; driving when absent) gives the metric horizons, the severe-error
-threshold, the winsorizing caps and the wording of the coordinates and the reward.
+The run's task (its config, :class:`~recipe.fire_vla.evaluation.view.RunView`) gives the metric horizons, the
+severe-error threshold, the winsorizing caps and the wording of the coordinates and the reward.
 Outputs under ``out_dir``: ``report.md``, ``report.html`` (figures embedded as base64 PNG),
 ``figures/*.png`` and ``tables.json`` (every table, formatted and raw).
 
@@ -28,14 +28,13 @@ from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
 from .mechanism import movement_table, teacher_nll_table, teacher_probe_table
-from ..config import EvalConfig, JobConfig
+from ..config import JobConfig
 from ..files import atomic_savefig, atomic_write_json, atomic_write_text
-from .evaluate import dataset_of, run_dataset
 from .records import load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
-from ..tasks import Task, make_task, task_of_run
+from ..tasks import Task
+from .view import RunView
 
-DEFAULT_NAMES = tuple(EvalConfig().names)
 RUN_KEYS = ("sft", "grpo", "fire")
 # Settings that must agree across methods (identical sampling for every checkpoint).
 SHARED_SETTINGS = ("single", "group", "seed", "seed_rule", "batch_size", "max_pixels", "min_pixels",
@@ -110,9 +109,9 @@ def error_distribution_figure(data: RT.ReportData, out_png, floor: float | None 
     atomic_savefig(fig, out_png, dpi=110)
 
 
-def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int, task: Task | None = None) -> list[str]:
+def conventions(data: RT.ReportData, fallback_text: str, n_boot: int, seed: int, task: Task) -> list[str]:
     """The metric conventions, stated for the reader (docs/design.md, "Metric conventions")."""
-    g, t, task = data.group_size, data.threshold, task or make_task()
+    g, t = data.group_size, data.threshold
     at = ", ".join(f"L2@{h} (waypoint {k + 1})" for h, k in data.horizons.items())
     return [
         task.frame_text,
@@ -206,48 +205,49 @@ def render(blocks: list) -> tuple[str, str]:
     return "\n\n".join(md) + "\n", doc
 
 
-def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None, records=None, image_root=None,
-                 out_dir=None, names=DEFAULT_NAMES, split: str = "evaluation", n_boot: int = EvalConfig.n_boot, seed: int = 0,
-                 threshold: float | None = None, criteria: QualitativeCriteria | None = None,
-                 task: Task | None = None) -> dict:
+def _frozen_detector(detector) -> tuple[FrozenDetector, dict, str]:
+    """``(detector, its JSON's info, where it came from)`` for a JSON path or a FrozenDetector."""
+    if isinstance(detector, FrozenDetector):
+        return detector, {}, "the FrozenDetector passed in"
+    if not Path(detector).exists():
+        raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
+                                "recipe.fire_vla stage=calibrate first)")
+    return (*load_detector(detector), str(detector))
+
+
+def _front_images(view: RunView) -> dict:
+    """``{sample_id: image}`` of the run's dataset (``view.dataset()``), or {} without records."""
+    from ..data.records import load_records
+
+    data_dir, image_root = view.dataset()
+    if not (data_dir / "records.jsonl").exists():
+        return {}
+    return {r.sample_id: r.image for r in load_records(str(data_dir / "records.jsonl"), image_root,
+                                                        schema=view.task.schema)}
+
+
+def write_report(view: RunView, *, sft=None, grpo=None, fire=None, detector=None, out_dir=None,
+                 criteria: QualitativeCriteria | None = None) -> dict:
     """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
 
-    ``sft``/``grpo``/``fire`` are the eval JSONLs of the reference, baseline and method (named by
-    ``names``); each defaults to ``run_dir/eval/<key>/<split>.jsonl``. ``detector`` (JSON path or a
-    FrozenDetector) defaults to ``run_dir/eval/detector.json``; ``records`` (dataset JSONL, for the
-    front images) and ``image_root`` to the run's dataset (:func:`evaluate.run_dataset`: its
-    ``data.root``/``data.image_root``, else ``run_dir/data``); ``out_dir`` to ``run_dir/report``.
-    ``task`` defaults to the run's (driving without a run dir); ``threshold`` to its severe-error
-    threshold and ``criteria`` to the qualitative criteria scaled by ``threshold / 10 m``.
+    ``view``: the run (its config's ``eval.names``, ``eval.split``, ``eval.n_boot`` and ``eval.seed``,
+    its layout, its task: horizons, severe threshold, caps and wording). ``sft``/``grpo``/``fire`` are
+    the eval JSONLs of the reference, baseline and method, each by default the layout's
+    ``eval/<key>/<split>.jsonl``; ``detector`` (JSON path or a FrozenDetector) the layout's
+    ``eval/detector.json``; ``out_dir`` its ``report/``; ``criteria`` the qualitative criteria scaled
+    by ``threshold / 10 m``. Front images come from the run's dataset when its records are there.
     """
-    run = Path(run_dir) if run_dir is not None else None
+    cfg, layout, task = view.config, view.layout, view.task
+    names, n_boot, seed = tuple(cfg.eval.names), cfg.eval.n_boot, cfg.eval.seed
     given = dict(zip(RUN_KEYS, (sft, grpo, fire)))
-    if run is None and (None in given.values() or detector is None or out_dir is None):
-        raise ValueError("write_report: pass run_dir, or sft, grpo, fire, detector and out_dir")
-    paths = {n: Path(given[k] or run / "eval" / k / f"{split}.jsonl") for n, k in zip(names, RUN_KEYS)}
-    detector = detector if detector is not None else run / "eval" / "detector.json"
-    out = Path(out_dir or run / "report")
-    if records is None and run is not None:
-        data_dir, image_root = run_dataset(run, image_root=image_root)
-        records = data_dir / "records.jsonl" if (data_dir / "records.jsonl").exists() else None
-    det_info, detector_source = {}, "the FrozenDetector passed in"
-    if not isinstance(detector, FrozenDetector):
-        detector_source = str(detector)
-        if not Path(detector).exists():
-            raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
-                                    "recipe.fire_vla stage=calibrate first)")
-        detector, det_info = load_detector(detector)
-    task = task or (task_of_run(run) if run is not None else make_task())
-    threshold = task.settings.severe_threshold if threshold is None else threshold
+    paths = {n: Path(given[k] or layout.eval_records(k, cfg.eval.split)) for n, k in zip(names, RUN_KEYS)}
+    out = Path(out_dir or layout.report)
+    detector, det_info, detector_source = _frozen_detector(layout.detector if detector is None else detector)
+    threshold = task.settings.severe_threshold
     criteria = QualitativeCriteria().scaled(threshold / 10.0) if criteria is None else criteria
     data, settings = load_report_data(paths, detector, threshold, task.horizons, task.settings.winsor_caps)
     check_evaluation_against(det_info, data.scenes)
-    images = {}
-    if records is not None:
-        from ..data.records import load_records
-
-        images = {r.sample_id: r.image for r in load_records(
-            str(records), str(image_root) if image_root else None, schema=task.schema)}
+    images = _front_images(view)
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
 
@@ -263,10 +263,10 @@ def write_report(run_dir=None, *, sft=None, grpo=None, fire=None, detector=None,
     has_bev = bev_figure(data, selections, images, bev_png)
     if not has_bev and bev_png.exists():
         bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
-    series = training_series(run) if run is not None else {}
+    series = training_series(layout.root)
     curves = curve_figures(series, figures)
-    probe = teacher_probe_table(run) if run is not None else None
-    mechanism = [t for t in (teacher_nll_table(run), movement_table(run)) if t] if run is not None else []
+    probe = teacher_probe_table(layout.root)
+    mechanism = [t for t in (teacher_nll_table(layout.root), movement_table(layout.root)) if t]
 
     d = data.detector
     s0 = next((s for s in settings.values() if s), None)
@@ -323,10 +323,6 @@ def run_report(cfg: JobConfig) -> dict:
     """``stage=report``: the report of the run's three methods on ``eval.split`` (records from
     RUN/eval/{sft,grpo,fire}, labelled ``eval.names``), with the run's task and dataset images;
     ``cfg`` comes from :func:`config.stage_config`."""
-    data_dir, image_root = dataset_of(cfg)
-    records = data_dir / "records.jsonl"
-    result = write_report(cfg.run_dir, records=records if records.exists() else None, image_root=image_root,
-                          names=tuple(cfg.eval.names), split=cfg.eval.split, n_boot=cfg.eval.n_boot,
-                          seed=cfg.eval.seed, task=make_task(cfg.task))
+    result = write_report(RunView.of(cfg))
     print(json.dumps({k: str(v) for k, v in result.items()}, indent=1))
     return result
