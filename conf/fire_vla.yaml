@@ -17,3 +17,5 @@ hydra:
     dir: ${run_dir}/hydra/${now:%Y%m%d-%H%M%S}
   job:
     chdir: false
+  help:
+    app_name: fire-vla   # `fire-vla --help` (= python -m recipe.fire_vla --help)

@@ -1,4 +1,5 @@
-"""Hydra entry, one grammar for every stage: ``python -m recipe.fire_vla [stage=...] key=value ...``.
+"""Hydra entry, one grammar for every stage: ``python -m recipe.fire_vla [stage=...] key=value ...``
+(or the ``fire-vla`` command, the same function).
 
 Training (the config is the composed one):
 
@@ -24,7 +25,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from .config import EVAL_STAGES, JobConfig, as_config, compose_config, register_configs, stage_config
+from .config import CONF_DIR, EVAL_STAGES, JobConfig, as_config, compose_config, register_configs, stage_config
 
 register_configs()
 
@@ -94,7 +95,7 @@ def run_command(overrides) -> dict:
 TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"   # 1: a user error's traceback too, not only its one line
 
 
-@hydra.main(config_path="../../conf", config_name="fire_vla", version_base=None)
+@hydra.main(config_path=str(CONF_DIR), config_name="fire_vla", version_base=None)
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

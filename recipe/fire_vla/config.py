@@ -387,6 +387,11 @@ def stage_config(overrides) -> tuple[JobConfig, frozenset]:
     return as_config(_nested(merged)), frozenset(saved) | frozenset(command)
 
 
+#: The Hydra configs. An absolute path: Hydra reads a relative ``config_path`` as a package path
+#: (``pkg://conf``) when the entry is imported by name, as the ``fire-vla`` console script does.
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
 def register_configs() -> None:
     ConfigStore.instance().store(name="fire_vla_schema", node=FireVLAConfig)
 
@@ -397,7 +402,6 @@ def compose_config(overrides=()):
     from hydra.core.global_hydra import GlobalHydra
 
     register_configs()
-    conf_dir = str(Path(__file__).resolve().parents[2] / "conf")
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=conf_dir, version_base=None):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         return compose("fire_vla", overrides=list(overrides))
