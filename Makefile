@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.fire-vla-installed
 
-.PHONY: setup test engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
+.PHONY: setup test test-trackers engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
 
 # Installs go through uv, a pinned installer from PyPI that downloads and unpacks in parallel: the
 # same pinned versions as pip's, `make setup` on a fresh machine 39 s instead of 82 s (2026-12-18).
@@ -31,6 +31,19 @@ setup: $(STAMP)
 
 test: setup
 	$(PY) -m pytest -q
+
+# trainer.logger's wandb and mlflow: the `trackers` extra (38 packages: wandb, mlflow-skinny and their
+# requirements), added to .venv under the same pins, then their tests. Not part of `make setup`:
+# it would add about 8 s to it for libraries a run needs only when it names them. Here a missing
+# library fails the tracker tests instead of skipping them (FIRE_VLA_REQUIRE_TRACKERS=1).
+TRACKERS_STAMP := $(VENV)/.fire-vla-trackers-installed
+
+$(TRACKERS_STAMP): $(STAMP)
+	$(call uv,$(VENV)) -c constraints.txt -e '.[test,trackers]'
+	touch $(TRACKERS_STAMP)
+
+test-trackers: $(TRACKERS_STAMP)
+	FIRE_VLA_REQUIRE_TRACKERS=1 $(PY) -m pytest -q tests/engine/test_tracking.py
 
 # The main job: synthetic scenes + tiny offline model, SFT -> GRPO / FIRE-VLA rounds -> report.
 # Extra Hydra overrides: make demo ARGS="run_dir=runs/other preset=demo".
@@ -95,12 +108,13 @@ bench-trl: $(TRL_STAMP)
 
 # The newest versions pyproject.toml allows, in a venv of their own, built from scratch each time:
 # a red run here is the next breaking upstream release, before it reaches main's pins. torch stays
-# on the local 2.13.0 CPU wheel (any newer torch resolves to a CUDA build on this platform).
+# on the local 2.13.0 CPU wheel (any newer torch resolves to a CUDA build on this platform); the
+# trackers extra too, so that `make lock` pins what `make test-trackers` installs.
 LATEST ?= .venv-latest
 test-latest:
 	rm -rf $(LATEST) && python3 -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install torch==2.13.0
-	$(LATEST)/bin/python -m pip install -e '.[test]'
+	$(LATEST)/bin/python -m pip install -e '.[test,trackers]'
 	$(LATEST)/bin/python -m pip freeze --exclude-editable | sed 's/+cpu$$//' > $(LATEST)/freeze.txt
 	$(LATEST)/bin/python -m pytest -q
 

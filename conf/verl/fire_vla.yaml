@@ -133,4 +133,4 @@ trainer:
   # actor + rollout; must divide the actor minibatch (8 prompts x rollout.n 4 = 32): 1, 2, 4 or 8
   n_gpus_per_node: 4
   nnodes: 1
-  logger: [console]
+  logger: [console]   # verl's trackers, e.g. trainer.logger=[console,wandb] (also mlflow, swanlab, tensorboard)

@@ -38,6 +38,15 @@ def choice(default: str, *others: str):
     return field(default=default, metadata={"choices": (default, *others)})
 
 
+def choices(default: list, allowed: tuple):
+    """A list field each of whose items is one of ``allowed``."""
+    return field(default_factory=lambda: list(default), metadata={"choices": allowed, "each": True})
+
+
+#: ``trainer.logger``'s trackers, verl's names for them (engine/tracking.py).
+TRACKERS = ("console", "tensorboard", "wandb", "mlflow")
+
+
 @dataclass
 class ModelConfig:
     name: str = "tiny"
@@ -170,6 +179,14 @@ class TrainerConfig:
     # Empty: a private single-node Ray cluster on loopback, shut down with the job. "auto" or
     # "HOST:PORT": join that running cluster (its token must be readable here; docs/security.md, "Ray and security").
     ray_address: str = ""
+    # Where each step's metrics go besides metrics.jsonl (always written), as verl's trainer.logger:
+    # console (the progress bar), tensorboard (<job>/tensorboard), wandb (offline, <job>/wandb, unless
+    # WANDB_MODE says otherwise), mlflow (RUN/mlflow.db unless MLFLOW_TRACKING_URI names another store).
+    # wandb and mlflow: pip install -e '.[trackers]'. The trackers' project and this run's name in them
+    # (empty: the run dir's name).
+    logger: list = choices(["console", "tensorboard"], TRACKERS)
+    project_name: str = "fire_vla"
+    experiment_name: str = ""
 
 
 @dataclass
@@ -277,7 +294,8 @@ def save_config(cfg: JobConfig, out_dir: Path) -> None:
 #: Settings a resumed job may change: where it runs and how it is watched, saved and evaluated,
 #: none of which changes what it trains (the rest, seeds and learning rates included, must match).
 RESUMABLE_KEYS = ("run_dir", "stage", "trainer.resume", "trainer.worker_timeout_s", "trainer.save_every",
-                  "trainer.keep_checkpoints", "trainer.object_store_mb", "trainer.ray_address")
+                  "trainer.keep_checkpoints", "trainer.object_store_mb", "trainer.ray_address", "trainer.logger",
+                  "trainer.project_name", "trainer.experiment_name")
 RESUMABLE_SECTIONS = ("eval.", "study.")
 
 

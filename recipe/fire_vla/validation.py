@@ -15,6 +15,7 @@ from dataclasses import fields, is_dataclass
 from fire_plugin.settings import FireSettings, check_range
 
 from .config import FireVLAConfig
+from .engine.tracking import check_trackers
 
 
 def schema_fields(section=FireVLAConfig, prefix: str = ""):
@@ -30,9 +31,14 @@ def schema_fields(section=FireVLAConfig, prefix: str = ""):
 RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields()
                             if "range" in f.metadata and not f.metadata.get("each")}
 #: list key -> the range of each of its items.
-ITEM_RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields() if f.metadata.get("each")}
+ITEM_RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields()
+                                 if "range" in f.metadata and f.metadata.get("each")}
 #: key -> allowed values (``trainer.resume`` may also be a checkpoint directory).
-CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields() if "choices" in f.metadata}
+CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields()
+                             if "choices" in f.metadata and not f.metadata.get("each")}
+#: list key -> the values each of its items may take, each at most once.
+ITEM_CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields()
+                                  if "choices" in f.metadata and f.metadata.get("each")}
 
 
 def _get(cfg, key: str):
@@ -61,6 +67,14 @@ def validate_config(cfg, cpus: int | None = None) -> None:
     for key, (low, high, options) in ITEM_RANGES.items():
         for i, item in enumerate(_get(cfg, key)):
             check_range(f"{key}[{i}]", item, low, high, **options)
+    for key, allowed in ITEM_CHOICES.items():
+        items = list(_get(cfg, key))
+        for i, item in enumerate(items):
+            if item not in allowed:
+                raise ValueError(f"{key}[{i}]: expected one of {', '.join(allowed)}, got {item!r}")
+            if items.index(item) != i:
+                raise ValueError(f"{key}: {item} is named twice in {items}")
+    check_trackers(cfg.trainer.logger)
     if cfg.model.min_pixels > cfg.model.max_pixels:
         raise ValueError(f"model.min_pixels: {cfg.model.min_pixels} exceeds model.max_pixels={cfg.model.max_pixels}")
     if cfg.data.image_size % 28:

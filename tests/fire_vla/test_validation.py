@@ -36,6 +36,10 @@ REPORTED = [
     ("model.min_pixels=4000", r"model.min_pixels: 4000 exceeds model.max_pixels=3136"),
     ("data.image_size=50", r"data.image_size: expected a multiple of 28"),
     ("optim.schedule=linear", r"optim.schedule: expected one of constant, cosine, got 'linear'"),
+    ("trainer.logger=[console,swanlab]",
+     r"trainer.logger\[1\]: expected one of console, tensorboard, wandb, mlflow, got 'swanlab'"),
+    ("trainer.logger=[tensorboard,console,tensorboard]",
+     r"trainer.logger: tensorboard is named twice in \['tensorboard', 'console', 'tensorboard'\]"),
 ]
 
 
@@ -67,6 +71,16 @@ def test_every_choice_knob_refuses_an_unknown_value(key):
     OmegaConf.update(cfg, key, "bogus")
     with pytest.raises(ValueError, match=rf"^{key}: expected one of .*, got 'bogus'"):
         validate_config(cfg)
+
+
+def test_a_tracker_whose_library_is_missing_is_refused_at_start(monkeypatch):
+    from recipe.fire_vla.engine import tracking
+
+    monkeypatch.setitem(tracking.MODULES, "mlflow", "fire_vla_no_such_module")
+    with pytest.raises(ValueError, match=r"^trainer.logger: mlflow is not installed here \(pip install -e "
+                                         r"'.\[trackers\]'\), or drop it from trainer.logger=\['console', 'mlflow'\]$"):
+        validate_config(compose_config(["preset=smoke", "trainer.logger=[console,mlflow]"]))
+    validate_config(compose_config(["preset=smoke", "trainer.logger=[]"]))   # metrics.jsonl only
 
 
 def test_world_size_needs_an_even_split_and_a_core_per_rank_on_cpu():

@@ -21,13 +21,14 @@ from fire_plugin.privileged import forbidden_content
 from fire_plugin.reward import REWARDS, compute_score
 
 from ..config import JobConfig, save_config
-from ..files import atomic_write_json, json_line
+from ..files import atomic_write_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .model import load_model_and_processor
 from .schedule import derive_seed, lr_lambda
 from .sequences import Sampling, generate, response_budget, response_logits, teacher_forced_batch
+from .tracking import MetricsLog
 
 #: SFT's warm-up share before its cosine decay (the RL schedule's code, lr_lambda).
 SFT_WARMUP_RATIO = 0.05
@@ -94,25 +95,27 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
     rng = np.random.default_rng(seed)
-    log = open(out_dir / "metrics.jsonl", "w")
+    log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
+    log.truncate_after(-1)   # SFT keeps no training state: a rerun starts over, and so does its log
     start, order = time.perf_counter(), np.array([], dtype=int)
     model.train()
-    for step in tqdm(range(total), desc="sft", dynamic_ncols=True):
-        if len(order) < bs:
-            order = np.concatenate([order, rng.permutation(len(train))])
-        idx, order = order[:bs], order[bs:]
-        loss = sft_loss(model, processor, [messages[i] for i in idx], [targets[i] for i in idx],
-                        [forbidden[i] for i in idx])
-        loss.backward()
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
-        checkpoint.check_finite(f"sft step {step}", {"loss": loss.detach(), "grad_norm": grad_norm},
-                                f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})")
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
-        log.write(json_line({"step": step, "loss": loss.item(), "grad_norm": grad_norm,
-                             "lr": scheduler.get_last_lr()[0]}))
-    log.close()
+    try:
+        for step in tqdm(range(total), desc="sft", dynamic_ncols=True, disable=not log.console):
+            if len(order) < bs:
+                order = np.concatenate([order, rng.permutation(len(train))])
+            idx, order = order[:bs], order[bs:]
+            loss = sft_loss(model, processor, [messages[i] for i in idx], [targets[i] for i in idx],
+                            [forbidden[i] for i in idx])
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
+            checkpoint.check_finite(f"sft step {step}", {"loss": loss.detach(), "grad_norm": grad_norm},
+                                    f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})")
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            log.write(step, {"loss": loss.item(), "grad_norm": grad_norm, "lr": scheduler.get_last_lr()[0]})
+    finally:
+        log.close()
     n_eval = min(len(held_out), sft.eval_samples)
     check = format_validity(model, processor, [task.student_context(s) for s in held_out[:n_eval]],
                             [s.future for s in held_out[:n_eval]],

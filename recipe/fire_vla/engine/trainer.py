@@ -11,9 +11,7 @@ builders come from the task.
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,12 +24,13 @@ from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, check_resume, save_config
-from ..files import atomic_write_json, atomic_write_text, json_line, read_json
+from ..files import atomic_write_json, read_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .schedule import derive_seed
 from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
+from .tracking import MetricsLog
 
 # what each resume changed of the settings a resume may change (config.check_resume), in order
 RESUMES_FILE = "resumes.json"
@@ -56,42 +55,6 @@ class Job:
     teacher_path: str | None      # frozen round-start copy; None for GRPO
     shuffle_seed: int
     provenance: dict = field(default_factory=dict)
-
-
-class MetricsLog:
-    """One JSON line per update plus TensorBoard scalars."""
-
-    def __init__(self, out_dir: Path):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.path = out_dir / "metrics.jsonl"
-        self.writer = SummaryWriter(str(out_dir / "tensorboard"))
-
-    def write(self, step: int, metrics: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json_line({"update": step, **metrics}))
-        for key, value in metrics.items():
-            if isinstance(value, (int, float)) and math.isfinite(value):
-                self.writer.add_scalar(key, value, step)
-        self.writer.flush()
-
-    def truncate_after(self, step: int) -> None:
-        """Drop lines of updates a resumed run will redo (they were lost with the kill); ``-1``
-        empties the log for a run that starts over. A last line cut by the kill is dropped too."""
-        if not self.path.exists():
-            return
-        lines = [line for line in self.path.read_text().splitlines() if line.strip()]
-        keep = []
-        for n, line in enumerate(lines, start=1):
-            try:
-                update = json.loads(line)["update"]
-            except (ValueError, KeyError, TypeError):
-                if n == len(lines):
-                    break
-                raise ValueError(f"{self.path}: line {n} is not a metrics record") from None
-            if update <= step:
-                keep.append(line)
-        atomic_write_text(self.path, "".join(line + "\n" for line in keep))
 
 
 def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: int) -> np.ndarray:
@@ -332,7 +295,7 @@ class Trainer:
         self.check_response_budget()
         factory = self.workers_factory or WorkerGroup
         workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
-        log = MetricsLog(out)
+        log = MetricsLog.of_job(self.cfg, out, self.job.name)
         start, totals = 0, {"routed_groups": 0, "routed_responses": 0}
         if resume is not None:
             extra = workers.load(str(resume))
@@ -349,7 +312,7 @@ class Trainer:
         disk = {}
         try:
             bar = tqdm(range(start, self.updates), initial=start, total=self.updates, desc=self.job.name,
-                       dynamic_ncols=True)
+                       dynamic_ncols=True, disable=not log.console)
             for step in bar:
                 metrics = self.step(workers, step)
                 totals["routed_groups"] += metrics["routed_groups"]
@@ -369,6 +332,7 @@ class Trainer:
             workers.save_merged(str(final))
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
+            log.close()
             workers.shutdown()
         summary = {"job": self.job.name, "reward": self.cfg.task.reward, "updates": self.updates,
                    "prompts": len(self.job.samples),
