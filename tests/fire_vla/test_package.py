@@ -118,6 +118,7 @@ def test_a_run_from_a_verl_checkout(tmp_path):
     grpo = _command("algorithm=grpo", "trainer.updates=1", *smoke, cwd=checkout, tmp=tmp_path / "tmp")
     assert grpo.returncode == 0, grpo.stderr[-3000:]
     assert json.loads((run / "grpo" / "done.json").read_text())["updates"] == 1
-    for model in (run / "sft" / "model", run / "grpo" / "model"):
-        assert (model / "model.safetensors").exists()
+    for model, title in ((run / "sft" / "model", "# FIRE-VLA common SFT checkpoint"),
+                         (run / "grpo" / "model", "# GRPO baseline (`grpo`)")):
+        assert (model / "model.safetensors").exists() and title in (model / "README.md").read_text()
     assert not list(checkout.rglob("*.json")), "the run wrote into the verl checkout"

@@ -115,3 +115,21 @@ def test_teacher_probe_answers_a_sample_of_the_rounds_routed_prompts(run):
         assert p["student_reward"] == routed[p["sample_id"]]
         assert p["teacher_reward"] == reaching_score("probe", p["teacher_answer"], futures[p["sample_id"]])["score"]
     assert probe["teacher_reward"] == np.mean([p["teacher_reward"] for p in probe["per_prompt"]])
+
+
+def test_every_model_dir_the_run_wrote_has_its_card(run):
+    """A model card (README.md) in every model dir, saying what trained it, from which start, on
+    what data, with the job's metrics at its end (engine/model_card.py)."""
+    dirs = sorted(p.parent for p in run.rglob("model.safetensors"))
+    assert dirs == [run / "base_model", run / "fire" / "round1" / "model", run / "sft" / "model"]
+    base, fire, sft = ((d / "README.md").read_text() for d in dirs)
+    assert "# Tiny random Qwen2.5-VL" in base and "Not trained" in base
+    assert "# FIRE-VLA common SFT checkpoint" in sft and f"| start | `{run / 'base_model'}` |" in sft
+    assert "task `reaching` (reward `reaching_3d`)" in sft and "split `sft_train`" in sft
+    assert "# FIRE-VLA round 1 (`fire/round1`)" in fire
+    assert f"| start | `{run / 'sft' / 'model'}` |" in fire and f"| teacher | `{run / 'sft' / 'model'}` (frozen) |" in fire
+    assert "| updates | 2 x 2 prompts x G=2 = 8 rollouts; " in fire and "task `reaching`" in fire
+    last = json.loads((run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert f"| {last['update']} | {last['reward_mean']:.4g} | {last['valid_fraction']:.4g} |" in fire
+    assert json.loads(fire.split("```json\n")[1].split("\n```")[0]) == json.loads(
+        (run / "fire" / "round1" / "config.json").read_text())

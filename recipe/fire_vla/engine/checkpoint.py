@@ -411,12 +411,15 @@ def save_merged_hf(
     config_source: Any = None,
     processor: Any = None,
     rank: int | None = None,
+    card: str | None = None,
 ) -> Path | None:
-    """Write a loadable HF directory (config, generation config, safetensors, processor files).
+    """Write a loadable HF directory (config, generation config, safetensors, processor files, and
+    the model card `card` as README.md: engine/model_card.py).
 
     Collective for FSDP2 models (the full state dict is gathered); rank 0 writes `out_dir`
-    atomically. `config_source`: a `PretrainedConfig` or an HF directory whose config replaces
-    `model.config` in the export. Returns `out_dir` on rank 0, None elsewhere.
+    atomically, the card inside the same staging dir. `config_source`: a `PretrainedConfig` or an
+    HF directory whose config replaces `model.config` in the export. Returns `out_dir` on rank 0,
+    None elsewhere.
     """
     if not hasattr(model, "save_pretrained") or not hasattr(model, "config"):
         raise ValueError(f"save_merged_hf: {type(model).__name__} is not a transformers PreTrainedModel")
@@ -435,6 +438,8 @@ def save_merged_hf(
                 model.save_pretrained(staging, state_dict=state_dict)
                 if processor is not None:
                     save_processor(processor, staging)
+                if card is not None:
+                    (staging / "README.md").write_text(card)
         finally:
             model.config = saved_config
     _barrier()

@@ -26,6 +26,7 @@ from ..tasks import Task
 from . import checkpoint
 from . import weights
 from .model import load_model_and_processor
+from .model_card import sft_card
 from .schedule import derive_seed, lr_lambda
 from .sequences import Sampling, generate, response_budget, response_logits, teacher_forced_batch
 from .tracking import MetricsLog
@@ -122,7 +123,8 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
                             temperature=cfg.rollout.eval_group_temperature,
                             max_new_tokens=cfg.rollout.max_response_tokens, seed=seed,
                             score_fn=REWARDS.get(task.reward))
-    checkpoint.save_merged_hf(model, out_dir / "model", processor=processor)
+    card = sft_card(cfg, out_dir / "model", init_path, len(train), total, log.rows(), check)
+    checkpoint.save_merged_hf(model, out_dir / "model", processor=processor, card=card)
     model_bytes = weights.dir_bytes(out_dir / "model")
     print(f"sft: merged model {out_dir / 'model'}: {model_bytes / 1e9:.2f} GB", flush=True)
     summary = {"steps": total, "train_samples": len(train), "final_loss": loss.item(),

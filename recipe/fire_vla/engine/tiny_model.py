@@ -16,6 +16,7 @@ from fire_plugin.privileged import PRIV_MARKERS
 from fire_plugin.trajectory import CLOSE_TAG, OPEN_TAG
 
 from .model import CHAT_TEMPLATE, QWEN_SPECIAL_TOKENS, ImageOnlyQwen2_5_VLProcessor, save_processor
+from .model_card import base_card
 
 # Single, non-special tokens in the tiny tokenizer: decode keeps them (skip_special_tokens only
 # drops special ones) and the leak guard can check <priv>/</priv> by id.
@@ -137,6 +138,11 @@ def build_tiny_model(out_dir, corpus: Iterable[str], seed: int = 0, vocab_size: 
         image_processor=build_image_processor(max_pixels, min_pixels), tokenizer=tokenizer,
         chat_template=CHAT_TEMPLATE)
     out.mkdir(parents=True, exist_ok=True)
+    sizes = {"parameters": f"{sum(p.numel() for p in model.parameters()):,}", "vocabulary": len(tokenizer),
+             "text": f"hidden {hidden}, {layers} layers, {heads} heads ({kv_heads} kv)",
+             "vision": f"hidden {vision_hidden}, depth {vision_depth}", "pixels": f"{min_pixels} to {max_pixels}"}
+    # before config.json, whose presence marks a finished build (pipeline.prepare_base_model)
+    (out / "README.md").write_text(base_card(out, seed, sizes))
     model.save_pretrained(out, safe_serialization=True)
     save_processor(processor, out)
     return (out, model, processor) if return_objects else out

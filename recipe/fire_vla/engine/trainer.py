@@ -28,6 +28,7 @@ from ..files import atomic_write_json, read_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
+from .model_card import rl_card
 from .schedule import derive_seed
 from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
 from .tracking import MetricsLog
@@ -329,7 +330,9 @@ class Trainer:
                           f"(the newest {keep} kept: trainer.keep_checkpoints)", flush=True)
             probe = self.teacher_probe(workers, log.path)
             movement = self.psd_movement(workers, log.path, start_rewards)
-            workers.save_merged(str(final))
+            card = rl_card(self.cfg, final, self.job.name, self.job.init_path, self.job.teacher_path,
+                           len(self.job.samples), self.updates, log.rows(), totals)
+            workers.save_merged(str(final), card)
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
             log.close()

@@ -260,8 +260,8 @@ class ActorWorker:
         self.vllm_stale = True
         return checkpoint.load_training_state(path, self.model, self.optimizer, self.scheduler)
 
-    def save_merged(self, out_dir: str) -> str:
-        return str(checkpoint.save_merged_hf(self.model, out_dir, processor=self.processor, rank=self.rank))
+    def save_merged(self, out_dir: str, card: str | None = None) -> str:
+        return str(checkpoint.save_merged_hf(self.model, out_dir, processor=self.processor, rank=self.rank, card=card))
 
     def close(self) -> None:
         """Shut the vLLM engine down, then this rank's process group (vLLM's shutdown may already

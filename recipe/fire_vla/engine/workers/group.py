@@ -129,8 +129,9 @@ class WorkerGroup:
     def load(self, path: str) -> dict:
         return self._answers([a.load.remote(path) for a in self.actors], "checkpoint load")[0]
 
-    def save_merged(self, out_dir: str) -> str:
-        return self._answers([a.save_merged.remote(out_dir) for a in self.actors], "merged model save")[0]
+    def save_merged(self, out_dir: str, card: str | None = None) -> str:
+        """The merged HF directory, with ``card`` as its README.md (engine/model_card.py)."""
+        return self._answers([a.save_merged.remote(out_dir, card) for a in self.actors], "merged model save")[0]
 
     def _answers(self, refs: list, stage: str, names: Sequence[str] | None = None) -> list:
         """``ray.get(refs)``, waiting at most ``trainer.worker_timeout_s``: a worker that does not
