@@ -34,7 +34,8 @@ test: setup
 
 # trainer.logger's wandb and mlflow: the `trackers` extra (38 packages: wandb, mlflow-skinny and their
 # requirements), added to .venv under the same pins, then their tests. Not part of `make setup`:
-# it would add about 8 s to it for libraries a run needs only when it names them. Here a missing
+# with an empty uv cache it took 70 s instead of 44 s (docs/results.md, "The trackers extra"), for
+# libraries a run needs only when it names them; this step adds 11 s (7 s warm). Here a missing
 # library fails the tracker tests instead of skipping them (FIRE_VLA_REQUIRE_TRACKERS=1).
 TRACKERS_STAMP := $(VENV)/.fire-vla-trackers-installed
 
