@@ -11,11 +11,8 @@ builders come from the task.
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,12 +25,14 @@ from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.settings import FireSettings
 
 from ..config import JobConfig, TrainerConfig, check_resume, save_config
-from ..files import atomic_write_json, atomic_write_text, json_line, read_json
+from ..files import atomic_write_json, read_json
 from ..tasks import Task
 from . import checkpoint
 from . import weights
+from .model_card import rl_card
 from .schedule import derive_seed
 from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
+from .tracking import MetricsLog
 
 # what each resume changed of the settings a resume may change (config.check_resume), in order
 RESUMES_FILE = "resumes.json"
@@ -58,49 +57,6 @@ class Job:
     teacher_path: str | None      # frozen round-start copy; None for GRPO
     shuffle_seed: int
     provenance: dict = field(default_factory=dict)
-
-
-class MetricsLog:
-    """One JSON line per update plus TensorBoard scalars."""
-
-    def __init__(self, out_dir: Path):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.path = out_dir / "metrics.jsonl"
-        self.writer = SummaryWriter(str(out_dir / "tensorboard"))
-
-    def write(self, step: int, metrics: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json_line({"update": step, **metrics}))
-        for key, value in metrics.items():
-            if isinstance(value, (int, float)) and math.isfinite(value):
-                self.writer.add_scalar(key, value, step)
-        self.writer.flush()
-
-    def truncate_after(self, step: int) -> None:
-        """Drop lines of updates a resumed run will redo (they were lost with the kill); ``-1``
-        empties the log for a run that starts over. A last line cut by the kill is dropped too; when
-        the checkpoint covers an update whose line is gone (the disk filled mid-line), one warning
-        names the updates that keep no metrics record."""
-        if not self.path.exists():
-            return
-        lines = [line for line in self.path.read_text().splitlines() if line.strip()]
-        keep, kept = [], set()
-        for n, line in enumerate(lines, start=1):
-            try:
-                update = json.loads(line)["update"]
-            except (ValueError, KeyError, TypeError):
-                if n == len(lines):
-                    break
-                raise ValueError(f"{self.path}: line {n} is not a metrics record") from None
-            if update <= step:
-                keep.append(line)
-                kept.add(update)
-        atomic_write_text(self.path, "".join(line + "\n" for line in keep))
-        if lost := sorted(set(range(step + 1)) - kept):
-            warnings.warn(f"{self.path}: the checkpoint covers updates 0-{step}, but updates {lost} have no "
-                          "metrics record (a line cut by a kill or a full disk): resuming without them",
-                          RuntimeWarning, stacklevel=2)
 
 
 def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: int) -> np.ndarray:
@@ -348,7 +304,7 @@ class Trainer:
         self.check_response_budget()
         factory = self.workers_factory or WorkerGroup
         workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
-        log = MetricsLog(out)
+        log = MetricsLog.of_job(self.cfg, out, self.job.name)
         start, totals = 0, {"routed_groups": 0, "routed_responses": 0}
         if resume is not None:
             extra = workers.load(str(resume))
@@ -365,7 +321,7 @@ class Trainer:
         disk = {}
         try:
             bar = tqdm(range(start, self.updates), initial=start, total=self.updates, desc=self.job.name,
-                       dynamic_ncols=True)
+                       dynamic_ncols=True, disable=not log.console)
             for step in bar:
                 metrics = self.step(workers, step)
                 totals["routed_groups"] += metrics["routed_groups"]
@@ -382,9 +338,12 @@ class Trainer:
                           f"(the newest {keep} kept: trainer.keep_checkpoints)", flush=True)
             probe = self.teacher_probe(workers, log.path)
             movement = self.psd_movement(workers, log.path, start_rewards)
-            workers.save_merged(str(final))
+            card = rl_card(self.cfg, final, self.job.name, self.job.init_path, self.job.teacher_path,
+                           len(self.job.samples), self.updates, log.rows(), totals)
+            workers.save_merged(str(final), card)
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
+            log.close()
             workers.shutdown()
         summary = {"job": self.job.name, "reward": self.cfg.task.reward, "updates": self.updates,
                    "prompts": len(self.job.samples),
