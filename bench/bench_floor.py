@@ -61,12 +61,18 @@ def main() -> None:
     parser.add_argument("--run-dir", default="/tmp/fire_bench_trl")
     parser.add_argument("--repeats", type=int, default=3)
     args, overrides = parser.parse_known_args()
-    from bench_vs_trl import bench_config, grpo_job, prepare_start   # the same work as make bench-trl
+    from bench_vs_trl import bench_config, grpo_job, prepare_start  # the same work as make bench-trl
 
     from recipe.fire_vla.engine import shared_prompt as SP
     from recipe.fire_vla.engine.model import chat_inputs, load_model_and_processor
-    from recipe.fire_vla.engine.sequences import (Sampling, _model_inputs, generate, grouped_response_logits,
-                                                  token_logprobs, vision_token_ids)
+    from recipe.fire_vla.engine.sequences import (
+        Sampling,
+        _model_inputs,
+        generate,
+        grouped_response_logits,
+        token_logprobs,
+        vision_token_ids,
+    )
     from recipe.fire_vla.engine.trainer import update_order
 
     args.updates = 6

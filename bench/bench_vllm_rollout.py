@@ -52,8 +52,8 @@ def batches(cfg, job, count: int) -> list[list]:
 
 def run_arm(arm: str, args, overrides) -> dict:
     import torch
-
     from bench_vs_trl import bench_config, grpo_job
+
     from recipe.fire_vla.engine.model import load_model_and_processor
     from recipe.fire_vla.engine.sequences import Sampling, generate
 

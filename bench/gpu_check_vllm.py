@@ -39,8 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fire_plugin.privileged import student_messages  # noqa: E402
 from fire_plugin.trajectory import format_answer  # noqa: E402
 from recipe.fire_vla.engine.model import load_model_and_processor  # noqa: E402
-from recipe.fire_vla.engine.tiny_model import build_tiny_model  # noqa: E402
 from recipe.fire_vla.engine.sequences import Sampling, generate, vision_token_ids  # noqa: E402
+from recipe.fire_vla.engine.tiny_model import build_tiny_model  # noqa: E402
 
 FAILED: list[str] = []
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}
@@ -151,8 +151,12 @@ def part_graphs(root: Path, tokens: int) -> None:
     from vllm import SamplingParams
 
     from recipe.fire_vla.engine.model import generation_eos_ids
-    from recipe.fire_vla.engine.rollout_vllm import (VLLMRollout, sampled_logprobs, to_sampling_params_kwargs,
-                                                     to_vllm_requests)
+    from recipe.fire_vla.engine.rollout_vllm import (
+        VLLMRollout,
+        sampled_logprobs,
+        to_sampling_params_kwargs,
+        to_vllm_requests,
+    )
     from recipe.fire_vla.engine.sequences import grouped_response_logits, token_logprobs
 
     path = build(root)

@@ -21,8 +21,8 @@ the column it reads: ``[S]`` columns for sample-level means/rates, ``[S, G]`` fo
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
 
 import numpy as np
 

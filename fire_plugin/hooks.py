@@ -15,8 +15,9 @@ Another task registers its own reward and keeps the rest.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import torch
 
@@ -27,7 +28,6 @@ from .registry import Registry
 from .reward import REWARDS
 from .router import route_groups
 from .settings import PAPER, FireSettings
-
 
 # ---- 1. reward --------------------------------------------------------------------------------
 

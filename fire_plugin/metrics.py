@@ -26,13 +26,20 @@ against ``scipy.stats.spearmanr``).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import numpy as np
 
-from .bootstrap import (BootstrapResult, CandidateCVaR, CandidateQuantile, SampleMean,
-                        SampleRatio, Statistic, clustered_paired_bootstrap)
+from .bootstrap import (
+    BootstrapResult,
+    CandidateCVaR,
+    CandidateQuantile,
+    SampleMean,
+    SampleRatio,
+    Statistic,
+    clustered_paired_bootstrap,
+)
 from .trajectory import MAX_ABS_COORDINATE, plausible_points
 
 #: Quantiles reported for the candidate Avg L2 distribution (App. C).

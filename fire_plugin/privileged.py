@@ -11,8 +11,9 @@ from __future__ import annotations
 import copy
 import math
 import re
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from .trajectory import format_waypoints
 
@@ -93,7 +94,7 @@ class FutureValues:
     min_points: int
 
     @classmethod
-    def of(cls, future) -> "FutureValues":
+    def of(cls, future) -> FutureValues:
         points = tuple(tuple(float(v) for v in p) for p in (future.tolist() if hasattr(future, "tolist") else future))
         return cls(points, max(2, len(points) - 1))
 

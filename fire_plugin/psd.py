@@ -13,8 +13,8 @@ kept beyond one teacher micro-batch.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 
@@ -210,7 +210,7 @@ class PSDBatch:
     def of_responses(cls, answer_masks: Sequence[torch.Tensor], routed: Sequence[bool],
                      group_ids: Sequence[int] | torch.Tensor, normalizer: float, width: int | None = None,
                      teacher: Sequence[tuple[torch.Tensor, torch.Tensor] | None] | None = None,
-                     top_k: int = PAPER.top_k, device: torch.device | str | None = None) -> "PSDBatch":
+                     top_k: int = PAPER.top_k, device: torch.device | str | None = None) -> PSDBatch:
         """From per-response answer masks ``[R_i]`` (padded here to ``width``, default the longest)
         and, when the host ships them, each routed response's teacher top-k ``(ids, logprobs)``
         ``[answer tokens, k]`` (None for an unrouted response or one without answer tokens)."""

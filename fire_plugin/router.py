@@ -123,13 +123,13 @@ class FrozenDetector:
         _check_fraction(self.min_valid, "FrozenDetector.min_valid")
 
     @classmethod
-    def paper(cls) -> "FrozenDetector":
+    def paper(cls) -> FrozenDetector:
         """The thresholds frozen in the paper: 0.4457839238, 0.0747977498, 0.5."""
         return cls(PAPER_MEAN_MAX, PAPER_STD_MAX, PAPER_MIN_VALID)
 
     @classmethod
     def calibrate(cls, stats: GroupStats, quantile: float = PAPER.route_quantile,
-                  min_valid: float = PAPER.route_min_valid) -> "FrozenDetector":
+                  min_valid: float = PAPER.route_min_valid) -> FrozenDetector:
         """Thresholds = linear ``quantile`` of mean and of std among groups with valid_frac >= min_valid.
 
         Unlike the training route, low-validity groups do not enter the percentiles.
@@ -174,7 +174,7 @@ class FrozenDetector:
             raise
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "FrozenDetector":
+    def load(cls, path: str | os.PathLike) -> FrozenDetector:
         """Read thresholds written by :meth:`save` (keys mean_max, std_max, min_valid)."""
         path = os.fspath(path)
         try:

@@ -8,9 +8,9 @@ Every host reads them under these names: the recipe as ``algorithm.<name>``, ver
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
-
+from typing import Any
 
 #: Which groups get PSD (Eq. 4 and its controls): ``unresolved``, the paper's gate; ``valid``, every
 #: group with at least ``route_min_valid`` valid answers; ``random``, as many groups as the gate
@@ -41,7 +41,7 @@ class FireSettings:
         check_range("adv_eps", self.adv_eps, 0.0)
 
     @classmethod
-    def of(cls, section: Any) -> "FireSettings":
+    def of(cls, section: Any) -> FireSettings:
         """The knobs a config section holds under their own names (attributes or a mapping; other
         keys of the section are not read), e.g. the recipe's ``algorithm``."""
         get = section.__getitem__ if isinstance(section, Mapping) else section.__getattribute__

@@ -19,7 +19,7 @@ any other bracket left over (nesting, a second list, an unbalanced bracket) make
 from __future__ import annotations
 
 import re
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

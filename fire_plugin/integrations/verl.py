@@ -24,12 +24,16 @@ from __future__ import annotations
 import functools
 import warnings
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Sequence
+from typing import Any
 
 import torch
-from verl.trainer.distillation.losses import (DISTILLATION_LOSS_REGISTRY, DistillationLossSettings,
-                                              register_distillation_loss)
+from verl.trainer.distillation.losses import (
+    DISTILLATION_LOSS_REGISTRY,
+    DistillationLossSettings,
+    register_distillation_loss,
+)
 from verl.trainer.ppo import core_algos
 from verl.utils import tensordict_utils as tu
 from verl.utils.metric import AggregationType, Metric
@@ -66,7 +70,7 @@ class FireSettings(settings.FireSettings):
     turn_end_token: str = "<|im_end|>"
 
     @classmethod
-    def from_config(cls, algorithm_config: Any) -> "FireSettings":
+    def from_config(cls, algorithm_config: Any) -> FireSettings:
         section = _config_get(algorithm_config, "fire") or {}
         section = {key: section[key] for key in section}
         for old, new in DEPRECATED_NAMES.items():
@@ -103,7 +107,7 @@ def _register_once(registry: dict, name: str, register, fn):
 
 # ---- reward (Eq. 1) ------------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _reward_hook(name: str) -> ScoreFunctionReward:
     return ScoreFunctionReward(name)
 

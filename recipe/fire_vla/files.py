@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 
-
 def fsync_dir(path: str | os.PathLike) -> None:
     """fsync a directory (or file) so that a rename inside it survives a power loss."""
     fd = os.open(path, os.O_RDONLY)

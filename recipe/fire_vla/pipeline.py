@@ -7,11 +7,11 @@ from pathlib import Path
 from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
+from .engine.schedule import derive_seed
+from .engine.trainer import Job
 from .files import job_lock, read_json
 from .layout import RunLayout
 from .tasks import Task
-from .engine.schedule import derive_seed
-from .engine.trainer import Job
 
 
 def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):

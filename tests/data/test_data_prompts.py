@@ -5,8 +5,16 @@ import pytest
 
 from fire_plugin.privileged import PRIV_CLOSE, PRIV_OPEN, assert_no_leak
 from fire_plugin.trajectory import format_waypoints, parse_waypoints
-from recipe.fire_vla.data.prompts import (TASK_TEXT, history_text, prompt_text, reasoning_text, sft_target,
-                                          student_context, teacher_context, text_corpus)
+from recipe.fire_vla.data.prompts import (
+    TASK_TEXT,
+    history_text,
+    prompt_text,
+    reasoning_text,
+    sft_target,
+    student_context,
+    teacher_context,
+    text_corpus,
+)
 from recipe.fire_vla.data.records import DrivingSample
 from recipe.fire_vla.data.synthetic import generate_scenes
 

@@ -10,8 +10,14 @@ from recipe.fire_vla.data import baselines
 from recipe.fire_vla.data.records import load_records
 from recipe.fire_vla.data.render import Camera, RoadView, render_front_view
 from recipe.fire_vla.data.splits import SplitManifest
-from recipe.fire_vla.data.synthetic import (STOP_MARGIN, SyntheticConfig, generate_scenes, main, scene_samples,
-                                             write_dataset)
+from recipe.fire_vla.data.synthetic import (
+    STOP_MARGIN,
+    SyntheticConfig,
+    generate_scenes,
+    main,
+    scene_samples,
+    write_dataset,
+)
 
 SMALL_SPLITS = {"eval_scenes": 1, "calib_scenes": 1, "calib_samples": 4, "rl_prompts": 4, "num_rounds": 2}
 

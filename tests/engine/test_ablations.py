@@ -166,7 +166,9 @@ def test_teacher_promotion_off_keeps_round_one_teacher(tmp_path, monkeypatch):
     from recipe.fire_vla.layout import RunLayout
     from recipe.fire_vla.pipeline import rl_job
 
-    cfg = lambda *o: as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "+round=2", *o]))
+    def cfg(*o):
+        return as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "+round=2", *o]))
+
     layout = RunLayout(tmp_path)
     for d in (layout.fire_round(1) / "model", tmp_path / "elsewhere" / "sft"):
         d.mkdir(parents=True)

@@ -327,10 +327,10 @@ def _dist_worker(rank, world_size, phase, tmp):
 
 
 def _dist_phase(rank, world_size, phase, tmp):
+    from pathlib import Path
+
     import torch.distributed as dist
     from torch.distributed.fsdp import fully_shard
-
-    from pathlib import Path
 
     tmp = Path(tmp)
     # a file rendezvous: no TCP store server thread on rank 0, no port to race for

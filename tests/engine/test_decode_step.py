@@ -6,6 +6,7 @@ import copy
 
 import pytest
 import torch
+from engine_utils import build_tiny, fake_samples
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
@@ -14,8 +15,6 @@ from recipe.fire_vla.engine import shared_prompt as SP
 from recipe.fire_vla.engine.decode_step import FusedDecoder
 from recipe.fire_vla.engine.prefix_attention import DecodeState, decode_step
 from recipe.fire_vla.engine.sequences import _model_inputs
-
-from engine_utils import build_tiny, fake_samples
 
 
 @pytest.fixture(scope="module")

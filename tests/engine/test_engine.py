@@ -6,21 +6,18 @@ import json
 
 import pytest
 import torch
+from engine_utils import build_messages, build_teacher_messages, build_tiny, fake_samples, fake_task, small_cfg, target
 
 from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
-from recipe.fire_vla.engine import checkpoint
-from recipe.fire_vla.engine import weights
+from recipe.fire_vla.engine import checkpoint, weights
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict
-from recipe.fire_vla.engine.sft import target_ids
 from recipe.fire_vla.engine.sequences import Response
+from recipe.fire_vla.engine.sft import target_ids
 from recipe.fire_vla.engine.trainer import Job, MetricsLog, Trainer, num_updates, update_order
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup
 from recipe.fire_vla.engine.workers.teacher import TeacherWorker
-
-from engine_utils import (build_messages, build_teacher_messages, build_tiny, fake_samples, fake_task, small_cfg,
-                          target)
 
 
 class RouteAll(GRPOAdvantage):
@@ -163,8 +160,8 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
     ref = Trainer(cfg, _job(samples, path, tmp_path / "ref")).run()
     assert ref["updates"] == 3 and ref["rollouts"] == 3 * 2 * 2
     assert ref["routed_groups"] == 6 and ref["teacher_weights_sha256"] == ref["init_weights_sha256"]
-    lines = [json.loads(l) for l in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
-    assert [l["update"] for l in lines] == [0, 1, 2]
+    lines = [json.loads(line) for line in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    assert [line["update"] for line in lines] == [0, 1, 2]
     for key in ("reward_mean", "valid_fraction", "mean_l2", "routed_groups", "routed_responses", "psd_loss",
                 "clip_fraction", "grad_norm", "lr", "tokens_per_s"):
         assert key in lines[0], key
@@ -189,8 +186,8 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
     assert json.loads((tmp_path / "run" / "resumes.json").read_text()) == [
         {"checkpoint": str(tmp_path / "run" / "checkpoints" / "step_000002"),
          "changed": {"trainer.worker_timeout_s": [3600.0, 900.0]}}]
-    lines = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert [l["update"] for l in lines] == [0, 1, 2]
+    lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [line["update"] for line in lines] == [0, 1, 2]
     # same seeds + restored weights, optimizer and scheduler: the resumed run ends where the reference did
     assert resumed["final_weights_sha256"] == ref["final_weights_sha256"]
 
@@ -260,9 +257,9 @@ def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
                                "trainer.world_size=2", "trainer.micro_batch_size=1", "trainer.save_every=0",
                                "trainer.teacher_probe_prompts=0"])
     out = Trainer(cfg, _job(samples, path, tmp_path / "w2"), workers_factory=RecordingGroup).run()
-    lines = [json.loads(l) for l in (tmp_path / "w2" / "metrics.jsonl").read_text().splitlines()]
+    lines = [json.loads(line) for line in (tmp_path / "w2" / "metrics.jsonl").read_text().splitlines()]
     assert len(lines) == 2 and out["rollouts"] == 8
-    assert all(l["routed_groups"] == 2 for l in lines)
+    assert all(line["routed_groups"] == 2 for line in lines)
     # counts are the whole batch's at any world size: the logged line and the group's merge of the
     # two ranks' update metrics both add up every sampled token (not rank 0's half)
     for line, responses, merged in zip(lines, RecordingGroup.generated, RecordingGroup.merged):
@@ -285,7 +282,11 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path
         items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
         mlp, phase, calls = actor.model.model.language_model.layers[0].mlp, ["forward"], []
         forward = mlp.forward
-        mlp.forward = lambda *args, **kwargs: calls.append(phase[0]) or forward(*args, **kwargs)
+        def counted(*args, calls=calls, phase=phase, forward=forward, **kwargs):   # this iteration's lists
+            calls.append(phase[0])
+            return forward(*args, **kwargs)
+
+        mlp.forward = counted
         actor.model.train()
         loss, metrics = actor._micro_loss(items, totals)
         phase[0] = "backward"

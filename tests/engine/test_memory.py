@@ -4,13 +4,20 @@ from __future__ import annotations
 
 import pytest
 import torch
+from engine_utils import build_tiny, fake_samples, small_cfg
 
 from recipe.fire_vla.engine import memory
-from recipe.fire_vla.engine.memory import (GIB, ModelShape, activation_bytes, check_job_memory, check_plan,
-                                           count_parameters, layer_activation_bytes, rank0_plan)
+from recipe.fire_vla.engine.memory import (
+    GIB,
+    ModelShape,
+    activation_bytes,
+    check_job_memory,
+    check_plan,
+    count_parameters,
+    layer_activation_bytes,
+    rank0_plan,
+)
 from recipe.fire_vla.engine.model import load_model_and_processor
-
-from engine_utils import build_tiny, fake_samples, small_cfg
 
 QWEN_3B = 3_750_000_000     # Qwen2.5-VL-3B: ~3.75e9 parameters with its vision tower
 GPU = 80 * GIB

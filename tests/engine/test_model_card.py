@@ -10,8 +10,8 @@ from dataclasses import asdict
 import pytest
 import torch
 import yaml
-
 from engine_utils import build_tiny, config, fake_samples
+
 from recipe.fire_vla import files
 from recipe.fire_vla.engine import checkpoint
 from recipe.fire_vla.engine.model_card import rl_card, sft_card

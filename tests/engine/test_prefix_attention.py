@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import torch
 import torch.nn.functional as F
 
-from recipe.fire_vla.engine.prefix_attention import DecodeState, _ACTIVE, _written_out, attention, attention_with_lse
+from recipe.fire_vla.engine.prefix_attention import _ACTIVE, DecodeState, _written_out, attention, attention_with_lse
 
 
 def _reference(q, prompt_k, prompt_v, mask, own_k, own_v, index, scaling):

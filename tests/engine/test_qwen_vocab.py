@@ -13,20 +13,26 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from engine_utils import config, run_view
+from qwen_vocab import IDS, VOCAB_ROWS
 
 from fire_plugin.privileged import PrivilegedLeakError, assert_no_leak, forbidden_content
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer, format_waypoints
+from recipe.fire_vla.data.prompts import sft_target, student_context, teacher_context
+from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
 from recipe.fire_vla.engine import model as M
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict
-from recipe.fire_vla.data.prompts import sft_target, student_context, teacher_context
-from recipe.fire_vla.tasks import make_task
-from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
-from recipe.fire_vla.engine.sequences import (Sampling, generate, response_budget, response_logits,
-                                       teacher_forced_batch, token_logprobs, vision_token_ids)
+from recipe.fire_vla.engine.sequences import (
+    Sampling,
+    generate,
+    response_budget,
+    response_logits,
+    teacher_forced_batch,
+    token_logprobs,
+    vision_token_ids,
+)
 from recipe.fire_vla.engine.sft import target_ids
-
-from engine_utils import config, run_view
-from qwen_vocab import IDS, VOCAB_ROWS
+from recipe.fire_vla.tasks import make_task
 
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}   # a 56 x 56 image -> 4 image tokens
 FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]]
@@ -156,8 +162,8 @@ def test_checkpoint_generation_config_never_shapes_the_samples(qwen_vocab_dir, l
 
 
 def test_sft_steps_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
-    from recipe.fire_vla.engine.weights import dir_weights_hash
     from recipe.fire_vla.engine.sft import run_sft
+    from recipe.fire_vla.engine.weights import dir_weights_hash
 
     cfg = config([f"run_dir={tmp_path}", "sft.max_steps=2", "sft.batch_size=2", "sft.eval_samples=2",
                   "sft.lr=1e-3", "rollout.max_response_tokens=6", "model.max_pixels=3136", "model.min_pixels=784"])

@@ -15,7 +15,6 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
 from listening import assert_loopback_or_documented, readme_components, watch_job
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -13,18 +13,23 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from engine_utils import build_messages, build_tiny, fake_samples, small_cfg
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
 from recipe.fire_vla.engine import rollout_vllm
 from recipe.fire_vla.engine.model import chat_inputs, generation_eos_ids, load_processor
-from recipe.fire_vla.validation import validate_config
-from recipe.fire_vla.engine.rollout_vllm import (from_vllm_outputs, per_request_kwargs, require_vllm,
-                                          sync_weights, to_sampling_params_kwargs, to_vllm_requests)
+from recipe.fire_vla.engine.rollout_vllm import (
+    from_vllm_outputs,
+    per_request_kwargs,
+    require_vllm,
+    sync_weights,
+    to_sampling_params_kwargs,
+    to_vllm_requests,
+)
 from recipe.fire_vla.engine.sequences import Sampling, vision_token_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
-
-from engine_utils import build_messages, build_tiny, fake_samples, small_cfg
+from recipe.fire_vla.validation import validate_config
 
 # The tiny tokenizer puts Qwen's special tokens first, in Qwen's order (model.QWEN_SPECIAL_TOKENS):
 # <|endoftext|>=0, <|im_start|>=1, <|im_end|>=2, ..., <|vision_start|>=9, <|vision_end|>=10,

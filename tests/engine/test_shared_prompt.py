@@ -3,6 +3,7 @@ as full sequences, on the tiny Qwen2.5-VL with images, left padding and ragged r
 
 import pytest
 import torch
+from engine_utils import build_tiny, fake_samples
 from PIL import Image
 from transformers.generation.logits_process import TopPLogitsWarper
 
@@ -10,8 +11,6 @@ from fire_plugin.privileged import PrivilegedLeakError, student_messages, teache
 from recipe.fire_vla.engine import model as M
 from recipe.fire_vla.engine import sequences as S
 from recipe.fire_vla.engine.shared_prompt import distinct_prompts, merged_forbidden, pick_tokens
-
-from engine_utils import build_tiny, fake_samples
 
 FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]]
 

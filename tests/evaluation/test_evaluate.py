@@ -4,21 +4,20 @@ import json
 
 import numpy as np
 import pytest
+from engine_utils import run_view
 
 from fire_plugin.reward import compute_score
 from fire_plugin.router import FrozenDetector
 from recipe.fire_vla.__main__ import run_command
-from recipe.fire_vla.evaluation import calibrate as C
-from recipe.fire_vla.evaluation import evaluate as E
-from recipe.fire_vla.evaluation import records as R
 from recipe.fire_vla.data import prompts
 from recipe.fire_vla.data.records import write_records
 from recipe.fire_vla.data.splits import SplitManifest
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes, scene_samples
 from recipe.fire_vla.engine.tiny_model import build_tiny_model
+from recipe.fire_vla.evaluation import calibrate as C
+from recipe.fire_vla.evaluation import evaluate as E
+from recipe.fire_vla.evaluation import records as R
 from recipe.fire_vla.layout import RunLayout
-
-from engine_utils import run_view
 
 GT = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]])
 CANDIDATE_KEYS = {"text", "finished", "num_tokens", "waypoints", "valid", "reward", "l2", "avg_l2"}

@@ -12,16 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from engine_utils import run_view
 from PIL import Image
 
 from fire_plugin.router import FrozenDetector
 from recipe.fire_vla.__main__ import run_command
+from recipe.fire_vla.data.records import DrivingSample, write_records
 from recipe.fire_vla.evaluation import report as R
 from recipe.fire_vla.evaluation.calibrate import CalibrationOverlapError
-from recipe.fire_vla.data.records import DrivingSample, write_records
 from recipe.fire_vla.evaluation.qualitative import QualitativeCriteria
-
-from engine_utils import run_view
 
 GT = np.stack([2.0 * np.arange(1, 7), np.zeros(6)], axis=-1)
 IDS = [f"s{i:02d}" for i in range(12)]

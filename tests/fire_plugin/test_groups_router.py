@@ -214,7 +214,7 @@ def test_save_load_round_trip_keeps_at_least_10_significant_digits(tmp_path):
     digits = json.dumps(text["mean_max"]).lstrip("0.")
     assert len(digits) >= 10
     assert os.listdir(tmp_path) == ["detector.json"]  # no temporary file left behind
-    assert "%.10g" % loaded.std_max == "%.10g" % (0.1 + 0.2)
+    assert f"{loaded.std_max:.10g}" == f"{0.1 + 0.2:.10g}"
 
 
 def test_load_and_construct_errors(tmp_path):

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from fire_plugin.hooks import ADVANTAGES, LOSS_TERMS, REWARD_HOOKS, PSDLossTerm
-from fire_plugin.psd import PSDBatch
-from fire_plugin.psd import teacher_topk
+from fire_plugin.psd import PSDBatch, teacher_topk
 from fire_plugin.reward import REWARDS
 from fire_plugin.settings import FireSettings
 

@@ -5,8 +5,15 @@ import json
 import pytest
 import torch
 
-from fire_plugin.privileged import (FutureValues, PrivilegedLeakError, assert_no_leak, forbidden_content, privileged_text,
-                                    student_messages, teacher_messages)
+from fire_plugin.privileged import (
+    FutureValues,
+    PrivilegedLeakError,
+    assert_no_leak,
+    forbidden_content,
+    privileged_text,
+    student_messages,
+    teacher_messages,
+)
 from fire_plugin.trajectory import format_waypoints
 
 FUTURE = [[1, 0], [2, 0.5], [3, 1], [4, 1.5], [5, 2], [6, 2.5]]

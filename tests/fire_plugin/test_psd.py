@@ -5,8 +5,15 @@ import math
 import pytest
 import torch
 
-from fire_plugin.psd import (PSDBatch, capped_jsd, compact_distributions, compact_from_topk, psd_loss,
-                             routed_answer_tokens, teacher_topk)
+from fire_plugin.psd import (
+    PSDBatch,
+    capped_jsd,
+    compact_distributions,
+    compact_from_topk,
+    psd_loss,
+    routed_answer_tokens,
+    teacher_topk,
+)
 
 LN2 = math.log(2.0)
 

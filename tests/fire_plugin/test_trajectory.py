@@ -6,11 +6,19 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fire_plugin.reward import compute_score, trajectory_reward
-from fire_plugin.trajectory import (MAX_ABS_COORDINATE, answer_span, answer_token_mask, format_answer,
-                                    format_waypoints, is_closed_answer, parse_waypoints)
+from fire_plugin.trajectory import (
+    MAX_ABS_COORDINATE,
+    answer_span,
+    answer_token_mask,
+    format_answer,
+    format_waypoints,
+    is_closed_answer,
+    parse_waypoints,
+)
 
 SIX = "(1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)"
 SIX_ARR = np.array([[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]], dtype=float)

@@ -14,9 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from recipe.fire_vla.engine import checkpoint
-from recipe.fire_vla.engine import weights
 from recipe.fire_vla.data.splits import SplitManifest, round_prompts
+from recipe.fire_vla.engine import checkpoint, weights
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -129,7 +128,7 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
     out = _run(["recipe.fire_vla.rounds", *overrides]).stdout
     assert "round 1: finished, skipped" in out
     assert (copy / "fire" / "round1" / "done.json").stat().st_mtime == r1_mtime
-    lines = [json.loads(l)["update"] for l in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()]
+    lines = [json.loads(line)["update"] for line in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()]
     assert lines == [0, 1]
 
 

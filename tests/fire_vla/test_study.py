@@ -20,7 +20,7 @@ def test_each_arm_is_one_run_of_the_entry_with_its_key(tmp_path):
     assert Path(cfg.init_checkpoint) == root / "sft" / "model" and Path(cfg.data.root) == root / "data"
     assert cfg.algorithm.teacher_context == "student" and cfg.algorithm.route == "unresolved"
     assert as_config(compose_config(S.run_overrides(root, "grpo", 7, []))).algorithm.name == "grpo"
-    for arm, (_, keys) in S.ARMS.items():   # every arm a valid config of its own
+    for arm in S.ARMS:   # every arm a valid config of its own
         from recipe.fire_vla.validation import validate_config
         validate_config(compose_config(S.run_overrides(root, arm, 1, [])))
 
@@ -34,7 +34,9 @@ def test_bad_study_settings_stop_before_anything_runs(tmp_path, key, message):
 
 
 def test_summary_by_hand():
-    m = lambda x: {k: x for k in S.METRICS}
+    def m(x):
+        return {k: x for k in S.METRICS}
+
     per_run = {"grpo": {1: m(1.0), 2: m(3.0)}, "fire": {1: m(2.0), 2: m(2.0)}}
     out = S.summarize(per_run)
     assert out["arms"]["grpo"]["g_avg_l2"]["mean"] == 2.0

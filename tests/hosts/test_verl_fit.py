@@ -127,7 +127,7 @@ def test_main_ppo_listens_on_loopback_but_for_verls_process_group_stores(fit_run
     Network)."""
     _, seen, log, _ = fit_run
     ray_servers = {(name, loopback) for name, _, loopback in seen if name in ("gcs_server", "raylet")}
-    assert {name for name, _ in ray_servers} == {"gcs_server", "raylet"} and all(l for _, l in ray_servers), seen
+    assert {name for name, _ in ray_servers} == {"gcs_server", "raylet"} and all(lb for _, lb in ray_servers), seen
     assert {name for name, _, loopback in seen if not loopback} <= {"worker"}, seen
     servers = re.findall(r"LLMServerManager: \[([^\]]*)\]", log)
     assert servers and all(address.strip("' ").startswith("127.0.0.1:") for line in servers for address in line.split(","))

@@ -140,12 +140,10 @@ def verl_step(tmp_path_factory):
     from verl.experimental.reward_loop.reward_loop import RewardLoopWorker
     from verl.utils.config import omega_conf_to_dataclass
     from verl.workers.engine_workers import ActorRolloutRefWorker
+    from verl_cpu import HFServer, InProcessHandle, InProcessWorkerGroup, NoWeightSync, use_cpu_platform
 
     from recipe.fire_vla.engine.model import generation_eos_ids
     from recipe.fire_vla.hosts.verl import FireAgentLoopWorker, FireTrainer
-
-    from verl_cpu import (HFServer, InProcessHandle, InProcessWorkerGroup, NoWeightSync,
-                           use_cpu_platform)
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # tiny tensors: a second OpenMP thread only waits on a busy machine
@@ -254,9 +252,9 @@ def _contains(ids: list[int], part: list[int]) -> bool:
 def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
     """A prompt with <priv> fails in the agent-loop worker; verl would mark the group failed and
     go on. The step raises the leak instead, without drawing new prompts."""
-    from recipe.fire_vla.data import to_verl
-
     import pyarrow.parquet as pq
+
+    from recipe.fire_vla.data import to_verl
 
     trainer = verl_step
     rows = pq.read_table(trainer.config.data.train_files).to_pylist()

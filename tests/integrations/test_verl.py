@@ -19,10 +19,10 @@ from verl import DataProto  # noqa: E402
 from verl.utils import tensordict_utils as tu  # noqa: E402
 
 from fire_plugin.hooks import FireAdvantage, PSDLossTerm  # noqa: E402
-from fire_plugin.psd import PSDBatch  # noqa: E402
-from fire_plugin.settings import FireSettings  # noqa: E402
 from fire_plugin.integrations import verl as fv  # noqa: E402
+from fire_plugin.psd import PSDBatch  # noqa: E402
 from fire_plugin.reward import compute_score as core_compute_score  # noqa: E402
+from fire_plugin.settings import FireSettings  # noqa: E402
 from fire_plugin.trajectory import format_answer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,8 +58,9 @@ def test_import_verl_runs_our_entry_points():
 
 def _verl_scores(path, name, texts, gt, data_source):
     """Each text scored by verl's naive reward manager with the custom reward ``path``/``name``."""
-    from recipe.fire_vla.engine.tiny_model import build_tokenizer
     from verl.trainer.ppo.reward import load_reward_manager
+
+    from recipe.fire_vla.engine.tiny_model import build_tokenizer
 
     tok = build_tokenizer(list(texts), vocab_size=300)
     cfg = OmegaConf.create({"reward": {"custom_reward_function": {"path": path, "name": name},

@@ -11,14 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from engine_utils import run_view
 
 from fire_plugin.router import FrozenDetector
 from recipe.fire_vla.__main__ import run_command
 from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.evaluation import report as R
 from recipe.fire_vla.tasks.reaching import reaching_score
-
-from engine_utils import run_view
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -16,16 +16,16 @@ from fire_plugin.psd import capped_jsd
 from fire_plugin.reward import REWARDS, compute_score
 from fire_plugin.router import route_unresolved
 from fire_plugin.trajectory import parse_waypoints
-from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.config import as_config, compose_config
 from recipe.fire_vla.data import prompts
 from recipe.fire_vla.data.records import DRIVING_SCHEMA, RecordError, load_records
 from recipe.fire_vla.engine.sequences import Response
+from recipe.fire_vla.engine.tiny_model import build_tokenizer
+from recipe.fire_vla.engine.trainer import Job, Trainer
+from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.tasks import make_task
 from recipe.fire_vla.tasks import reaching as RCH
 from recipe.fire_vla.tasks.reaching_render import COLOURS, Block, render_table_view
-from recipe.fire_vla.engine.tiny_model import build_tokenizer
-from recipe.fire_vla.engine.trainer import Job, Trainer
 
 ROOT = Path(__file__).resolve().parents[2]
 REACHING = {"name": "reaching", "reward": "reaching_3d", "num_points": 8, "dim": 3}

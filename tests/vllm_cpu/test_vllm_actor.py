@@ -7,13 +7,12 @@ import gc
 
 import pytest
 import torch
+from engine_utils import build_messages, small_cfg, target
 
 from recipe.fire_vla.engine.sequences import Sampling, generate
 from recipe.fire_vla.engine.sft import target_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
-
-from engine_utils import build_messages, small_cfg, target
 
 GREEDY = Sampling(temperature=0.0, max_new_tokens=16, seed=0)
 
@@ -48,7 +47,7 @@ def test_rollouts_after_an_optimizer_step_sample_the_new_weights(actor, tiny):
     item = {"messages": messages[0], "response_ids": ids, "advantage": 1.0,
             "answer_mask": torch.zeros(len(ids), dtype=torch.bool), "routed": False, "group_id": 0,
             "teacher_ids": None, "teacher_logprobs": None}
-    metrics = actor.update([item], {"response_tokens": len(ids), "psd_tokens": 0}, micro_batch_size=1)
+    actor.update([item], {"response_tokens": len(ids), "psd_tokens": 0}, micro_batch_size=1)
     assert actor.vllm_stale
     stepped = hf_greedy(actor, messages)
     assert stepped != before                                    # a skipped push would give `before` below

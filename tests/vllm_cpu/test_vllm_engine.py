@@ -12,18 +12,26 @@ import json
 import numpy as np
 import pytest
 import torch
+from engine_utils import build_messages
 from PIL import Image
 
 from fire_plugin.privileged import PrivilegedLeakError, forbidden_content, student_messages
 from fire_plugin.trajectory import format_waypoints
 from recipe.fire_vla.engine.checkpoint import full_model_state_dict, save_merged_hf
-from recipe.fire_vla.engine.model import load_model_and_processor, load_processor
-from recipe.fire_vla.engine.rollout_vllm import (resized_like_hf, sampled_logprobs, to_sampling_params_kwargs,
-                                                 to_vllm_requests)
-from recipe.fire_vla.engine.sequences import Sampling, generate, grouped_response_logits, token_logprobs, vision_token_ids
-from recipe.fire_vla.engine.model import generation_eos_ids
-
-from engine_utils import build_messages
+from recipe.fire_vla.engine.model import generation_eos_ids, load_model_and_processor, load_processor
+from recipe.fire_vla.engine.rollout_vllm import (
+    resized_like_hf,
+    sampled_logprobs,
+    to_sampling_params_kwargs,
+    to_vllm_requests,
+)
+from recipe.fire_vla.engine.sequences import (
+    Sampling,
+    generate,
+    grouped_response_logits,
+    token_logprobs,
+    vision_token_ids,
+)
 
 GREEDY = Sampling(temperature=0.0, max_new_tokens=16, seed=0)
 # fp32 on CPU: vLLM's kernels and the HF forward sum in other orders (measured: 9.5e-7 nats at most)
@@ -69,7 +77,7 @@ def test_written_dirs_load_as_stock_qwen2_5_vl(tiny, hf, tmp_path):
         assert type(stock) is Qwen2_5_VLProcessor and isinstance(stock.image_processor, Qwen2VLImageProcessor)
         assert stock.video_processor is not None and stock.tokenizer.convert_tokens_to_ids("<|image_pad|>") == 12
         assert stock.image_processor.size["longest_edge"] == 56 * 56
-    from verl.utils import hf_processor   # what verl's trainer and dataset load
+    from verl.utils import hf_processor  # what verl's trainer and dataset load
 
     assert type(hf_processor(merged)) is Qwen2_5_VLProcessor
     # a run dir written before (its own class name, no video entry) still loads in the project

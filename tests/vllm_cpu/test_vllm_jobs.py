@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from listening import assert_loopback_or_documented, watch_job
 
 ROOT = Path(__file__).resolve().parents[2]

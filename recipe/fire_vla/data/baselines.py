@@ -12,7 +12,7 @@ Meant for synthetic samples: the design matrix assumes every sample has the same
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -39,7 +39,7 @@ class Camera:
     horizon: float = 28.0  # row of the horizon (high, so most rows show the road)
 
     @classmethod
-    def square(cls, size: int) -> "Camera":
+    def square(cls, size: int) -> Camera:
         """The synthetic dataset's camera for ``size`` x ``size`` images (scaled from 112)."""
         return cls(width=size, height=size, focal=float(size), horizon=float(round(size / 4)))
 

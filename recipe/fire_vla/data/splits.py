@@ -23,8 +23,9 @@ frames) are counted in ``source_report``.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +75,7 @@ class SplitManifest:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
-    def load(cls, path: str) -> "SplitManifest":
+    def load(cls, path: str) -> SplitManifest:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
         manifest = cls(seed=data["seed"], sizes=data["sizes"], splits=data["splits"],

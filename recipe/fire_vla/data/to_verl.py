@@ -23,8 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from ..files import open_rgb
 from .prompts import prompt_text

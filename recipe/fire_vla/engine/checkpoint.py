@@ -47,8 +47,15 @@ from torch.distributed.checkpoint.state_dict import (
     set_state_dict,
 )
 
-from ..files import (atomic_dir, atomic_write_bytes, atomic_write_json, atomic_write_text, fsync_dir, publish_dir,
-                     read_json)
+from ..files import (
+    atomic_dir,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    fsync_dir,
+    publish_dir,
+    read_json,
+)
 from .model import save_processor
 
 log = logging.getLogger(__name__)

@@ -76,7 +76,7 @@ class FusedDecoder:
             ) for layer in text.layers for a in [layer.self_attn]]
 
     @classmethod
-    def of(cls, model) -> "FusedDecoder | None":
+    def of(cls, model) -> FusedDecoder | None:
         """The fused step when ``model`` is one it computes exactly, else None: a Qwen2-family text
         decoder with SiLU MLPs, biased q/k/v and unbiased o/MLP/lm_head projections, no sliding
         window, and plain (unsharded) weights."""

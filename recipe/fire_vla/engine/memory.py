@@ -42,7 +42,7 @@ class ModelShape:
     vision_layers: int
 
     @classmethod
-    def of(cls, model_dir) -> "ModelShape":
+    def of(cls, model_dir) -> ModelShape:
         config = json.loads((Path(model_dir) / "config.json").read_text())
         text, vision = config.get("text_config") or config, config["vision_config"]
         head = text.get("head_dim") or text["hidden_size"] // text["num_attention_heads"]

@@ -28,7 +28,7 @@ from transformers.integrations.sdpa_attention import sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
 NAME = "fire_shared_prefix_sdpa"
-_ACTIVE: ContextVar["DecodeState | None"] = ContextVar("fire_decode_state", default=None)
+_ACTIVE: ContextVar[DecodeState | None] = ContextVar("fire_decode_state", default=None)
 
 
 def attention_with_lse(query, key, value, scale: float, bias=None):
@@ -63,7 +63,7 @@ class DecodeState:
     filled: int = 0
 
     @classmethod
-    def start(cls, cache, attention_mask: torch.Tensor, index: torch.Tensor, max_new_tokens: int) -> "DecodeState":
+    def start(cls, cache, attention_mask: torch.Tensor, index: torch.Tensor, max_new_tokens: int) -> DecodeState:
         """From the distinct prompts' cache (one forward over them) and ``index`` (row -> prompt).
         Rows that do not split evenly into consecutive runs of one prompt get a prompt copy each."""
         keys = [layer.keys for layer in cache.layers]

@@ -8,8 +8,8 @@ that predict response token ``j`` sit at column ``P - 1 + j``.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import torch
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -22,8 +22,7 @@ from fire_plugin.reward import REWARDS, compute_score
 from ..config import JobConfig, save_config
 from ..files import atomic_write_json
 from ..tasks import Task
-from . import checkpoint
-from . import weights
+from . import checkpoint, weights
 from .model import load_model_and_processor
 from .model_card import sft_card
 from .schedule import derive_seed, lr_lambda

@@ -20,9 +20,9 @@ after the previous, all three components equal, as the model itself continues a 
 from __future__ import annotations
 
 import inspect
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Sequence
 
 import torch
 import torch.distributed as dist

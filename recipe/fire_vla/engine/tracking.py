@@ -24,9 +24,9 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 from ..config import JobConfig, _flat
 from ..files import atomic_write_text, job_lock, json_line, read_jsonl
@@ -52,7 +52,7 @@ def scalars(metrics: dict) -> dict[str, float]:
 
 
 class TensorBoard:
-    def __init__(self, out_dir: Path, run: "TrackerRun"):
+    def __init__(self, out_dir: Path, run: TrackerRun):
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(str(out_dir / "tensorboard"))
@@ -67,7 +67,7 @@ class TensorBoard:
 
 
 class Wandb:
-    def __init__(self, out_dir: Path, run: "TrackerRun"):
+    def __init__(self, out_dir: Path, run: TrackerRun):
         os.environ.setdefault("WANDB_ERROR_REPORTING", "false")   # wandb-core's error reports: network
         import wandb
 
@@ -87,7 +87,7 @@ class Mlflow:
     #: MLflow takes at most 100 params per batch
     BATCH = 100
 
-    def __init__(self, out_dir: Path, run: "TrackerRun"):
+    def __init__(self, out_dir: Path, run: TrackerRun):
         os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")   # MLflow's usage telemetry: network
         from mlflow.entities import Param
         from mlflow.tracking import MlflowClient
@@ -129,7 +129,7 @@ class TrackerRun:
     name = property(lambda self: f"{self.experiment}/{self.job}")
 
     @classmethod
-    def of_job(cls, cfg: JobConfig, job: str) -> "TrackerRun":
+    def of_job(cls, cfg: JobConfig, job: str) -> TrackerRun:
         run_dir = Path(cfg.run_dir).resolve()
         return cls(cfg.trainer.project_name, cfg.trainer.experiment_name or run_dir.name, job, run_dir, asdict(cfg))
 
@@ -154,7 +154,7 @@ class MetricsLog:
             raise
 
     @classmethod
-    def of_job(cls, cfg: JobConfig, out_dir: Path, job: str, step_key: str = "update") -> "MetricsLog":
+    def of_job(cls, cfg: JobConfig, out_dir: Path, job: str, step_key: str = "update") -> MetricsLog:
         return cls(out_dir, cfg.trainer.logger, TrackerRun.of_job(cfg, job), step_key)
 
     def write(self, step: int, metrics: dict) -> None:

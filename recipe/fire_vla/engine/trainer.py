@@ -27,8 +27,7 @@ from fire_plugin.settings import FireSettings
 from ..config import JobConfig, TrainerConfig, check_resume, save_config
 from ..files import atomic_write_json, read_json
 from ..tasks import Task
-from . import checkpoint
-from . import weights
+from . import checkpoint, weights
 from .model_card import rl_card
 from .schedule import derive_seed
 from .sequences import Sampling, answer_mask_of, group_prompts, response_budget

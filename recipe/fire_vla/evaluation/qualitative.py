@@ -40,7 +40,7 @@ class QualitativeCriteria:
     counter_min: float = 0.25     # (d) method - baseline >= max(counter_min, counter_ratio * baseline)
     counter_ratio: float = 0.25
 
-    def scaled(self, factor: float) -> "QualitativeCriteria":
+    def scaled(self, factor: float) -> QualitativeCriteria:
         """The same criteria with every length (m) times ``factor`` (ratios unchanged), for a task
         whose errors live on another scale (reaching: 0.01, errors of centimetres)."""
         return replace(self, cap=self.cap * factor, degrade_min=self.degrade_min * factor,

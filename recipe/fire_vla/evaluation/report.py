@@ -24,15 +24,15 @@ from matplotlib.figure import Figure
 
 from fire_plugin.router import FrozenDetector
 
+from ..config import JobConfig
+from ..files import atomic_savefig, atomic_write_json, atomic_write_text
+from ..tasks import Task
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
 from .mechanism import movement_table, teacher_nll_table, teacher_probe_table
-from ..config import JobConfig
-from ..files import atomic_savefig, atomic_write_json, atomic_write_text
-from .records import load_eval_records, sidecar
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
-from ..tasks import Task
+from .records import load_eval_records, sidecar
 from .view import RunView
 
 RUN_KEYS = ("sft", "grpo", "fire")

@@ -20,7 +20,7 @@ class RunView:
     task: Task
 
     @classmethod
-    def of(cls, cfg: JobConfig) -> "RunView":
+    def of(cls, cfg: JobConfig) -> RunView:
         return cls(cfg, RunLayout(cfg.run_dir), make_task(cfg.task))
 
     def dataset(self) -> tuple[Path, str]:

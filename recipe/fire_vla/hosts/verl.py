@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import traceback
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import ray
 import torch
@@ -34,9 +35,19 @@ from verl.trainer.ppo.v1.trainer_base import TRAINER_REGISTRY, register_trainer
 from verl.trainer.ppo.v1.trainer_sync import PPOTrainerSync
 from verl.utils.config import omega_conf_to_dataclass
 
-from fire_plugin.integrations.verl import (ANSWER_MASK_FIELD, ESTIMATOR, NORMALIZER_KEY, PSD_LOSS_MODE, ROUTE_FIELD,
-                                           FireActorLoss, FireSettings, align_teacher_to_student,
-                                           check_student_prompt, privileged_insert_text, privileged_teacher_prompt_text)
+from fire_plugin.integrations.verl import (
+    ANSWER_MASK_FIELD,
+    ESTIMATOR,
+    NORMALIZER_KEY,
+    PSD_LOSS_MODE,
+    ROUTE_FIELD,
+    FireActorLoss,
+    FireSettings,
+    align_teacher_to_student,
+    check_student_prompt,
+    privileged_insert_text,
+    privileged_teacher_prompt_text,
+)
 from fire_plugin.privileged import PrivilegedLeakError, forbidden_content
 from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.reward import as_waypoints

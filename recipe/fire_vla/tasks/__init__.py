@@ -12,8 +12,9 @@ plugin or the trainer names a task.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, is_dataclass
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 from fire_plugin.registry import Registry
 

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+from ..config import JobConfig, TaskConfig
 from ..data import prompts
 from ..data.records import DRIVING_SCHEMA
 from ..data.splits import split_sizes
-from ..config import JobConfig, TaskConfig
 from . import TASKS, Task
 
 

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -28,9 +29,9 @@ from fire_plugin.privileged import privileged_text, student_messages, teacher_me
 from fire_plugin.reward import REWARDS, answer_l2, as_waypoints, trajectory_reward
 from fire_plugin.trajectory import format_answer, format_number, parse_waypoints
 
+from ..config import JobConfig, TaskConfig
 from ..data.records import RecordSchema, Sample, write_records
 from ..data.splits import make_splits, split_sizes
-from ..config import JobConfig, TaskConfig
 from . import TASKS, Task
 from .reaching_render import COLOURS, Block, render_table_view
 

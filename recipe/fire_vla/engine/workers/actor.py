@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -27,12 +27,18 @@ from fire_plugin.settings import FireSettings
 
 from ...config import JobConfig, RolloutConfig
 from .. import checkpoint
-from ..schedule import derive_seed, lr_lambda
 from ..model import load_model_and_processor
-from ..sequences import (Sampling, generate, grouped_response_logits, response_logits, teacher_forced_batch,
-                         token_logprobs, vision_token_ids)
+from ..schedule import derive_seed, lr_lambda
+from ..sequences import (
+    Sampling,
+    generate,
+    grouped_response_logits,
+    response_logits,
+    teacher_forced_batch,
+    token_logprobs,
+    vision_token_ids,
+)
 from .dist import init_process_group, resolve_device, shard_model
-
 
 # Update metrics that are shares of a global total (summed over micro-batches and ranks), and
 # token means with the count that weights them.

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
-from typing import Sequence
+from collections.abc import Sequence
 
 from ...config import JobConfig
 from ..memory import check_job_memory
@@ -67,7 +67,7 @@ class WorkerGroup:
         self.owns_ray = init_ray(num_cpus=max(n_roles, os.cpu_count() or 1),
                                  object_store_mb=cfg.trainer.object_store_mb,
                                  address=cfg.trainer.ray_address)
-        import ray   # after init_ray: the first import decides whether Ray stays on loopback
+        import ray  # after init_ray: the first import decides whether Ray stays on loopback
 
         self.actors, self.teacher, self.placement = [], None, None
         self.rendezvous = rendezvous_file()

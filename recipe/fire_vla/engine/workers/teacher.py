@@ -8,7 +8,7 @@ vocabulary distribution exists for one micro-batch at a time and never leaves th
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
