@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.fire-vla-installed
 
-.PHONY: setup test test-trackers engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
+.PHONY: setup test lint test-trackers engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
 
 # Installs go through uv, a pinned installer from PyPI that downloads and unpacks in parallel: the
 # same pinned versions as pip's, `make setup` on a fresh machine 39 s instead of 82 s (2026-12-18).
@@ -31,6 +31,12 @@ setup: $(STAMP)
 
 test: setup
 	$(PY) -m pytest -q
+
+# ruff (pinned in constraints.txt) with pyproject.toml's settings: the lint rules, then the formatter's
+# check; .ci/run and .pre-commit-config.yaml run exactly this.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 # trainer.logger's wandb and mlflow: the `trackers` extra (38 packages: wandb, mlflow-skinny and their
 # requirements), added to .venv under the same pins, then their tests. Not part of `make setup`:

@@ -34,7 +34,7 @@ def synthetic(n_samples=6019, n_scenes=150, group=4, points=6, seed=0):
     scene_ids = np.repeat([f"scene-{i:04d}" for i in range(n_scenes)], sizes)
     speed = rng.uniform(0.0, 15.0, n_samples)
     t = 0.5 * np.arange(1, points + 1)
-    gt = np.stack([speed[:, None] * t, rng.normal(0, 0.05, (n_samples, 1)) * t ** 2], axis=-1)
+    gt = np.stack([speed[:, None] * t, rng.normal(0, 0.05, (n_samples, 1)) * t**2], axis=-1)
 
     difficulty = rng.random(n_samples)  # shared across models: the same samples are hard
 
@@ -71,12 +71,21 @@ def loop_bootstrap(cols_m, cols_b, scene_ids, n_boot, seed):
         cand = cols["cand_avg_l2"][rows].ravel()
         q95, q99 = np.quantile(cand, 0.95), np.quantile(cand, 0.99)
         ref = cols["reference"][rows]
-        return [cols["single_avg_l2"][rows].mean(), cols["avg_l2"][rows].mean(),
-                cols["reward"][rows].mean(), np.quantile(cand, 0.90), q95, q99,
-                cand[cand >= q95].mean(), cand[cand >= q99].mean(), cols["worst"][rows].mean(),
-                cols["within_std"][rows].mean(), cols["any_above"][rows].mean(),
-                cols["persistent"][rows].mean(),
-                cols["recovered"][rows].sum() / ref.sum() if ref.any() else np.nan]
+        return [
+            cols["single_avg_l2"][rows].mean(),
+            cols["avg_l2"][rows].mean(),
+            cols["reward"][rows].mean(),
+            np.quantile(cand, 0.90),
+            q95,
+            q99,
+            cand[cand >= q95].mean(),
+            cand[cand >= q99].mean(),
+            cols["worst"][rows].mean(),
+            cols["within_std"][rows].mean(),
+            cols["any_above"][rows].mean(),
+            cols["persistent"][rows].mean(),
+            cols["recovered"][rows].sum() / ref.sum() if ref.any() else np.nan,
+        ]
 
     deltas = np.empty((n_boot, 13))
     for b in range(n_boot):
@@ -94,12 +103,24 @@ def main():
 
     scene_ids, gt, reference, baseline, method = synthetic()
     ref_persistent = persistent(reference.reward, reference.valid, **DETECTOR)
-    print(f"data: {len(scene_ids)} samples, {np.unique(scene_ids).size} scenes, "
-          f"G={method.pred.shape[1]}, {ref_persistent.sum()} reference-persistent")
+    print(
+        f"data: {len(scene_ids)} samples, {np.unique(scene_ids).size} scenes, "
+        f"G={method.pred.shape[1]}, {ref_persistent.sum()} reference-persistent"
+    )
 
     start = time.perf_counter()
-    table = tab_clustered(method, baseline, gt, scene_ids, ref_persistent, n_boot=args.boot,
-                          seed=args.seed, names=("method", "baseline"), threshold=10.0, **DETECTOR)
+    table = tab_clustered(
+        method,
+        baseline,
+        gt,
+        scene_ids,
+        ref_persistent,
+        n_boot=args.boot,
+        seed=args.seed,
+        names=("method", "baseline"),
+        threshold=10.0,
+        **DETECTOR,
+    )
     t_vec = time.perf_counter() - start
 
     kw = dict(DETECTOR, threshold=10.0)
@@ -119,10 +140,14 @@ def main():
     per_rep_loop = t_loop / args.loop_boot
     extrapolated = per_rep_loop * args.boot
     print(f"\nvectorised: {args.boot} replicates, 13 rows, {t_vec:.2f} s measured")
-    print(f"plain loop: {args.loop_boot} replicates, 13 rows, {t_loop:.2f} s measured "
-          f"-> {extrapolated:.1f} s extrapolated to {args.boot}")
-    print(f"speed-up at {args.boot} replicates: {extrapolated / t_vec:.1f}x; "
-          f"max |vectorised - loop| over the shared {args.loop_boot} replicates: {max_diff:.2e}")
+    print(
+        f"plain loop: {args.loop_boot} replicates, 13 rows, {t_loop:.2f} s measured "
+        f"-> {extrapolated:.1f} s extrapolated to {args.boot}"
+    )
+    print(
+        f"speed-up at {args.boot} replicates: {extrapolated / t_vec:.1f}x; "
+        f"max |vectorised - loop| over the shared {args.loop_boot} replicates: {max_diff:.2e}"
+    )
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def machine_rates(hidden: int, intermediate: int) -> tuple[float, float]:
     flops = _rate(lambda: x @ w, 2.0 * x.shape[0] * hidden * intermediate)
     big = torch.randn(64 * 2**20 // 4)
     out = torch.empty_like(big)
-    bandwidth = _rate(lambda: out.copy_(big), 2.0 * big.numel() * 4)   # read + write
+    bandwidth = _rate(lambda: out.copy_(big), 2.0 * big.numel() * 4)  # read + write
     return flops, bandwidth
 
 
@@ -79,8 +79,9 @@ def main() -> None:
     cfg = bench_config(args, overrides, "grpo")
     print(prepare_start(cfg))
     job = grpo_job(cfg)
-    model, processor = load_model_and_processor(job.init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels,
-                                                min_pixels=cfg.model.min_pixels)
+    model, processor = load_model_and_processor(
+        job.init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels
+    )
     text = model.config.get_text_config()
     flops_s, bytes_s = machine_rates(text.hidden_size, text.intermediate_size)
     params = sum(p.numel() for p in model.model.language_model.parameters()) + model.lm_head.weight.numel()
@@ -95,8 +96,9 @@ def main() -> None:
     inputs = _model_inputs(chat_inputs(processor, SP.distinct_prompts(messages)[0]))
     with torch.no_grad():
         positions, _, _ = SP.prompt_positions(model, inputs)
-        prefill_s, _ = timed(lambda: model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1),
-                             args.repeats)
+        prefill_s, _ = timed(
+            lambda: model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1), args.repeats
+        )
     lengths = [len(r.token_ids) for r in responses]
     steps = max(lengths)
     prompt_tokens = int(inputs["attention_mask"].sum())
@@ -111,7 +113,9 @@ def main() -> None:
     def update():
         model.train()
         for lo in range(0, len(ids), micro):
-            logits, rid, mask = grouped_response_logits(model, processor, messages[lo:lo + micro], ids[lo:lo + micro])
+            logits, rid, mask = grouped_response_logits(
+                model, processor, messages[lo : lo + micro], ids[lo : lo + micro]
+            )
             (-(token_logprobs(logits, rid, 1.0, banned_ids=banned) * mask).sum() / response_tokens).backward()
         model.zero_grad(set_to_none=True)
 
@@ -122,34 +126,46 @@ def main() -> None:
     def teacher():
         model.eval()
         for lo in range(0, len(ids), micro):
-            grouped_response_logits(model, processor, teacher_messages[lo:lo + micro], ids[lo:lo + micro],
-                                    privileged=True)
+            grouped_response_logits(
+                model, processor, teacher_messages[lo : lo + micro], ids[lo : lo + micro], privileged=True
+            )
 
     teacher_s, _ = timed(teacher, args.repeats)
 
     # floors: matmul FLOPs at the measured rate; a decode step also reads weights + keys/values
-    kv_bytes_per_column = 2 * text.num_key_value_heads * (text.hidden_size // text.num_attention_heads) * 4 \
-        * text.num_hidden_layers
+    kv_bytes_per_column = (
+        2 * text.num_key_value_heads * (text.hidden_size // text.num_attention_heads) * 4 * text.num_hidden_layers
+    )
     forward_flops = 2.0 * params * (prompt_tokens + response_tokens)
     decode_flops = 2.0 * params * response_tokens
     # each step reads the weights, each distinct prompt's keys/values once and each row's own so far
     decode_bytes = steps * params * 4 + kv_bytes_per_column * (
-        steps * prompt_tokens + sum(n * (n + 1) / 2 for n in lengths))
-    rows = [("rollout: prompt forward (prefill)", prefill_s, 2.0 * params * prompt_tokens / flops_s),
-            (f"rollout: {steps} decode steps ({len(ids)} rows)", decode_s,
-             max(decode_flops / flops_s, decode_bytes / bytes_s)),
-            (f"update forward+backward (micro {micro})", update_s, 3 * forward_flops / flops_s),
-            ("teacher forward (all responses routed)", teacher_s, forward_flops / flops_s)]
-    print(f"\nthis CPU: fp32 matmul {flops_s / 1e9:.0f} GFLOP/s on the model's MLP shape, memory copy "
-          f"{bytes_s / 1e9:.1f} GB/s, {torch.get_num_threads()} threads; text model + lm_head {params / 1e6:.2f}M "
-          f"parameters; {P} prompts x G={G}: {prompt_tokens} prompt tokens, {response_tokens} response tokens "
-          f"(longest {steps})")
+        steps * prompt_tokens + sum(n * (n + 1) / 2 for n in lengths)
+    )
+    rows = [
+        ("rollout: prompt forward (prefill)", prefill_s, 2.0 * params * prompt_tokens / flops_s),
+        (
+            f"rollout: {steps} decode steps ({len(ids)} rows)",
+            decode_s,
+            max(decode_flops / flops_s, decode_bytes / bytes_s),
+        ),
+        (f"update forward+backward (micro {micro})", update_s, 3 * forward_flops / flops_s),
+        ("teacher forward (all responses routed)", teacher_s, forward_flops / flops_s),
+    ]
+    print(
+        f"\nthis CPU: fp32 matmul {flops_s / 1e9:.0f} GFLOP/s on the model's MLP shape, memory copy "
+        f"{bytes_s / 1e9:.1f} GB/s, {torch.get_num_threads()} threads; text model + lm_head {params / 1e6:.2f}M "
+        f"parameters; {P} prompts x G={G}: {prompt_tokens} prompt tokens, {response_tokens} response tokens "
+        f"(longest {steps})"
+    )
     print(f"{'part':<46}{'s':>8}{'floor s':>9}{'x floor':>9}")
     for name, seconds, floor in rows:
         print(f"{name:<46}{seconds:>8.3f}{floor:>9.3f}{seconds / floor:>9.1f}")
     total = sum(s for _, s, _ in rows[:3])
-    print(f"GRPO update (rollout + update, no Ray): {total:.3f} s; floor {sum(f for *_, f in rows[:3]):.3f} s; "
-          f"FIRE adds the teacher: x{(total + teacher_s) / total:.2f}")
+    print(
+        f"GRPO update (rollout + update, no Ray): {total:.3f} s; floor {sum(f for *_, f in rows[:3]):.3f} s; "
+        f"FIRE adds the teacher: x{(total + teacher_s) / total:.2f}"
+    )
 
 
 if __name__ == "__main__":

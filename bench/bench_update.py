@@ -36,14 +36,20 @@ def main() -> None:
     parser.add_argument("--world-size", type=int, default=1)
     parser.add_argument("--run-dir", default="/tmp/fire_bench")
     args, overrides = parser.parse_known_args()
-    overrides = [f"run_dir={args.run_dir}", "sft.epochs=4", f"trainer.updates={args.updates}",
-                 f"trainer.world_size={args.world_size}", "trainer.save_every=0",
-                 "algorithm.route_quantile=1.0", *overrides]
+    overrides = [
+        f"run_dir={args.run_dir}",
+        "sft.epochs=4",
+        f"trainer.updates={args.updates}",
+        f"trainer.world_size={args.world_size}",
+        "trainer.save_every=0",
+        "algorithm.route_quantile=1.0",
+        *overrides,
+    ]
     cfg = as_config(compose_config(overrides))
     layout, task = RunLayout(cfg.run_dir), make_task(cfg.task)
     run_sft_stage(cfg, layout, task)
     job = rl_job(cfg, layout, task)
-    shutil.rmtree(job.out_dir, ignore_errors=True)      # always time fresh updates
+    shutil.rmtree(job.out_dir, ignore_errors=True)  # always time fresh updates
     Trainer(cfg, job).run()
     rows = [json.loads(line) for line in (job.out_dir / "metrics.jsonl").read_text().splitlines()][1:]
     if not rows:
@@ -53,13 +59,19 @@ def main() -> None:
         return statistics.fmean(r.get(key, 0.0) for r in rows)
 
     total = mean("time_total_s")
-    stages = {"generation (workers)": mean("worker_generate_s"), "reward": mean("time_reward_s"),
-              "teacher (worker)": mean("worker_teacher_s"), "actor forward/backward": mean("actor_fwd_bwd_s"),
-              "optimizer step": mean("actor_optimizer_s")}
+    stages = {
+        "generation (workers)": mean("worker_generate_s"),
+        "reward": mean("time_reward_s"),
+        "teacher (worker)": mean("worker_teacher_s"),
+        "actor forward/backward": mean("actor_fwd_bwd_s"),
+        "optimizer step": mean("actor_optimizer_s"),
+    }
     overhead = total - sum(stages.values())
-    print(f"\n{len(rows)} timed updates (first one skipped), world_size={args.world_size}, "
-          f"{cfg.trainer.prompts_per_update} prompts x G={cfg.algorithm.group_size}, "
-          f"routed groups/update {mean('routed_groups'):.1f}")
+    print(
+        f"\n{len(rows)} timed updates (first one skipped), world_size={args.world_size}, "
+        f"{cfg.trainer.prompts_per_update} prompts x G={cfg.algorithm.group_size}, "
+        f"routed groups/update {mean('routed_groups'):.1f}"
+    )
     print(f"{'stage':<26}{'s/update':>10}{'share':>9}")
     for name, seconds in {**stages, "orchestration": overhead}.items():
         print(f"{name:<26}{seconds:>10.3f}{seconds / total:>9.1%}")

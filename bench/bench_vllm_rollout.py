@@ -60,23 +60,34 @@ def run_arm(arm: str, args, overrides) -> dict:
     cfg = bench_config(args, overrides, "grpo")
     job = grpo_job(cfg)
     work = batches(cfg, job, args.batches)
-    model, processor = load_model_and_processor(job.init_path, dtype=torch.float32,
-                                                 max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels)
+    model, processor = load_model_and_processor(
+        job.init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels
+    )
     torch.set_num_threads(args.threads)
     if arm == "vllm":
         from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
 
-        engine = VLLMRollout(job.init_path, dtype="float32", enforce_eager=True, seed=cfg.trainer.seed,
-                             max_model_len=cfg.data.max_prompt_tokens + cfg.rollout.max_response_tokens,
-                             max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels)
-        sample = lambda messages, sampling: engine.generate(processor, messages, sampling)   # noqa: E731
+        engine = VLLMRollout(
+            job.init_path,
+            dtype="float32",
+            enforce_eager=True,
+            seed=cfg.trainer.seed,
+            max_model_len=cfg.data.max_prompt_tokens + cfg.rollout.max_response_tokens,
+            max_pixels=cfg.model.max_pixels,
+            min_pixels=cfg.model.min_pixels,
+        )
+        sample = lambda messages, sampling: engine.generate(processor, messages, sampling)  # noqa: E731
     else:
         model.eval()
-        sample = lambda messages, sampling: generate(model, processor, messages, sampling)   # noqa: E731
+        sample = lambda messages, sampling: generate(model, processor, messages, sampling)  # noqa: E731
     seconds, tokens = [], []
     for k, messages in enumerate(work):
-        sampling = Sampling(temperature=cfg.rollout.temperature, top_p=cfg.rollout.top_p,
-                            max_new_tokens=cfg.rollout.max_response_tokens, seed=cfg.trainer.seed + k)
+        sampling = Sampling(
+            temperature=cfg.rollout.temperature,
+            top_p=cfg.rollout.top_p,
+            max_new_tokens=cfg.rollout.max_response_tokens,
+            seed=cfg.trainer.seed + k,
+        )
         start = time.perf_counter()
         responses = sample(messages, sampling)
         seconds.append(time.perf_counter() - start)
@@ -95,14 +106,17 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the HF arm (vLLM binds its own)")
     parser.add_argument("--run-dir", default="/tmp/fire_bench_trl")
     main_venv = ROOT / ".venv" / "bin" / "python"
-    parser.add_argument("--hf-python", default=str(main_venv) if main_venv.exists() else sys.executable,
-                        help="python of the HF arm (default: the main venv's)")
-    parser.add_argument("--arm", choices=(*ARMS, "prepare"), help=argparse.SUPPRESS)   # internal: one arm here
+    parser.add_argument(
+        "--hf-python",
+        default=str(main_venv) if main_venv.exists() else sys.executable,
+        help="python of the HF arm (default: the main venv's)",
+    )
+    parser.add_argument("--arm", choices=(*ARMS, "prepare"), help=argparse.SUPPRESS)  # internal: one arm here
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args, overrides = parser.parse_known_args()
     if args.batches < 2:
         parser.error("--batches must be >= 2 (the first includes warm-up and is not timed)")
-    args.updates = args.batches   # bench_config's name: the GRPO job's first `batches` updates
+    args.updates = args.batches  # bench_config's name: the GRPO job's first `batches` updates
     if args.arm == "prepare":
         from bench_vs_trl import bench_config, prepare_start
 
@@ -118,8 +132,25 @@ def main() -> None:
     python = {"prepare": args.hf_python, "hf": args.hf_python, "vllm": sys.executable}
 
     def run(arm: str, out: Path):
-        subprocess.run([python[arm], __file__, "--arm", arm, "--out", str(out), "--batches", str(args.batches),
-                        "--threads", str(args.threads), "--run-dir", args.run_dir, *overrides], check=True, cwd=ROOT)
+        subprocess.run(
+            [
+                python[arm],
+                __file__,
+                "--arm",
+                arm,
+                "--out",
+                str(out),
+                "--batches",
+                str(args.batches),
+                "--threads",
+                str(args.threads),
+                "--run-dir",
+                args.run_dir,
+                *overrides,
+            ],
+            check=True,
+            cwd=ROOT,
+        )
         return json.loads(out.read_text())
 
     start = run("prepare", out_dir / "start.json")
@@ -133,8 +164,10 @@ def main() -> None:
     print(f"{'arm':<6} {'tokens/s (median of repeats)':>30} {'range':>20} {'tokens/batch':>14}")
     for arm in ARMS:
         tokens = statistics.median(t for r in runs[arm] for t in r["tokens"][1:])
-        print(f"{arm:<6} {statistics.median(rates[arm]):>30.0f} "
-              f"{min(rates[arm]):>9.0f} - {max(rates[arm]):<8.0f} {tokens:>14.0f}")
+        print(
+            f"{arm:<6} {statistics.median(rates[arm]):>30.0f} "
+            f"{min(rates[arm]):>9.0f} - {max(rates[arm]):<8.0f} {tokens:>14.0f}"
+        )
     ratio = statistics.median(rates["vllm"]) / statistics.median(rates["hf"])
     print(f"vllm / hf tokens/s: {ratio:.2f}")
     summary = {"argv": sys.argv[1:], "start": start, "tokens_per_s": rates, "ratio_vllm_over_hf": ratio}

@@ -65,9 +65,15 @@ LABELS = {"trl": "TRL GRPOTrainer", "grpo": "recipe GRPO", "fire": "recipe FIRE 
 def bench_config(args, overrides, algorithm: str):
     from recipe.fire_vla.config import as_config, compose_config
 
-    base = [f"run_dir={args.run_dir}", "preset=demo", f"algorithm={algorithm}",
-            f"trainer.updates={args.updates}", "trainer.world_size=1", "trainer.save_every=0",
-            "trainer.resume=never"]
+    base = [
+        f"run_dir={args.run_dir}",
+        "preset=demo",
+        f"algorithm={algorithm}",
+        f"trainer.updates={args.updates}",
+        "trainer.world_size=1",
+        "trainer.save_every=0",
+        "trainer.resume=never",
+    ]
     if algorithm == "fire":
         base.append("algorithm.route_quantile=1.0")
     return as_config(compose_config([*base, *overrides]))
@@ -83,21 +89,28 @@ def grpo_job(cfg):
 
 # ---- the recipe arms ---------------------------------------------------------------------------
 
+
 def run_recipe(arm: str, args, overrides, out_dir: Path) -> dict:
     from recipe.fire_vla.engine.trainer import Trainer
 
     cfg = bench_config(args, overrides, "grpo" if arm == "grpo" else "fire")
     job = grpo_job(bench_config(args, overrides, "grpo"))
     # FIRE on the GRPO job's prompts, order and seeds; the teacher is frozen from the same start
-    job = dataclasses.replace(job, name=f"bench/{arm}", out_dir=out_dir,
-                              teacher_path=job.init_path if arm == "fire" else None)
+    job = dataclasses.replace(
+        job, name=f"bench/{arm}", out_dir=out_dir, teacher_path=job.init_path if arm == "fire" else None
+    )
     Trainer(cfg, job).run()
     rows = [json.loads(line) for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
-    return {"update_s": [r["time_total_s"] for r in rows], "tokens": [r["response_tokens"] for r in rows],
-            "valid": [r["valid_fraction"] for r in rows], "routed_groups": [r["routed_groups"] for r in rows]}
+    return {
+        "update_s": [r["time_total_s"] for r in rows],
+        "tokens": [r["response_tokens"] for r in rows],
+        "valid": [r["valid_fraction"] for r in rows],
+        "routed_groups": [r["routed_groups"] for r in rows],
+    }
 
 
 # ---- the TRL arm -------------------------------------------------------------------------------
+
 
 def trl_dataset(job, cfg):
     """``(dataset, first sample)``: the GRPO job's prompts in its update order, as TRL reads a VLM
@@ -147,8 +160,10 @@ def check_same_inputs(trainer, processor, row: dict, messages: list) -> None:
     same_ids = list(ids[0]) == ref["input_ids"][0].tolist()
     same_pixels = np.array_equal(np.asarray(fields.get("pixel_values")), ref["pixel_values"].numpy())
     if not (same_ids and same_pixels):
-        raise RuntimeError(f"TRL arm: the first prompt differs from the recipe's (token ids equal: {same_ids}, "
-                           f"pixel values equal: {same_pixels})")
+        raise RuntimeError(
+            f"TRL arm: the first prompt differs from the recipe's (token ids equal: {same_ids}, "
+            f"pixel values equal: {same_pixels})"
+        )
 
 
 def run_trl(args, overrides, out_dir: Path) -> dict:
@@ -168,16 +183,16 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     if (P * G) % micro:
         raise ValueError(f"trainer.micro_batch_size={micro} must divide the {P * G} responses of an update")
     roll, optim, alg = cfg.rollout, cfg.optim, cfg.algorithm
-    model, processor = load_model_and_processor(job.init_path, dtype=torch.float32,
-                                                max_pixels=cfg.model.max_pixels,
-                                                min_pixels=cfg.model.min_pixels)
+    model, processor = load_model_and_processor(
+        job.init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels
+    )
     score_fn = REWARDS.get(job.task.reward)
     log = {"tokens": [], "valid": []}
 
     def fire_reward(prompts, completions, completion_ids, future, **kwargs):
         texts = [c[-1]["content"] if isinstance(c, list) else c for c in completions]
         outs = [score_fn(cfg.task.reward, text, gt) for text, gt in zip(texts, future)]
-        log["tokens"].append(sum(len(ids) for ids in completion_ids))   # up to and incl. the first EOS
+        log["tokens"].append(sum(len(ids) for ids in completion_ids))  # up to and incl. the first EOS
         log["valid"].append(sum(bool(o["valid"]) for o in outs) / len(outs))
         return [float(o["score"]) for o in outs]
 
@@ -189,51 +204,99 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
             self.marks.append(time.perf_counter())
 
     config = GRPOConfig(
-        output_dir=str(out_dir), per_device_train_batch_size=micro, gradient_accumulation_steps=P * G // micro,
-        num_generations=G, max_completion_length=roll.max_response_tokens, temperature=roll.temperature,
-        top_p=roll.top_p, top_k=0, beta=alg.kl_coef, epsilon=alg.clip_ratio, loss_type="dapo",
-        scale_rewards="group", learning_rate=optim.lr, weight_decay=optim.weight_decay,
-        adam_beta1=optim.betas[0], adam_beta2=optim.betas[1], max_grad_norm=optim.grad_clip,
-        lr_scheduler_type="constant", warmup_steps=0, max_steps=cfg.trainer.updates, shuffle_dataset=False,
-        seed=cfg.trainer.seed, use_cpu=cfg.trainer.device != "cuda", bf16=False,
-        activation_checkpointing=False, report_to="none", save_strategy="no", logging_steps=1,
-        dataloader_num_workers=0, generation_kwargs={"suppress_tokens": vision_token_ids(processor.tokenizer)})
+        output_dir=str(out_dir),
+        per_device_train_batch_size=micro,
+        gradient_accumulation_steps=P * G // micro,
+        num_generations=G,
+        max_completion_length=roll.max_response_tokens,
+        temperature=roll.temperature,
+        top_p=roll.top_p,
+        top_k=0,
+        beta=alg.kl_coef,
+        epsilon=alg.clip_ratio,
+        loss_type="dapo",
+        scale_rewards="group",
+        learning_rate=optim.lr,
+        weight_decay=optim.weight_decay,
+        adam_beta1=optim.betas[0],
+        adam_beta2=optim.betas[1],
+        max_grad_norm=optim.grad_clip,
+        lr_scheduler_type="constant",
+        warmup_steps=0,
+        max_steps=cfg.trainer.updates,
+        shuffle_dataset=False,
+        seed=cfg.trainer.seed,
+        use_cpu=cfg.trainer.device != "cuda",
+        bf16=False,
+        activation_checkpointing=False,
+        report_to="none",
+        save_strategy="no",
+        logging_steps=1,
+        dataloader_num_workers=0,
+        generation_kwargs={"suppress_tokens": vision_token_ids(processor.tokenizer)},
+    )
     clock = StepClock()
     dataset, first = trl_dataset(job, cfg)
-    trainer = GRPOTrainer(model=model, reward_funcs=fire_reward, args=config, train_dataset=dataset,
-                          processing_class=processor, callbacks=[clock])
+    trainer = GRPOTrainer(
+        model=model,
+        reward_funcs=fire_reward,
+        args=config,
+        train_dataset=dataset,
+        processing_class=processor,
+        callbacks=[clock],
+    )
     check_same_inputs(trainer, processor, dataset[0], job.task.student_context(first))
     trainer.train()
     marks = clock.marks
-    return {"update_s": [b - a for a, b in zip(marks, marks[1:])], "tokens": log["tokens"], "valid": log["valid"],
-            "trl_version": trl.__version__}
+    return {
+        "update_s": [b - a for a, b in zip(marks, marks[1:])],
+        "tokens": log["tokens"],
+        "valid": log["valid"],
+        "trl_version": trl.__version__,
+    }
 
 
 # ---- the driver --------------------------------------------------------------------------------
+
 
 def run_arm(arm: str, repeat: int, args, overrides) -> dict:
     """One arm in a fresh process (no warm caches, Ray or threads carried between arms)."""
     out = Path(args.run_dir) / "bench_vs_trl" / f"{arm}-r{repeat}"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--arm", arm, "--out", str(out),
-           "--updates", str(args.updates), "--run-dir", args.run_dir, *overrides]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--arm",
+        arm,
+        "--out",
+        str(out),
+        "--updates",
+        str(args.updates),
+        "--run-dir",
+        args.run_dir,
+        *overrides,
+    ]
     print(f"\n=== repeat {repeat + 1}/{args.repeats}: {LABELS[arm]} ===", flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT)
     result = json.loads((out / "result.json").read_text())
     if len(result["update_s"]) != args.updates or len(result["tokens"]) != args.updates:
-        raise RuntimeError(f"{arm}: expected {args.updates} timed updates and token counts, got "
-                           f"{len(result['update_s'])} and {len(result['tokens'])} ({out / 'result.json'})")
+        raise RuntimeError(
+            f"{arm}: expected {args.updates} timed updates and token counts, got "
+            f"{len(result['update_s'])} and {len(result['tokens'])} ({out / 'result.json'})"
+        )
     return result
 
 
 def summarise(result: dict) -> dict:
     """Medians over updates 2..N: s/update, generated tokens/s, tokens/update, valid fraction."""
     secs, toks = result["update_s"][1:], result["tokens"][1:]
-    return {"s_per_update": statistics.median(secs),
-            "tokens_per_s": statistics.median(t / s for t, s in zip(toks, secs)),
-            "tokens_per_update": statistics.median(toks),
-            "valid": statistics.fmean(result["valid"][1:])}
+    return {
+        "s_per_update": statistics.median(secs),
+        "tokens_per_s": statistics.median(t / s for t, s in zip(toks, secs)),
+        "tokens_per_update": statistics.median(toks),
+        "valid": statistics.fmean(result["valid"][1:]),
+    }
 
 
 def span(values) -> str:
@@ -251,43 +314,53 @@ def prepare_start(cfg) -> str:
     if cfg.init_checkpoint:
         prepare_data(cfg, layout, task)
         return f"init_checkpoint {cfg.init_checkpoint}"
-    done = run_sft_stage(cfg, layout, task)   # data + base model + SFT; skipped when sft/done.json exists
+    done = run_sft_stage(cfg, layout, task)  # data + base model + SFT; skipped when sft/done.json exists
     check = done["held_out_t0.8"]
-    return (f"SFT checkpoint {layout.sft / 'model'} ({done['steps']} steps, held-out format validity at "
-            f"T=0.8: {check['valid_fraction']:.2f} of {check['n']})")
+    return (
+        f"SFT checkpoint {layout.sft / 'model'} ({done['steps']} steps, held-out format validity at "
+        f"T=0.8: {check['valid_fraction']:.2f} of {check['n']})"
+    )
 
 
 def report(runs: dict, args, cfg, trl_version: str, start: str) -> dict:
     per_arm = {arm: [summarise(r) for r in results] for arm, results in runs.items()}
     roll, d = cfg.rollout, cfg.trainer
-    print(f"\nwork: {d.prompts_per_update} prompts x G={cfg.algorithm.group_size} per update, "
-          f"T={roll.temperature}, no top-k, <= {roll.max_response_tokens} new tokens, "
-          f"beta {cfg.algorithm.kl_coef}, lr {cfg.optim.lr}, {args.updates} updates "
-          f"(median of updates 2-{args.updates}), {args.repeats} repeat(s), arms alternated\n"
-          f"start: {start}\nmedian [range over repeats]:")
+    print(
+        f"\nwork: {d.prompts_per_update} prompts x G={cfg.algorithm.group_size} per update, "
+        f"T={roll.temperature}, no top-k, <= {roll.max_response_tokens} new tokens, "
+        f"beta {cfg.algorithm.kl_coef}, lr {cfg.optim.lr}, {args.updates} updates "
+        f"(median of updates 2-{args.updates}), {args.repeats} repeat(s), arms alternated\n"
+        f"start: {start}\nmedian [range over repeats]:"
+    )
     print(f"{'arm':<30}{'s/update':>22}{'gen tok/s':>28}{'tok/update':>12}{'valid':>7}")
     for arm, rows in per_arm.items():
         label = f"{LABELS[arm]} {trl_version}" if arm == "trl" else LABELS[arm]
-        print(f"{label:<30}{span([r['s_per_update'] for r in rows]):>22}"
-              f"{span([r['tokens_per_s'] for r in rows]):>28}"
-              f"{statistics.median(r['tokens_per_update'] for r in rows):>12.0f}"
-              f"{statistics.fmean(r['valid'] for r in rows):>7.2f}")
+        print(
+            f"{label:<30}{span([r['s_per_update'] for r in rows]):>22}"
+            f"{span([r['tokens_per_s'] for r in rows]):>28}"
+            f"{statistics.median(r['tokens_per_update'] for r in rows):>12.0f}"
+            f"{statistics.fmean(r['valid'] for r in rows):>7.2f}"
+        )
     # one ratio per alternated pair (repeat r of each arm), and the worse of them: the claim
     ratios, pairs = {}, range(args.repeats)
     if "trl" in per_arm and "grpo" in per_arm:
         each = [per_arm["grpo"][r]["tokens_per_s"] / per_arm["trl"][r]["tokens_per_s"] for r in pairs]
         ratios["grpo_vs_trl_tokens_per_s"] = min(each)
         ratios["grpo_vs_trl_tokens_per_s_pairs"] = each
-        print(f"GRPO, recipe / TRL tokens/s: {ratios['grpo_vs_trl_tokens_per_s']:.2f}x, the worse pair "
-              f"(goal >= 2.5; pairs {', '.join(f'{x:.2f}x' for x in each)})")
+        print(
+            f"GRPO, recipe / TRL tokens/s: {ratios['grpo_vs_trl_tokens_per_s']:.2f}x, the worse pair "
+            f"(goal >= 2.5; pairs {', '.join(f'{x:.2f}x' for x in each)})"
+        )
     if "fire" in per_arm and "grpo" in per_arm:
         each = [per_arm["fire"][r]["s_per_update"] / per_arm["grpo"][r]["s_per_update"] for r in pairs]
         ratios["fire_vs_grpo_s_per_update"] = max(each)
         ratios["fire_vs_grpo_s_per_update_pairs"] = each
         routed = [statistics.fmean(r["routed_groups"][1:]) for r in runs["fire"]]
-        print(f"FIRE / GRPO s/update (recipe, same run): {ratios['fire_vs_grpo_s_per_update']:.2f}x, the worse "
-              f"pair (goal <= 1.15; pairs {', '.join(f'{x:.2f}x' for x in each)}); routed groups/update "
-              f"{statistics.fmean(routed):.1f} of {cfg.trainer.prompts_per_update}")
+        print(
+            f"FIRE / GRPO s/update (recipe, same run): {ratios['fire_vs_grpo_s_per_update']:.2f}x, the worse "
+            f"pair (goal <= 1.15; pairs {', '.join(f'{x:.2f}x' for x in each)}); routed groups/update "
+            f"{statistics.fmean(routed):.1f} of {cfg.trainer.prompts_per_update}"
+        )
     return {"start": start, "per_arm": per_arm, "ratios": ratios, "runs": runs, "trl_version": trl_version}
 
 
@@ -297,7 +370,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="rounds of the alternated arms")
     parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated subset of {','.join(ARMS)}")
     parser.add_argument("--run-dir", default="/tmp/fire_bench_trl")
-    parser.add_argument("--arm", choices=ARMS, help=argparse.SUPPRESS)   # internal: run one arm here
+    parser.add_argument("--arm", choices=ARMS, help=argparse.SUPPRESS)  # internal: run one arm here
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args, overrides = parser.parse_known_args()
     if args.updates < 2:
@@ -315,8 +388,10 @@ def main() -> None:
         try:
             import trl  # noqa: F401
         except ImportError:
-            raise SystemExit("the TRL arm needs the bench extra: run `make bench-trl` (builds .venv-trl), or "
-                             "pip install -c constraints.txt -e '.[bench]'") from None
+            raise SystemExit(
+                "the TRL arm needs the bench extra: run `make bench-trl` (builds .venv-trl), or "
+                "pip install -c constraints.txt -e '.[bench]'"
+            ) from None
     cfg = bench_config(args, overrides, "grpo")
     start = prepare_start(cfg)
     runs: dict = {arm: [] for arm in arms}

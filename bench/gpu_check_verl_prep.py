@@ -41,20 +41,26 @@ PIXELS = {"max_pixels": 112 * 112, "min_pixels": 56 * 56}
 def memorise(model, processor, samples, steps: int, device: str, lr: float = 3e-3) -> float:
     """``steps`` Adam steps (learning rate ``lr``) on ``ANSWER<|im_end|>`` after each sample's student prompt; the last loss."""
     conversations = [student_context(s) + [{"role": "assistant", "content": ANSWER}] for s in samples]
-    inputs = chat_inputs(processor, conversations, add_generation_prompt=False)   # left-padded: answers end rows
+    inputs = chat_inputs(processor, conversations, add_generation_prompt=False)  # left-padded: answers end rows
     target = processor.tokenizer.encode(ANSWER + "<|im_end|>\n", add_special_tokens=False)
     inputs = {k: v.to(device) for k, v in inputs.items() if isinstance(v, torch.Tensor)}
     labels = torch.full_like(inputs["input_ids"], -100)
-    labels[:, -len(target):] = inputs["input_ids"][:, -len(target):]
+    labels[:, -len(target) :] = inputs["input_ids"][:, -len(target) :]
     model.to(device).train()
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     # verl's rollout computes in bf16, whose rounding garbles an answer memorised in fp32. Each
     # linear layer's input and output are rounded to bf16 (the gradient passes straight through)
     # and the weights kept on bf16's grid: bf16 numerics at fp32 speed (autocast to bf16 is 15x
     # slower on a CPU without bf16 units).
-    hooks = [hook for module in model.modules() if isinstance(module, torch.nn.Linear)
-             for hook in (module.register_forward_pre_hook(lambda _, args: tuple(map(_bf16, args))),
-                          module.register_forward_hook(lambda _, args, out: _bf16(out)))]
+    hooks = [
+        hook
+        for module in model.modules()
+        if isinstance(module, torch.nn.Linear)
+        for hook in (
+            module.register_forward_pre_hook(lambda _, args: tuple(map(_bf16, args))),
+            module.register_forward_hook(lambda _, args, out: _bf16(out)),
+        )
+    ]
     for _ in range(steps):
         loss = model(**inputs, labels=labels).loss
         optimiser.zero_grad()
@@ -81,16 +87,35 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--rl-prompts", type=int, default=8, help="training prompts (train.parquet rows)")
     args = p.parse_args(argv)
     out = Path(args.out)
-    synthetic.main([f"data.root={out / 'data'}", "data.num_scenes=8", "data.samples_per_scene=4", "data.eval_scenes=1",
-                    "data.calib_scenes=1", "data.calib_samples=2", f"data.rl_prompts={args.rl_prompts}",
-                    "rounds=1", "trainer.seed=0"])
+    synthetic.main(
+        [
+            f"data.root={out / 'data'}",
+            "data.num_scenes=8",
+            "data.samples_per_scene=4",
+            "data.eval_scenes=1",
+            "data.calib_scenes=1",
+            "data.calib_samples=2",
+            f"data.rl_prompts={args.rl_prompts}",
+            "rounds=1",
+            "trainer.seed=0",
+        ]
+    )
     counts = to_verl.convert(out / "data", out / "parquet", round_index=1, val_samples=4)
     records = {s.sample_id: s for s in load_records(str(out / "data/records.jsonl"))}
     manifest = SplitManifest.load(str(out / "data/splits.json"))
     train = [records[i] for i in round_prompts(manifest, 1, 1)]
-    _, model, processor = build_tiny_model(out / "model", list(text_corpus(records.values())) + [ANSWER] * 8,
-                                           vocab_size=512, hidden=256, heads=4, kv_heads=2, vision_hidden=128,
-                                           return_objects=True, tie_word_embeddings=True, **PIXELS)
+    _, model, processor = build_tiny_model(
+        out / "model",
+        list(text_corpus(records.values())) + [ANSWER] * 8,
+        vocab_size=512,
+        hidden=256,
+        heads=4,
+        kv_heads=2,
+        vision_hidden=128,
+        return_objects=True,
+        tie_word_embeddings=True,
+        **PIXELS,
+    )
     loss = memorise(model, processor, train, args.steps, args.device, lr=args.lr)
     model.to("cpu").save_pretrained(out / "model", safe_serialization=True)
     summary = {"parquet": str(out / "parquet"), "model": str(out / "model"), "loss": round(loss, 4), **counts}

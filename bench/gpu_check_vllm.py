@@ -44,7 +44,7 @@ from recipe.fire_vla.engine.tiny_model import build_tiny_model  # noqa: E402
 
 FAILED: list[str] = []
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}
-LM_HEAD = "language_model.lm_head.weight"       # vLLM's name for HF `lm_head.weight` (its mapper)
+LM_HEAD = "language_model.lm_head.weight"  # vLLM's name for HF `lm_head.weight` (its mapper)
 
 
 def check(name: str, ok: bool, detail: str = "") -> None:
@@ -73,17 +73,24 @@ def prompts(n: int = 4) -> list:
 
 def build(root: Path) -> str:
     rng = np.random.default_rng(1)
-    corpus = [f"speed {s:.1f} m/s. Plan six waypoints. keep lane. "
-              f"{format_answer(np.cumsum(rng.uniform(0, 2, (6, 2)), 0))}" for s in rng.uniform(1, 9, 40)]
-    return str(build_tiny_model(root / "tiny", corpus, vocab_size=512, hidden=256, heads=4, kv_heads=2,
-                                vision_hidden=128, **PIXELS))
+    corpus = [
+        f"speed {s:.1f} m/s. Plan six waypoints. keep lane. {format_answer(np.cumsum(rng.uniform(0, 2, (6, 2)), 0))}"
+        for s in rng.uniform(1, 9, 40)
+    ]
+    return str(
+        build_tiny_model(
+            root / "tiny", corpus, vocab_size=512, hidden=256, heads=4, kv_heads=2, vision_hidden=128, **PIXELS
+        )
+    )
 
 
 def same_tokens(name: str, ref: list, got: list) -> None:
     prefix = []
     for a, b in zip(ref, got):
-        n = next((k for k, (x, y) in enumerate(zip(a.token_ids, b.token_ids)) if x != y),
-                 min(len(a.token_ids), len(b.token_ids)))
+        n = next(
+            (k for k, (x, y) in enumerate(zip(a.token_ids, b.token_ids)) if x != y),
+            min(len(a.token_ids), len(b.token_ids)),
+        )
         prefix.append(n if a.token_ids != b.token_ids else len(a.token_ids))
     equal = all(a.token_ids == b.token_ids for a, b in zip(ref, got))
     check(name, equal, f"matching prefix lengths {prefix} of {[len(a.token_ids) for a in ref]}")
@@ -102,15 +109,16 @@ def ieee_fp32() -> None:
 def part_engine(root: Path, tokens: int) -> None:
     from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
 
-    ieee_fp32()   # the engine runs in this process (VLLM_ENABLE_V1_MULTIPROCESSING=0)
+    ieee_fp32()  # the engine runs in this process (VLLM_ENABLE_V1_MULTIPROCESSING=0)
     path = build(root)
     model, processor = load_model_and_processor(path, dtype=torch.float32, device="cuda")
     messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)
     with timed("hf_generate_fp32"):
         hf = generate(model, processor, messages, greedy)
     with timed("vllm_init_fp32"):
-        rollout = VLLMRollout(path, gpu_memory_utilization=0.25, max_model_len=1024, seed=0, dtype="float32",
-                              enforce_eager=True, **PIXELS)
+        rollout = VLLMRollout(
+            path, gpu_memory_utilization=0.25, max_model_len=1024, seed=0, dtype="float32", enforce_eager=True, **PIXELS
+        )
     with timed("vllm_generate_fp32"):
         vl = rollout.generate(processor, messages, greedy)
     same_tokens("fp32 greedy: vLLM token ids == HF token ids", hf, vl)
@@ -126,19 +134,28 @@ def part_engine(root: Path, tokens: int) -> None:
     hf2 = generate(model, processor, messages, greedy)
     vl2 = rollout.generate(processor, messages, greedy)
     same_tokens("after sync_weights: vLLM token ids == HF token ids", hf2, vl2)
-    check("after sync_weights: greedy outputs changed", any(a.token_ids != b.token_ids for a, b in zip(vl, vl2)),
-          "vLLM gave the same responses as before the new weights")
+    check(
+        "after sync_weights: greedy outputs changed",
+        any(a.token_ids != b.token_ids for a, b in zip(vl, vl2)),
+        "vLLM gave the same responses as before the new weights",
+    )
     names = rollout.llm.apply_model(lambda m: sorted(n for n, _ in m.named_parameters()))[0]
     if LM_HEAD in names:
         held = rollout.llm.apply_model(lambda m: dict(m.named_parameters())[LM_HEAD].detach().float().cpu())[0]
-        check("vLLM lm_head == pushed lm_head (fp32)", torch.equal(held, model.lm_head.weight.detach().cpu()),
-              f"max diff {(held - model.lm_head.weight.detach().cpu()).abs().max():.3g}")
+        check(
+            "vLLM lm_head == pushed lm_head (fp32)",
+            torch.equal(held, model.lm_head.weight.detach().cpu()),
+            f"max diff {(held - model.lm_head.weight.detach().cpu()).abs().max():.3g}",
+        )
     else:
         check("vLLM has " + LM_HEAD, False, f"names with lm_head: {[n for n in names if 'lm_head' in n]}")
 
     sampled = rollout.generate(processor, [messages[0]] * 4, Sampling(temperature=1.0, max_new_tokens=tokens, seed=7))
-    check("temperature 1: 4 samples of one prompt are not all equal", len({tuple(r.token_ids) for r in sampled}) > 1,
-          f"{[r.token_ids for r in sampled]}")
+    check(
+        "temperature 1: 4 samples of one prompt are not all equal",
+        len({tuple(r.token_ids) for r in sampled}) > 1,
+        f"{[r.token_ids for r in sampled]}",
+    )
     banned = set(vision_token_ids(processor.tokenizer))
     check("no vision token sampled", not any(banned & set(r.token_ids) for r in sampled + vl + vl2))
 
@@ -163,25 +180,41 @@ def part_graphs(root: Path, tokens: int) -> None:
     model, processor = load_model_and_processor(path, dtype=torch.bfloat16, device="cuda")
     messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)
     with timed("vllm_init_bf16_compiled"):
-        rollout = VLLMRollout(path, gpu_memory_utilization=0.25, max_model_len=1024, seed=0, dtype="bfloat16",
-                              enforce_eager=False, **PIXELS)
+        rollout = VLLMRollout(
+            path,
+            gpu_memory_utilization=0.25,
+            max_model_len=1024,
+            seed=0,
+            dtype="bfloat16",
+            enforce_eager=False,
+            **PIXELS,
+        )
     tokenizer = processor.tokenizer
     kwargs = to_sampling_params_kwargs(greedy, generation_eos_ids(tokenizer), vision_token_ids(tokenizer))
     with timed("vllm_generate_bf16_compiled"):
-        outputs = rollout.llm.generate(to_vllm_requests(processor, messages),
-                                       [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False)
+        outputs = rollout.llm.generate(
+            to_vllm_requests(processor, messages),
+            [SamplingParams(**kwargs, logprobs=0)] * len(messages),
+            use_tqdm=False,
+        )
     sampled = [list(o.outputs[0].token_ids) for o in outputs]
     theirs = sampled_logprobs(outputs)
     with torch.no_grad():
         logits, padded, _ = grouped_response_logits(model, processor, messages, sampled)
     ours = token_logprobs(logits, padded, 1.0, banned_ids=vision_token_ids(tokenizer)).cpu()
-    gaps = torch.cat([(ours[i, :len(t)] - t).abs() for i, t in enumerate(theirs)])
-    check(f"bf16 compiled: vLLM log-probs of its greedy tokens within HF bf16's (mean < {BF16_MEAN_GAP}, "
-          f"max < {BF16_MAX_GAP})", gaps.mean() < BF16_MEAN_GAP and gaps.max() < BF16_MAX_GAP,
-          f"mean {gaps.mean():.3g} max {gaps.max():.3g}")
+    gaps = torch.cat([(ours[i, : len(t)] - t).abs() for i, t in enumerate(theirs)])
+    check(
+        f"bf16 compiled: vLLM log-probs of its greedy tokens within HF bf16's (mean < {BF16_MEAN_GAP}, "
+        f"max < {BF16_MAX_GAP})",
+        gaps.mean() < BF16_MEAN_GAP and gaps.max() < BF16_MAX_GAP,
+        f"mean {gaps.mean():.3g} max {gaps.max():.3g}",
+    )
     hf = generate(model, processor, messages, greedy)
-    check("bf16 compiled: first greedy token equal on every prompt",
-          all(a.token_ids[:1] == b[:1] for a, b in zip(hf, sampled)), f"{[a.token_ids[:3] for a in hf]} vs {sampled}")
+    check(
+        "bf16 compiled: first greedy token equal on every prompt",
+        all(a.token_ids[:1] == b[:1] for a, b in zip(hf, sampled)),
+        f"{[a.token_ids[:3] for a in hf]} vs {sampled}",
+    )
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -198,23 +231,48 @@ def part_actor(root: Path, tokens: int) -> None:
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
 
     path = build(root)
-    cfg = as_config(compose_config([
-        f"run_dir={root / 'run'}", "trainer.device=cuda", "trainer.world_size=1", "rollout.backend=vllm",
-        "rollout.gpu_memory_utilization=0.3", "rollout.enforce_eager=true", f"rollout.max_response_tokens={tokens}",
-        "optim.lr=1e-3", "optim.warmup_ratio=0", f"model.max_pixels={PIXELS['max_pixels']}",
-        f"model.min_pixels={PIXELS['min_pixels']}", "algorithm.loss_terms=[]"]))
+    cfg = as_config(
+        compose_config(
+            [
+                f"run_dir={root / 'run'}",
+                "trainer.device=cuda",
+                "trainer.world_size=1",
+                "rollout.backend=vllm",
+                "rollout.gpu_memory_utilization=0.3",
+                "rollout.enforce_eager=true",
+                f"rollout.max_response_tokens={tokens}",
+                "optim.lr=1e-3",
+                "optim.warmup_ratio=0",
+                f"model.max_pixels={PIXELS['max_pixels']}",
+                f"model.min_pixels={PIXELS['min_pixels']}",
+                "algorithm.loss_terms=[]",
+            ]
+        )
+    )
     with timed("actor_init"):
         actor = ActorWorker(cfg, 0, 1, rendezvous_file(), path, total_steps=2, threads=4)
     messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)
     with timed("actor_first_rollout (vLLM init + sync + generate)"):
         before = actor.generate(messages, greedy, chunk=2)
-    check("actor rollout: one response per prompt, <= max tokens",
-          len(before) == 4 and all(1 <= len(r.token_ids) <= tokens for r in before))
+    check(
+        "actor rollout: one response per prompt, <= max tokens",
+        len(before) == 4 and all(1 <= len(r.token_ids) <= tokens for r in before),
+    )
     check("actor rollout: weights marked in sync", actor.vllm_stale is False)
     ids = target_ids(actor.processor.tokenizer, "keep lane. " + format_answer(np.ones((6, 2))))
-    items = [{"messages": m, "response_ids": ids, "advantage": 1.0, "answer_mask": torch.zeros(len(ids), dtype=torch.bool),
-              "routed": False, "group_id": g, "teacher_ids": None, "teacher_logprobs": None}
-             for g, m in enumerate(messages)]
+    items = [
+        {
+            "messages": m,
+            "response_ids": ids,
+            "advantage": 1.0,
+            "answer_mask": torch.zeros(len(ids), dtype=torch.bool),
+            "routed": False,
+            "group_id": g,
+            "teacher_ids": None,
+            "teacher_logprobs": None,
+        }
+        for g, m in enumerate(messages)
+    ]
     with timed("actor_update"):
         metrics = actor.update(items, {"response_tokens": 4 * len(ids), "psd_tokens": 0}, micro_batch_size=4)
     check("actor update took a step", metrics["skipped_step"] == 0.0 and actor.vllm_stale, f"{metrics}")
@@ -224,10 +282,16 @@ def part_actor(root: Path, tokens: int) -> None:
     full = {k: v.full_tensor() if hasattr(v, "full_tensor") else v for k, v in actor.model.state_dict().items()}
     actor_head = full["lm_head.weight"].detach().to(torch.bfloat16).float().cpu()
     held = actor.vllm.llm.apply_model(lambda m: dict(m.named_parameters())[LM_HEAD].detach().float().cpu())[0]
-    check("vLLM lm_head == actor lm_head (bf16)", torch.equal(held, actor_head),
-          f"max diff {(held - actor_head).abs().max():.3g}")
-    check("greedy responses changed after the step", any(a.token_ids != b.token_ids for a, b in zip(before, after)),
-          f"{[r.token_ids for r in after]}")
+    check(
+        "vLLM lm_head == actor lm_head (bf16)",
+        torch.equal(held, actor_head),
+        f"max diff {(held - actor_head).abs().max():.3g}",
+    )
+    check(
+        "greedy responses changed after the step",
+        any(a.token_ids != b.token_ids for a, b in zip(before, after)),
+        f"{[r.token_ids for r in after]}",
+    )
     hf = generate(actor.model, actor.processor, messages, greedy)
     actor.model.reshard()
     agree = [a.token_ids == b.token_ids for a, b in zip(hf, after)]
@@ -247,6 +311,7 @@ def main() -> int:
         print("FAIL cuda: no GPU visible")
         return 1
     import vllm
+
     print(f"INFO vllm {vllm.__version__} torch {torch.__version__} {torch.cuda.get_device_name()}", flush=True)
     root = Path(args.dir) / args.part
     root.mkdir(parents=True, exist_ok=True)

@@ -149,8 +149,7 @@ def _column(data: Mapping[str, np.ndarray], key: str, inverse: np.ndarray, ndim:
         raise ValueError(f"bootstrap data has no column {key!r} (columns: {sorted(data)})")
     col = np.asarray(data[key], dtype=np.float64)
     if col.ndim != ndim or col.shape[0] != inverse.size:
-        raise ValueError(f"bootstrap column {key!r}: expected {ndim}-D with {inverse.size} rows, "
-                         f"got shape {col.shape}")
+        raise ValueError(f"bootstrap column {key!r}: expected {ndim}-D with {inverse.size} rows, got shape {col.shape}")
     return col
 
 
@@ -163,8 +162,10 @@ class SampleMean(Statistic):
 
     def prepare(self, data, inverse, n_scenes):
         col = _column(data, self.key, inverse, 1)
-        return (np.bincount(inverse, weights=col, minlength=n_scenes),
-                np.bincount(inverse, minlength=n_scenes).astype(np.float64))
+        return (
+            np.bincount(inverse, weights=col, minlength=n_scenes),
+            np.bincount(inverse, minlength=n_scenes).astype(np.float64),
+        )
 
     def evaluate(self, prepared, counts):
         sums, sizes = prepared
@@ -186,8 +187,10 @@ class SampleRatio(Statistic):
     def prepare(self, data, inverse, n_scenes):
         num = _column(data, self.numerator, inverse, 1)
         den = _column(data, self.denominator, inverse, 1)
-        return (np.bincount(inverse, weights=num, minlength=n_scenes),
-                np.bincount(inverse, weights=den, minlength=n_scenes))
+        return (
+            np.bincount(inverse, weights=num, minlength=n_scenes),
+            np.bincount(inverse, weights=den, minlength=n_scenes),
+        )
 
     def evaluate(self, prepared, counts):
         num, den = counts @ prepared[0], counts @ prepared[1]
@@ -269,7 +272,7 @@ class BootstrapResult:
 
 
 def interpret(ci_low: float, ci_high: float, better: str, method: str, baseline: str) -> str:
-    """"<method> better" / "<baseline> better", or "Inconclusive" if the CI touches/spans 0."""
+    """ "<method> better" / "<baseline> better", or "Inconclusive" if the CI touches/spans 0."""
     if better not in ("lower", "higher"):
         raise ValueError(f"better must be 'lower' or 'higher', got {better!r}")
     if not (np.isfinite(ci_low) and np.isfinite(ci_high)) or ci_low <= 0.0 <= ci_high:
@@ -278,10 +281,16 @@ def interpret(ci_low: float, ci_high: float, better: str, method: str, baseline:
     return f"{method} better" if method_lower == (better == "lower") else f"{baseline} better"
 
 
-def clustered_paired_bootstrap(statistics, data_method: Mapping[str, np.ndarray],
-                               data_baseline: Mapping[str, np.ndarray], scene_ids,
-                               n_boot: int = 10000, seed: int = 0, ci=(2.5, 97.5),
-                               names=("method", "baseline")):
+def clustered_paired_bootstrap(
+    statistics,
+    data_method: Mapping[str, np.ndarray],
+    data_baseline: Mapping[str, np.ndarray],
+    scene_ids,
+    n_boot: int = 10000,
+    seed: int = 0,
+    ci=(2.5, 97.5),
+    names=("method", "baseline"),
+):
     """Scene-clustered paired bootstrap of ``method - baseline`` (module docstring).
 
     ``statistics`` is a :class:`Statistic` (returns one :class:`BootstrapResult`) or a dict
@@ -304,8 +313,7 @@ def clustered_paired_bootstrap(statistics, data_method: Mapping[str, np.ndarray]
     for name, stat in stats.items():
         key = stat.cache_key()
         if key is None or key not in cache:
-            prepared = (stat.prepare(data_method, inverse, n_scenes),
-                        stat.prepare(data_baseline, inverse, n_scenes))
+            prepared = (stat.prepare(data_method, inverse, n_scenes), stat.prepare(data_baseline, inverse, n_scenes))
             if key is not None:
                 cache[key] = prepared
         prep_m, prep_b = prepared if key is None else cache[key]
@@ -317,8 +325,16 @@ def clustered_paired_bootstrap(statistics, data_method: Mapping[str, np.ndarray]
         else:
             low, high = (float(v) for v in np.nanpercentile(deltas, ci))
         results[name] = BootstrapResult(
-            name=name, delta=float(point_m - point_b), ci_low=low, ci_high=high,
+            name=name,
+            delta=float(point_m - point_b),
+            ci_low=low,
+            ci_high=high,
             interpretation=interpret(low, high, stat.better, *names),
-            method_value=float(point_m), baseline_value=float(point_b), better=stat.better,
-            n_boot=n_boot, n_nan=n_nan, replicates=deltas)
+            method_value=float(point_m),
+            baseline_value=float(point_b),
+            better=stat.better,
+            n_boot=n_boot,
+            n_nan=n_nan,
+            replicates=deltas,
+        )
     return results["statistic"] if single else results

@@ -31,17 +31,22 @@ from .settings import PAPER, FireSettings
 
 # ---- 1. reward --------------------------------------------------------------------------------
 
+
 @dataclass
 class RewardOutput:
-    scores: torch.Tensor                       # [B] float
-    valid: torch.Tensor                        # [B] bool: format-valid answers
-    extras: dict[str, list] = field(default_factory=dict)   # per-response extra fields (e.g. l2)
+    scores: torch.Tensor  # [B] float
+    valid: torch.Tensor  # [B] bool: format-valid answers
+    extras: dict[str, list] = field(default_factory=dict)  # per-response extra fields (e.g. l2)
 
 
 class RewardHook(Protocol):
-    def __call__(self, responses: Sequence[str], ground_truths: Sequence[Any],
-                 data_sources: Sequence[str] | None = None,
-                 extra_infos: Sequence[dict] | None = None) -> RewardOutput: ...
+    def __call__(
+        self,
+        responses: Sequence[str],
+        ground_truths: Sequence[Any],
+        data_sources: Sequence[str] | None = None,
+        extra_infos: Sequence[dict] | None = None,
+    ) -> RewardOutput: ...
 
 
 class ScoreFunctionReward:
@@ -57,20 +62,25 @@ class ScoreFunctionReward:
         n = len(responses)
         data_sources = data_sources or [self.name] * n
         extra_infos = extra_infos or [None] * n
-        outs = [self.score_fn(ds, text, gt, info)
-                for ds, text, gt, info in zip(data_sources, responses, ground_truths, extra_infos)]
+        outs = [
+            self.score_fn(ds, text, gt, info)
+            for ds, text, gt, info in zip(data_sources, responses, ground_truths, extra_infos)
+        ]
         extras = {k: [o[k] for o in outs] for k in outs[0] if k not in ("score", "valid")} if outs else {}
-        return RewardOutput(scores=torch.tensor([float(o["score"]) for o in outs], dtype=torch.float64),
-                            valid=torch.tensor([bool(o["valid"]) for o in outs], dtype=torch.bool),
-                            extras=extras)
+        return RewardOutput(
+            scores=torch.tensor([float(o["score"]) for o in outs], dtype=torch.float64),
+            valid=torch.tensor([bool(o["valid"]) for o in outs], dtype=torch.bool),
+            extras=extras,
+        )
 
 
 # ---- 2. advantage stage ----------------------------------------------------------------------
 
+
 @dataclass
 class AdvantageOutput:
-    advantages: torch.Tensor                   # [N, G]
-    routed: torch.Tensor                       # [N] bool: z_i^train (all False for plain GRPO)
+    advantages: torch.Tensor  # [N, G]
+    routed: torch.Tensor  # [N] bool: z_i^train (all False for plain GRPO)
     stats: GroupStats
 
 
@@ -102,16 +112,17 @@ class FireAdvantage(GRPOAdvantage):
     def __call__(self, rewards, valid, seed: int | None = None) -> AdvantageOutput:
         out = super().__call__(rewards, valid)
         s = self.settings
-        out.routed = route_groups(out.stats, s.route, quantile=s.route_quantile, min_valid=s.route_min_valid,
-                                  seed=seed)
+        out.routed = route_groups(out.stats, s.route, quantile=s.route_quantile, min_valid=s.route_min_valid, seed=seed)
         return out
 
 
 # ---- 3. actor-loss term ----------------------------------------------------------------------
 
+
 class ActorLossTerm(Protocol):
-    def __call__(self, policy_loss: torch.Tensor, answer_logits: torch.Tensor,
-                 batch: PSDBatch) -> tuple[torch.Tensor, dict]: ...
+    def __call__(
+        self, policy_loss: torch.Tensor, answer_logits: torch.Tensor, batch: PSDBatch
+    ) -> tuple[torch.Tensor, dict]: ...
 
 
 class PSDLossTerm:
@@ -140,14 +151,16 @@ class PSDLossTerm:
             token_div = token_div + answer_logits.sum() * 0.0
         return self.aggregate(policy_loss, token_div, batch)
 
-    def token_divergence(self, answer_logits: torch.Tensor, teacher_ids: torch.Tensor,
-                         teacher_logprobs: torch.Tensor) -> torch.Tensor:
+    def token_divergence(
+        self, answer_logits: torch.Tensor, teacher_ids: torch.Tensor, teacher_logprobs: torch.Tensor
+    ) -> torch.Tensor:
         """Eq. 6 per token: capped JSD ``[n]`` between the student rows and the teacher's top-k."""
         p_s, p_t = compact_from_topk(answer_logits, teacher_ids, teacher_logprobs)
         return capped_jsd(p_s, p_t, beta=self.settings.jsd_beta, cap=self.settings.jsd_cap)
 
-    def aggregate(self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: PSDBatch,
-                  scale: float = 1.0) -> tuple[torch.Tensor, dict]:
+    def aggregate(
+        self, policy_loss: torch.Tensor, token_div: torch.Tensor, batch: PSDBatch, scale: float = 1.0
+    ) -> tuple[torch.Tensor, dict]:
         """Eq. 7-8 from per-token divergences ``token_div [B, T]`` (zero off ``batch.mask``).
 
         ``scale`` multiplies the PSD term before Eq. 8; a host whose optimiser averages

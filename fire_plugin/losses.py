@@ -27,10 +27,17 @@ def _masked_sum(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, values, torch.zeros_like(values)).sum()
 
 
-def grpo_policy_loss(logprobs: torch.Tensor, old_logprobs: torch.Tensor, advantages: torch.Tensor,
-                     response_mask: torch.Tensor, clip_ratio: float = 0.2, clip_ratio_high: float | None = None,
-                     kl_coef: float = 0.0, ref_logprobs: torch.Tensor | None = None,
-                     normalizer: int | float | torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+def grpo_policy_loss(
+    logprobs: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    response_mask: torch.Tensor,
+    clip_ratio: float = 0.2,
+    clip_ratio_high: float | None = None,
+    kl_coef: float = 0.0,
+    ref_logprobs: torch.Tensor | None = None,
+    normalizer: int | float | torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict]:
     """Clipped GRPO surrogate, token-mean over response tokens; returns ``(loss, metrics)``.
 
     Per token, with ``r = exp(logprobs - old_logprobs)`` and the response's advantage A (Eq. 2):
@@ -48,8 +55,9 @@ def grpo_policy_loss(logprobs: torch.Tensor, old_logprobs: torch.Tensor, advanta
     if advantages.ndim == 1 and advantages.shape[0] == logprobs.shape[0]:
         advantages = advantages[:, None]
     elif tuple(advantages.shape) != tuple(logprobs.shape):
-        raise ValueError(f"advantages: expected shape [B] or [B, T] = {tuple(logprobs.shape)}, "
-                         f"got {tuple(advantages.shape)}")
+        raise ValueError(
+            f"advantages: expected shape [B] or [B, T] = {tuple(logprobs.shape)}, got {tuple(advantages.shape)}"
+        )
     low = float(clip_ratio)
     high = low if clip_ratio_high is None else float(clip_ratio_high)
     if not (0.0 <= low < 1.0 and high >= 0.0):
@@ -95,8 +103,12 @@ def grpo_policy_loss(logprobs: torch.Tensor, old_logprobs: torch.Tensor, advanta
     return loss, metrics
 
 
-def hybrid_loss(grpo_loss: torch.Tensor, psd_loss: torch.Tensor, lam: float = PAPER.psd_lambda,
-                any_routed: bool | torch.Tensor = True) -> torch.Tensor:
+def hybrid_loss(
+    grpo_loss: torch.Tensor,
+    psd_loss: torch.Tensor,
+    lam: float = PAPER.psd_lambda,
+    any_routed: bool | torch.Tensor = True,
+) -> torch.Tensor:
     """Eq. 8: ``L = L_GRPO + lam * z_B * L_PSD`` with ``z_B = 1[D_B > 0]`` (``any_routed``).
 
     ``any_routed`` should be the minibatch-wide flag (D_B summed over ranks and micro-batches).

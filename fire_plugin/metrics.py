@@ -45,6 +45,7 @@ from .trajectory import MAX_ABS_COORDINATE, plausible_points
 #: Quantiles reported for the candidate Avg L2 distribution (App. C).
 CANDIDATE_QUANTILES: dict[str, float] = {"median": 0.5, "p90": 0.9, "p95": 0.95, "p99": 0.99}
 
+
 def _array(x, name: str, ndim: int, dtype=np.float64) -> np.ndarray:
     arr = np.asarray(x, dtype=dtype)
     if arr.ndim != ndim:
@@ -54,8 +55,9 @@ def _array(x, name: str, ndim: int, dtype=np.float64) -> np.ndarray:
     return arr
 
 
-def apply_fallback(candidates: Sequence[Sequence[np.ndarray | None]], fallback="zeros",
-                   *, num_points: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
+def apply_fallback(
+    candidates: Sequence[Sequence[np.ndarray | None]], fallback="zeros", *, num_points: int, dim: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Stack parsed candidates ``[S][G]`` (array ``[T, D]`` or None) into ``pred[S, G, T, D]``.
 
     Returns ``(pred, valid[S, G])``. A None, non-finite or absurd candidate (a coordinate beyond
@@ -77,22 +79,24 @@ def apply_fallback(candidates: Sequence[Sequence[np.ndarray | None]], fallback="
         if fill.shape == (num_points, dim):
             fill = np.broadcast_to(fill, (n_samples, num_points, dim))
         elif fill.shape != (n_samples, num_points, dim):
-            raise ValueError(f"apply_fallback: fallback shape {fill.shape} is neither "
-                             f"{(num_points, dim)} nor {(n_samples, num_points, dim)}")
+            raise ValueError(
+                f"apply_fallback: fallback shape {fill.shape} is neither "
+                f"{(num_points, dim)} nor {(n_samples, num_points, dim)}"
+            )
         if not plausible_points(fill):
             raise ValueError(f"apply_fallback: fallback must be finite and within +-{MAX_ABS_COORDINATE:g}")
     pred = np.empty((n_samples, n_cand, num_points, dim))
     valid = np.zeros((n_samples, n_cand), dtype=bool)
     for s, group in enumerate(candidates):
         if len(group) != n_cand:
-            raise ValueError(f"apply_fallback: sample {s} has {len(group)} candidates, "
-                             f"sample 0 has {n_cand}")
+            raise ValueError(f"apply_fallback: sample {s} has {len(group)} candidates, sample 0 has {n_cand}")
         for g, cand in enumerate(group):
             if cand is not None:
                 cand = np.asarray(cand, dtype=np.float64)
                 if cand.shape != (num_points, dim):
-                    raise ValueError(f"apply_fallback: sample {s} candidate {g} has shape "
-                                     f"{cand.shape}, expected {(num_points, dim)}")
+                    raise ValueError(
+                        f"apply_fallback: sample {s} candidate {g} has shape {cand.shape}, expected {(num_points, dim)}"
+                    )
                 if plausible_points(cand):
                     pred[s, g], valid[s, g] = cand, True
                     continue
@@ -141,8 +145,7 @@ def quantile(values: np.ndarray, q: float) -> float:
     return float(np.quantile(np.asarray(values, dtype=np.float64).ravel(), q))
 
 
-def candidate_percentiles(cand_l2: np.ndarray,
-                          quantiles: Mapping[str, float] | None = None) -> dict[str, float]:
+def candidate_percentiles(cand_l2: np.ndarray, quantiles: Mapping[str, float] | None = None) -> dict[str, float]:
     """Median/P90/P95/P99 over all ``S * G`` candidate Avg L2 values (linear quantiles)."""
     values = _array(cand_l2, "cand_l2 [S, G]", 2).ravel()
     quantiles = CANDIDATE_QUANTILES if quantiles is None else quantiles
@@ -212,8 +215,9 @@ def sample_group_stats(rewards: np.ndarray, valid: np.ndarray):
     return rewards.mean(axis=1), rewards.std(axis=1), valid.mean(axis=1)
 
 
-def persistent(stats_or_rewards, valid: np.ndarray | None = None, *, mean_max: float,
-               std_max: float, min_valid: float) -> np.ndarray:
+def persistent(
+    stats_or_rewards, valid: np.ndarray | None = None, *, mean_max: float, std_max: float, min_valid: float
+) -> np.ndarray:
     """Frozen evaluation detector (Sec. 3.3): ``mean <= mean_max & std <= std_max & valid >= min_valid``.
 
     ``stats_or_rewards`` is either a rewards array ``[S, G]`` (then ``valid`` is required) or
@@ -222,8 +226,9 @@ def persistent(stats_or_rewards, valid: np.ndarray | None = None, *, mean_max: f
     0.4457839238, 0.0747977498, 0.5). Returns ``bool[S]``.
     """
     if all(hasattr(stats_or_rewards, a) for a in ("mean", "std", "valid_frac")):
-        mean, std, frac = (np.asarray(getattr(stats_or_rewards, a), dtype=np.float64)
-                           for a in ("mean", "std", "valid_frac"))
+        mean, std, frac = (
+            np.asarray(getattr(stats_or_rewards, a), dtype=np.float64) for a in ("mean", "std", "valid_frac")
+        )
     elif valid is None:
         raise ValueError("persistent: pass valid[S, G] with a rewards array")
     else:
@@ -294,25 +299,37 @@ class MethodRecords:
     valid: np.ndarray
 
 
-def method_columns(records: MethodRecords, gt: np.ndarray, reference_persistent: np.ndarray, *,
-                   mean_max: float, std_max: float, min_valid: float, threshold: float,
-                   caps: Sequence[float] = ()) -> dict[str, np.ndarray]:
+def method_columns(
+    records: MethodRecords,
+    gt: np.ndarray,
+    reference_persistent: np.ndarray,
+    *,
+    mean_max: float,
+    std_max: float,
+    min_valid: float,
+    threshold: float,
+    caps: Sequence[float] = (),
+) -> dict[str, np.ndarray]:
     """Per-sample columns the tab:clustered statistics read (bootstrap data, module bootstrap)."""
     cand = candidate_avg_l2(waypoint_errors(records.pred, gt))
     if np.shape(records.reward) != cand.shape:
         raise ValueError(f"reward shape {np.shape(records.reward)} != candidates {cand.shape}")
     reward_mean, _, _ = sample_group_stats(records.reward, records.valid)
-    now = persistent(records.reward, records.valid, mean_max=mean_max, std_max=std_max,
-                     min_valid=min_valid)
+    now = persistent(records.reward, records.valid, mean_max=mean_max, std_max=std_max, min_valid=min_valid)
     ref = _array(reference_persistent, "reference_persistent [S]", 1, dtype=bool)
     if ref.shape != now.shape:
         raise ValueError(f"reference_persistent has {ref.size} samples, records have {now.size}")
     cols = {
         "single_avg_l2": candidate_avg_l2(waypoint_errors(records.pred_single, gt)).mean(axis=1),
-        "cand_avg_l2": cand, "avg_l2": cand.mean(axis=1), "reward": reward_mean,
-        "worst": worst_of_g(cand), "within_std": within_sample_std(cand),
-        "any_above": any_above(cand, threshold), "persistent": now,
-        "reference": ref, "recovered": ref & ~now,
+        "cand_avg_l2": cand,
+        "avg_l2": cand.mean(axis=1),
+        "reward": reward_mean,
+        "worst": worst_of_g(cand),
+        "within_std": within_sample_std(cand),
+        "any_above": any_above(cand, threshold),
+        "persistent": now,
+        "reference": ref,
+        "recovered": ref & ~now,
     }
     for cap in caps:
         cols[f"winsor@{cap:g}"] = winsorized(cand, cap)
@@ -343,11 +360,22 @@ def clustered_rows(group_size: int, caps: Sequence[float], threshold: float) -> 
     return rows
 
 
-def tab_clustered(method: MethodRecords, baseline: MethodRecords, gt: np.ndarray, scene_ids,
-                  reference_persistent: np.ndarray, *, mean_max: float, std_max: float,
-                  min_valid: float, n_boot: int = 10000, seed: int = 0,
-                  names=("FIRE-VLA", "Standard GRPO"), caps: Sequence[float] = (),
-                  threshold: float) -> dict[str, BootstrapResult]:
+def tab_clustered(
+    method: MethodRecords,
+    baseline: MethodRecords,
+    gt: np.ndarray,
+    scene_ids,
+    reference_persistent: np.ndarray,
+    *,
+    mean_max: float,
+    std_max: float,
+    min_valid: float,
+    n_boot: int = 10000,
+    seed: int = 0,
+    names=("FIRE-VLA", "Standard GRPO"),
+    caps: Sequence[float] = (),
+    threshold: float,
+) -> dict[str, BootstrapResult]:
     """tab:clustered: every row's paired delta (method - baseline), percentile CI and verdict.
 
     Rates (any>threshold, persistent, recovery) are fractions; the report prints them in pp.
@@ -359,5 +387,4 @@ def tab_clustered(method: MethodRecords, baseline: MethodRecords, gt: np.ndarray
     cols_m = method_columns(method, gt, reference_persistent, **kw)
     cols_b = method_columns(baseline, gt, reference_persistent, **kw)
     rows = clustered_rows(np.shape(method.pred)[1], caps, threshold)
-    return clustered_paired_bootstrap(rows, cols_m, cols_b, scene_ids, n_boot=n_boot, seed=seed,
-                                      names=names)
+    return clustered_paired_bootstrap(rows, cols_m, cols_b, scene_ids, n_boot=n_boot, seed=seed, names=names)

@@ -100,10 +100,10 @@ class FutureValues:
 
     def found_in(self, text: str) -> bool:
         numbers = _numbers(text)
-        for order in (slice(None), slice(None, None, -1)):          # (x, y) and (y, x)
+        for order in (slice(None), slice(None, None, -1)):  # (x, y) and (y, x)
             for first in range(len(self.points) - self.min_points + 1):
                 window = self.points[first:]
-                if len(set(window[:self.min_points])) < 2:
+                if len(set(window[: self.min_points])) < 2:
                     continue
                 wanted = [v for p in window for v in p[order]]
                 need = self.min_points * len(self.points[0])
@@ -148,12 +148,15 @@ def _id_rows(token_ids) -> list[list[int]]:
 
 def _contains(row: list[int], seq: tuple[int, ...]) -> bool:
     n = len(seq)
-    return any(row[i] == seq[0] and tuple(row[i:i + n]) == seq for i in range(len(row) - n + 1))
+    return any(row[i] == seq[0] and tuple(row[i : i + n]) == seq for i in range(len(row) - n + 1))
 
 
-def assert_no_leak(student_input: Any, token_ids: Iterable[int] | None = None,
-                   privileged_token_ids: Iterable[int | Sequence[int]] = (),
-                   forbidden: Iterable[str] = ()) -> None:
+def assert_no_leak(
+    student_input: Any,
+    token_ids: Iterable[int] | None = None,
+    privileged_token_ids: Iterable[int | Sequence[int]] = (),
+    forbidden: Iterable[str] = (),
+) -> None:
     """Raise :class:`PrivilegedLeakError` if a student input carries privileged content.
 
     ``student_input`` (text, chat messages, or None): the markers and each ``forbidden`` string
@@ -173,8 +176,7 @@ def assert_no_leak(student_input: Any, token_ids: Iterable[int] | None = None,
             elif item and item in text:
                 what = "privileged marker" if item in PRIV_MARKERS else "sample's privileged future"
                 raise PrivilegedLeakError(f"student context contains the {what} {item!r}")
-    sequences = [tuple(int(i) for i in s) if isinstance(s, (list, tuple)) else (int(s),)
-                 for s in privileged_token_ids]
+    sequences = [tuple(int(i) for i in s) if isinstance(s, (list, tuple)) else (int(s),) for s in privileged_token_ids]
     sequences = [s for s in sequences if s]
     if token_ids is not None and sequences:
         for row in _id_rows(token_ids):

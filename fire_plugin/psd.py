@@ -77,17 +77,20 @@ def teacher_topk(teacher_logits: torch.Tensor, top_k: int = PAPER.top_k) -> tupl
     return ids, logprobs
 
 
-def compact_from_topk(student_logits: torch.Tensor, teacher_ids: torch.Tensor,
-                      teacher_logprobs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def compact_from_topk(
+    student_logits: torch.Tensor, teacher_ids: torch.Tensor, teacher_logprobs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Compact ``(P_S, P_T)``, each ``[..., k+1]``: k teacher-top-k bins + one residual bucket.
 
     ``P_S`` carries the student's gradient; ``P_T`` is detached. Neither is renormalised.
     """
     lead, vocab = tuple(student_logits.shape[:-1]), student_logits.shape[-1]
     if tuple(teacher_ids.shape[:-1]) != lead or tuple(teacher_logprobs.shape) != tuple(teacher_ids.shape):
-        raise ValueError(f"compact_from_topk: student_logits {tuple(student_logits.shape)}, teacher_ids "
-                         f"{tuple(teacher_ids.shape)} and teacher_logprobs {tuple(teacher_logprobs.shape)} "
-                         "must share leading dims; ids and logprobs must have equal shape")
+        raise ValueError(
+            f"compact_from_topk: student_logits {tuple(student_logits.shape)}, teacher_ids "
+            f"{tuple(teacher_ids.shape)} and teacher_logprobs {tuple(teacher_logprobs.shape)} "
+            "must share leading dims; ids and logprobs must have equal shape"
+        )
     if teacher_ids.dtype not in (torch.int64, torch.int32):
         raise ValueError(f"teacher_ids: expected an integer tensor, got {teacher_ids.dtype}")
     if teacher_ids.numel() and (int(teacher_ids.min()) < 0 or int(teacher_ids.max()) >= vocab):
@@ -99,15 +102,18 @@ def compact_from_topk(student_logits: torch.Tensor, teacher_ids: torch.Tensor,
     return p_s, p_t
 
 
-def compact_distributions(student_logits: torch.Tensor, teacher_logits: torch.Tensor,
-                          top_k: int = PAPER.top_k) -> tuple[torch.Tensor, torch.Tensor]:
+def compact_distributions(
+    student_logits: torch.Tensor, teacher_logits: torch.Tensor, top_k: int = PAPER.top_k
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Compact ``(P_S, P_T)`` over the teacher's top-k tokens + 1 residual bucket (Sec. 3.4).
 
     Equal to ``compact_from_topk(student_logits, *teacher_topk(teacher_logits, top_k))``.
     """
     if tuple(student_logits.shape) != tuple(teacher_logits.shape):
-        raise ValueError(f"compact_distributions: student_logits {tuple(student_logits.shape)} and "
-                         f"teacher_logits {tuple(teacher_logits.shape)} differ in shape")
+        raise ValueError(
+            f"compact_distributions: student_logits {tuple(student_logits.shape)} and "
+            f"teacher_logits {tuple(teacher_logits.shape)} differ in shape"
+        )
     return compact_from_topk(student_logits, *teacher_topk(teacher_logits, top_k))
 
 
@@ -121,15 +127,18 @@ def _kl_to_mixture(p: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     return terms.sum(dim=-1)
 
 
-def capped_jsd(p_s: torch.Tensor, p_t: torch.Tensor, beta: float = PAPER.jsd_beta,
-               cap: float = PAPER.jsd_cap) -> torch.Tensor:
+def capped_jsd(
+    p_s: torch.Tensor, p_t: torch.Tensor, beta: float = PAPER.jsd_beta, cap: float = PAPER.jsd_cap
+) -> torch.Tensor:
     """Eq. 6: ``J = beta KL(P_S||M) + (1-beta) KL(P_T||M)``, ``M = beta P_S + (1-beta) P_T``; ``min(J, cap)``.
 
     Natural log (nats; ``J <= ln 2`` at beta = 0.5). Returns ``[...]`` (the last dim reduced).
     Tokens with ``J > cap`` get exactly zero gradient (``clamp``).
     """
     if tuple(p_s.shape) != tuple(p_t.shape) or p_s.ndim < 1:
-        raise ValueError(f"capped_jsd: P_S {tuple(p_s.shape)} and P_T {tuple(p_t.shape)} must have equal shape [..., K]")
+        raise ValueError(
+            f"capped_jsd: P_S {tuple(p_s.shape)} and P_T {tuple(p_t.shape)} must have equal shape [..., K]"
+        )
     if not 0.0 < beta < 1.0:
         raise ValueError(f"beta: expected a number in (0, 1), got {beta}")
     if not cap > 0:
@@ -161,6 +170,7 @@ class PSDBatch:
     (verl's). ``mask`` (the routed answer tokens) and ``tokens`` (n) are derived here, once.
     Build it with :meth:`of_responses` from per-response masks.
     """
+
     answer_mask: torch.Tensor
     routed: torch.Tensor
     group_ids: torch.Tensor
@@ -175,26 +185,35 @@ class PSDBatch:
         if answer.ndim != 2:
             raise ValueError(f"PSDBatch: answer_mask: expected shape [B, T], got {tuple(answer.shape)}")
         if tuple(self.routed.shape) != (batch,) or tuple(self.group_ids.shape) != (batch,):
-            raise ValueError(f"PSDBatch: routed {tuple(self.routed.shape)} and group_ids "
-                             f"{tuple(self.group_ids.shape)} must have shape [B={batch}]")
+            raise ValueError(
+                f"PSDBatch: routed {tuple(self.routed.shape)} and group_ids "
+                f"{tuple(self.group_ids.shape)} must have shape [B={batch}]"
+            )
         routed = self.routed.to(answer.device).bool()
         groups = self.group_ids.to(answer.device)
         for gid in torch.unique(groups):
             members = routed[groups == gid]
             if bool(members.any()) != bool(members.all()):
-                raise ValueError(f"PSDBatch: routed: responses of group {gid.item()} disagree; z_i is one flag per group")
+                raise ValueError(
+                    f"PSDBatch: routed: responses of group {gid.item()} disagree; z_i is one flag per group"
+                )
         mask = answer.bool() & routed[:, None]
         tokens = int(mask.sum())
         if self.normalizer < tokens or (self.normalizer == 0 and tokens > 0):
-            raise ValueError(f"PSDBatch: normalizer {self.normalizer} is smaller than this micro-batch's "
-                             f"{tokens} routed answer tokens")
+            raise ValueError(
+                f"PSDBatch: normalizer {self.normalizer} is smaller than this micro-batch's "
+                f"{tokens} routed answer tokens"
+            )
         if (self.teacher_ids is None) != (self.teacher_logprobs is None):
             raise ValueError("PSDBatch: teacher_ids and teacher_logprobs come together")
-        if self.teacher_ids is not None and (self.teacher_ids.shape[0] != tokens
-                                             or self.teacher_logprobs.shape != self.teacher_ids.shape):
-            raise ValueError(f"PSDBatch: {tokens} routed answer tokens but teacher_ids "
-                             f"{tuple(self.teacher_ids.shape)} and teacher_logprobs "
-                             f"{tuple(self.teacher_logprobs.shape)} (expected [{tokens}, k] each)")
+        if self.teacher_ids is not None and (
+            self.teacher_ids.shape[0] != tokens or self.teacher_logprobs.shape != self.teacher_ids.shape
+        ):
+            raise ValueError(
+                f"PSDBatch: {tokens} routed answer tokens but teacher_ids "
+                f"{tuple(self.teacher_ids.shape)} and teacher_logprobs "
+                f"{tuple(self.teacher_logprobs.shape)} (expected [{tokens}, k] each)"
+            )
         object.__setattr__(self, "routed", routed)
         object.__setattr__(self, "group_ids", groups)
         object.__setattr__(self, "normalizer", float(self.normalizer))
@@ -207,10 +226,17 @@ class PSDBatch:
         return self.normalizer > 0
 
     @classmethod
-    def of_responses(cls, answer_masks: Sequence[torch.Tensor], routed: Sequence[bool],
-                     group_ids: Sequence[int] | torch.Tensor, normalizer: float, width: int | None = None,
-                     teacher: Sequence[tuple[torch.Tensor, torch.Tensor] | None] | None = None,
-                     top_k: int = PAPER.top_k, device: torch.device | str | None = None) -> PSDBatch:
+    def of_responses(
+        cls,
+        answer_masks: Sequence[torch.Tensor],
+        routed: Sequence[bool],
+        group_ids: Sequence[int] | torch.Tensor,
+        normalizer: float,
+        width: int | None = None,
+        teacher: Sequence[tuple[torch.Tensor, torch.Tensor] | None] | None = None,
+        top_k: int = PAPER.top_k,
+        device: torch.device | str | None = None,
+    ) -> PSDBatch:
         """From per-response answer masks ``[R_i]`` (padded here to ``width``, default the longest)
         and, when the host ships them, each routed response's teacher top-k ``(ids, logprobs)``
         ``[answer tokens, k]`` (None for an unrouted response or one without answer tokens)."""
@@ -219,16 +245,28 @@ class PSDBatch:
         for i, m in enumerate(answer_masks):
             if m.shape[0] > width:
                 raise ValueError(f"PSDBatch: response {i} has {m.shape[0]} mask entries for width {width}")
-            answer[i, :m.shape[0]] = m.to(answer.device).bool()
+            answer[i, : m.shape[0]] = m.to(answer.device).bool()
         ids = logprobs = None
         if teacher is not None:
             rows = [t for t, z in zip(teacher, routed) if z and t is not None]
-            ids = torch.cat([r[0] for r in rows]).to(answer.device) if rows else \
-                torch.zeros((0, top_k), dtype=torch.long, device=answer.device)
-            logprobs = torch.cat([r[1] for r in rows]).to(answer.device) if rows else \
-                torch.zeros((0, top_k), device=answer.device)
-        return cls(answer, torch.as_tensor(list(routed), dtype=torch.bool, device=answer.device),
-                   torch.as_tensor(group_ids, device=answer.device), normalizer, ids, logprobs)
+            ids = (
+                torch.cat([r[0] for r in rows]).to(answer.device)
+                if rows
+                else torch.zeros((0, top_k), dtype=torch.long, device=answer.device)
+            )
+            logprobs = (
+                torch.cat([r[1] for r in rows]).to(answer.device)
+                if rows
+                else torch.zeros((0, top_k), device=answer.device)
+            )
+        return cls(
+            answer,
+            torch.as_tensor(list(routed), dtype=torch.bool, device=answer.device),
+            torch.as_tensor(group_ids, device=answer.device),
+            normalizer,
+            ids,
+            logprobs,
+        )
 
 
 def psd_loss(token_div: torch.Tensor, batch: PSDBatch) -> torch.Tensor:
@@ -245,8 +283,10 @@ def psd_loss(token_div: torch.Tensor, batch: PSDBatch) -> torch.Tensor:
     exact 0 that stays in the autograd graph, so every FSDP rank runs the same backward.
     """
     if tuple(token_div.shape) != tuple(batch.mask.shape):
-        raise ValueError(f"psd_loss: token_div {tuple(token_div.shape)} differs from the batch's answer mask "
-                         f"{tuple(batch.mask.shape)}")
+        raise ValueError(
+            f"psd_loss: token_div {tuple(token_div.shape)} differs from the batch's answer mask "
+            f"{tuple(batch.mask.shape)}"
+        )
     weights = batch.mask.to(token_div.device)
     # where, not multiply: padding positions may hold non-finite values and must not leak in
     summed = torch.where(weights, token_div, torch.zeros_like(token_div)).sum()

@@ -17,8 +17,9 @@ from .trajectory import parse_waypoints
 REWARDS: Registry[Callable[..., dict]] = Registry("reward")
 
 
-def as_waypoints(value: Any, name: str = "ground_truth", num_points: int | None = None,
-                 dim: int | None = None) -> np.ndarray:
+def as_waypoints(
+    value: Any, name: str = "ground_truth", num_points: int | None = None, dim: int | None = None
+) -> np.ndarray:
     """Array ``[num_points, dim]`` from a list/array/JSON string, or one clear ValueError."""
     if isinstance(value, str):
         try:
@@ -68,8 +69,9 @@ def answer_l2(pred: np.ndarray | None, gt: np.ndarray) -> float:
     return l2 if math.isfinite(l2) else math.nan
 
 
-def compute_score(data_source: str, solution_str: str, ground_truth: Any,
-                  extra_info: dict | None = None, **kwargs) -> dict:
+def compute_score(
+    data_source: str, solution_str: str, ground_truth: Any, extra_info: dict | None = None, **kwargs
+) -> dict:
     """verl custom-reward signature: ``{"score": r, "valid": bool, "l2": Avg L2 or nan}``.
 
     ``ground_truth`` is the future trajectory (list, array or JSON string). The number of

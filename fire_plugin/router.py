@@ -52,8 +52,9 @@ def _gate(stats: GroupStats, mean_max: float, std_max: float, min_valid: float) 
     return (stats.mean <= mean_max) & (stats.std <= std_max) & (stats.valid_frac >= min_valid)
 
 
-def route_unresolved(stats: GroupStats, quantile: float = PAPER.route_quantile,
-                     min_valid: float = PAPER.route_min_valid) -> torch.Tensor:
+def route_unresolved(
+    stats: GroupStats, quantile: float = PAPER.route_quantile, min_valid: float = PAPER.route_min_valid
+) -> torch.Tensor:
     """Eq. 4: ``z_i = 1[mean_i <= Q_q(mean) & std_i <= Q_q(std) & v_i >= min_valid]``.
 
     ``Q_q`` is numpy's linear quantile over ALL N groups of the batch, low-validity groups
@@ -70,8 +71,13 @@ def route_unresolved(stats: GroupStats, quantile: float = PAPER.route_quantile,
     return _gate(stats, mean_q, std_q, min_valid)
 
 
-def route_groups(stats: GroupStats, route: str = PAPER.route, quantile: float = PAPER.route_quantile,
-                 min_valid: float = PAPER.route_min_valid, seed: int | None = None) -> torch.Tensor:
+def route_groups(
+    stats: GroupStats,
+    route: str = PAPER.route,
+    quantile: float = PAPER.route_quantile,
+    min_valid: float = PAPER.route_min_valid,
+    seed: int | None = None,
+) -> torch.Tensor:
     """The groups that get PSD under ``route`` (``settings.ROUTES``), a BoolTensor [N]:
 
     * ``unresolved``: Eq. 4 (:func:`route_unresolved`), the paper's gate;
@@ -95,7 +101,7 @@ def route_groups(stats: GroupStats, route: str = PAPER.route, quantile: float = 
         raise ValueError("route_groups: route='random' needs a seed (one per update)")
     candidates = eligible.nonzero().flatten().cpu()
     draw = torch.randperm(len(candidates), generator=torch.Generator().manual_seed(int(seed)))
-    chosen = candidates[draw[:int(gate.sum())]]
+    chosen = candidates[draw[: int(gate.sum())]]
     out = torch.zeros_like(gate)
     out[chosen.to(out.device)] = True
     return out
@@ -128,8 +134,9 @@ class FrozenDetector:
         return cls(PAPER_MEAN_MAX, PAPER_STD_MAX, PAPER_MIN_VALID)
 
     @classmethod
-    def calibrate(cls, stats: GroupStats, quantile: float = PAPER.route_quantile,
-                  min_valid: float = PAPER.route_min_valid) -> FrozenDetector:
+    def calibrate(
+        cls, stats: GroupStats, quantile: float = PAPER.route_quantile, min_valid: float = PAPER.route_min_valid
+    ) -> FrozenDetector:
         """Thresholds = linear ``quantile`` of mean and of std among groups with valid_frac >= min_valid.
 
         Unlike the training route, low-validity groups do not enter the percentiles.
@@ -139,10 +146,10 @@ class FrozenDetector:
         min_valid = _check_fraction(min_valid, "min_valid")
         eligible = stats.valid_frac >= min_valid
         if not bool(eligible.any()):
-            raise ValueError(f"FrozenDetector.calibrate: no group has valid_frac >= {min_valid} "
-                             f"(out of {len(stats)} groups)")
-        return cls(_percentile(stats.mean[eligible], quantile),
-                   _percentile(stats.std[eligible], quantile), min_valid)
+            raise ValueError(
+                f"FrozenDetector.calibrate: no group has valid_frac >= {min_valid} (out of {len(stats)} groups)"
+            )
+        return cls(_percentile(stats.mean[eligible], quantile), _percentile(stats.std[eligible], quantile), min_valid)
 
     def __call__(self, stats: GroupStats) -> torch.Tensor:
         """BoolTensor [N]: the groups this detector marks as persistent failures."""

@@ -20,14 +20,14 @@ ROUTES = ("unresolved", "valid", "random")
 
 @dataclass(frozen=True)
 class FireSettings:
-    route: str = "unresolved"        # ROUTES; the paper's is Eq. 4's unresolved-failure gate
-    route_quantile: float = 0.3      # Eq. 4: q of the batch percentiles of group mean and std
-    route_min_valid: float = 0.5     # Eq. 4: a routed group has at least this valid fraction
-    top_k: int = 16                  # Eq. 6: teacher tokens kept per answer token (+ a residual bucket)
-    jsd_beta: float = 0.5            # Eq. 6: M = beta P_S + (1 - beta) P_T
-    jsd_cap: float = 0.05            # Eq. 6: per-token cap of the JSD (nats)
-    psd_lambda: float = 0.1          # Eq. 8: weight of the PSD term
-    adv_eps: float = 1e-6            # Eq. 2: added to the group std (outside the square root)
+    route: str = "unresolved"  # ROUTES; the paper's is Eq. 4's unresolved-failure gate
+    route_quantile: float = 0.3  # Eq. 4: q of the batch percentiles of group mean and std
+    route_min_valid: float = 0.5  # Eq. 4: a routed group has at least this valid fraction
+    top_k: int = 16  # Eq. 6: teacher tokens kept per answer token (+ a residual bucket)
+    jsd_beta: float = 0.5  # Eq. 6: M = beta P_S + (1 - beta) P_T
+    jsd_cap: float = 0.05  # Eq. 6: per-token cap of the JSD (nats)
+    psd_lambda: float = 0.1  # Eq. 8: weight of the PSD term
+    adv_eps: float = 1e-6  # Eq. 2: added to the group std (outside the square root)
 
     def __post_init__(self) -> None:
         if self.route not in ROUTES:
@@ -48,16 +48,22 @@ class FireSettings:
         return cls(**{f.name: get(f.name) for f in fields(cls)})
 
 
-def check_range(name: str, value, low=None, high=None, *, integer: bool = False,
-                open_low: bool = False, open_high: bool = False) -> None:
+def check_range(
+    name: str, value, low=None, high=None, *, integer: bool = False, open_low: bool = False, open_high: bool = False
+) -> None:
     """One ValueError naming ``name``, its value and the allowed range (``None``: unbounded)."""
     number = not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
-    inside = number and math.isfinite(value) and (
-        low is None or (value > low if open_low else value >= low)) and (
-        high is None or (value < high if open_high else value <= high))
+    inside = (
+        number
+        and math.isfinite(value)
+        and (low is None or (value > low if open_low else value >= low))
+        and (high is None or (value < high if open_high else value <= high))
+    )
     if not inside:
-        span = (f"{'(' if open_low else '['}{'-inf' if low is None else low}, "
-                f"{'inf' if high is None else high}{')' if open_high or high is None else ']'}")
+        span = (
+            f"{'(' if open_low else '['}{'-inf' if low is None else low}, "
+            f"{'inf' if high is None else high}{')' if open_high or high is None else ']'}"
+        )
         raise ValueError(f"{name}: expected {'an integer' if integer else 'a number'} in {span}, got {value!r}")
 
 

@@ -93,7 +93,7 @@ def _only_an_outer_list(content: str, groups: list[re.Match]) -> bool:
     """True when the brackets outside the innermost groups are none, or one ``[`` before the
     first group and one ``]`` after the last (an outer list around all the pairs); anything else
     left over is nesting, a second list or an unbalanced bracket."""
-    masked = _GROUP.sub(lambda m: " " * len(m.group(0)), content)   # same length: positions hold
+    masked = _GROUP.sub(lambda m: " " * len(m.group(0)), content)  # same length: positions hold
     stray = [(i, ch) for i, ch in enumerate(masked) if ch in _BRACKETS]
     if not stray:
         return True

@@ -56,8 +56,13 @@ def fake_task():
 
     from recipe.fire_vla.tasks import make_task
 
-    return dataclasses.replace(make_task(), student_context=build_messages, sft_target=target, text_corpus=corpus,
-                               teacher_context=lambda s, messages: build_teacher_messages(messages, s))
+    return dataclasses.replace(
+        make_task(),
+        student_context=build_messages,
+        sft_target=target,
+        text_corpus=corpus,
+        teacher_context=lambda s, messages: build_teacher_messages(messages, s),
+    )
 
 
 def corpus(samples):
@@ -83,11 +88,22 @@ def run_view(run_dir, *overrides):
 def build_tiny(out_dir, samples) -> str:
     from recipe.fire_vla.engine.tiny_model import build_tiny_model
 
-    return str(build_tiny_model(out_dir, corpus(samples), seed=0, vocab_size=512,
-                                max_pixels=56 * 56, min_pixels=28 * 28))
+    return str(
+        build_tiny_model(out_dir, corpus(samples), seed=0, vocab_size=512, max_pixels=56 * 56, min_pixels=28 * 28)
+    )
 
 
 def small_cfg(run_dir, extra=()):
-    return config([f"run_dir={run_dir}", "trainer.prompts_per_update=2", "algorithm.group_size=2",
-                   "trainer.micro_batch_size=2", "rollout.max_response_tokens=12", "optim.lr=1e-3",
-                   "model.max_pixels=3136", "model.min_pixels=784", *extra])
+    return config(
+        [
+            f"run_dir={run_dir}",
+            "trainer.prompts_per_update=2",
+            "algorithm.group_size=2",
+            "trainer.micro_batch_size=2",
+            "rollout.max_response_tokens=12",
+            "optim.lr=1e-3",
+            "model.max_pixels=3136",
+            "model.min_pixels=784",
+            *extra,
+        ]
+    )

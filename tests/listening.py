@@ -14,6 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
 def _descendants(root: int) -> set[int]:
     children: dict[int, list[int]] = {}
     for entry in os.listdir("/proc"):
@@ -38,11 +39,11 @@ def _listening_inodes() -> dict[str, ipaddress._BaseAddress]:
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         for line in Path(table).read_text().splitlines()[1:]:
             fields = line.split()
-            if fields[3] != "0A":   # TCP_LISTEN
+            if fields[3] != "0A":  # TCP_LISTEN
                 continue
             raw = bytes.fromhex(fields[1].split(":")[0])
             # The kernel prints the address as host-order 32-bit words.
-            packed = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+            packed = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
             out[fields[9]] = ipaddress.ip_address(packed)
     return out
 
@@ -63,7 +64,10 @@ def component(comm: str, is_driver: bool, cmdline: str = "") -> str:
     if comm.startswith("ray::"):
         return "worker"
     # Ray's Python daemons, started where Ray's optional web packages (aiohttp) are installed
-    for script, name in (("ray/dashboard/dashboard.py", "dashboard"), ("ray/autoscaler/_private/monitor.py", "monitor")):
+    for script, name in (
+        ("ray/dashboard/dashboard.py", "dashboard"),
+        ("ray/autoscaler/_private/monitor.py", "monitor"),
+    ):
         if script in cmdline:
             return name
     return comm
@@ -127,6 +131,5 @@ def assert_loopback_or_documented(seen) -> None:
     assert {"gcs_server", "raylet", "worker"} <= names, f"Ray's servers were not observed: {seen}"
     undocumented = names - set(documented)
     assert not undocumented, f"listening components missing from the docs/security.md table: {undocumented}"
-    exposed = {(name, address) for name, address, loopback in seen
-               if not loopback and documented[name] == "127.0.0.1"}
+    exposed = {(name, address) for name, address, loopback in seen if not loopback and documented[name] == "127.0.0.1"}
     assert not exposed, f"listening beyond loopback, docs/security.md says loopback: {exposed}"

@@ -49,15 +49,21 @@ from ..reward import as_waypoints
 
 ESTIMATOR = "fire_grpo"
 PSD_LOSS_MODE = "fire_psd"
-ROUTE_FIELD = "returns"                 # per-token z_i written by fire_grpo
+ROUTE_FIELD = "returns"  # per-token z_i written by fire_grpo
 ANSWER_MASK_FIELD = "fire_answer_mask"  # per-token answer mask [R_i], put by the host trainer
 NORMALIZER_KEY = "fire_psd_normalizer"  # D_B of the actor minibatch, a non-tensor batch entry
-PSD_DIV_KEY = "fire_psd_div"            # per-token capped JSD, from the logits-processor pass
+PSD_DIV_KEY = "fire_psd_div"  # per-token capped JSD, from the logits-processor pass
 
 
 #: ``algorithm.fire`` names of the previous release -> the shared names; read for one more release.
-DEPRECATED_NAMES = {"quantile": "route_quantile", "min_valid": "route_min_valid", "eps": "adv_eps",
-                    "lam": "psd_lambda", "beta": "jsd_beta", "cap": "jsd_cap"}
+DEPRECATED_NAMES = {
+    "quantile": "route_quantile",
+    "min_valid": "route_min_valid",
+    "eps": "adv_eps",
+    "lam": "psd_lambda",
+    "beta": "jsd_beta",
+    "cap": "jsd_cap",
+}
 
 
 @dataclass(frozen=True)
@@ -77,8 +83,12 @@ class FireSettings(settings.FireSettings):
             if old in section:
                 if new in section:
                     raise ValueError(f"algorithm.fire: both {old!r} (deprecated) and {new!r} are set; keep {new!r}")
-                warnings.warn(f"algorithm.fire.{old} is deprecated and will be removed in the next release: "
-                              f"use algorithm.fire.{new}", FutureWarning, stacklevel=2)
+                warnings.warn(
+                    f"algorithm.fire.{old} is deprecated and will be removed in the next release: "
+                    f"use algorithm.fire.{new}",
+                    FutureWarning,
+                    stacklevel=2,
+                )
                 section[new] = section.pop(old)
         known = {f.name for f in fields(cls)} - {"top_k"}
         unknown = sorted(set(section) - known)
@@ -107,13 +117,20 @@ def _register_once(registry: dict, name: str, register, fn):
 
 # ---- reward (Eq. 1) ------------------------------------------------------------------------
 
+
 @functools.cache
 def _reward_hook(name: str) -> ScoreFunctionReward:
     return ScoreFunctionReward(name)
 
 
-def compute_score(data_source: str, solution_str: str, ground_truth: Any, extra_info: dict | None = None,
-                  reward_name: str = "trajectory", **kwargs) -> dict:
+def compute_score(
+    data_source: str,
+    solution_str: str,
+    ground_truth: Any,
+    extra_info: dict | None = None,
+    reward_name: str = "trajectory",
+    **kwargs,
+) -> dict:
     """verl's custom-reward signature: ``{"score", "valid", ...extras}`` for one response.
 
     ``reward_name`` (set through ``reward.custom_reward_function.reward_kwargs``) picks a reward
@@ -127,6 +144,7 @@ def compute_score(data_source: str, solution_str: str, ground_truth: Any, extra_
 
 
 # ---- advantage + route (Eq. 2-4) -------------------------------------------------------------
+
 
 def _group_rows(index: Sequence[Any], active: torch.Tensor) -> torch.Tensor:
     """``[N, G]`` batch rows of each uid group (first-appearance order) among ``active`` rows."""
@@ -142,9 +160,13 @@ def _group_rows(index: Sequence[Any], active: torch.Tensor) -> torch.Tensor:
     return torch.tensor(list(groups.values()), dtype=torch.long)
 
 
-def compute_fire_grpo_advantage(token_level_rewards: torch.Tensor, response_mask: torch.Tensor,
-                                index: Sequence[Any] | None = None, config: Any = None,
-                                **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+def compute_fire_grpo_advantage(
+    token_level_rewards: torch.Tensor,
+    response_mask: torch.Tensor,
+    index: Sequence[Any] | None = None,
+    config: Any = None,
+    **kwargs,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """verl advantage estimator ``fire_grpo``: ``(advantages, route)``, each ``[B, T]``.
 
     GRPO advantages (Eq. 2) per ``uid`` group and the batch-relative route z_i (Eq. 3-4) from
@@ -159,8 +181,10 @@ def compute_fire_grpo_advantage(token_level_rewards: torch.Tensor, response_mask
     if _config_get(config, "norm_adv_by_std_in_grpo", True) is False:
         raise ValueError("fire_grpo: Eq. 2 divides by the group std; set algorithm.norm_adv_by_std_in_grpo=true")
     if token_level_rewards.ndim != 2 or tuple(token_level_rewards.shape) != tuple(response_mask.shape):
-        raise ValueError(f"fire_grpo: token_level_rewards {tuple(token_level_rewards.shape)} and response_mask "
-                         f"{tuple(response_mask.shape)} must both be [B, T]")
+        raise ValueError(
+            f"fire_grpo: token_level_rewards {tuple(token_level_rewards.shape)} and response_mask "
+            f"{tuple(response_mask.shape)} must both be [B, T]"
+        )
     if index is None or len(index) != token_level_rewards.shape[0]:
         raise ValueError("fire_grpo: needs one uid per response (data.non_tensor_batch['uid'])")
     rows = _group_rows(index, response_mask.sum(dim=-1) > 0)
@@ -179,22 +203,29 @@ def compute_fire_grpo_advantage(token_level_rewards: torch.Tensor, response_mask
     return advantage.to(device, dtype)[:, None] * mask, routed.to(device, dtype)[:, None] * mask
 
 
-_register_once(core_algos.ADV_ESTIMATOR_REGISTRY, ESTIMATOR, core_algos.register_adv_est(ESTIMATOR),
-               compute_fire_grpo_advantage)
+_register_once(
+    core_algos.ADV_ESTIMATOR_REGISTRY, ESTIMATOR, core_algos.register_adv_est(ESTIMATOR), compute_fire_grpo_advantage
+)
 
 
 # ---- PSD term (Eq. 6-8) in the actor loss ---------------------------------------------------
 
+
 def _fire_psd_outside_fire_loss(config, distillation_config, model_output, data):
     """verl calls a registered top-k loss only from its own ``distillation_ppo_loss``, whose
     logits processor is the hard-wired forward KL: reaching here means FireActorLoss is not installed."""
-    raise ValueError("distillation_loss.loss_mode=fire_psd runs inside FireActorLoss; select the FIRE trainer "
-                     "(trainer.v1.trainer_mode=fire_sync), which installs it with set_loss_fn")
+    raise ValueError(
+        "distillation_loss.loss_mode=fire_psd runs inside FireActorLoss; select the FIRE trainer "
+        "(trainer.v1.trainer_mode=fire_sync), which installs it with set_loss_fn"
+    )
 
 
-_register_once(DISTILLATION_LOSS_REGISTRY, PSD_LOSS_MODE,
-               register_distillation_loss(DistillationLossSettings(names=PSD_LOSS_MODE, use_topk=True)),
-               _fire_psd_outside_fire_loss)
+_register_once(
+    DISTILLATION_LOSS_REGISTRY,
+    PSD_LOSS_MODE,
+    register_distillation_loss(DistillationLossSettings(names=PSD_LOSS_MODE, use_topk=True)),
+    _fire_psd_outside_fire_loss,
+)
 
 
 def _response_layout(data) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,14 +257,20 @@ def _per_sample(tensor: torch.Tensor, lengths: torch.Tensor, name: str) -> list[
 def _routed_answer_rows(data) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
     """(answer masks per sample, routed[B], flat logits rows of the routed answer tokens)."""
     if ANSWER_MASK_FIELD not in data.keys():
-        raise ValueError(f"FIRE actor loss: the batch lacks {ANSWER_MASK_FIELD!r}; the FIRE trainer "
-                         "(trainer.v1.trainer_mode=fire_sync) puts it before the actor update")
+        raise ValueError(
+            f"FIRE actor loss: the batch lacks {ANSWER_MASK_FIELD!r}; the FIRE trainer "
+            "(trainer.v1.trainer_mode=fire_sync) puts it before the actor update"
+        )
     starts, lengths = _response_layout(data)
     answers = [row.bool() for row in _per_sample(data[ANSWER_MASK_FIELD], lengths, ANSWER_MASK_FIELD)]
-    routed = torch.tensor([bool((row > 0.5).any()) for row in _per_sample(data[ROUTE_FIELD], lengths, ROUTE_FIELD)],
-                          dtype=torch.bool)
-    flat = [start + torch.nonzero(mask.cpu(), as_tuple=True)[0]
-            for start, mask, z in zip(starts.tolist(), answers, routed.tolist()) if z]
+    routed = torch.tensor(
+        [bool((row > 0.5).any()) for row in _per_sample(data[ROUTE_FIELD], lengths, ROUTE_FIELD)], dtype=torch.bool
+    )
+    flat = [
+        start + torch.nonzero(mask.cpu(), as_tuple=True)[0]
+        for start, mask, z in zip(starts.tolist(), answers, routed.tolist())
+        if z
+    ]
     rows = torch.cat(flat) if flat else torch.zeros(0, dtype=torch.long)
     return answers, routed, rows
 
@@ -263,8 +300,14 @@ class FireActorLoss:
         self.actor_config = actor_config
         self.term = PSDLossTerm(fire)
 
-    def __call__(self, model_output: dict | None = None, data=None, dp_group=None,
-                 student_logits: torch.Tensor | None = None, data_format: str = "thd"):
+    def __call__(
+        self,
+        model_output: dict | None = None,
+        data=None,
+        dp_group=None,
+        student_logits: torch.Tensor | None = None,
+        data_format: str = "thd",
+    ):
         if student_logits is not None:
             return {PSD_DIV_KEY: self.token_divergence(student_logits, data, data_format)}
         return self.loss(model_output, data, dp_group)
@@ -278,8 +321,10 @@ class FireActorLoss:
             raise ValueError("FIRE actor loss: teacher_ids/teacher_logprobs must be nested [B, L_i, k] tensors")
         teacher_ids, teacher_logprobs = teacher_ids.values(), teacher_logprobs.values()
         if student_logits.ndim != 3 or tuple(student_logits.shape[:2]) != (1, teacher_ids.shape[0]):
-            raise ValueError(f"FIRE actor loss: student logits {tuple(student_logits.shape)} do not match "
-                             f"{teacher_ids.shape[0]} packed tokens")
+            raise ValueError(
+                f"FIRE actor loss: student logits {tuple(student_logits.shape)} do not match "
+                f"{teacher_ids.shape[0]} packed tokens"
+            )
         _, _, rows = _routed_answer_rows(data)
         rows = rows.to(student_logits.device)
         logits = student_logits[0, rows] * self._temperature(data, rows, student_logits)
@@ -305,25 +350,35 @@ class FireActorLoss:
     def loss(self, model_output: dict, data, dp_group=None) -> tuple[torch.Tensor, dict]:
         policy_loss, metrics = ppo_loss(self.actor_config, model_output, data, dp_group)
         if PSD_DIV_KEY not in model_output:
-            raise ValueError("FIRE actor loss: no PSD divergences in the model output; set "
-                             "distillation.enabled=true with distillation_loss.loss_mode=fire_psd")
+            raise ValueError(
+                "FIRE actor loss: no PSD divergences in the model output; set "
+                "distillation.enabled=true with distillation_loss.loss_mode=fire_psd"
+            )
         normalizer = tu.get_non_tensor_data(data=data, key=NORMALIZER_KEY, default=None)
         if normalizer is None:
             raise ValueError(f"FIRE actor loss: the batch lacks {NORMALIZER_KEY!r} (D_B of the minibatch)")
         token_div = no_padding_2_padding(model_output[PSD_DIV_KEY], data)
         answers, routed, _ = _routed_answer_rows(data)
-        batch = PSDBatch.of_responses(answers, routed.tolist(), _group_ids(data, len(answers)), float(normalizer),
-                                      width=token_div.shape[1], device=token_div.device)
+        batch = PSDBatch.of_responses(
+            answers,
+            routed.tolist(),
+            _group_ids(data, len(answers)),
+            float(normalizer),
+            width=token_div.shape[1],
+            device=token_div.device,
+        )
         dp_size = int(tu.get_non_tensor_data(data=data, key="dp_size", default=1))
         loss, psd = self.term.aggregate(policy_loss, token_div, batch, scale=float(dp_size))
         metrics["actor/fire_psd_loss"] = Metric(value=psd["psd_loss"] * dp_size, aggregation=AggregationType.SUM)
         metrics["actor/fire_psd_tokens"] = Metric(value=float(psd["psd_tokens"]), aggregation=AggregationType.SUM)
-        metrics["actor/fire_psd_capped_fraction"] = Metric(value=psd["psd_capped_fraction"],
-                                                           aggregation=AggregationType.MEAN)
+        metrics["actor/fire_psd_capped_fraction"] = Metric(
+            value=psd["psd_capped_fraction"], aggregation=AggregationType.MEAN
+        )
         return loss, metrics
 
 
 # ---- privileged teacher sequence (Eq. 5) for verl's teacher scoring ---------------------------
+
 
 def privileged_insert_text(raw_prompt: Any, future: Any, decimals: int = 2) -> str:
     """The text that :func:`fire_plugin.privileged.teacher_messages` appends to the last user
@@ -345,8 +400,7 @@ def _last_turn_end(prompt_ids: Sequence[int], turn_end_id: int) -> int:
     return ends[-1]
 
 
-def privileged_teacher_prompt(prompt_ids: Sequence[int], privileged_ids: Sequence[int],
-                              turn_end_id: int) -> list[int]:
+def privileged_teacher_prompt(prompt_ids: Sequence[int], privileged_ids: Sequence[int], turn_end_id: int) -> list[int]:
     """Teacher prompt ids: the student prompt with ``privileged_ids`` spliced in just before the
     last ``turn_end_id`` (the end of the last user turn, before the assistant header)."""
     prompt = [int(t) for t in prompt_ids]
@@ -356,8 +410,9 @@ def privileged_teacher_prompt(prompt_ids: Sequence[int], privileged_ids: Sequenc
     return prompt[:at] + [int(t) for t in privileged_ids] + prompt[at:]
 
 
-def privileged_teacher_prompt_text(tokenizer, prompt_ids: Sequence[int], privileged_text: str,
-                                   turn_end_id: int) -> list[int]:
+def privileged_teacher_prompt_text(
+    tokenizer, prompt_ids: Sequence[int], privileged_text: str, turn_end_id: int
+) -> list[int]:
     """:func:`privileged_teacher_prompt` with the join tokenized as one text: the student prompt
     up to its last turn end is decoded, ``privileged_text`` appended and the two encoded together,
     then the rest of the ids follow. A BPE merges across the join (Qwen's merges make the
@@ -372,8 +427,9 @@ def privileged_teacher_prompt_text(tokenizer, prompt_ids: Sequence[int], privile
     return [int(t) for t in tokenizer.encode(head + privileged_text, add_special_tokens=False)] + prompt[at:]
 
 
-def align_teacher_to_student(teacher_ids: torch.Tensor, teacher_logprobs: torch.Tensor,
-                             student_prompt_len: int, teacher_prompt_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+def align_teacher_to_student(
+    teacher_ids: torch.Tensor, teacher_logprobs: torch.Tensor, student_prompt_len: int, teacher_prompt_len: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Teacher rows re-indexed to the student sequence ``[P_S + R, k]``.
 
     verl's teacher returns one row per token of ``teacher prompt + response`` where row t holds
@@ -382,17 +438,26 @@ def align_teacher_to_student(teacher_ids: torch.Tensor, teacher_logprobs: torch.
     positions, never in the response mask) and ``[P_T - 1, P_T + R)``.
     """
     if tuple(teacher_ids.shape) != tuple(teacher_logprobs.shape) or teacher_ids.ndim != 2:
-        raise ValueError(f"align_teacher_to_student: ids {tuple(teacher_ids.shape)} and logprobs "
-                         f"{tuple(teacher_logprobs.shape)} must both be [L, k]")
+        raise ValueError(
+            f"align_teacher_to_student: ids {tuple(teacher_ids.shape)} and logprobs "
+            f"{tuple(teacher_logprobs.shape)} must both be [L, k]"
+        )
     if not 1 <= student_prompt_len <= teacher_prompt_len <= teacher_ids.shape[0]:
-        raise ValueError(f"align_teacher_to_student: need 1 <= P_S ({student_prompt_len}) <= P_T "
-                         f"({teacher_prompt_len}) <= rows ({teacher_ids.shape[0]})")
+        raise ValueError(
+            f"align_teacher_to_student: need 1 <= P_S ({student_prompt_len}) <= P_T "
+            f"({teacher_prompt_len}) <= rows ({teacher_ids.shape[0]})"
+        )
     keep = torch.cat([torch.arange(student_prompt_len - 1), torch.arange(teacher_prompt_len - 1, teacher_ids.shape[0])])
     return teacher_ids[keep], teacher_logprobs[keep]
 
 
-def check_student_prompt(prompt_text: str, raw_prompt: Any = None, prompt_ids: Sequence[int] | None = None,
-                         marker_ids: Sequence[int | Sequence[int]] = (), forbidden: Sequence[str] = ()) -> None:
+def check_student_prompt(
+    prompt_text: str,
+    raw_prompt: Any = None,
+    prompt_ids: Sequence[int] | None = None,
+    marker_ids: Sequence[int | Sequence[int]] = (),
+    forbidden: Sequence[str] = (),
+) -> None:
     """Leak guard on the student side: no ``<priv>``/``</priv>`` (nor ``forbidden``, e.g. the
     sample's formatted future) in the messages or the decoded prompt, and no marker id sequence
     (``marker_ids``: one id or a sequence of ids per marker) in the prompt ids."""

@@ -49,12 +49,12 @@ def train(c: JobConfig) -> dict:
     from .pipeline import prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
     from .tasks import make_task
 
-    layout, task = RunLayout(c.run_dir), make_task(c.task)   # the task and the data: built once per launch
-    with job_lock(layout.job(c), f"{c.stage} job"):   # one job per job dir, taken before anything is written
+    layout, task = RunLayout(c.run_dir), make_task(c.task)  # the task and the data: built once per launch
+    with job_lock(layout.job(c), f"{c.stage} job"):  # one job per job dir, taken before anything is written
         data = prepare_data(c, layout, task)
         if c.stage == "sft":
-            return run_sft_stage(c, layout, task, data)   # each stage writes its config.json when it starts training
-        num_updates(c.trainer, len(rl_prompt_ids(c, data[1])))   # an update count the data cannot fill: refused now
+            return run_sft_stage(c, layout, task, data)  # each stage writes its config.json when it starts training
+        num_updates(c.trainer, len(rl_prompt_ids(c, data[1])))  # an update count the data cannot fill: refused now
         if starts_from_missing_sft(c, layout):
             # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
             print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
@@ -66,7 +66,7 @@ def train(c: JobConfig) -> dict:
 def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:
     from .files import job_lock
 
-    if c.stage == "eval":   # each evaluation file is locked where it is written (evaluate_checkpoint)
+    if c.stage == "eval":  # each evaluation file is locked where it is written (evaluate_checkpoint)
         from .evaluation.evaluate import run_eval
 
         return run_eval(c, given)
@@ -94,7 +94,7 @@ def run_command(overrides) -> dict:
     return run(c, given)
 
 
-TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"   # 1: a user error's traceback too, not only its one line
+TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"  # 1: a user error's traceback too, not only its one line
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="fire_vla", version_base=None)
@@ -107,22 +107,27 @@ def main(cfg: DictConfig) -> None:
     from .signals import install_stop_handlers
     from .validation import exit_on_invalid
 
-    exit_on_invalid(cfg)   # before any data, model or Ray work
+    exit_on_invalid(cfg)  # before any data, model or Ray work
     c, given = command_config(cfg, HydraConfig.get().overrides.task)
-    exit_on_invalid(c)     # a read stage: the run's settings with the command's on top
+    exit_on_invalid(c)  # a read stage: the run's settings with the command's on top
     install_stop_handlers()
     try:
         summary = run(c, given)
-    except (JobLockedError, CheckpointWriteError, WorkerTimeoutError, NonFiniteError) as err:   # one line
+    except (JobLockedError, CheckpointWriteError, WorkerTimeoutError, NonFiniteError) as err:  # one line
         raise SystemExit(f"error: {getattr(err, 'cause', None) or err}") from None
-    except (ValueError, OSError) as err:   # bad input a user can fix (data, paths, permissions): one line
+    except (ValueError, OSError) as err:  # bad input a user can fix (data, paths, permissions): one line
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
-        raise SystemExit(f"error: {type(err).__name__}: {getattr(err, 'cause', None) or err} "
-                         f"({TRACEBACK_ENV}=1 shows the traceback)") from None
-    except KeyboardInterrupt as err:   # Ctrl-C or SIGTERM, after the workers and Ray were shut down
-        print(f"stopped ({err or 'SIGINT'}): workers and Ray shut down, finished files intact; the same "
-              "command resumes from the last checkpoint", file=sys.stderr, flush=True)
+        raise SystemExit(
+            f"error: {type(err).__name__}: {getattr(err, 'cause', None) or err} ({TRACEBACK_ENV}=1 shows the traceback)"
+        ) from None
+    except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM, after the workers and Ray were shut down
+        print(
+            f"stopped ({err or 'SIGINT'}): workers and Ray shut down, finished files intact; the same "
+            "command resumes from the last checkpoint",
+            file=sys.stderr,
+            flush=True,
+        )
         raise SystemExit(getattr(err, "exit_code", 130)) from None
     print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1, default=str))
 

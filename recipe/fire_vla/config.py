@@ -27,9 +27,12 @@ def knob(default, low=None, high=None, *, open_low: bool = False, open_high: boo
     """A numeric field with its allowed range: ``[low, high]`` (``None``: unbounded; ``open_*``
     excludes the end). An int default makes it an integer knob; a list default is checked per item."""
     sample = default[0] if isinstance(default, list) else default
-    options = {"integer": isinstance(sample, int) and not isinstance(sample, bool),
-               "open_low": open_low, "open_high": open_high}
-    bounds = (low, high, {k: v for k, v in options.items() if v})   # check_range's arguments
+    options = {
+        "integer": isinstance(sample, int) and not isinstance(sample, bool),
+        "open_low": open_low,
+        "open_high": open_high,
+    }
+    bounds = (low, high, {k: v for k, v in options.items() if v})  # check_range's arguments
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata={"range": bounds, "each": True})
     return field(default=default, metadata={"range": bounds})
@@ -73,6 +76,7 @@ class NuScenesConfig:
     """What ``python -m recipe.fire_vla.data.nuscenes`` converts (``data=nuscenes``): the tables'
     version and the scene lists of evaluation and training (names in a JSON file of lists, or
     nuscenes-devkit's official lists when ``scene_lists`` is empty)."""
+
     version: str = "v1.0-trainval"
     scene_lists: str = ""
     eval_list: str = "val"
@@ -82,16 +86,16 @@ class NuScenesConfig:
 @dataclass
 class DataConfig:
     name: str = "synthetic"
-    root: str = ""                      # dataset dir (records.jsonl + splits.json); synthetic: generated
-    image_root: str = ""                # where record image paths are relative to (default: root)
-    num_scenes: int = knob(40, 1)       # synthetic generator size
+    root: str = ""  # dataset dir (records.jsonl + splits.json); synthetic: generated
+    image_root: str = ""  # where record image paths are relative to (default: root)
+    num_scenes: int = knob(40, 1)  # synthetic generator size
     samples_per_scene: int = knob(12, 1)
-    image_size: int = knob(112, 28)     # square, a multiple of 28 (patch 14 x merge 2)
-    rl_prompts: int = knob(1200, 1)     # App. B: 1,200 prompts, seed 42
-    calib_samples: int = knob(256, 1)   # Sec. 3.2: 256 samples from 37 scenes
+    image_size: int = knob(112, 28)  # square, a multiple of 28 (patch 14 x merge 2)
+    rl_prompts: int = knob(1200, 1)  # App. B: 1,200 prompts, seed 42
+    calib_samples: int = knob(256, 1)  # Sec. 3.2: 256 samples from 37 scenes
     calib_scenes: int = knob(37, 1)
     eval_scenes: int = knob(150, 1)
-    split_seed: int = knob(42, 0)       # seed of the scene-disjoint splits of a generated dataset
+    split_seed: int = knob(42, 0)  # seed of the scene-disjoint splits of a generated dataset
     max_prompt_tokens: int = knob(3072, 1)
     nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
 
@@ -101,35 +105,36 @@ class TaskConfig:
     """The VLA task (``task=driving`` | ``task=reaching``, conf/task/): what the answer is and how
     it is scored and reported. ``name`` picks the task's code in ``recipe.fire_vla.tasks.TASKS``
     (dataset, prompts); everything downstream of the answer text reads only these settings."""
+
     name: str = "driving"
-    reward: str = "trajectory"          # name in fire_plugin.reward.REWARDS (the reward hook's score function)
-    num_points: int = knob(6, 1)        # waypoints per answer
-    dim: int = knob(2, 1)               # coordinates per waypoint
+    reward: str = "trajectory"  # name in fire_plugin.reward.REWARDS (the reward hook's score function)
+    num_points: int = knob(6, 1)  # waypoints per answer
+    dim: int = knob(2, 1)  # coordinates per waypoint
     # metric name -> waypoint index: L2@<name> is the error AT that waypoint (driving: {1s: 1, 2s: 3,
     # 3s: 5}). Empty here because Hydra merges dicts key by key: each conf/task/*.yaml sets its own.
     horizons: dict = field(default_factory=dict)
     # "Any > X m" severe-error rate; also scales the qualitative criteria
     severe_threshold: float = knob(10.0, 0.0, open_low=True)
-    winsor_caps: list = knob([3.0, 5.0, 10.0, 20.0], 0.0, open_low=True)   # App. E caps (m), each
+    winsor_caps: list = knob([3.0, 5.0, 10.0, 20.0], 0.0, open_low=True)  # App. E caps (m), each
 
 
 @dataclass
 class AlgorithmConfig:
     name: str = choice("fire", "grpo")
-    advantage: str = "fire_grpo"        # name in fire_plugin.hooks.ADVANTAGES
+    advantage: str = "fire_grpo"  # name in fire_plugin.hooks.ADVANTAGES
     loss_terms: list = field(default_factory=lambda: ["psd"])
-    group_size: int = knob(4, 2)        # G (G=1 has no group baseline: every advantage is 0)
+    group_size: int = knob(4, 2)  # G (G=1 has no group baseline: every advantage is 0)
     # FIRE's knobs: names and paper defaults from fire_plugin.settings (the verl host reads the
     # same names under algorithm.fire.<name>).
     adv_eps: float = PAPER.adv_eps
-    route: str = choice(*ROUTES)        # which groups get PSD: the paper's gate or a control (settings.ROUTES)
+    route: str = choice(*ROUTES)  # which groups get PSD: the paper's gate or a control (settings.ROUTES)
     route_quantile: float = PAPER.route_quantile
     route_min_valid: float = PAPER.route_min_valid
     top_k: int = PAPER.top_k
     jsd_beta: float = PAPER.jsd_beta
     jsd_cap: float = PAPER.jsd_cap
     psd_lambda: float = PAPER.psd_lambda
-    clip_ratio: float = knob(0.2, 0.0, 1.0, open_low=True, open_high=True)   # the ratio's clip range (1 +- eps)
+    clip_ratio: float = knob(0.2, 0.0, 1.0, open_low=True, open_high=True)  # the ratio's clip range (1 +- eps)
     # GRPO's KL penalty: off in the paper (App. B). A value > 0 is refused at the door: the recipe keeps
     # no reference policy to take log-probs from (validation.py says so in its error).
     kl_coef: float = knob(0.0, 0.0)
@@ -143,45 +148,45 @@ class AlgorithmConfig:
 
 @dataclass
 class OptimConfig:
-    lr: float = knob(5e-7, 0.0, 1.0, open_low=True)   # above 1, AdamW moves each weight by more than 1 a step
+    lr: float = knob(5e-7, 0.0, 1.0, open_low=True)  # above 1, AdamW moves each weight by more than 1 a step
     weight_decay: float = knob(1e-2, 0.0)
     warmup_ratio: float = knob(0.05, 0.0, 1.0)
     grad_clip: float = knob(1.0, 0.0, open_low=True)
-    betas: list = knob([0.9, 0.999], 0.0, 1.0, open_high=True)   # each
-    schedule: str = choice("constant", "cosine")   # after linear warm-up
+    betas: list = knob([0.9, 0.999], 0.0, 1.0, open_high=True)  # each
+    schedule: str = choice("constant", "cosine")  # after linear warm-up
 
 
 @dataclass
 class RolloutConfig:
-    backend: str = choice("hf", "vllm")    # vllm: docs/vllm.md; trainer.world_size=1 only
+    backend: str = choice("hf", "vllm")  # vllm: docs/vllm.md; trainer.world_size=1 only
     # vllm: GPU share for its weights + KV cache (the actor keeps the rest)
     gpu_memory_utilization: float = knob(0.4, 0.0, 1.0, open_low=True)
-    enforce_eager: bool = False         # vllm: skip CUDA graphs / compilation (faster start, slower decode)
-    temperature: float = knob(1.0, 0.0, open_low=True)   # training rollouts; the update divides logits by it
+    enforce_eager: bool = False  # vllm: skip CUDA graphs / compilation (faster start, slower decode)
+    temperature: float = knob(1.0, 0.0, open_low=True)  # training rollouts; the update divides logits by it
     top_p: float = knob(1.0, 0.0, 1.0, open_low=True)
     max_response_tokens: int = knob(384, 1)
     # Responses per generate call on one rank; 0 = all of the rank's prompts x G in one call (the
     # fastest on CPU and on a GPU with room for them; lower it when the KV cache does not fit, to a
     # multiple of algorithm.group_size so that each group still shares one prompt forward).
     batch_size: int = knob(0, 0)
-    eval_single_temperature: float = knob(0.2, 0.0)   # 0 = greedy
+    eval_single_temperature: float = knob(0.2, 0.0)  # 0 = greedy
     eval_group_temperature: float = knob(0.8, 0.0)
     eval_group_size: int = knob(4, 1)
 
 
 @dataclass
 class TrainerConfig:
-    prompts_per_update: int = knob(8, 1)   # global batch: 8 prompt groups
-    updates: int = knob(0, 0)           # 0 = one epoch over the round's prompts (75 at paper scale)
+    prompts_per_update: int = knob(8, 1)  # global batch: 8 prompt groups
+    updates: int = knob(0, 0)  # 0 = one epoch over the round's prompts (75 at paper scale)
     micro_batch_size: int = knob(4, 1)  # responses per forward/backward
     # recompute each block's activations in the backward pass (transformers' gradient checkpointing,
     # non-reentrant) instead of keeping them: same loss and gradients, about a third more update
     # compute, a fraction of the activation memory (engine/memory.py; docs/vllm.md, GPU memory)
     gradient_checkpointing: bool = False
-    world_size: int = knob(1, 1)        # actor ranks (FSDP2)
-    save_every: int = knob(25, 0)       # 0 = only at the end
+    world_size: int = knob(1, 1)  # actor ranks (FSDP2)
+    save_every: int = knob(25, 0)  # 0 = only at the end
     keep_checkpoints: int = knob(2, 1)
-    resume: str = "auto"                # auto | never | <checkpoint dir>
+    resume: str = "auto"  # auto | never | <checkpoint dir>
     seed: int = knob(42, 0)
     device: str = choice("auto", "cpu", "cuda")
     object_store_mb: int = knob(256, 64)
@@ -210,7 +215,7 @@ class SFTConfig:
     epochs: int = knob(3, 1)
     lr: float = knob(1e-5, 0.0, 1.0, open_low=True)
     batch_size: int = knob(8, 1)
-    max_steps: int = knob(0, 0)         # 0 = epochs decide
+    max_steps: int = knob(0, 0)  # 0 = epochs decide
     eval_samples: int = knob(32, 0)
 
 
@@ -219,26 +224,29 @@ class EvalConfig:
     """``stage=eval | calibrate | report`` (``recipe.fire_vla.evaluation``). These stages read the
     run's own settings (its ``config.json``: task, data, pixel limits, ``rollout.eval_*``) with the
     command's overrides on top (:func:`stage_config`)."""
-    name: str = "sft"                   # eval: the method, its model from the run layout (fire: the last round)
-    model: str = ""                     # eval: an HF dir to evaluate instead of the layout's model for `name`
-    split: str = "evaluation"           # eval: the split evaluated; report: the split reported
-    limit: int = knob(0, 0)             # eval: the first N samples only (0: all)
+
+    name: str = "sft"  # eval: the method, its model from the run layout (fire: the last round)
+    model: str = ""  # eval: an HF dir to evaluate instead of the layout's model for `name`
+    split: str = "evaluation"  # eval: the split evaluated; report: the split reported
+    limit: int = knob(0, 0)  # eval: the first N samples only (0: all)
     # eval: samples per generate call (x G in the group call; the G copies share one prompt forward).
     # Demo, 96 samples: 8 per call 19.6 s, 32 per call 14.2 s for one checkpoint.
     batch_size: int = knob(32, 1)
-    seed: int = knob(0, 0)              # eval: the sampling seed; report: the bootstrap seed
+    seed: int = knob(0, 0)  # eval: the sampling seed; report: the bootstrap seed
     # report: the labels of the reference, baseline and method (records: RUN/eval/{sft,grpo,fire})
     names: list = field(default_factory=lambda: ["Common SFT", "Standard GRPO", "FIRE-VLA"])
-    n_boot: int = knob(10_000, 1)       # report: bootstrap replicates
+    n_boot: int = knob(10_000, 1)  # report: bootstrap replicates
 
 
 @dataclass
 class StudyConfig:
     """``python -m recipe.fire_vla.study`` (recipe/fire_vla/study.py): these arms x these training seeds,
     from one SFT checkpoint, each run evaluated, one table. Measured here: see docs/results.md, "Study"."""
-    seeds: list = knob([1, 2], 0)       # trainer.seed of each run: the prompt order and the rollouts' sampling
-    arms: list = field(default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher",
-                                                "no_psd"])
+
+    seeds: list = knob([1, 2], 0)  # trainer.seed of each run: the prompt order and the rollouts' sampling
+    arms: list = field(
+        default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher", "no_psd"]
+    )
 
 
 @dataclass
@@ -270,6 +278,7 @@ class FireVLAConfig:
 class JobConfig(FireVLAConfig):
     """One launched job's config: the schema plus the ``+round=k`` index (0: not a round job).
     Built by :func:`as_config`; the code reads it as attributes, section by section."""
+
     round: int = 0
 
 
@@ -312,9 +321,19 @@ def save_config(cfg: JobConfig, out_dir: Path) -> None:
 
 #: Settings a resumed job may change: where it runs and how it is watched, saved and evaluated,
 #: none of which changes what it trains (the rest, seeds and learning rates included, must match).
-RESUMABLE_KEYS = ("run_dir", "stage", "trainer.resume", "trainer.worker_timeout_s", "trainer.save_every",
-                  "trainer.keep_checkpoints", "trainer.object_store_mb", "trainer.ray_address", "trainer.logger",
-                  "trainer.project_name", "trainer.experiment_name")
+RESUMABLE_KEYS = (
+    "run_dir",
+    "stage",
+    "trainer.resume",
+    "trainer.worker_timeout_s",
+    "trainer.save_every",
+    "trainer.keep_checkpoints",
+    "trainer.object_store_mb",
+    "trainer.ray_address",
+    "trainer.logger",
+    "trainer.project_name",
+    "trainer.experiment_name",
+)
 RESUMABLE_SECTIONS = ("eval.", "study.")
 
 
@@ -342,8 +361,10 @@ def check_resume(config_path, cfg: JobConfig, where: str) -> dict:
     refused, recorded = resume_differences(json.loads(path.read_text()), cfg)
     if refused:
         changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in refused.items())
-        raise ValueError(f"{where}: these settings differ from the run it would resume ({path}): {changes}; "
-                         "rerun with the run's settings, or with trainer.resume=never to start it over")
+        raise ValueError(
+            f"{where}: these settings differ from the run it would resume ({path}): {changes}; "
+            "rerun with the run's settings, or with trainer.resume=never to start it over"
+        )
     return recorded
 
 
@@ -389,7 +410,7 @@ EVAL_STAGES = ("eval", "calibrate", "report")
 def _flat(tree: dict, prefix: str = "") -> dict:
     out = {}
     for key, value in tree.items():
-        if isinstance(value, dict) and value and key != "horizons":   # horizons: one dict-valued knob
+        if isinstance(value, dict) and value and key != "horizons":  # horizons: one dict-valued knob
             out.update(_flat(value, f"{prefix}{key}."))
         else:
             out[prefix + key] = value
@@ -416,8 +437,11 @@ def stage_config(overrides) -> tuple[JobConfig, frozenset]:
     composed = _flat(OmegaConf.to_container(compose_config(overrides), resolve=True))
     defaults = _flat(OmegaConf.to_container(compose_config([]), resolve=True))
     named = {o.split("=", 1)[0].lstrip("+~") for o in overrides if "=" in o}
-    command = {k: v for k, v in composed.items()
-               if k in named or any(k.startswith(n + ".") for n in named) or v != defaults.get(k)}
+    command = {
+        k: v
+        for k, v in composed.items()
+        if k in named or any(k.startswith(n + ".") for n in named) or v != defaults.get(k)
+    }
     saved = _flat(saved_run_config(composed["run_dir"]))
     # run_dir is where the command points, even if the run was trained under another path
     merged = {**saved, **command, "run_dir": composed["run_dir"]}

@@ -47,15 +47,17 @@ def answer_budget_problem(cfg) -> str | None:
     tokenizer = load_tokenizer(prepare_base_model(c, layout, task, records))
     futures = [records[i].future for i in manifest.samples("calibration")]
     budget = c.rollout.max_response_tokens
-    with warnings.catch_warnings():   # the measurement, not the training-time warning
+    with warnings.catch_warnings():  # the measurement, not the training-time warning
         warnings.simplefilter("ignore", RuntimeWarning)
         need = response_budget(tokenizer, futures, budget, "demo")["answer_tokens"]
     if need <= budget:
         return None
-    return (f"rollout.max_response_tokens={budget} cannot hold an answer: the longest calibration answer takes "
-            f"{need} tokens with this run's tokenizer, so every evaluated candidate would be invalid and the "
-            f"frozen detector could not be calibrated. Pass rollout.max_response_tokens={need} or more (the "
-            "smoke preset's budget is for the tests' training steps only; the demo's preset=demo holds answers)")
+    return (
+        f"rollout.max_response_tokens={budget} cannot hold an answer: the longest calibration answer takes "
+        f"{need} tokens with this run's tokenizer, so every evaluated candidate would be invalid and the "
+        f"frozen detector could not be calibrated. Pass rollout.max_response_tokens={need} or more (the "
+        "smoke preset's budget is for the tests' training steps only; the demo's preset=demo holds answers)"
+    )
 
 
 def run_demo(overrides: list[str]) -> Path:
@@ -71,11 +73,14 @@ def run_demo(overrides: list[str]) -> Path:
     evals = [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]
     for name, split in evals:
         if not sidecar(layout.eval_records(name, split), "summary").exists():
-            _stage(f"evaluate {name} on {split}",
-                   ["recipe.fire_vla", "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides])
+            _stage(
+                f"evaluate {name} on {split}",
+                ["recipe.fire_vla", "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides],
+            )
         if split == "calibration" and not layout.detector.exists():
-            _stage("calibrate the frozen detector on SFT G=4 records",
-                   ["recipe.fire_vla", "stage=calibrate", *overrides])
+            _stage(
+                "calibrate the frozen detector on SFT G=4 records", ["recipe.fire_vla", "stage=calibrate", *overrides]
+            )
     _stage("report", ["recipe.fire_vla", "stage=report", *overrides])
     report = layout.report / "report.md"
     print(f"\nreport: {report} (and report.html)")

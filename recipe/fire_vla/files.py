@@ -98,8 +98,9 @@ def read_jsonl(path: str | os.PathLike, null_as_nan: bool = False) -> list[dict]
                 raise ValueError("not a JSON object")
         except ValueError as err:
             if i == len(lines) - 1:
-                warnings.warn(f"{path}: line {n} is cut (a kill mid-write?); read without it", RuntimeWarning,
-                              stacklevel=2)
+                warnings.warn(
+                    f"{path}: line {n} is cut (a kill mid-write?); read without it", RuntimeWarning, stacklevel=2
+                )
                 break
             raise ValueError(f"{path}: line {n} is not a JSON record ({err})") from None
         rows.append(_map_leaves(row, lambda v: math.nan if v is None else v) if null_as_nan else row)
@@ -197,11 +198,12 @@ def job_lock(directory: str | os.PathLike, what: str = "job", wait: bool = False
     except BlockingIOError:
         holder = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip() or "unknown process"
         os.close(fd)
-        raise JobLockedError(f"{target}: another {what} is running on it ({holder}); wait for it to end "
-                             f"or stop it (lock file {path})") from None
+        raise JobLockedError(
+            f"{target}: another {what} is running on it ({holder}); wait for it to end or stop it (lock file {path})"
+        ) from None
     try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()}: {' '.join([sys.executable, *sys.argv])}\n".encode(), 0)
         yield
     finally:
-        os.close(fd)   # releases the flock; the file stays, holding the last holder's line
+        os.close(fd)  # releases the flock; the file stays, holding the last holder's line

@@ -25,14 +25,18 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
     root, image_root = layout.dataset(d)
     if not (root / "records.jsonl").exists():
         if d.name != "synthetic":
-            raise FileNotFoundError(f"data.root: no records.jsonl in {root}; for nuScenes run "
-                                    "`python -m recipe.fire_vla.data.nuscenes data.image_root=D data.root=DIR` "
-                                    "and train with the same data.root=DIR data.image_root=D")
-        with job_lock(root, "dataset writer", wait=True):   # two jobs starting at once: one writes it
+            raise FileNotFoundError(
+                f"data.root: no records.jsonl in {root}; for nuScenes run "
+                "`python -m recipe.fire_vla.data.nuscenes data.image_root=D data.root=DIR` "
+                "and train with the same data.root=DIR data.image_root=D"
+            )
+        with job_lock(root, "dataset writer", wait=True):  # two jobs starting at once: one writes it
             if not (root / "records.jsonl").exists():
                 summary = task.write_synthetic(cfg, str(root))
-                print(f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} "
-                      f"scenes -> {root}")
+                print(
+                    f"synthetic {task.name} dataset: {summary['samples']} samples in {summary['scenes']} "
+                    f"scenes -> {root}"
+                )
     records = load_records(str(root / "records.jsonl"), image_root, schema=task.schema)
     manifest = SplitManifest.load(str(root / "splits.json"))
     return {r.sample_id: r for r in records}, manifest
@@ -49,11 +53,20 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: d
 
     with job_lock(layout.base_model, "base-model writer", wait=True):
         if not (layout.base_model / "config.json").exists():
-            build_tiny_model(layout.base_model, task.text_corpus(records.values()), seed=m.seed,
-                             vocab_size=m.tiny_vocab_size, hidden=m.tiny_hidden, layers=m.tiny_layers,
-                             heads=m.tiny_heads, kv_heads=m.tiny_kv_heads, vision_depth=m.tiny_vision_depth,
-                             vision_hidden=m.tiny_vision_hidden, max_pixels=m.max_pixels,
-                             min_pixels=m.min_pixels)
+            build_tiny_model(
+                layout.base_model,
+                task.text_corpus(records.values()),
+                seed=m.seed,
+                vocab_size=m.tiny_vocab_size,
+                hidden=m.tiny_hidden,
+                layers=m.tiny_layers,
+                heads=m.tiny_heads,
+                kv_heads=m.tiny_kv_heads,
+                vision_depth=m.tiny_vision_depth,
+                vision_hidden=m.tiny_vision_hidden,
+                max_pixels=m.max_pixels,
+                min_pixels=m.min_pixels,
+            )
     return str(layout.base_model)
 
 
@@ -91,9 +104,11 @@ def _sft_model(cfg: JobConfig, layout: RunLayout) -> str:
         return given
     path = layout.merged(layout.sft)
     if not (path / "config.json").exists():
-        raise FileNotFoundError(f"no SFT checkpoint at {path}: run `python -m recipe.fire_vla stage=sft "
-                                f"run_dir={cfg.run_dir}` first (with this job's task, data and model overrides), "
-                                "or name a start with init_checkpoint=DIR")
+        raise FileNotFoundError(
+            f"no SFT checkpoint at {path}: run `python -m recipe.fire_vla stage=sft "
+            f"run_dir={cfg.run_dir}` first (with this job's task, data and model overrides), "
+            "or name a start with init_checkpoint=DIR"
+        )
     return str(path)
 
 
@@ -103,8 +118,10 @@ def _first_teacher(layout: RunLayout) -> str:
     done = layout.fire_round(1) / "done.json"
     teacher = read_json(done).get("teacher_path") if done.exists() else None
     if not teacher or not (Path(teacher) / "config.json").exists():
-        raise FileNotFoundError(f"algorithm.teacher_promotion=false keeps round 1's teacher, but {done} names "
-                                "no teacher model that is still there (run round 1 first)")
+        raise FileNotFoundError(
+            f"algorithm.teacher_promotion=false keeps round 1's teacher, but {done} names "
+            "no teacher model that is still there (run round 1 first)"
+        )
     return teacher
 
 
@@ -129,18 +146,34 @@ def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = N
     else:
         init = _given_start(cfg) or str(layout.merged(layout.fire_round(k - 1)))
         if not (Path(init) / "config.json").exists():
-            raise FileNotFoundError(f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
-                                    f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)")
+            raise FileNotFoundError(
+                f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
+                f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)"
+            )
     records, manifest = data or prepare_data(cfg, layout, task)
     if cfg.algorithm.name == "grpo":
         ids = rl_prompt_ids(cfg, manifest)
-        return Job(name="grpo", out_dir=layout.grpo, task=task, samples=[records[i] for i in ids],
-                   init_path=init, teacher_path=None, shuffle_seed=cfg.trainer.seed,
-                   provenance={"algorithm": "grpo", "task": task.name})
+        return Job(
+            name="grpo",
+            out_dir=layout.grpo,
+            task=task,
+            samples=[records[i] for i in ids],
+            init_path=init,
+            teacher_path=None,
+            shuffle_seed=cfg.trainer.seed,
+            provenance={"algorithm": "grpo", "task": task.name},
+        )
     # Round-start teacher: the frozen copy of the same weights the student starts from (teacher
     # promotion, the paper's); algorithm.teacher_promotion=false keeps every round's teacher at SFT.
     teacher = init if cfg.algorithm.teacher_promotion or k == 1 else _first_teacher(layout)
     ids = rl_prompt_ids(cfg, manifest)
-    return Job(name=f"fire/round{k}", out_dir=layout.fire_round(k), task=task, samples=[records[i] for i in ids],
-               init_path=init, teacher_path=teacher, shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
-               provenance={"algorithm": "fire", "round": k, "task": task.name, "teacher_path": teacher})
+    return Job(
+        name=f"fire/round{k}",
+        out_dir=layout.fire_round(k),
+        task=task,
+        samples=[records[i] for i in ids],
+        init_path=init,
+        teacher_path=teacher,
+        shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
+        provenance={"algorithm": "fire", "round": k, "task": task.name, "teacher_path": teacher},
+    )

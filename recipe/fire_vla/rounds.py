@@ -29,11 +29,13 @@ def round_provenance(layout: RunLayout, rounds: int) -> dict:
         done = layout.fire_round(k) / "done.json"
         per_round.append(read_json(done) if done.exists() else {"round": k, "finished": False})
     finished = [r for r in per_round if r.get("finished", True)]
-    return {"rounds": per_round,
-            "total_updates": sum(r["updates"] for r in finished),
-            "total_rollouts": sum(r["rollouts"] for r in finished),
-            "routed_groups": [r.get("routed_groups") for r in per_round],
-            "routed_responses": [r.get("routed_responses") for r in per_round]}
+    return {
+        "rounds": per_round,
+        "total_updates": sum(r["updates"] for r in finished),
+        "total_rollouts": sum(r["rollouts"] for r in finished),
+        "routed_groups": [r.get("routed_groups") for r in per_round],
+        "routed_responses": [r.get("routed_responses") for r in per_round],
+    }
 
 
 def round_command(k: int, rounds: int, overrides: list[str]) -> list[str]:
@@ -45,7 +47,7 @@ def round_command(k: int, rounds: int, overrides: list[str]) -> list[str]:
 
 
 def run_rounds(overrides: list[str]) -> dict:
-    cfg = compose_config(overrides)        # validates every override before any job starts
+    cfg = compose_config(overrides)  # validates every override before any job starts
     exit_on_invalid(cfg)
     layout = RunLayout(cfg.run_dir)
     for k in range(1, cfg.rounds + 1):

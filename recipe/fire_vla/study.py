@@ -35,21 +35,31 @@ from .validation import exit_on_invalid
 ARMS: dict[str, tuple[str, list[str]]] = {
     "grpo": ("standard GRPO (no route, no teacher)", ["algorithm=grpo"]),
     "fire": ("FIRE-VLA as in the paper", ["algorithm=fire"]),
-    "noisy_teacher": ("FIRE-VLA, teacher reads the student's context c^S", ["algorithm=fire",
-                                                                            "algorithm.teacher_context=student"]),
-    "random_route": ("FIRE-VLA, a random subset of the valid groups, the gate's size",
-                     ["algorithm=fire", "algorithm.route=random"]),
+    "noisy_teacher": (
+        "FIRE-VLA, teacher reads the student's context c^S",
+        ["algorithm=fire", "algorithm.teacher_context=student"],
+    ),
+    "random_route": (
+        "FIRE-VLA, a random subset of the valid groups, the gate's size",
+        ["algorithm=fire", "algorithm.route=random"],
+    ),
     "valid_route": ("FIRE-VLA, every valid group routed", ["algorithm=fire", "algorithm.route=valid"]),
-    "frozen_teacher": ("FIRE-VLA, teacher kept at the SFT model", ["algorithm=fire",
-                                                                   "algorithm.teacher_promotion=false"]),
+    "frozen_teacher": (
+        "FIRE-VLA, teacher kept at the SFT model",
+        ["algorithm=fire", "algorithm.teacher_promotion=false"],
+    ),
     "no_psd": ("FIRE-VLA's rounds without PSD (lambda 0)", ["algorithm=fire", "algorithm.psd_lambda=0"]),
 }
 
 #: The study's metrics (evaluation split): name -> (what, lower is better).
-METRICS = {"single_avg_l2": ("single-sample Avg. L2 (m)", True), "single_reward": ("single-sample reward", False),
-           "g_avg_l2": ("G-sample Avg. L2 (m)", True), "g_reward": ("G-sample reward", False),
-           "g_cvar95": ("G-sample CVaR95 of candidate Avg. L2 (m)", True),
-           "g_severe": ("samples with a candidate above the severe threshold", True)}
+METRICS = {
+    "single_avg_l2": ("single-sample Avg. L2 (m)", True),
+    "single_reward": ("single-sample reward", False),
+    "g_avg_l2": ("G-sample Avg. L2 (m)", True),
+    "g_reward": ("G-sample reward", False),
+    "g_cvar95": ("G-sample CVaR95 of candidate Avg. L2 (m)", True),
+    "g_severe": ("samples with a candidate above the severe threshold", True),
+}
 
 
 def run_dir_of(root: Path, arm: str, seed: int) -> Path:
@@ -58,10 +68,19 @@ def run_dir_of(root: Path, arm: str, seed: int) -> Path:
 
 def run_overrides(root: Path, arm: str, seed: int, overrides: list[str]) -> list[str]:
     """One arm and seed: the command's overrides, the shared data and SFT model, the seed, the arm."""
-    own = [o for o in overrides if not o.lstrip("+~").startswith(("run_dir=", "study.", "trainer.seed=",
-                                                                 "init_checkpoint=", "data.root="))]
-    return [*own, f"run_dir={run_dir_of(root, arm, seed)}", f"data.root={root / 'data'}",
-            f"init_checkpoint={root / 'sft' / 'model'}", f"trainer.seed={seed}", *ARMS[arm][1]]
+    own = [
+        o
+        for o in overrides
+        if not o.lstrip("+~").startswith(("run_dir=", "study.", "trainer.seed=", "init_checkpoint=", "data.root="))
+    ]
+    return [
+        *own,
+        f"run_dir={run_dir_of(root, arm, seed)}",
+        f"data.root={root / 'data'}",
+        f"init_checkpoint={root / 'sft' / 'model'}",
+        f"trainer.seed={seed}",
+        *ARMS[arm][1],
+    ]
 
 
 def _stage(title: str, module: str, args: list[str]) -> None:
@@ -76,10 +95,14 @@ def run_metrics(rows: list[dict], severe: float) -> dict:
     from fire_plugin.metrics import any_above, cvar
 
     cand = np.array([[c["avg_l2"] for c in r["group"]] for r in rows])
-    return {"single_avg_l2": float(np.mean([r["single"]["avg_l2"] for r in rows])),
-            "single_reward": float(np.mean([r["single"]["reward"] for r in rows])),
-            "g_avg_l2": float(cand.mean()), "g_reward": float(np.mean([[c["reward"] for c in r["group"]] for r in rows])),
-            "g_cvar95": cvar(cand, 0.95), "g_severe": float(any_above(cand, severe).mean())}
+    return {
+        "single_avg_l2": float(np.mean([r["single"]["avg_l2"] for r in rows])),
+        "single_reward": float(np.mean([r["single"]["reward"] for r in rows])),
+        "g_avg_l2": float(cand.mean()),
+        "g_reward": float(np.mean([[c["reward"] for c in r["group"]] for r in rows])),
+        "g_cvar95": cvar(cand, 0.95),
+        "g_severe": float(any_above(cand, severe).mean()),
+    }
 
 
 def summarize(per_run: dict[str, dict[int, dict]], baseline: str = "grpo", method: str = "fire") -> dict:
@@ -88,43 +111,71 @@ def summarize(per_run: dict[str, dict[int, dict]], baseline: str = "grpo", metho
     mean of the per-seed differences, with its across-seed std)."""
     out = {"arms": {}, "minus_baseline": {}, "baseline": baseline, "method": method}
     for arm, seeds in per_run.items():
-        out["arms"][arm] = {m: {"mean": float(np.mean([s[m] for s in seeds.values()])),
-                                "std": float(np.std([s[m] for s in seeds.values()], ddof=1)) if len(seeds) > 1 else 0.0,
-                                "per_seed": {str(k): s[m] for k, s in seeds.items()}} for m in METRICS}
+        out["arms"][arm] = {
+            m: {
+                "mean": float(np.mean([s[m] for s in seeds.values()])),
+                "std": float(np.std([s[m] for s in seeds.values()], ddof=1)) if len(seeds) > 1 else 0.0,
+                "per_seed": {str(k): s[m] for k, s in seeds.items()},
+            }
+            for m in METRICS
+        }
     for arm, seeds in per_run.items():
         if arm == baseline or baseline not in per_run:
             continue
         common = [k for k in seeds if k in per_run[baseline]]
         diffs = {m: [seeds[k][m] - per_run[baseline][k][m] for k in common] for m in METRICS}
-        out["minus_baseline"][arm] = {m: {"per_seed": dict(zip(map(str, common), d)), "pooled": float(np.mean(d)),
-                                          "std": float(np.std(d, ddof=1)) if len(d) > 1 else 0.0}
-                                      for m, d in diffs.items()}
+        out["minus_baseline"][arm] = {
+            m: {
+                "per_seed": dict(zip(map(str, common), d)),
+                "pooled": float(np.mean(d)),
+                "std": float(np.std(d, ddof=1)) if len(d) > 1 else 0.0,
+            }
+            for m, d in diffs.items()
+        }
     return out
 
 
 def study_markdown(summary: dict, seeds: list[int]) -> str:
     arms = summary["arms"]
-    lines = ["# FIRE-VLA study", "",
-             f"Training seeds {', '.join(map(str, seeds))} (trainer.seed: prompt order and rollout sampling); one "
-             "dataset, one SFT checkpoint and one evaluation seed for every run. Mean +- across-seed std.", "",
-             "| arm | what | " + " | ".join(METRICS[m][0] for m in METRICS) + " |",
-             "|---|---|" + "---|" * len(METRICS)]
+    lines = [
+        "# FIRE-VLA study",
+        "",
+        f"Training seeds {', '.join(map(str, seeds))} (trainer.seed: prompt order and rollout sampling); one "
+        "dataset, one SFT checkpoint and one evaluation seed for every run. Mean +- across-seed std.",
+        "",
+        "| arm | what | " + " | ".join(METRICS[m][0] for m in METRICS) + " |",
+        "|---|---|" + "---|" * len(METRICS),
+    ]
     for arm, values in arms.items():
-        lines.append(f"| {arm} | {ARMS[arm][0]} | " +
-                     " | ".join(f"{values[m]['mean']:.4f} +- {values[m]['std']:.4f}" for m in METRICS) + " |")
+        lines.append(
+            f"| {arm} | {ARMS[arm][0]} | "
+            + " | ".join(f"{values[m]['mean']:.4f} +- {values[m]['std']:.4f}" for m in METRICS)
+            + " |"
+        )
     base = summary["baseline"]
     if summary["minus_baseline"]:
-        lines += ["", f"## Arm minus {base}, per seed and pooled (mean +- across-seed std of the differences)", "",
-                  "| arm | seed | " + " | ".join(METRICS[m][0] for m in METRICS) + " |",
-                  "|---|---|" + "---|" * len(METRICS)]
+        lines += [
+            "",
+            f"## Arm minus {base}, per seed and pooled (mean +- across-seed std of the differences)",
+            "",
+            "| arm | seed | " + " | ".join(METRICS[m][0] for m in METRICS) + " |",
+            "|---|---|" + "---|" * len(METRICS),
+        ]
         for arm, diff in summary["minus_baseline"].items():
             for seed in diff[next(iter(METRICS))]["per_seed"]:
-                lines.append(f"| {arm} | {seed} | " + " | ".join(f"{diff[m]['per_seed'][seed]:+.4f}" for m in METRICS)
-                             + " |")
-            lines.append(f"| {arm} | pooled | " + " | ".join(f"{diff[m]['pooled']:+.4f} +- {diff[m]['std']:.4f}"
-                                                            for m in METRICS) + " |")
-        lines += ["", "Lower is better for L2, CVaR and the severe rate; higher for reward. With a handful of seeds "
-                      "a pooled difference smaller than its spread is no evidence either way."]
+                lines.append(
+                    f"| {arm} | {seed} | " + " | ".join(f"{diff[m]['per_seed'][seed]:+.4f}" for m in METRICS) + " |"
+                )
+            lines.append(
+                f"| {arm} | pooled | "
+                + " | ".join(f"{diff[m]['pooled']:+.4f} +- {diff[m]['std']:.4f}" for m in METRICS)
+                + " |"
+            )
+        lines += [
+            "",
+            "Lower is better for L2, CVaR and the severe rate; higher for reward. With a handful of seeds "
+            "a pooled difference smaller than its spread is no evidence either way.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -137,7 +188,7 @@ def run_study(overrides: list[str]) -> dict:
         raise SystemExit(f"config error: study.arms: expected distinct names among {', '.join(ARMS)}, got {arms}")
     if not seeds or len(set(seeds)) < len(seeds):
         raise SystemExit(f"config error: study.seeds: expected distinct training seeds, got {seeds}")
-    for arm in arms:   # every run's config checked before anything starts
+    for arm in arms:  # every run's config checked before anything starts
         for seed in seeds:
             exit_on_invalid(compose_config(run_overrides(root, arm, seed, overrides)))
     shared = [o for o in overrides if not o.lstrip("+~").startswith("study.")]
@@ -154,8 +205,11 @@ def run_study(overrides: list[str]) -> dict:
                 _stage(f"{arm}, seed {seed}: {cfg.rounds} rounds", "recipe.fire_vla.rounds", args)
             records = RunLayout(run).eval_records(name, "evaluation")
             if not sidecar(records, "summary").exists():
-                _stage(f"evaluate {arm}, seed {seed}", "recipe.fire_vla",
-                       ["stage=eval", f"eval.name={name}", "eval.split=evaluation", *args])
+                _stage(
+                    f"evaluate {arm}, seed {seed}",
+                    "recipe.fire_vla",
+                    ["stage=eval", f"eval.name={name}", "eval.split=evaluation", *args],
+                )
             rows = [json.loads(line) for line in records.read_text().splitlines() if line.strip()]
             per_run.setdefault(arm, {})[seed] = run_metrics(rows, cfg.task.severe_threshold)
     summary = summarize(per_run)

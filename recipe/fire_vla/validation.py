@@ -28,17 +28,21 @@ def schema_fields(section=FireVLAConfig, prefix: str = ""):
 
 
 #: key -> (low, high, options of :func:`fire_plugin.settings.check_range`), read from the fields.
-RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields()
-                            if "range" in f.metadata and not f.metadata.get("each")}
+RANGES: dict[str, tuple] = {
+    key: f.metadata["range"] for key, f in schema_fields() if "range" in f.metadata and not f.metadata.get("each")
+}
 #: list key -> the range of each of its items.
-ITEM_RANGES: dict[str, tuple] = {key: f.metadata["range"] for key, f in schema_fields()
-                                 if "range" in f.metadata and f.metadata.get("each")}
+ITEM_RANGES: dict[str, tuple] = {
+    key: f.metadata["range"] for key, f in schema_fields() if "range" in f.metadata and f.metadata.get("each")
+}
 #: key -> allowed values (``trainer.resume`` may also be a checkpoint directory).
-CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields()
-                             if "choices" in f.metadata and not f.metadata.get("each")}
+CHOICES: dict[str, tuple] = {
+    key: f.metadata["choices"] for key, f in schema_fields() if "choices" in f.metadata and not f.metadata.get("each")
+}
 #: list key -> the values each of its items may take, each at most once.
-ITEM_CHOICES: dict[str, tuple] = {key: f.metadata["choices"] for key, f in schema_fields()
-                                  if "choices" in f.metadata and f.metadata.get("each")}
+ITEM_CHOICES: dict[str, tuple] = {
+    key: f.metadata["choices"] for key, f in schema_fields() if "choices" in f.metadata and f.metadata.get("each")
+}
 
 
 def _get(cfg, key: str):
@@ -86,9 +90,11 @@ def validate_config(cfg, cpus: int | None = None) -> None:
         raise ValueError("trainer.resume: expected auto, never or a checkpoint directory, got ''")
     round_index(cfg)
     if cfg.algorithm.kl_coef > 0:
-        raise ValueError(f"algorithm.kl_coef: {cfg.algorithm.kl_coef} needs a frozen reference policy's log-probs, "
-                         "which this recipe does not keep (App. B trains without the KL term): set it to 0, "
-                         "or run verl's host (actor_rollout_ref.actor.use_kl_loss with its reference worker)")
+        raise ValueError(
+            f"algorithm.kl_coef: {cfg.algorithm.kl_coef} needs a frozen reference policy's log-probs, "
+            "which this recipe does not keep (App. B trains without the KL term): set it to 0, "
+            "or run verl's host (actor_rollout_ref.actor.use_kl_loss with its reference worker)"
+        )
     _check_ablations(cfg)
     _check_world(cfg, (os.cpu_count() or 1) if cpus is None else cpus)
 
@@ -118,30 +124,42 @@ def _check_ablations(cfg) -> None:
         return
     alg, what = cfg.algorithm, ", ".join(f"{k}={v}" for k, v in changed.items())
     if alg.name != "fire" or "psd" not in list(alg.loss_terms) or alg.advantage != "fire_grpo":
-        raise ValueError(f"{what}: an ablation of FIRE-VLA's PSD, but algorithm={alg.name} (advantage "
-                         f"{alg.advantage}, loss_terms {list(alg.loss_terms)}) has no routed PSD to ablate; "
-                         "use algorithm=fire")
+        raise ValueError(
+            f"{what}: an ablation of FIRE-VLA's PSD, but algorithm={alg.name} (advantage "
+            f"{alg.advantage}, loss_terms {list(alg.loss_terms)}) has no routed PSD to ablate; "
+            "use algorithm=fire"
+        )
     if alg.psd_lambda == 0:
-        raise ValueError(f"{what}: with algorithm.psd_lambda=0 the PSD term weighs nothing, so this ablation "
-                         "changes nothing (psd_lambda=0 is itself the no-PSD ablation: GRPO on FIRE's rounds)")
+        raise ValueError(
+            f"{what}: with algorithm.psd_lambda=0 the PSD term weighs nothing, so this ablation "
+            "changes nothing (psd_lambda=0 is itself the no-PSD ablation: GRPO on FIRE's rounds)"
+        )
     if not alg.teacher_promotion and cfg.rounds < 2:
-        raise ValueError("algorithm.teacher_promotion=false: with rounds=1 the only teacher is the SFT model "
-                         "either way; promotion needs rounds >= 2")
+        raise ValueError(
+            "algorithm.teacher_promotion=false: with rounds=1 the only teacher is the SFT model "
+            "either way; promotion needs rounds >= 2"
+        )
 
 
 def _check_world(cfg, cpus: int) -> None:
     world, responses = cfg.trainer.world_size, cfg.trainer.prompts_per_update * cfg.algorithm.group_size
     if cfg.rollout.backend == "vllm" and world != 1:
-        raise ValueError(f"rollout.backend=vllm supports trainer.world_size=1 only (got {world}): "
-                         "the in-process engine joins the rank's torch.distributed world; use rollout.backend=hf "
-                         "for several ranks, or verl (docs/vllm.md, Limitations)")
+        raise ValueError(
+            f"rollout.backend=vllm supports trainer.world_size=1 only (got {world}): "
+            "the in-process engine joins the rank's torch.distributed world; use rollout.backend=hf "
+            "for several ranks, or verl (docs/vllm.md, Limitations)"
+        )
     if responses % world:
-        raise ValueError(f"trainer.world_size: {world} ranks cannot share the {responses} responses of an update "
-                         f"(trainer.prompts_per_update x algorithm.group_size) evenly")
+        raise ValueError(
+            f"trainer.world_size: {world} ranks cannot share the {responses} responses of an update "
+            f"(trainer.prompts_per_update x algorithm.group_size) evenly"
+        )
     on_cpu = cfg.trainer.device == "cpu" or (cfg.trainer.device == "auto" and not _cuda_available())
     if on_cpu and world > cpus:
-        raise ValueError(f"trainer.world_size: expected at most {cpus} ranks on this machine's {cpus} CPUs "
-                         f"(one core per rank), got {world}")
+        raise ValueError(
+            f"trainer.world_size: expected at most {cpus} ranks on this machine's {cpus} CPUs "
+            f"(one core per rank), got {world}"
+        )
 
 
 def _cuda_available() -> bool:

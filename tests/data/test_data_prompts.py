@@ -22,8 +22,11 @@ STRAIGHT = [[2, 0], [4, 0], [6, 0], [8, 0], [10, 0], [12, 0]]
 
 
 def _sample(future=STRAIGHT, current=None, meta=None, history=None):
-    history = history or [{"t": -1.5, "x": -12.3, "y": 0.1, "v": 8.2}, {"t": -1.0, "x": -8.0, "y": -0.001},
-                          {"t": 0.0, "x": 0.0, "y": 0.0, **(current or {"v": 4.0})}]
+    history = history or [
+        {"t": -1.5, "x": -12.3, "y": 0.1, "v": 8.2},
+        {"t": -1.0, "x": -8.0, "y": -0.001},
+        {"t": 0.0, "x": 0.0, "y": 0.0, **(current or {"v": 4.0})},
+    ]
     return DrivingSample("id", "scene", "/data/img.png", history, np.asarray(future, dtype=float), meta or {})
 
 
@@ -42,12 +45,17 @@ def test_history_text_format():
 def test_student_and_teacher_contexts():
     sample = _sample()
     student = student_context(sample)
-    assert student == [{"role": "user", "content": [{"type": "image", "image": "/data/img.png"},
-                                                     {"type": "text", "text": prompt_text(sample)}]}]
+    assert student == [
+        {
+            "role": "user",
+            "content": [{"type": "image", "image": "/data/img.png"}, {"type": "text", "text": prompt_text(sample)}],
+        }
+    ]
     teacher = teacher_context(sample, student)
     assert teacher[-1]["content"][:2] == student[-1]["content"]
     assert teacher[-1]["content"][-1]["text"] == (
-        "<priv>(2.00, 0.00), (4.00, 0.00), (6.00, 0.00), (8.00, 0.00), (10.00, 0.00), (12.00, 0.00)</priv>")
+        "<priv>(2.00, 0.00), (4.00, 0.00), (6.00, 0.00), (8.00, 0.00), (10.00, 0.00), (12.00, 0.00)</priv>"
+    )
     assert len(student[-1]["content"]) == 2  # building the teacher left the student untouched
 
 
@@ -64,31 +72,60 @@ def test_no_student_context_ever_carries_the_privileged_markers():
 def test_sft_target_straight_constant_speed():
     target = sft_target(_sample())
     # Straight path; speed 4.0 now and |(12,0) - (10,0)| / 0.5 = 4.0 at the end.
-    assert target == ("Road ahead is straight; speed 4.0 m/s, keep speed.\n"
-                      "<answer>(2.00, 0.00), (4.00, 0.00), (6.00, 0.00), (8.00, 0.00), (10.00, 0.00), "
-                      "(12.00, 0.00)</answer>")
+    assert target == (
+        "Road ahead is straight; speed 4.0 m/s, keep speed.\n"
+        "<answer>(2.00, 0.00), (4.00, 0.00), (6.00, 0.00), (8.00, 0.00), (10.00, 0.00), "
+        "(12.00, 0.00)</answer>"
+    )
     np.testing.assert_allclose(parse_waypoints(target), STRAIGHT)
 
 
-@pytest.mark.parametrize("future, current, meta, expected", [
-    # Circle R = 10 m: end (10, 10) -> curvature 2 * 10 / (10^2 + 10^2) = 0.1 (sharp, left);
-    # last step chord 2 * 10 * sin(7.5 deg) = 2.61 m -> 5.22 m/s, as now.
-    ([[2.588, 0.341], [5.0, 1.34], [7.071, 2.929], [8.66, 5.0], [9.659, 7.412], [10.0, 10.0]], {"v": 5.22}, {},
-     "Road curves sharply left; speed 5.2 m/s, keep speed."),
-    # End (30, -2.4): curvature 2 * -2.4 / (900 + 5.76) = -0.0053 -> gently right (0.004 .. 0.015);
-    # last step |(5, -0.73)| = 5.05 m in 0.5 s = 10.1 m/s, over 1 m/s above the current 8.0.
-    ([[5, -0.07], [10, -0.27], [15, -0.6], [20, -1.07], [25, -1.67], [30, -2.4]], {"v": 8.0}, {},
-     "Road curves gently right; speed 8.0 m/s, speed up."),
-    # End (30, -1.8): curvature -3.6 / 903.24 = -0.00399, just under the 0.004 "straight" bound.
-    ([[5, -0.05], [10, -0.2], [15, -0.45], [20, -0.8], [25, -1.25], [30, -1.8]], {"v": 10.0}, {},
-     "Road ahead is straight; speed 10.0 m/s, keep speed."),
-    ([[2.5, 0], [4.5, 0], [6.0, 0], [7.0, 0], [7.5, 0], [7.5, 0]], {"v": 6.0},
-     {"event": "stop_line", "event_distance": 9.2}, "Road ahead is straight; speed 6.0 m/s, brake to a stop; stop line 9 m ahead."),
-    ([[0.0, 0], [0.0, 0], [0.0, 0], [0.0, 0], [0.1, 0], [0.2, 0]], {"v": 0.0},
-     {"event": "obstacle", "event_distance": 6.4}, "Ego stays nearly in place; speed 0.0 m/s, stay stopped; obstacle in lane 6 m ahead."),
-    ([[3.0, 0], [5.5, 0], [7.5, 0], [9.0, 0], [10.0, 0], [10.5, 0]], {"v": 6.0}, {},
-     "Road ahead is straight; speed 6.0 m/s, slow down."),  # last step 0.5 m -> 1.0 m/s
-])
+@pytest.mark.parametrize(
+    "future, current, meta, expected",
+    [
+        # Circle R = 10 m: end (10, 10) -> curvature 2 * 10 / (10^2 + 10^2) = 0.1 (sharp, left);
+        # last step chord 2 * 10 * sin(7.5 deg) = 2.61 m -> 5.22 m/s, as now.
+        (
+            [[2.588, 0.341], [5.0, 1.34], [7.071, 2.929], [8.66, 5.0], [9.659, 7.412], [10.0, 10.0]],
+            {"v": 5.22},
+            {},
+            "Road curves sharply left; speed 5.2 m/s, keep speed.",
+        ),
+        # End (30, -2.4): curvature 2 * -2.4 / (900 + 5.76) = -0.0053 -> gently right (0.004 .. 0.015);
+        # last step |(5, -0.73)| = 5.05 m in 0.5 s = 10.1 m/s, over 1 m/s above the current 8.0.
+        (
+            [[5, -0.07], [10, -0.27], [15, -0.6], [20, -1.07], [25, -1.67], [30, -2.4]],
+            {"v": 8.0},
+            {},
+            "Road curves gently right; speed 8.0 m/s, speed up.",
+        ),
+        # End (30, -1.8): curvature -3.6 / 903.24 = -0.00399, just under the 0.004 "straight" bound.
+        (
+            [[5, -0.05], [10, -0.2], [15, -0.45], [20, -0.8], [25, -1.25], [30, -1.8]],
+            {"v": 10.0},
+            {},
+            "Road ahead is straight; speed 10.0 m/s, keep speed.",
+        ),
+        (
+            [[2.5, 0], [4.5, 0], [6.0, 0], [7.0, 0], [7.5, 0], [7.5, 0]],
+            {"v": 6.0},
+            {"event": "stop_line", "event_distance": 9.2},
+            "Road ahead is straight; speed 6.0 m/s, brake to a stop; stop line 9 m ahead.",
+        ),
+        (
+            [[0.0, 0], [0.0, 0], [0.0, 0], [0.0, 0], [0.1, 0], [0.2, 0]],
+            {"v": 0.0},
+            {"event": "obstacle", "event_distance": 6.4},
+            "Ego stays nearly in place; speed 0.0 m/s, stay stopped; obstacle in lane 6 m ahead.",
+        ),
+        (
+            [[3.0, 0], [5.5, 0], [7.5, 0], [9.0, 0], [10.0, 0], [10.5, 0]],
+            {"v": 6.0},
+            {},
+            "Road ahead is straight; speed 6.0 m/s, slow down.",
+        ),  # last step 0.5 m -> 1.0 m/s
+    ],
+)
 def test_reasoning_sentences(future, current, meta, expected):
     assert reasoning_text(_sample(future, current, meta)) == expected
 
@@ -123,7 +160,7 @@ def test_one_waypoint_formatter_for_the_hint_the_answer_and_the_sft_target():
     sample = _sample(future)
     hint = teacher_context(sample)[-1]["content"][-1]["text"]
     target = sft_target(sample)
-    answer = target[target.index("<answer>") + len("<answer>"):target.index("</answer>")]
+    answer = target[target.index("<answer>") + len("<answer>") : target.index("</answer>")]
     assert answer == "(2.00, 0.00), (4.00, 0.00), (6.00, 7.25), (8.00, -10.39), (10.00, 0.00), (12.00, 0.00)"
     assert hint == f"<priv>{answer}</priv>" and format_waypoints(future) == answer
     assert history_text([{"t": -0.04, "x": -0.004, "y": 7.245}]).splitlines()[1] == "t=0.0s: x=0.00, y=7.25"

@@ -77,8 +77,17 @@ def test_demo_scale_same_structure():
 def test_explicit_scene_lists_and_rl_only_scenes():
     val = [f"sc{s:03d}" for s in range(100, 120)]
     train = [f"sc{s:03d}" for s in range(0, 90)]  # scenes 90..99 are in neither list: unused
-    manifest = make_splits(POOL, eval_scenes=val, train_scenes=train, calib_scenes=10, calib_samples=50,
-                           rl_prompts=100, num_rounds=2, rl_scenes=20, seed=42)
+    manifest = make_splits(
+        POOL,
+        eval_scenes=val,
+        train_scenes=train,
+        calib_scenes=10,
+        calib_samples=50,
+        rl_prompts=100,
+        num_rounds=2,
+        rl_scenes=20,
+        seed=42,
+    )
     assert manifest.scenes("evaluation") == val
     used = set().union(*(manifest.scenes(n) for n in ("sft_train", "calibration", "rl_prompts")))
     assert used <= set(train)
@@ -104,8 +113,13 @@ def _tampered(manifest, name, add):
         splits[name]["samples"].append(sample_id)
         splits[name]["scenes"] = sorted(set(splits[name]["scenes"]) | {scene_id})
         sample_scene[sample_id] = scene_id
-    return SplitManifest(seed=42, sizes=dict(data["sizes"]), splits=splits, sample_scene=sample_scene,
-                         rl_shares_sft_scenes=data["rl_shares_sft_scenes"])
+    return SplitManifest(
+        seed=42,
+        sizes=dict(data["sizes"]),
+        splits=splits,
+        sample_scene=sample_scene,
+        rl_shares_sft_scenes=data["rl_shares_sft_scenes"],
+    )
 
 
 def test_check_splits_names_the_overlap(paper):

@@ -72,7 +72,7 @@ def _marking_centres(image, row):
     """Mean column of the white pixels left and right of the lane's middle on ``row``."""
     cols = np.flatnonzero((np.asarray(image, dtype=np.int16)[row] > 200).all(axis=1))
     gap = np.argmax(np.diff(cols))  # the widest gap separates the two markings
-    return cols[:gap + 1].mean(), cols[gap + 1:].mean()
+    return cols[: gap + 1].mean(), cols[gap + 1 :].mean()
 
 
 def _arc_view(curvature, n=90, step=0.5):
@@ -152,8 +152,9 @@ def test_image_features_beat_history_only_on_held_out_scenes(scenes):
 def test_constant_velocity_yaw_rate_on_hand_cases():
     sample = scene_samples(0, seed=0)[0]
     sample.history[-1].update(v=4.0, yaw_rate=0.0)
-    np.testing.assert_allclose(baselines.constant_velocity_yaw_rate(sample),
-                               [[2, 0], [4, 0], [6, 0], [8, 0], [10, 0], [12, 0]])
+    np.testing.assert_allclose(
+        baselines.constant_velocity_yaw_rate(sample), [[2, 0], [4, 0], [6, 0], [8, 0], [10, 0], [12, 0]]
+    )
     # v = pi m/s, yaw rate pi/6 rad/s: a circle of radius 6 m; at t = 3 s the ego has turned 90 deg.
     sample.history[-1].update(v=np.pi, yaw_rate=np.pi / 6)
     np.testing.assert_allclose(baselines.constant_velocity_yaw_rate(sample)[-1], [6.0, 6.0], atol=1e-12)
@@ -161,8 +162,18 @@ def test_constant_velocity_yaw_rate_on_hand_cases():
 
 def test_cli_writes_a_loadable_dataset(tmp_path, capsys):
     out = tmp_path / "synth"
-    summary = main([f"data.root={out}", "data.num_scenes=6", "data.samples_per_scene=8", "trainer.seed=1",
-                    "data.eval_scenes=2", "data.calib_scenes=1", "data.calib_samples=8", "data.rl_prompts=6"])
+    summary = main(
+        [
+            f"data.root={out}",
+            "data.num_scenes=6",
+            "data.samples_per_scene=8",
+            "trainer.seed=1",
+            "data.eval_scenes=2",
+            "data.calib_scenes=1",
+            "data.calib_samples=8",
+            "data.rl_prompts=6",
+        ]
+    )
     assert json.loads(capsys.readouterr().out)["samples"] == 48
     records = load_records(str(out / "records.jsonl"))
     assert len(records) == 48 and records[0].load_image().size == (112, 112)

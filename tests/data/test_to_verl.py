@@ -22,10 +22,25 @@ def converted(tmp_path_factory):
     from recipe.fire_vla.data import synthetic
 
     tmp = tmp_path_factory.mktemp("to_verl")
-    synthetic.main([f"data.root={tmp / 'data'}", "data.num_scenes=6", "data.samples_per_scene=4", "data.eval_scenes=1",
-                    "data.calib_scenes=1", "data.calib_samples=2", "data.rl_prompts=4", "trainer.seed=0"])
-    out = subprocess.run([sys.executable, "-m", "recipe.fire_vla.data.to_verl", "--data", str(tmp / "data"),
-                          "--out", str(tmp / "verl")], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    synthetic.main(
+        [
+            f"data.root={tmp / 'data'}",
+            "data.num_scenes=6",
+            "data.samples_per_scene=4",
+            "data.eval_scenes=1",
+            "data.calib_scenes=1",
+            "data.calib_samples=2",
+            "data.rl_prompts=4",
+            "trainer.seed=0",
+        ]
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "recipe.fire_vla.data.to_verl", "--data", str(tmp / "data"), "--out", str(tmp / "verl")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     return tmp, json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -46,11 +61,19 @@ def test_converter_writes_train_and_val_that_verls_dataset_reads(converted):
     expected = {"train": round_prompts(manifest, 1, 2), "val": manifest.samples("evaluation")}
     assert counts == {"out": str(tmp / "verl"), "train": 2, "val": 4}
     tok = build_tokenizer(["x"], vocab_size=300)
-    processor = ImageOnlyQwen2_5_VLProcessor(image_processor=build_image_processor(), tokenizer=tok,
-                                             chat_template=CHAT_TEMPLATE)
+    processor = ImageOnlyQwen2_5_VLProcessor(
+        image_processor=build_image_processor(), tokenizer=tok, chat_template=CHAT_TEMPLATE
+    )
     # filter_overlong_prompts off: verl measures image prompts with qwen_vl_utils (needs torchvision)
-    cfg = OmegaConf.create({"image_key": "images", "prompt_key": "prompt", "max_prompt_length": 4096,
-                            "filter_overlong_prompts": False, "cache_dir": str(tmp / "cache")})
+    cfg = OmegaConf.create(
+        {
+            "image_key": "images",
+            "prompt_key": "prompt",
+            "max_prompt_length": 4096,
+            "filter_overlong_prompts": False,
+            "cache_dir": str(tmp / "cache"),
+        }
+    )
     for split, ids in expected.items():
         dataset = RLHFDataset(str(tmp / "verl" / f"{split}.parquet"), tok, cfg, processor=processor)
         assert len(dataset) == len(ids)
@@ -65,9 +88,12 @@ def test_converter_writes_train_and_val_that_verls_dataset_reads(converted):
             want = student_context(sample)[0]["content"]
             assert text_part == want[1] and image_part["type"] == "image"
             with Image.open(sample.image) as original:
-                assert np.array_equal(np.asarray(image_part["image"].convert("RGB")), np.asarray(original.convert("RGB")))
+                assert np.array_equal(
+                    np.asarray(image_part["image"].convert("RGB")), np.asarray(original.convert("RGB"))
+                )
             render = lambda messages: processor.apply_chat_template(  # noqa: E731
-                messages, add_generation_prompt=True, tokenize=False)
+                messages, add_generation_prompt=True, tokenize=False
+            )
             assert render(row["raw_prompt"]) == render(student_context(sample))
 
 
@@ -102,15 +128,27 @@ def test_verls_own_loaders_read_a_project_model_dir_as_vision_language(converted
     path = build_tiny_model(tmp / "model", ["speed 4.20 m/s. Plan six waypoints."] * 4, vocab_size=400)
     tokenizer, processor = hf_tokenizer(str(path)), hf_processor(str(path))
     assert type(processor) is Qwen2_5_VLProcessor
-    cfg = OmegaConf.create({"image_key": "images", "prompt_key": "prompt", "max_prompt_length": 4096,
-                            "filter_overlong_prompts": True, "cache_dir": str(tmp / "cache_vl")})
+    cfg = OmegaConf.create(
+        {
+            "image_key": "images",
+            "prompt_key": "prompt",
+            "max_prompt_length": 4096,
+            "filter_overlong_prompts": True,
+            "cache_dir": str(tmp / "cache_vl"),
+        }
+    )
     dataset = RLHFDataset(str(tmp / "verl" / "train.parquet"), tokenizer, cfg, processor=processor)
-    assert len(dataset) == 2                      # nothing filtered: the prompts fit
+    assert len(dataset) == 2  # nothing filtered: the prompts fit
     row = dataset[0]
     (message,) = row["raw_prompt"]
     image = message["content"][0]["image"]
-    inputs = processor(text=[processor.apply_chat_template(row["raw_prompt"], add_generation_prompt=True,
-                                                           tokenize=False)], images=[image], return_tensors="pt")
+    inputs = processor(
+        text=[processor.apply_chat_template(row["raw_prompt"], add_generation_prompt=True, tokenize=False)],
+        images=[image],
+        return_tensors="pt",
+    )
     assert inputs["pixel_values"].shape[0] == int(inputs["image_grid_thw"].prod())
-    assert int((inputs["input_ids"] == processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")).sum()) == \
-        int(inputs["image_grid_thw"].prod()) // 4        # 2x2 merge: one token per 4 patches
+    assert (
+        int((inputs["input_ids"] == processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")).sum())
+        == int(inputs["image_grid_thw"].prod()) // 4
+    )  # 2x2 merge: one token per 4 patches

@@ -46,9 +46,12 @@ class Recorder:
         for k, offset in enumerate(o for pair in OFFSETS for o in pair):
             future = self.samples[k // 2].future
             # a distance of d metres at every waypoint: d / sqrt(2) on each axis
-            out.append(_response("no answer" if offset is None else
-                                 "go " + format_answer(np.asarray(future) + offset / np.sqrt(2))))
-        return out[:len(messages)]
+            out.append(
+                _response(
+                    "no answer" if offset is None else "go " + format_answer(np.asarray(future) + offset / np.sqrt(2))
+                )
+            )
+        return out[: len(messages)]
 
     def teacher_topk(self, messages, token_ids, masks, micro, privileged=True):
         self.topk.append((messages, privileged))
@@ -75,13 +78,29 @@ def tokenizer(samples):
 
 
 def _step(tmp_path, samples, tokenizer, *overrides, step=0):
-    cfg = as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "trainer.prompts_per_update=6",
-                                    "algorithm.route_quantile=0.5", *overrides]))
+    cfg = as_config(
+        compose_config(
+            [
+                "preset=smoke",
+                f"run_dir={tmp_path}",
+                "trainer.prompts_per_update=6",
+                "algorithm.route_quantile=0.5",
+                *overrides,
+            ]
+        )
+    )
     validate_config(cfg)
-    job = Job(name="fire/round1", out_dir=tmp_path, task=make_task(cfg.task), samples=samples, init_path="unused",
-              teacher_path="unused", shuffle_seed=0)
+    job = Job(
+        name="fire/round1",
+        out_dir=tmp_path,
+        task=make_task(cfg.task),
+        samples=samples,
+        init_path="unused",
+        teacher_path="unused",
+        shuffle_seed=0,
+    )
     trainer = Trainer(cfg, job)
-    trainer.order = np.arange(6)[None].repeat(4, 0)   # the canned answers follow the samples' order
+    trainer.order = np.arange(6)[None].repeat(4, 0)  # the canned answers follow the samples' order
     trainer._tokenizer = tokenizer
     workers = Recorder(samples)
     return trainer.step(workers, step), workers
@@ -95,7 +114,7 @@ def test_the_paper_route_and_the_mechanism_numbers(tmp_path, samples, tokenizer)
     metrics, w = _step(tmp_path, samples, tokenizer)
     # quantile 0.5 of means [1, .1, .5, 0, .2, .5] is 0.35, of stds [0, 0, .5, 0, 0, 0] is 0: groups 1 and 4
     assert _routed_groups(w) == [1, 4] and metrics["routed_prompt_ids"] == [samples[1].sample_id, samples[4].sample_id]
-    (sent, privileged), = w.topk
+    ((sent, privileged),) = w.topk
     assert privileged and all("<priv>" in json.dumps(m, default=str) for m in sent)
     # the NLL of the true answer: once with c^T, once with c^S, on the routed prompts' SFT targets
     (priv_msgs, targets, masks, p1), (plain_msgs, targets2, _, p2) = w.nll
@@ -104,8 +123,11 @@ def test_the_paper_route_and_the_mechanism_numbers(tmp_path, samples, tokenizer)
     assert not any("<priv>" in json.dumps(m, default=str) for m in plain_msgs)
     task = make_task()
     answer = tokenizer.decode([t for t, keep in zip(targets[0], masks[0]) if keep])
-    assert answer in format_answer(samples[1].future) and answer.startswith("(") and task.sft_target(samples[1]).endswith(
-        format_answer(samples[1].future))
+    assert (
+        answer in format_answer(samples[1].future)
+        and answer.startswith("(")
+        and task.sft_target(samples[1]).endswith(format_answer(samples[1].future))
+    )
     assert metrics["routed_nll_privileged"] == [0.25, 0.25] and metrics["routed_nll_student"] == [1.0, 1.0]
     assert metrics["teacher_nll_halved_fraction"] == 1.0
 
@@ -113,24 +135,24 @@ def test_the_paper_route_and_the_mechanism_numbers(tmp_path, samples, tokenizer)
 def test_teacher_context_student_sends_the_student_context(tmp_path, samples, tokenizer):
     _, paper = _step(tmp_path / "a", samples, tokenizer)
     _, control = _step(tmp_path / "b", samples, tokenizer, "algorithm.teacher_context=student")
-    (sent, privileged), = control.topk
+    ((sent, privileged),) = control.topk
     assert not privileged and not any("<priv>" in json.dumps(m, default=str) for m in sent)
     student = [it["messages"] for it in control.items if it["routed"]]
     assert sent == student
-    assert _routed_groups(control) == _routed_groups(paper)   # same route, only the context differs
+    assert _routed_groups(control) == _routed_groups(paper)  # same route, only the context differs
 
 
 def test_route_valid_and_random(tmp_path, samples, tokenizer):
     _, w = _step(tmp_path / "v", samples, tokenizer, "algorithm.route=valid")
-    assert _routed_groups(w) == [0, 1, 2, 4, 5]   # every group with >= half valid answers; group 3 has none
+    assert _routed_groups(w) == [0, 1, 2, 4, 5]  # every group with >= half valid answers; group 3 has none
     drawn = set()
     for step in range(4):
         _, w = _step(tmp_path / f"r{step}", samples, tokenizer, "algorithm.route=random", step=step)
         groups = _routed_groups(w)
-        assert len(groups) == 2 and 3 not in groups   # as many as the gate, among the valid groups
+        assert len(groups) == 2 and 3 not in groups  # as many as the gate, among the valid groups
         drawn.add(tuple(groups))
         _, again = _step(tmp_path / f"s{step}", samples, tokenizer, "algorithm.route=random", step=step)
-        assert _routed_groups(again) == groups   # the update's own seed: a resume draws the same
+        assert _routed_groups(again) == groups  # the update's own seed: a resume draws the same
     assert len(drawn) > 1
 
 
@@ -139,7 +161,9 @@ def test_route_groups_by_hand():
     valid = torch.tensor([[True, True], [False, False], [True, True], [True, False], [True, True]])
     stats = group_stats(rewards, valid)
     gate = route_unresolved(stats, quantile=0.5)
-    assert route_groups(stats, "unresolved", quantile=0.5).tolist() == gate.tolist() == [True, False, False, False, True]
+    assert (
+        route_groups(stats, "unresolved", quantile=0.5).tolist() == gate.tolist() == [True, False, False, False, True]
+    )
     assert route_groups(stats, "valid").tolist() == [True, False, True, True, True]
     for seed in range(10):
         pick = route_groups(stats, "random", quantile=0.5, seed=seed)
@@ -150,13 +174,16 @@ def test_route_groups_by_hand():
         FireSettings(route="all")
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["algorithm=grpo", "algorithm.route=random"], "has no routed PSD to ablate"),
-    (["algorithm=grpo", "algorithm.teacher_context=student"], "use algorithm=fire"),
-    (["algorithm.psd_lambda=0", "algorithm.teacher_context=student"], "psd_lambda=0"),
-    (["rounds=1", "algorithm.teacher_promotion=false"], "promotion needs rounds >= 2"),
-    (["algorithm.route=everything"], "algorithm.route: expected one of unresolved, valid, random"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["algorithm=grpo", "algorithm.route=random"], "has no routed PSD to ablate"),
+        (["algorithm=grpo", "algorithm.teacher_context=student"], "use algorithm=fire"),
+        (["algorithm.psd_lambda=0", "algorithm.teacher_context=student"], "psd_lambda=0"),
+        (["rounds=1", "algorithm.teacher_promotion=false"], "promotion needs rounds >= 2"),
+        (["algorithm.route=everything"], "algorithm.route: expected one of unresolved, valid, random"),
+    ],
+)
 def test_ablations_that_change_nothing_are_refused(overrides, message):
     with pytest.raises(ValueError, match=message):
         validate_config(compose_config(overrides))
@@ -200,20 +227,44 @@ def test_movement_by_hand():
 def test_mechanism_tables_from_the_round_files(tmp_path):
     r1 = tmp_path / "fire" / "round1"
     r1.mkdir(parents=True)
-    rows = [{"update": 0, "routed_nll_privileged": [0.2, 0.9], "routed_nll_student": [1.0, 1.0],
-             "psd_tokens": 10, "psd_capped_fraction": 0.5},
-            {"update": 1, "routed_nll_privileged": [0.3], "routed_nll_student": [0.5], "psd_tokens": 30,
-             "psd_capped_fraction": 0.1}]
+    rows = [
+        {
+            "update": 0,
+            "routed_nll_privileged": [0.2, 0.9],
+            "routed_nll_student": [1.0, 1.0],
+            "psd_tokens": 10,
+            "psd_capped_fraction": 0.5,
+        },
+        {
+            "update": 1,
+            "routed_nll_privileged": [0.3],
+            "routed_nll_student": [0.5],
+            "psd_tokens": 30,
+            "psd_capped_fraction": 0.1,
+        },
+    ]
     (r1 / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     table = teacher_nll_table(tmp_path)
-    v, = table.values
+    (v,) = table.values
     # 3 routed prompts; halved: 0.2 <= 0.5 yes, 0.9 no, 0.3 <= 0.25 no -> 1/3; lower: 0.2, 0.9, 0.3 all -> 3/3
     assert v["routed_prompts"] == 3 and v["halved_fraction"] == pytest.approx(1 / 3) and v["better_fraction"] == 1.0
     assert v["nll_privileged"] == pytest.approx(1.4 / 3) and v["capped_fraction"] == pytest.approx((5 + 3) / 40)
     assert "fewer than 80%" in table.notes[-1] and "knows less" not in table.notes[-1]
     (r1 / "metrics.jsonl").write_text(json.dumps({**rows[0], "routed_nll_privileged": [1.2, 1.1]}) + "\n")
     assert "raises the teacher's NLL" in teacher_nll_table(tmp_path).notes[-1]
-    (r1 / "psd_movement.json").write_text(json.dumps({"pairs": 1, "routed_start": 0.1, "routed_end": 0.2,
-                                                       "control_start": 0.1, "control_end": 0.1, "difference": 0.1,
-                                                       "ci_low": 0.05, "ci_high": 0.15, "interpretation": "x"}))
+    (r1 / "psd_movement.json").write_text(
+        json.dumps(
+            {
+                "pairs": 1,
+                "routed_start": 0.1,
+                "routed_end": 0.2,
+                "control_start": 0.1,
+                "control_end": 0.1,
+                "difference": 0.1,
+                "ci_low": 0.05,
+                "ci_high": 0.15,
+                "interpretation": "x",
+            }
+        )
+    )
     assert movement_table(tmp_path).rows[0][4] == "+0.1000 [+0.0500, +0.1500]"

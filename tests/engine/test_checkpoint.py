@@ -150,8 +150,10 @@ DAMAGE = {
     "bad meta.json": (lambda d: (d / "meta.json").write_text('{"format": 1, "st'), r"meta\.json: invalid JSON"),
     "missing meta.json": (lambda d: (d / "meta.json").unlink(), r"meta\.json is missing"),
     "bad extra.json": (lambda d: (d / "extra.json").write_text("{"), r"extra\.json: invalid JSON"),
-    "bad rng json": (lambda d: (d / "rng" / "rank_00000.json").write_text("[1, 2"),
-                     r"rng/rank_00000\.json: invalid JSON"),
+    "bad rng json": (
+        lambda d: (d / "rng" / "rank_00000.json").write_text("[1, 2"),
+        r"rng/rank_00000\.json: invalid JSON",
+    ),
     "truncated scheduler.pt": (lambda d: _truncate(d / "scheduler.pt"), r"scheduler\.pt cannot be read"),
 }
 
@@ -190,11 +192,13 @@ def test_resume_with_every_checkpoint_broken_starts_over_with_warnings(tmp_path,
     with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoint"):
         assert ckpt.resolve_resume(tmp_path, "auto") is None
     assert [r.getMessage().split(":")[0] for r in caplog.records if r.name == "recipe.fire_vla.engine.checkpoint"] == [
-        f"skipping checkpoint {tmp_path / 'step_000002'}", f"skipping checkpoint {tmp_path / 'step_000001'}"]
+        f"skipping checkpoint {tmp_path / 'step_000002'}",
+        f"skipping checkpoint {tmp_path / 'step_000001'}",
+    ]
 
 
 def _full_model():
-    torch.manual_seed(0)   # 4 MB of weights + 8 MB of AdamW moments per checkpoint
+    torch.manual_seed(0)  # 4 MB of weights + 8 MB of AdamW moments per checkpoint
     model = torch.nn.Linear(1000, 1000)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
     model(torch.randn(2, 1000)).sum().backward()
@@ -214,8 +218,9 @@ def test_a_full_disk_fails_the_save_naming_the_path_and_frees_the_staging_dir(tm
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
     monkeypatch.setattr(ckpt, "atomic_write_bytes", full)
-    with pytest.raises(ckpt.CheckpointWriteError, match=re.escape(f"checkpoint {tmp_path / 'step_000002'}: "
-                                                                  "no space left on device")) as info:
+    with pytest.raises(
+        ckpt.CheckpointWriteError, match=re.escape(f"checkpoint {tmp_path / 'step_000002'}: no space left on device")
+    ) as info:
         ckpt.save_training_state(tmp_path, 2, model, opt, sched, extra={"update": 2}, writer="job-a")
     assert info.value.errno == errno.ENOSPC
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000001"]
@@ -236,7 +241,7 @@ def test_a_full_small_filesystem_fails_the_save_with_one_clear_error(tmp_path):
         with pytest.raises(ckpt.CheckpointWriteError, match=r"checkpoint .*step_0000\d\d: no space left on device"):
             for step in range(1, 10):
                 ckpt.save_training_state(disk, step, model, opt, None, keep=None, writer="w")
-        assert not [p.name for p in disk.iterdir() if ".tmp" in p.name]   # the partial save is gone
+        assert not [p.name for p in disk.iterdir() if ".tmp" in p.name]  # the partial save is gone
         complete = ckpt.list_checkpoints(disk)
         assert complete and all(ckpt.checkpoint_problem(path) is None for _, path in complete)
     finally:
@@ -256,8 +261,14 @@ def _tiny_qwen2(seed, tie):
     from transformers import Qwen2Config, Qwen2ForCausalLM
 
     config = Qwen2Config(
-        vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
-        num_key_value_heads=2, max_position_embeddings=64, tie_word_embeddings=tie,
+        vocab_size=64,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        max_position_embeddings=64,
+        tie_word_embeddings=tie,
     )
     torch.manual_seed(seed)
     return Qwen2ForCausalLM(config)
@@ -342,7 +353,9 @@ def _dist_phase(rank, world_size, phase, tmp):
             _seed_all(100 + rank)  # each rank draws its own data
             for _ in range(2):
                 _train_step(model, opt, sched)
-            ckpt.save_training_state(tmp / "run", 2, model, opt, sched, extra={"update": 2}, rank=rank, world_size=world_size)
+            ckpt.save_training_state(
+                tmp / "run", 2, model, opt, sched, extra={"update": 2}, rank=rank, world_size=world_size
+            )
             saved = _full_state(model, opt)
             _train_step(model, opt, sched)
             after = _full_state(model, opt)[0]
@@ -396,7 +409,8 @@ def test_fsdp2_two_ranks_save_resume_and_merged_hf(tmp_path):
     _assert_nested_equal(resumed["loaded"][1], reference["saved"][1], "optim")
     _assert_nested_equal(resumed["after"], reference["after"], "after one more step")
     assert sorted(p.name for p in (tmp_path / "run" / "step_000002" / "rng").iterdir()) == [
-        "rank_00000.json", "rank_00001.json",
+        "rank_00000.json",
+        "rank_00001.json",
     ]
 
     config = json.loads((tmp_path / "hf" / "config.json").read_text())

@@ -20,20 +20,25 @@ from recipe.fire_vla.engine.sequences import _model_inputs
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
     samples = fake_samples(8)
-    model, processor = M.load_model_and_processor(build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples),
-                                                  max_pixels=56 * 56, min_pixels=28 * 28)
-    with torch.no_grad():   # a random model's biases start at 0: make every term count
+    model, processor = M.load_model_and_processor(
+        build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples), max_pixels=56 * 56, min_pixels=28 * 28
+    )
+    with torch.no_grad():  # a random model's biases start at 0: make every term count
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
     return model.eval(), processor
 
 
 def _start(model, processor, rows_per_prompt: int):
-    prompts = [student_messages("Go.", image=Image.new("RGB", (56, 56), (20, 90, 60))),
-               student_messages("Ego history: x=-3.50, y=0.10, v=7.25 m/s. Predict 6 waypoints.",
-                                image=Image.new("RGB", (56, 56), (200, 40, 60)))]
+    prompts = [
+        student_messages("Go.", image=Image.new("RGB", (56, 56), (20, 90, 60))),
+        student_messages(
+            "Ego history: x=-3.50, y=0.10, v=7.25 m/s. Predict 6 waypoints.",
+            image=Image.new("RGB", (56, 56), (200, 40, 60)),
+        ),
+    ]
     inputs = _model_inputs(M.chat_inputs(processor, prompts))
-    assert inputs["attention_mask"][0].min() == 0          # the short prompt is left-padded
+    assert inputs["attention_mask"][0].min() == 0  # the short prompt is left-padded
     index = torch.arange(2).repeat_interleave(rows_per_prompt)
     positions, next_position, mrope = SP.prompt_positions(model, inputs)
     assert mrope
@@ -51,7 +56,7 @@ def test_fused_steps_give_the_models_own_logits_before_and_after_rows_leave(load
     theirs = copy.deepcopy(ours)
     g = torch.Generator().manual_seed(0)
     for step in range(6):
-        if step == 3:                                     # rows 1 and 4 finished and leave
+        if step == 3:  # rows 1 and 4 finished and leave
             keep = torch.tensor([0, 2, 3, 5])
             ours.keep(keep), theirs.keep(keep)
             position = position[keep]
@@ -68,8 +73,13 @@ def test_greedy_samples_are_the_same_through_either_step(loaded, monkeypatch):
     model, processor = loaded
     messages = [student_messages("Go.", image=Image.new("RGB", (56, 56), (20, 90, 60)))] * 2
     inputs = {k: v for k, v in _model_inputs(M.chat_inputs(processor, messages[:1])).items()}
-    kwargs = dict(temperature=0.0, top_p=1.0, max_new_tokens=12, eos_ids=[M.generation_eos_ids(processor.tokenizer)[0]],
-                  pad_id=processor.tokenizer.pad_token_id)
+    kwargs = dict(
+        temperature=0.0,
+        top_p=1.0,
+        max_new_tokens=12,
+        eos_ids=[M.generation_eos_ids(processor.tokenizer)[0]],
+        pad_id=processor.tokenizer.pad_token_id,
+    )
     fused = SP.sample(model, inputs, torch.tensor([0, 0]), **kwargs)
     monkeypatch.setattr(FusedDecoder, "of", classmethod(lambda cls, m: None))
     assert SP.sample(model, inputs, torch.tensor([0, 0]), **kwargs) == fused
@@ -81,7 +91,7 @@ def test_rotary_tables_per_mrope_axis_are_merged_as_the_model_merges_them(loaded
     model, _ = loaded
     fused = FusedDecoder.of(model)
     h = torch.zeros(2, model.config.get_text_config().hidden_size)
-    positions = torch.tensor([[[5], [6]], [[7], [8]], [[9], [11]]])            # [3, B, 1]: t, h, w differ
+    positions = torch.tensor([[[5], [6]], [[7], [8]], [[9], [11]]])  # [3, B, 1]: t, h, w differ
     want = fused.rotary(h, positions)
     if want[0].dim() != 3:
         pytest.skip("this transformers returns per-axis tables: the decode steps above check the merge")

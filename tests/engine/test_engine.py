@@ -47,7 +47,7 @@ def test_update_order_is_one_epoch_without_replacement():
     assert (order == update_order(12, 4, 3, seed=42)).all()
     from recipe.fire_vla.config import TrainerConfig
 
-    assert num_updates(TrainerConfig(prompts_per_update=4), 12) == 3   # 0: one epoch
+    assert num_updates(TrainerConfig(prompts_per_update=4), 12) == 3  # 0: one epoch
     with pytest.raises(ValueError, match=r"trainer.updates=4 x trainer.prompts_per_update=4 exceeds the 12 prompts"):
         num_updates(TrainerConfig(updates=4, prompts_per_update=4), 12)
     with pytest.raises(ValueError, match=r"trainer.prompts_per_update=16 exceeds the 12 prompts of this job"):
@@ -55,7 +55,7 @@ def test_update_order_is_one_epoch_without_replacement():
 
 
 def test_lr_schedule_warmup_then_constant():
-    f = lr_lambda(total_steps=40, warmup_ratio=0.05, schedule="constant")   # ceil(2.0) = 2 warm-up steps
+    f = lr_lambda(total_steps=40, warmup_ratio=0.05, schedule="constant")  # ceil(2.0) = 2 warm-up steps
     assert [f(0), f(1), f(2), f(39)] == [0.5, 1.0, 1.0, 1.0]
     with pytest.raises(ValueError, match="schedule"):
         lr_lambda(10, 0.1, "linear")
@@ -66,17 +66,20 @@ def test_metrics_log_truncation(tmp_path):
     for step in range(3):
         log.write(step, {"reward_mean": 0.5})
     with open(log.path, "a") as f:
-        f.write('{"update": 3, "rew')              # the line a kill cut
+        f.write('{"update": 3, "rew')  # the line a kill cut
     log.truncate_after(1)
     assert [json.loads(line)["update"] for line in log.path.read_text().splitlines()] == [0, 1]
-    log.truncate_after(-1)                          # a run that starts over
+    log.truncate_after(-1)  # a run that starts over
     assert log.path.read_text() == ""
     for step in range(3):
         log.write(step, {"reward_mean": 0.5})
     with open(log.path, "a") as f:
-        f.write('{"update": 3, "rew')              # cut, though the checkpoint covers update 3
-    with pytest.warns(RuntimeWarning, match=r"metrics\.jsonl: the checkpoint covers updates 0-3, but updates "
-                                            r"\[3\] have no metrics record"):
+        f.write('{"update": 3, "rew')  # cut, though the checkpoint covers update 3
+    with pytest.warns(
+        RuntimeWarning,
+        match=r"metrics\.jsonl: the checkpoint covers updates 0-3, but updates "
+        r"\[3\] have no metrics record",
+    ):
         log.truncate_after(3)
     assert [json.loads(line)["update"] for line in log.path.read_text().splitlines()] == [0, 1, 2]
     log.path.write_text('{"update": 0}\nnot json\n{"update": 1}\n')
@@ -103,14 +106,24 @@ def _items(processor, samples, teacher, routed: bool):
         msgs.append(build_messages(s))
         resp.append(ids)
         masks.append(r.answer_mask)
-        items.append({"messages": msgs[-1], "response_ids": ids, "advantage": 1.0 if g % 2 else -1.0,
-                      "answer_mask": r.answer_mask, "routed": routed, "group_id": g})
+        items.append(
+            {
+                "messages": msgs[-1],
+                "response_ids": ids,
+                "advantage": 1.0 if g % 2 else -1.0,
+                "answer_mask": r.answer_mask,
+                "routed": routed,
+                "group_id": g,
+            }
+        )
     tops = teacher.topk([build_teacher_messages(m, s) for m, s in zip(msgs, samples)], resp, masks, 2)
     for it, (ids, logp) in zip(items, tops):
         assert ids.shape == (int(it["answer_mask"].sum()), 16) and logp.shape == ids.shape
         it["teacher_ids"], it["teacher_logprobs"] = ids, logp
-    totals = {"response_tokens": sum(len(r) for r in resp),
-              "psd_tokens": sum(int(m.sum()) for m in masks) if routed else 0}
+    totals = {
+        "response_tokens": sum(len(r) for r in resp),
+        "psd_tokens": sum(int(m.sum()) for m in masks) if routed else 0,
+    }
     return items, totals
 
 
@@ -132,6 +145,7 @@ def test_actor_update_with_psd_in_process(tiny, tmp_path):
     assert all(not p.requires_grad for p in teacher.model.parameters())
     # rollout with the actor's own (sharded) weights
     from recipe.fire_vla.engine.sequences import Sampling
+
     out = actor.generate([build_messages(s) for s in samples[:2]], Sampling(max_new_tokens=6, seed=1), chunk=2)
     assert len(out) == 2 and all(1 <= len(r.token_ids) <= 6 for r in out)
     # checkpoint round trip of the sharded training state
@@ -144,13 +158,21 @@ def test_actor_update_with_psd_in_process(tiny, tmp_path):
 def _no_process_group_leaks():
     yield
     import torch.distributed as dist
+
     if dist.is_initialized():
         dist.destroy_process_group()
 
 
 def _job(samples, path, out_dir, teacher=True):
-    return Job(name="fire/round1", out_dir=out_dir, task=fake_task(), samples=samples, init_path=path,
-               teacher_path=path if teacher else None, shuffle_seed=7)
+    return Job(
+        name="fire/round1",
+        out_dir=out_dir,
+        task=fake_task(),
+        samples=samples,
+        init_path=path,
+        teacher_path=path if teacher else None,
+        shuffle_seed=7,
+    )
 
 
 def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
@@ -162,8 +184,18 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
     assert ref["routed_groups"] == 6 and ref["teacher_weights_sha256"] == ref["init_weights_sha256"]
     lines = [json.loads(line) for line in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
     assert [line["update"] for line in lines] == [0, 1, 2]
-    for key in ("reward_mean", "valid_fraction", "mean_l2", "routed_groups", "routed_responses", "psd_loss",
-                "clip_fraction", "grad_norm", "lr", "tokens_per_s"):
+    for key in (
+        "reward_mean",
+        "valid_fraction",
+        "mean_l2",
+        "routed_groups",
+        "routed_responses",
+        "psd_loss",
+        "clip_fraction",
+        "grad_norm",
+        "lr",
+        "tokens_per_s",
+    ):
         assert key in lines[0], key
     assert list((tmp_path / "ref" / "tensorboard").iterdir())
     merged = tmp_path / "ref" / "model"
@@ -173,19 +205,40 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
         KilledAtUpdate2(cfg, _job(samples, path, tmp_path / "run")).run()
     assert checkpoint.latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_000002"
     # a resume that would change the experiment is refused before any worker starts, naming each key
-    changed = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=3", "trainer.save_every=1",
-                                   "optim.lr=5e-4", "trainer.seed=7"])
-    with pytest.raises(ValueError, match=r"fire/round1: resuming from .*step_000002: these settings differ from the "
-                                         r"run it would resume .*config.json\): optim.lr 0.001 -> 0.0005, "
-                                         r"trainer.seed 42 -> 7; rerun with the run's settings"):
+    changed = small_cfg(
+        tmp_path,
+        [
+            "algorithm.advantage=route_all_test",
+            "trainer.updates=3",
+            "trainer.save_every=1",
+            "optim.lr=5e-4",
+            "trainer.seed=7",
+        ],
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"fire/round1: resuming from .*step_000002: these settings differ from the "
+        r"run it would resume .*config.json\): optim.lr 0.001 -> 0.0005, "
+        r"trainer.seed 42 -> 7; rerun with the run's settings",
+    ):
         Trainer(changed, _job(samples, path, tmp_path / "run")).run()
     # ... one that only watches it differently goes on, and says what it changed
-    cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=3", "trainer.save_every=1",
-                               "trainer.worker_timeout_s=900"])
+    cfg = small_cfg(
+        tmp_path,
+        [
+            "algorithm.advantage=route_all_test",
+            "trainer.updates=3",
+            "trainer.save_every=1",
+            "trainer.worker_timeout_s=900",
+        ],
+    )
     resumed = Trainer(cfg, _job(samples, path, tmp_path / "run")).run()
     assert json.loads((tmp_path / "run" / "resumes.json").read_text()) == [
-        {"checkpoint": str(tmp_path / "run" / "checkpoints" / "step_000002"),
-         "changed": {"trainer.worker_timeout_s": [3600.0, 900.0]}}]
+        {
+            "checkpoint": str(tmp_path / "run" / "checkpoints" / "step_000002"),
+            "changed": {"trainer.worker_timeout_s": [3600.0, 900.0]},
+        }
+    ]
     lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [line["update"] for line in lines] == [0, 1, 2]
     # same seeds + restored weights, optimizer and scheduler: the resumed run ends where the reference did
@@ -221,6 +274,7 @@ def test_restart_without_checkpoint_and_an_untrusted_done_json(tiny, tmp_path, c
 
 class RecordingGroup(WorkerGroup):
     """The real Ray worker group, also keeping each update's responses and merged actor metrics."""
+
     generated: list = []
     merged: list = []
 
@@ -238,13 +292,29 @@ class RecordingGroup(WorkerGroup):
 def test_rank_metrics_merge_into_global_values():
     from recipe.fire_vla.engine.workers.group import merge_rank_metrics
 
-    ranks = [{"response_tokens": 30.0, "psd_tokens": 4.0, "psd_loss": 0.1, "clip_fraction": 0.1,
-              "psd_capped_fraction": 0.5, "grad_norm": 2.0, "update_s": 1.0},
-             {"response_tokens": 10.0, "psd_tokens": 0.0, "psd_loss": 0.0, "clip_fraction": 0.5,
-              "psd_capped_fraction": 0.0, "grad_norm": 2.0, "update_s": 3.0}]
+    ranks = [
+        {
+            "response_tokens": 30.0,
+            "psd_tokens": 4.0,
+            "psd_loss": 0.1,
+            "clip_fraction": 0.1,
+            "psd_capped_fraction": 0.5,
+            "grad_norm": 2.0,
+            "update_s": 1.0,
+        },
+        {
+            "response_tokens": 10.0,
+            "psd_tokens": 0.0,
+            "psd_loss": 0.0,
+            "clip_fraction": 0.5,
+            "psd_capped_fraction": 0.0,
+            "grad_norm": 2.0,
+            "update_s": 3.0,
+        },
+    ]
     merged = merge_rank_metrics(ranks)
     assert merged["response_tokens"] == 40 and merged["psd_tokens"] == 4 and merged["psd_loss"] == 0.1
-    assert merged["clip_fraction"] == pytest.approx((30 * 0.1 + 10 * 0.5) / 40)   # token-weighted
+    assert merged["clip_fraction"] == pytest.approx((30 * 0.1 + 10 * 0.5) / 40)  # token-weighted
     assert merged["psd_capped_fraction"] == 0.5 and merged["grad_norm"] == 2.0 and merged["update_s"] == 3.0
 
 
@@ -253,9 +323,17 @@ def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
     per update; PSD and GRPO normalisers are global, so the routed-token counts add up."""
     samples, path = tiny
     # the probe off: its round-start and round-end rollouts would sit between the updates' own
-    cfg = small_cfg(tmp_path, ["algorithm.advantage=route_all_test", "trainer.updates=2",
-                               "trainer.world_size=2", "trainer.micro_batch_size=1", "trainer.save_every=0",
-                               "trainer.teacher_probe_prompts=0"])
+    cfg = small_cfg(
+        tmp_path,
+        [
+            "algorithm.advantage=route_all_test",
+            "trainer.updates=2",
+            "trainer.world_size=2",
+            "trainer.micro_batch_size=1",
+            "trainer.save_every=0",
+            "trainer.teacher_probe_prompts=0",
+        ],
+    )
     out = Trainer(cfg, _job(samples, path, tmp_path / "w2"), workers_factory=RecordingGroup).run()
     lines = [json.loads(line) for line in (tmp_path / "w2" / "metrics.jsonl").read_text().splitlines()]
     assert len(lines) == 2 and out["rollouts"] == 8
@@ -282,7 +360,8 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path
         items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
         mlp, phase, calls = actor.model.model.language_model.layers[0].mlp, ["forward"], []
         forward = mlp.forward
-        def counted(*args, calls=calls, phase=phase, forward=forward, **kwargs):   # this iteration's lists
+
+        def counted(*args, calls=calls, phase=phase, forward=forward, **kwargs):  # this iteration's lists
             calls.append(phase[0])
             return forward(*args, **kwargs)
 
@@ -311,8 +390,11 @@ def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
     items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
     before = {k: v.clone() for k, v in full_model_state_dict(actor.model).items()}
     items[1]["advantage"] = float("nan")
-    with pytest.raises(NonFiniteError, match=r"^fire update 0: grpo_loss is nan: stopped before the step, nothing "
-                                             r"applied or saved; the learning rate was 0.001 \(optim.lr=0.001\)$"):
+    with pytest.raises(
+        NonFiniteError,
+        match=r"^fire update 0: grpo_loss is nan: stopped before the step, nothing "
+        r"applied or saved; the learning rate was 0.001 \(optim.lr=0.001\)$",
+    ):
         actor.update(items, totals, micro_batch_size=2)
     after = full_model_state_dict(actor.model)
     assert all(torch.equal(before[k], after[k]) for k in before)
@@ -326,7 +408,7 @@ def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkey
     cfg = small_cfg(tmp_path, ["sft.max_steps=3", "sft.batch_size=2", "sft.eval_samples=0"])
     real, calls = sft.sft_loss, []
 
-    def nan_at_step_1(*args, **kwargs):   # as sft.lr=1e30 gives from its second step
+    def nan_at_step_1(*args, **kwargs):  # as sft.lr=1e30 gives from its second step
         calls.append(1)
         loss = real(*args, **kwargs)
         return loss * float("nan") if len(calls) == 2 else loss
@@ -343,7 +425,10 @@ def test_an_update_count_the_data_cannot_fill_is_refused_before_sft(tmp_path):
     from recipe.fire_vla.__main__ import run_command
 
     run_dir = tmp_path / "run"
-    with pytest.raises(ValueError, match=r"^trainer.updates=100 x trainer.prompts_per_update=\d+ exceeds the \d+ "
-                                         r"prompts of this job \(one epoch without replacement\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^trainer.updates=100 x trainer.prompts_per_update=\d+ exceeds the \d+ "
+        r"prompts of this job \(one epoch without replacement\)$",
+    ):
         run_command(["preset=smoke", "algorithm=grpo", f"run_dir={run_dir}", "trainer.updates=100"])
     assert (run_dir / "data" / "records.jsonl").exists() and not (run_dir / "sft").exists()

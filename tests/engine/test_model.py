@@ -26,14 +26,16 @@ def _corpus(n=300, seed=0):
         out.append(
             f"Ego history: t=-{rng.randint(1, 3)}.0 s, x={rng.uniform(-20, 0):.2f}, y={rng.uniform(-1, 1):.2f}, "
             f"v={rng.uniform(0, 15):.2f} m/s. Predict the next 6 waypoints (x, y) every 0.5 s. "
-            f"The road curves {rng.choice(['left', 'right'])}; keep the lane. <answer>{pts}</answer>")
+            f"The road curves {rng.choice(['left', 'right'])}; keep the lane. <answer>{pts}</answer>"
+        )
     return out
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    path, model, processor = T.build_tiny_model(tmp_path_factory.mktemp("tiny") / "m", _corpus(), seed=0,
-                                                return_objects=True)
+    path, model, processor = T.build_tiny_model(
+        tmp_path_factory.mktemp("tiny") / "m", _corpus(), seed=0, return_objects=True
+    )
     return path, model, processor
 
 
@@ -106,15 +108,17 @@ def test_chat_template_and_image_tokens(loaded):
     assert batch["texts"] == [
         "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n"
         "<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>Predict.<|im_end|>\n"
-        "<|im_start|>assistant\n"]
+        "<|im_start|>assistant\n"
+    ]
     # 112x112 px / 14 px patches = 8x8 = 64 patches of 3*2*14*14 = 1176 values; 2x2 merge -> 16 tokens.
     assert batch["image_grid_thw"].tolist() == [[1, 8, 8]]
     assert tuple(batch["pixel_values"].shape) == (64, 1176)
     pad_id = processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
     assert int((batch["input_ids"] == pad_id).sum()) == 16
     assert int(batch["mm_token_type_ids"].sum()) == 16
-    no_prompt = processor.apply_chat_template([{"role": "user", "content": "hi"}], tokenize=False,
-                                              add_generation_prompt=False)
+    no_prompt = processor.apply_chat_template(
+        [{"role": "user", "content": "hi"}], tokenize=False, add_generation_prompt=False
+    )
     assert no_prompt.endswith("<|im_start|>user\nhi<|im_end|>\n")
 
 
@@ -205,7 +209,7 @@ def test_privileged_ids_and_leak_guard(loaded):
     assert_no_leak(student, token_ids=s_ids, privileged_token_ids=priv_ids)
     with pytest.raises(PrivilegedLeakError):
         assert_no_leak(None, token_ids=t_ids, privileged_token_ids=priv_ids)
-    with pytest.raises(PrivilegedLeakError, match="<priv>"):   # the teacher's c^T as a student input
+    with pytest.raises(PrivilegedLeakError, match="<priv>"):  # the teacher's c^T as a student input
         M.chat_inputs(processor, [teacher])
     # the early check reads contents, not role labels; the template renders the role: caught there
     odd_role = [{"role": "user<priv>", "content": [{"type": "text", "text": "Predict."}]}]
@@ -225,11 +229,23 @@ def test_real_qwen_layout_directory_loads(tiny, tmp_path):
     tok_cfg.update(tokenizer_class="Qwen2Tokenizer", processor_class="Qwen2_5_VLProcessor", padding_side="right")
     (dst / "tokenizer_config.json").write_text(json.dumps(tok_cfg))
     clip = {"image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711]}
-    (dst / "preprocessor_config.json").write_text(json.dumps({
-        "min_pixels": 3136, "max_pixels": 12845056, "patch_size": 14, "temporal_patch_size": 2, "merge_size": 2,
-        "image_processor_type": "Qwen2VLImageProcessor", "processor_class": "Qwen2_5_VLProcessor", **clip}))
-    (dst / "video_preprocessor_config.json").write_text(json.dumps({
-        "video_processor_type": "Qwen2VLVideoProcessor", "processor_class": "Qwen2_5_VLProcessor"}))
+    (dst / "preprocessor_config.json").write_text(
+        json.dumps(
+            {
+                "min_pixels": 3136,
+                "max_pixels": 12845056,
+                "patch_size": 14,
+                "temporal_patch_size": 2,
+                "merge_size": 2,
+                "image_processor_type": "Qwen2VLImageProcessor",
+                "processor_class": "Qwen2_5_VLProcessor",
+                **clip,
+            }
+        )
+    )
+    (dst / "video_preprocessor_config.json").write_text(
+        json.dumps({"video_processor_type": "Qwen2VLVideoProcessor", "processor_class": "Qwen2_5_VLProcessor"})
+    )
     (dst / "chat_template.json").write_text(json.dumps({"chat_template": M.CHAT_TEMPLATE}))
 
     model, processor = M.load_model_and_processor(dst, dtype="float32")
@@ -262,6 +278,7 @@ def test_bad_inputs(tmp_path, tiny):
 def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_built(tiny, tmp_path, monkeypatch):
     """Issue 22, case 4: another architecture, missing tokenizer files, a cut or damaged safetensors
     file: each refused from the files (the model class is never reached), naming the file."""
+
     def built(*args, **kwargs):
         raise AssertionError("the model was built before the directory was checked")
 
@@ -272,9 +289,14 @@ def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_bui
 
     other = copy("llama")
     config = json.loads((other / "config.json").read_text())
-    (other / "config.json").write_text(json.dumps({**config, "model_type": "llama", "architectures": ["LlamaForCausalLM"]}))
-    with pytest.raises(ValueError, match=rf"{other / 'config.json'}: model_type 'llama' \(architectures "
-                                         r"\['LlamaForCausalLM'\]\) is not Qwen2.5-VL"):
+    (other / "config.json").write_text(
+        json.dumps({**config, "model_type": "llama", "architectures": ["LlamaForCausalLM"]})
+    )
+    with pytest.raises(
+        ValueError,
+        match=rf"{other / 'config.json'}: model_type 'llama' \(architectures "
+        r"\['LlamaForCausalLM'\]\) is not Qwen2.5-VL",
+    ):
         M.load_model_and_processor(other)
     no_tok = copy("no_tokenizer")
     (no_tok / "tokenizer.json").unlink()
@@ -296,7 +318,7 @@ def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_bui
     (empty / "model.safetensors").unlink()
     with pytest.raises(ValueError, match=rf"{empty}: no weights"):
         M.load_model_and_processor(empty)
-    diverged = copy("diverged")   # one NaN tensor, as a run at lr 1e30 saved it before the finite guard
+    diverged = copy("diverged")  # one NaN tensor, as a run at lr 1e30 saved it before the finite guard
     from safetensors.torch import load_file, save_file
 
     tensors = load_file(diverged / "model.safetensors")
@@ -304,10 +326,13 @@ def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_bui
     tensors[key] = tensors[key].clone()
     tensors[key].view(-1)[:2] = float("nan")
     save_file(tensors, diverged / "model.safetensors", metadata={"format": "pt"})
-    with pytest.raises(ValueError, match=rf"{diverged / 'model.safetensors'}: tensor {re.escape(key)} holds 2 "
-                                         r"non-finite \(NaN/inf\) values of \d+: not a usable model"):
+    with pytest.raises(
+        ValueError,
+        match=rf"{diverged / 'model.safetensors'}: tensor {re.escape(key)} holds 2 "
+        r"non-finite \(NaN/inf\) values of \d+: not a usable model",
+    ):
         M.load_model_and_processor(diverged)
-    M.check_model_dir(tiny[0])   # the intact directory passes
+    M.check_model_dir(tiny[0])  # the intact directory passes
 
 
 def test_images_pil_refuses_name_the_file(tmp_path, monkeypatch, loaded):
@@ -315,7 +340,7 @@ def test_images_pil_refuses_name_the_file(tmp_path, monkeypatch, loaded):
 
     big = tmp_path / "big.png"
     Image.new("RGB", (64, 64)).save(big)
-    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)   # 4096 pixels > 2 x the limit: PIL's bomb error
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 1000)  # 4096 pixels > 2 x the limit: PIL's bomb error
     with pytest.raises(ValueError, match=rf"image {big}: DecompressionBombError"):
         open_rgb(big)
     text = tmp_path / "not_an_image.png"

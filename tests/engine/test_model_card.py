@@ -16,10 +16,30 @@ from recipe.fire_vla import files
 from recipe.fire_vla.engine import checkpoint
 from recipe.fire_vla.engine.model_card import rl_card, sft_card
 
-ROWS = [{"update": 0, "reward_mean": 0.125, "valid_fraction": 0.5, "mean_l2": None, "routed_groups": 2,
-         "psd_loss": 0.01, "grad_norm": 3.0, "lr": 1e-3, "prompt_ids": ["a"]},
-        {"update": 1, "reward_mean": 0.25, "valid_fraction": 0.75, "mean_l2": 1.5, "routed_groups": 1,
-         "psd_loss": 0.02, "grad_norm": 2.0, "lr": 1e-3, "prompt_ids": ["b"]}]
+ROWS = [
+    {
+        "update": 0,
+        "reward_mean": 0.125,
+        "valid_fraction": 0.5,
+        "mean_l2": None,
+        "routed_groups": 2,
+        "psd_loss": 0.01,
+        "grad_norm": 3.0,
+        "lr": 1e-3,
+        "prompt_ids": ["a"],
+    },
+    {
+        "update": 1,
+        "reward_mean": 0.25,
+        "valid_fraction": 0.75,
+        "mean_l2": 1.5,
+        "routed_groups": 1,
+        "psd_loss": 0.02,
+        "grad_norm": 2.0,
+        "lr": 1e-3,
+        "prompt_ids": ["b"],
+    },
+]
 
 
 def parts(card: str) -> tuple[dict, str, dict]:
@@ -31,17 +51,25 @@ def parts(card: str) -> tuple[dict, str, dict]:
 
 def test_a_fire_round_card_says_what_trained_it(tmp_path):
     cfg = config(["preset=smoke", f"run_dir={tmp_path}", "+round=1"])
-    card = rl_card(cfg, tmp_path / "fire/round1/model", "fire/round1", "/ckpt/sft", "/ckpt/sft", 4, 2, ROWS,
-                   {"routed_groups": 3})
+    card = rl_card(
+        cfg, tmp_path / "fire/round1/model", "fire/round1", "/ckpt/sft", "/ckpt/sft", 4, 2, ROWS, {"routed_groups": 3}
+    )
     front, body, run_config = parts(card)
-    assert front == {"library_name": "transformers", "pipeline_tag": "image-text-to-text",
-                     "tags": ["fire-vla", "psd", "grpo", "vision-language-action", "driving"]}
+    assert front == {
+        "library_name": "transformers",
+        "pipeline_tag": "image-text-to-text",
+        "tags": ["fire-vla", "psd", "grpo", "vision-language-action", "driving"],
+    }
     assert body.splitlines()[0] == "# FIRE-VLA round 1 (`fire/round1`)"
-    assert "| algorithm | FIRE-VLA round 1 of 2: GRPO plus privileged self-distillation (PSD) on the routed groups " \
-           "(route `unresolved`, quantile 0.3, min valid 0.5; PSD lambda 0.1, top-16" in body
+    assert (
+        "| algorithm | FIRE-VLA round 1 of 2: GRPO plus privileged self-distillation (PSD) on the routed groups "
+        "(route `unresolved`, quantile 0.3, min valid 0.5; PSD lambda 0.1, top-16" in body
+    )
     assert "| start | `/ckpt/sft` |" in body and "| teacher | `/ckpt/sft` (frozen) |" in body
-    assert f"| data | task `driving` (reward `trajectory`), `synthetic` records at `{tmp_path / 'data'}`, 4 prompts |" \
+    assert (
+        f"| data | task `driving` (reward `trajectory`), `synthetic` records at `{tmp_path / 'data'}`, 4 prompts |"
         in body
+    )
     assert "| updates | 2 x 2 prompts x G=2 = 8 rollouts; 3 groups routed to PSD in all |" in body
     assert "lr 0.001 (constant after 1 warm-up)" in body
     # the first and the last update's numbers; a null stays n/a, lists are left out
@@ -57,17 +85,24 @@ def test_grpo_and_sft_cards(tmp_path):
     front, body, _ = parts(rl_card(cfg, tmp_path / "m", "grpo", "/ckpt/sft", None, 8, 2, ROWS[:1], {}))
     assert front["tags"] == ["fire-vla", "grpo", "vision-language-action", "driving"]
     assert "| algorithm | standard GRPO, one continuous run |" in body and "| teacher |" not in body
-    assert "| 0 | 0.125 |" in body and "| 1 |" not in body          # one update: one row
+    assert "| 0 | 0.125 |" in body and "| 1 |" not in body  # one update: one row
     cfg = config(["preset=smoke", f"run_dir={tmp_path}", "stage=sft"])
     sft_rows = [{"step": k, "loss": 2.0 - k, "grad_norm": 1.0, "lr": 1e-3} for k in range(3)]
-    front, body, run_config = parts(sft_card(cfg, tmp_path / "sft/model", "/base", 6, 3, sft_rows,
-                                             {"n": 2, "valid_fraction": 0.5, "reward_mean": 0.0625}))
+    front, body, run_config = parts(
+        sft_card(
+            cfg, tmp_path / "sft/model", "/base", 6, 3, sft_rows, {"n": 2, "valid_fraction": 0.5, "reward_mean": 0.0625}
+        )
+    )
     assert front["tags"] == ["fire-vla", "sft", "vision-language-action", "driving"]
     assert body.splitlines()[0] == "# FIRE-VLA common SFT checkpoint"
     assert "| start | `/base` |" in body and "6 samples of split `sft_train`" in body
     assert "| steps | 3 x batch 8 |" in body
     assert "| held-out check | 2 calibration prompts at T=0.8: valid 0.500, reward 0.0625 |" in body
-    assert "| step | loss | grad_norm | lr |" in body and "| 0 | 2 | 1 | 0.001 |" in body and "| 2 | 0 | 1 | 0.001 |" in body
+    assert (
+        "| step | loss | grad_norm | lr |" in body
+        and "| 0 | 2 | 1 | 0.001 |" in body
+        and "| 2 | 0 | 1 | 0.001 |" in body
+    )
     assert run_config["stage"] == "sft"
 
 
@@ -85,6 +120,7 @@ def test_the_card_is_written_with_the_weights_and_the_dir_still_loads(tmp_path, 
     check_model_dir(out)
     assert AutoConfig.from_pretrained(out, local_files_only=True).model_type == "qwen2_5_vl"
     AutoModelForImageTextToText.from_pretrained(out, local_files_only=True)
+
     # a save that fails once the card is written, at the rename that publishes the staging dir,
     # leaves no card and no dir: the staging dir goes with it
     def fail(staging, final):

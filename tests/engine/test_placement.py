@@ -11,7 +11,7 @@ from recipe.fire_vla.engine.workers.dist import init_ray, place_roles
 def cluster():
     if "ray" in sys.modules and sys.modules["ray"].is_initialized():
         pytest.skip("a Ray cluster is already running in this process")
-    init_ray(num_cpus=4, object_store_mb=100, num_gpus=2)   # before `import ray`: it keeps Ray on loopback
+    init_ray(num_cpus=4, object_store_mb=100, num_gpus=2)  # before `import ray`: it keeps Ray on loopback
     import ray
 
     yield
@@ -24,7 +24,7 @@ def _placed_gpus(world_size, with_teacher, gpu):
     from ray.util.placement_group import remove_placement_group
 
     @ray.remote
-    class Probe:   # defined here, after init_ray, so that this module never imports ray first
+    class Probe:  # defined here, after init_ray, so that this module never imports ray first
         def gpus(self):
             return ray.get_gpu_ids()
 

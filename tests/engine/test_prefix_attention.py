@@ -14,7 +14,9 @@ def _reference(q, prompt_k, prompt_v, mask, own_k, own_v, index, scaling):
     """SDPA over [the row's prompt copy | its own columns], GQA by repeating key/value heads."""
     k = torch.cat([prompt_k.index_select(0, index), own_k], dim=2)
     v = torch.cat([prompt_v.index_select(0, index), own_v], dim=2)
-    attend = torch.cat([mask.index_select(0, index).bool(), torch.ones(len(index), own_k.shape[2], dtype=torch.bool)], 1)
+    attend = torch.cat(
+        [mask.index_select(0, index).bool(), torch.ones(len(index), own_k.shape[2], dtype=torch.bool)], 1
+    )
     g = q.shape[1] // k.shape[1]
     k, v = k.repeat_interleave(g, 1), v.repeat_interleave(g, 1)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=attend[:, None, None, :], scale=scaling).transpose(1, 2)
@@ -26,16 +28,16 @@ def test_decode_steps_equal_sdpa_over_full_copies_before_and_after_rows_leave():
     prompt_k = [torch.randn(P, KV, Lp, D, generator=g) for _ in range(layers)]
     prompt_v = [torch.randn(P, KV, Lp, D, generator=g) for _ in range(layers)]
     mask = torch.ones(P, Lp, dtype=torch.long)
-    mask[1, :3] = 0                                   # left padding of a shorter prompt
+    mask[1, :3] = 0  # left padding of a shorter prompt
     cache = SimpleNamespace(layers=[SimpleNamespace(keys=k, values=v) for k, v in zip(prompt_k, prompt_v)])
     index = torch.arange(P).repeat_interleave(G)
     state = DecodeState.start(cache, mask, index, max_new_tokens=5)
-    assert state.rows_per_prompt == G and state.prompt_keys[0].shape[0] == P   # one copy per prompt
+    assert state.rows_per_prompt == G and state.prompt_keys[0].shape[0] == P  # one copy per prompt
     own_k = [torch.zeros(P * G, KV, 0, D) for _ in range(layers)]
     own_v = [torch.zeros(P * G, KV, 0, D) for _ in range(layers)]
     rows = index.clone()
     for step in range(4):
-        if step == 2:                                 # rows 1, 5, 6 and 11 finished and leave
+        if step == 2:  # rows 1, 5, 6 and 11 finished and leave
             keep = torch.tensor([i for i in range(len(rows)) if i not in (1, 5, 6, 11)])
             state.keep(keep)
             rows = rows[keep]
@@ -43,9 +45,9 @@ def test_decode_steps_equal_sdpa_over_full_copies_before_and_after_rows_leave():
         for layer in range(layers):
             q = torch.randn(len(rows), H, 1, D, generator=g)
             k, v = torch.randn(len(rows), KV, 1, D, generator=g), torch.randn(len(rows), KV, 1, D, generator=g)
-            got = state.attend(layer, q, k, v, scaling=D ** -0.5)
+            got = state.attend(layer, q, k, v, scaling=D**-0.5)
             own_k[layer], own_v[layer] = torch.cat([own_k[layer], k], 2), torch.cat([own_v[layer], v], 2)
-            want = _reference(q, prompt_k[layer], prompt_v[layer], mask, own_k[layer], own_v[layer], rows, D ** -0.5)
+            want = _reference(q, prompt_k[layer], prompt_v[layer], mask, own_k[layer], own_v[layer], rows, D**-0.5)
             torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
         state.filled += 1
 
@@ -68,7 +70,7 @@ def test_outside_a_decode_step_the_attention_is_sdpas():
 def test_the_cpu_kernel_and_the_written_out_path_give_one_attention_and_log_sum_exp():
     g = torch.Generator().manual_seed(1)
     q, k, v = (torch.randn(3, 2, n, 8, generator=g) for n in (4, 9, 9))
-    bias = torch.zeros(3, 1, 1, 9).masked_fill(torch.arange(9) < 2, float("-inf"))   # left padding
+    bias = torch.zeros(3, 1, 1, 9).masked_fill(torch.arange(9) < 2, float("-inf"))  # left padding
     for b in (None, bias):
         out, lse = attention_with_lse(q, k, v, 0.3, b)
         ref_out, ref_lse = _written_out(q, k, v, 0.3, b)

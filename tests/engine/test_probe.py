@@ -24,10 +24,14 @@ def _metrics(path, rows):
 
 
 def test_routed_prompts_are_read_back_from_every_update(tmp_path):
-    path = _metrics(tmp_path / "metrics.jsonl", [
-        {"update": 0, "routed_prompt_ids": ["a", "b"], "routed_reward_mean": [0.1, 0.2]},
-        {"update": 1, "routed_prompt_ids": [], "routed_reward_mean": []},
-        {"update": 2, "routed_prompt_ids": ["c"], "routed_reward_mean": [0.05]}])
+    path = _metrics(
+        tmp_path / "metrics.jsonl",
+        [
+            {"update": 0, "routed_prompt_ids": ["a", "b"], "routed_reward_mean": [0.1, 0.2]},
+            {"update": 1, "routed_prompt_ids": [], "routed_reward_mean": []},
+            {"update": 2, "routed_prompt_ids": ["c"], "routed_reward_mean": [0.05]},
+        ],
+    )
     assert P.routed_prompts(path) == {"a": 0.1, "b": 0.2, "c": 0.05}
 
 
@@ -53,26 +57,33 @@ class _Workers:
     def teacher_generate(self, messages, sampling, privileged=True):
         self.sent = (messages, sampling)
         self.privileged = privileged
-        return [_Answer(t) for t in self.texts[:len(messages)]]
+        return [_Answer(t) for t in self.texts[: len(messages)]]
 
 
 def test_teacher_answers_from_its_privileged_context_and_is_scored_with_the_task_reward(tmp_path):
     task = make_task()
     future = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]])
-    samples = [SimpleNamespace(sample_id=i, future=future + k, image=None, history=None)
-               for k, i in enumerate(("s0", "s1"))]
+    samples = [
+        SimpleNamespace(sample_id=i, future=future + k, image=None, history=None) for k, i in enumerate(("s0", "s1"))
+    ]
     exact = format_answer(future)
-    path = _metrics(tmp_path / "metrics.jsonl", [
-        {"update": 0, "routed_prompt_ids": ["s0", "s1"], "routed_reward_mean": [0.25, 0.5]}])
-    job = SimpleNamespace(samples=samples, task=SimpleNamespace(
-        student_context=lambda s: [{"role": "user", "content": f"prompt {s.sample_id}"}],
-        teacher_context=lambda s, m: m + [{"role": "user", "content": f"<priv>{s.future.tolist()}</priv>"}]))
+    path = _metrics(
+        tmp_path / "metrics.jsonl",
+        [{"update": 0, "routed_prompt_ids": ["s0", "s1"], "routed_reward_mean": [0.25, 0.5]}],
+    )
+    job = SimpleNamespace(
+        samples=samples,
+        task=SimpleNamespace(
+            student_context=lambda s: [{"role": "user", "content": f"prompt {s.sample_id}"}],
+            teacher_context=lambda s, m: m + [{"role": "user", "content": f"<priv>{s.future.tolist()}</priv>"}],
+        ),
+    )
     workers = _Workers([exact, "no answer"])
     reward = REWARD_HOOKS.get("score_function")(task.reward)
     out = P.teacher_probe(workers, job, reward, path, n=16, seed=0, max_new_tokens=64)
     messages, sampling = workers.sent
-    assert all("<priv>" in m[-1]["content"] for m in messages)          # c^T, not the student's prompt
-    assert sampling.temperature == 0.0 and sampling.max_new_tokens == 64   # greedy
+    assert all("<priv>" in m[-1]["content"] for m in messages)  # c^T, not the student's prompt
+    assert sampling.temperature == 0.0 and sampling.max_new_tokens == 64  # greedy
     assert out["prompts"] == out["routed_prompts"] == 2 and out["sample_ids"] == ["s0", "s1"]
     # s0: the exact future -> reward 1 (Eq. 1); s1: no answer span -> 0
     assert [p["teacher_reward"] for p in out["per_prompt"]] == [1.0, 0.0]
@@ -90,8 +101,17 @@ def test_no_routed_prompt_means_no_teacher_call(tmp_path):
 def _probe_file(run, round_, teacher, student, n=4):
     d = run / "fire" / f"round{round_}"
     d.mkdir(parents=True)
-    (d / P.FILE).write_text(json.dumps({"prompts": n, "routed_prompts": 10, "teacher_reward": teacher,
-                                        "teacher_valid": 1.0, "student_reward": student}))
+    (d / P.FILE).write_text(
+        json.dumps(
+            {
+                "prompts": n,
+                "routed_prompts": 10,
+                "teacher_reward": teacher,
+                "teacher_valid": 1.0,
+                "student_reward": student,
+            }
+        )
+    )
 
 
 def test_report_row_per_round_and_says_when_the_teacher_is_no_better(tmp_path):

@@ -34,7 +34,7 @@ from recipe.fire_vla.engine.sequences import (
 from recipe.fire_vla.engine.sft import target_ids
 from recipe.fire_vla.tasks import make_task
 
-PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}   # a 56 x 56 image -> 4 image tokens
+PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}  # a 56 x 56 image -> 4 image tokens
 FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]]
 
 
@@ -58,10 +58,15 @@ def test_the_tokenizer_is_qwen25_vls(qwen_vocab_dir, loaded, samples):
     assert {t: tok.convert_tokens_to_ids(t) for t in IDS} == IDS
     assert IDS["<|endoftext|>"] == 151643 and IDS["<|im_start|>"] == 151644 and IDS["<|im_end|>"] == 151645
     assert IDS["<|image_pad|>"] == 151655 and tok.pad_token_id == 151643 and tok.eos_token_id == 151645
-    assert M.generation_eos_ids(tok) == [151645, 151643] and vision_token_ids(tok) == [151652, 151653, 151654,
-                                                                                        151655, 151656]
+    assert M.generation_eos_ids(tok) == [151645, 151643] and vision_token_ids(tok) == [
+        151652,
+        151653,
+        151654,
+        151655,
+        151656,
+    ]
     assert model.config.text_config.vocab_size == VOCAB_ROWS and model.config.image_token_id == 151655
-    assert model.lm_head.weight.data_ptr() == model.get_input_embeddings().weight.data_ptr()   # tied, as 3B
+    assert model.lm_head.weight.data_ptr() == model.get_input_embeddings().weight.data_ptr()  # tied, as 3B
     # the converted BPE tokenizes the task's texts exactly as the package's own tiktoken encoder does
     oracle = get_tokenizer("qwen2.5-72b-instruct")
     for s in samples:
@@ -69,8 +74,10 @@ def test_the_tokenizer_is_qwen25_vls(qwen_vocab_dir, loaded, samples):
             assert tok.encode(text, add_special_tokens=False) == oracle.encode(text)
     assert tok.encode("Hello world", add_special_tokens=False) == [9707, 1879]
     rendered = M.chat_inputs(processor, [student_context(samples[0])], return_texts=True)["texts"][0]
-    assert rendered.startswith("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n"
-                               "<|vision_start|><|image_pad|><|vision_end|>Ego history")
+    assert rendered.startswith(
+        "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n"
+        "<|vision_start|><|image_pad|><|vision_end|>Ego history"
+    )
     assert rendered.endswith("</answer>.<|im_end|>\n<|im_start|>assistant\n")
 
 
@@ -86,7 +93,7 @@ def test_answer_mask_on_real_token_boundaries(loaded):
     # Qwen2.5 merges the tag's ">" with the first "(" and the last ")" with "</": those two tokens
     # straddle the span edges and are in (overlap rule); "<", "answer" and the closing "answer", ">" are not
     assert inside[0] == ">(" and ids[pieces.index(">(")] == 2235 and inside[-1] == ")</"
-    assert pieces[:pieces.index(">(")][-2:] == ["<", "answer"] and pieces[-3:] == ["answer", ">", "<|im_end|>"]
+    assert pieces[: pieces.index(">(")][-2:] == ["<", "answer"] and pieces[-3:] == ["answer", ">", "<|im_end|>"]
     assert "".join(inside) == ">" + format_waypoints(FUTURE) + "</"
     # one digit is one token: 6 waypoints x 6 digits
     assert sum(p.isdigit() for p in inside) == 36 and all(len(p) == 1 for p in inside if p.isdigit())
@@ -98,11 +105,11 @@ def test_leak_guard_on_the_real_tokenizer(loaded, samples):
     processor = loaded[1]
     tok = processor.tokenizer
     markers = M.privileged_token_ids(tok)
-    assert markers == ((27, 11887, 29), (522, 11887, 29))   # "<" "priv" ">" and "</" "priv" ">"
+    assert markers == ((27, 11887, 29), (522, 11887, 29))  # "<" "priv" ">" and "</" "priv" ">"
     s = samples[0]
     student, teacher = student_context(s), teacher_context(s)
     banned = [forbidden_content(s.future)]
-    M.chat_inputs(processor, [student], forbidden=banned)   # a clean student prompt passes
+    M.chat_inputs(processor, [student], forbidden=banned)  # a clean student prompt passes
     t_ids = M.chat_inputs(processor, [teacher], privileged=True)["input_ids"]
     # in context Qwen2.5 merges the marker's edges (".<", ">(" ...): the standalone id sequence of
     # "<priv>" is not in the teacher's ids, so only decoding the ids finds it
@@ -117,9 +124,9 @@ def test_leak_guard_on_the_real_tokenizer(loaded, samples):
     leaky = [{"role": "user", "content": [{"type": "text", "text": "plan " + format_waypoints(s.future)}]}]
     with pytest.raises(PrivilegedLeakError, match="privileged future"):
         M.chat_inputs(processor, [leaky], forbidden=banned)
-    with pytest.raises(PrivilegedLeakError, match="privileged future"):   # the SFT loss's prompts too
+    with pytest.raises(PrivilegedLeakError, match="privileged future"):  # the SFT loss's prompts too
         teacher_forced_batch(processor, [leaky], [[1, 2]], forbidden=banned)
-    teacher_forced_batch(processor, [teacher], [[1, 2]], privileged=True)   # the teacher's own context
+    teacher_forced_batch(processor, [teacher], [[1, 2]], privileged=True)  # the teacher's own context
 
 
 def _without_generation_config(src, dst):
@@ -128,8 +135,7 @@ def _without_generation_config(src, dst):
     return str(dst)
 
 
-def test_checkpoint_generation_config_never_shapes_the_samples(qwen_vocab_dir, loaded, samples, tmp_path,
-                                                               monkeypatch):
+def test_checkpoint_generation_config_never_shapes_the_samples(qwen_vocab_dir, loaded, samples, tmp_path, monkeypatch):
     model, processor = loaded
     assert model.generation_config.repetition_penalty == 1.05 and model.generation_config.top_k == 1
     plain, _ = M.load_model_and_processor(_without_generation_config(qwen_vocab_dir, tmp_path / "plain"), **PIXELS)
@@ -143,8 +149,9 @@ def test_checkpoint_generation_config_never_shapes_the_samples(qwen_vocab_dir, l
     # the distribution generate() samples from is the plain tempered softmax (vision tokens removed)
     # that the update's log-probs use: record what torch.multinomial is handed at each step
     recorded, multinomial = [], torch.multinomial
-    monkeypatch.setattr(torch, "multinomial", lambda probs, *a, **k: recorded.append(probs.clone()) or
-                        multinomial(probs, *a, **k))
+    monkeypatch.setattr(
+        torch, "multinomial", lambda probs, *a, **k: recorded.append(probs.clone()) or multinomial(probs, *a, **k)
+    )
     temperature = 0.7
     out = generate(model, processor, messages[:1], Sampling(temperature=temperature, max_new_tokens=8, seed=5))
     monkeypatch.undo()
@@ -165,15 +172,26 @@ def test_sft_steps_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
     from recipe.fire_vla.engine.sft import run_sft
     from recipe.fire_vla.engine.weights import dir_weights_hash
 
-    cfg = config([f"run_dir={tmp_path}", "sft.max_steps=2", "sft.batch_size=2", "sft.eval_samples=2",
-                  "sft.lr=1e-3", "rollout.max_response_tokens=6", "model.max_pixels=3136", "model.min_pixels=784"])
+    cfg = config(
+        [
+            f"run_dir={tmp_path}",
+            "sft.max_steps=2",
+            "sft.batch_size=2",
+            "sft.eval_samples=2",
+            "sft.lr=1e-3",
+            "rollout.max_response_tokens=6",
+            "model.max_pixels=3136",
+            "model.min_pixels=784",
+        ]
+    )
     with pytest.warns(RuntimeWarning, match="sft: max_response_tokens=6 cannot hold a valid answer"):
         summary = run_sft(cfg, make_task(), qwen_vocab_dir, tmp_path / "sft", samples[:3], samples[3:])
     assert summary["steps"] == 2 and math.isfinite(summary["final_loss"]) and summary["model_bytes"] > 3e7
     assert summary["weights_sha256"] != dir_weights_hash(qwen_vocab_dir)
     _, processor = M.load_model_and_processor(tmp_path / "sft" / "model")
-    assert processor.tokenizer.encode(sft_target(samples[0]), add_special_tokens=False) == \
-        M.load_processor(qwen_vocab_dir).tokenizer.encode(sft_target(samples[0]), add_special_tokens=False)
+    assert processor.tokenizer.encode(sft_target(samples[0]), add_special_tokens=False) == M.load_processor(
+        qwen_vocab_dir
+    ).tokenizer.encode(sft_target(samples[0]), add_special_tokens=False)
 
 
 class InProcessWorkers:
@@ -211,17 +229,34 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
     from recipe.fire_vla.engine.workers.teacher import TeacherWorker
 
-    cfg = config([f"run_dir={tmp_path}", "trainer.prompts_per_update=2", "algorithm.group_size=2",
-                  "trainer.micro_batch_size=2", "rollout.max_response_tokens=128", "optim.lr=1e-3",
-                  "trainer.device=cpu", "model.max_pixels=3136", "model.min_pixels=784"])
+    cfg = config(
+        [
+            f"run_dir={tmp_path}",
+            "trainer.prompts_per_update=2",
+            "algorithm.group_size=2",
+            "trainer.micro_batch_size=2",
+            "rollout.max_response_tokens=128",
+            "optim.lr=1e-3",
+            "trainer.device=cpu",
+            "model.max_pixels=3136",
+            "model.min_pixels=784",
+        ]
+    )
     actor = ActorWorker(cfg, 0, 1, rendezvous_file(), qwen_vocab_dir, total_steps=1)
     try:
         teacher = TeacherWorker(cfg, qwen_vocab_dir)
         prompts = samples[:2]
-        off = dataclasses.replace(prompts[1], future=prompts[1].future + 1.0)   # every waypoint 1 m off in x and y
+        off = dataclasses.replace(prompts[1], future=prompts[1].future + 1.0)  # every waypoint 1 m off in x and y
         responses = [sft_target(prompts[0])] * 2 + [sft_target(off)] * 2
-        job = Job(name="fire/round1", out_dir=tmp_path, task=make_task(), samples=prompts, init_path=qwen_vocab_dir,
-                  teacher_path=qwen_vocab_dir, shuffle_seed=0)
+        job = Job(
+            name="fire/round1",
+            out_dir=tmp_path,
+            task=make_task(),
+            samples=prompts,
+            init_path=qwen_vocab_dir,
+            teacher_path=qwen_vocab_dir,
+            shuffle_seed=0,
+        )
         trainer = Trainer(cfg, job)
         trainer.order = np.array([[0, 1]])
         assert trainer.check_response_budget()["target_tokens"] <= 128
@@ -250,14 +285,17 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
         mask = answer_mask_of(tok, target)
         assert tok.decode([t for t, keep in zip(target, mask) if keep]) in sft_target(prompts[1])
         student = task.student_context(prompts[1])
-        for key, messages, privileged in (("routed_nll_privileged", task.teacher_context(prompts[1], student), True),
-                                          ("routed_nll_student", student, False)):
+        for key, messages, privileged in (
+            ("routed_nll_privileged", task.teacher_context(prompts[1], student), True),
+            ("routed_nll_student", student, False),
+        ):
             batch = teacher_forced_batch(teacher.processor, [messages], [target], privileged=privileged)
             logits = response_logits(teacher.model, batch)[0].float()
             nll = torch.nn.functional.cross_entropy(logits[mask], torch.tensor(target)[mask])
             assert metrics[key] == [pytest.approx(float(nll), rel=1e-4)]
     finally:
         import torch.distributed as dist
+
         if dist.is_initialized():
             dist.destroy_process_group()
 
@@ -266,8 +304,13 @@ def test_evaluation_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
     from recipe.fire_vla.evaluation.evaluate import evaluate_checkpoint, read_jsonl, sidecar
 
     out = tmp_path / "evaluation.jsonl"
-    view = run_view(tmp_path, "rollout.eval_group_size=2", "rollout.max_response_tokens=6", "eval.batch_size=2",
-                    *(f"model.{k}={v}" for k, v in PIXELS.items()))
+    view = run_view(
+        tmp_path,
+        "rollout.eval_group_size=2",
+        "rollout.max_response_tokens=6",
+        "eval.batch_size=2",
+        *(f"model.{k}={v}" for k, v in PIXELS.items()),
+    )
     with pytest.warns(RuntimeWarning, match="max_response_tokens=6 cannot hold a valid answer"):
         summary = evaluate_checkpoint(view, qwen_vocab_dir, samples[:2], out, pixels=view.config.model)
     assert summary["samples"] == 2 and summary["group"]["candidates"] == 4
@@ -275,8 +318,17 @@ def test_evaluation_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
     assert all(c["num_tokens"] <= 6 and c["reward"] == 0.0 for r in rows for c in [r["single"], *r["group"]])
     settings = json.loads(sidecar(out, "config").read_text())["settings"]
     # what was used, not the checkpoint's generation_config.json (top_k 1, top_p 0.001, penalty 1.05)
-    assert settings["single"] == {"n": 1, "do_sample": True, "temperature": 0.2, "top_p": 1.0, "top_k": 0,
-                                  "repetition_penalty": 1.0, "max_new_tokens": 6, "eos_token_id": [151645, 151643],
-                                  "pad_token_id": 151643, "suppress_tokens": [151652, 151653, 151654, 151655, 151656]}
+    assert settings["single"] == {
+        "n": 1,
+        "do_sample": True,
+        "temperature": 0.2,
+        "top_p": 1.0,
+        "top_k": 0,
+        "repetition_penalty": 1.0,
+        "max_new_tokens": 6,
+        "eos_token_id": [151645, 151643],
+        "pad_token_id": 151643,
+        "suppress_tokens": [151652, 151653, 151654, 151655, 151656],
+    }
     assert settings["group"] == {**settings["single"], "n": 2, "temperature": 0.8}
     assert "generation_config" not in settings

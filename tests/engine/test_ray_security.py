@@ -46,8 +46,15 @@ def clean_env(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def private_cluster():
-    job = subprocess.Popen([sys.executable, "-c", JOB], cwd=ROOT, env=clean_env(), text=True,
-                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    job = subprocess.Popen(
+        [sys.executable, "-c", JOB],
+        cwd=ROOT,
+        env=clean_env(),
+        text=True,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     address = job.stdout.readline().strip()
     if not address:
         job.kill()
@@ -58,8 +65,9 @@ def private_cluster():
 
 
 def _connect(code: str, address: str, env: dict) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code, address], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", code, address], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_private_cluster_is_on_loopback(private_cluster):
@@ -71,30 +79,39 @@ def test_ray_address_in_the_environment_does_not_redirect_the_private_cluster(pr
     """With RAY_ADDRESS naming a running cluster (or "auto" while one runs), the job still starts its
     own private cluster, and says so in one line."""
     address = private_cluster if value == "gcs" else "auto"
-    job = subprocess.run([sys.executable, "-c", JOB], cwd=ROOT, env=clean_env(RAY_ADDRESS=address), input="",
-                         capture_output=True, text=True, timeout=120)
+    job = subprocess.run(
+        [sys.executable, "-c", JOB],
+        cwd=ROOT,
+        env=clean_env(RAY_ADDRESS=address),
+        input="",
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert job.returncode == 0, job.stderr[-2000:]
     notice, own = job.stdout.strip().splitlines()[-2:]
-    assert notice == (f"RAY_ADDRESS={address} ignored: this job starts its own private Ray cluster "
-                      "(trainer.ray_address=... joins a running one)")
+    assert notice == (
+        f"RAY_ADDRESS={address} ignored: this job starts its own private Ray cluster "
+        "(trainer.ray_address=... joins a running one)"
+    )
     assert own.startswith("127.0.0.1:") and own != private_cluster
 
 
 @pytest.mark.parametrize("who", ["no token", "wrong token", "client auth disabled"])
 def test_a_driver_without_the_token_is_refused(private_cluster, tmp_path, who):
-    home = tmp_path / "stranger"   # another user's home: Ray's default token file is not there
+    home = tmp_path / "stranger"  # another user's home: Ray's default token file is not there
     (home / ".ray").mkdir(parents=True)
     extra = {"HOME": str(home)}
     if who == "wrong token":
         (home / ".ray" / "auth_token").write_text("0" * 64)
-    if who == "client auth disabled":   # the client opts out; the cluster must still refuse it
+    if who == "client auth disabled":  # the client opts out; the cluster must still refuse it
         extra["RAY_AUTH_MODE"] = "disabled"
     # Local-only like a driver on this machine: Ray would otherwise rewrite 127.0.0.1 to the external
     # address, where the private cluster does not listen (see the next test).
     result = _connect(STRANGER, private_cluster, clean_env(RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", **extra))
     assert result.returncode != 0 and "CONNECTED" not in result.stdout
     assert "AuthenticationError" in result.stderr, result.stderr[-2000:]
-    if who != "no token":   # refused by the cluster's servers, not only by the client's own check
+    if who != "no token":  # refused by the cluster's servers, not only by the client's own check
         assert "InvalidAuthToken" in result.stderr, result.stderr[-2000:]
 
 
@@ -129,8 +146,15 @@ def test_the_users_own_driver_joins_with_ray_address(private_cluster):
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
 def test_a_smoke_jobs_listening_sockets_are_loopback_or_named_in_readme(tmp_path):
     assert {"driver", "gcs_server", "raylet", "worker", "runtime-env agent"} <= set(readme_components())
-    cmd = [sys.executable, "-m", "recipe.fire_vla", "preset=smoke", "algorithm=grpo", "trainer.updates=1",
-           f"run_dir={tmp_path / 'run'}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "recipe.fire_vla",
+        "preset=smoke",
+        "algorithm=grpo",
+        "trainer.updates=1",
+        f"run_dir={tmp_path / 'run'}",
+    ]
     returncode, log, seen = watch_job(cmd, clean_env())
     assert returncode == 0, log[-3000:]
     assert_loopback_or_documented(seen)

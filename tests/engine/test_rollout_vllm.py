@@ -48,8 +48,9 @@ def tiny(tmp_path_factory):
 
 
 def completion(token_ids, finish_reason="stop"):
-    return SimpleNamespace(outputs=[SimpleNamespace(token_ids=list(token_ids), text="ignored",
-                                                    finish_reason=finish_reason)])
+    return SimpleNamespace(
+        outputs=[SimpleNamespace(token_ids=list(token_ids), text="ignored", finish_reason=finish_reason)]
+    )
 
 
 # ---- from_vllm_outputs ---------------------------------------------------------------------------
@@ -65,14 +66,20 @@ def test_outputs_cut_after_first_eos_unfinished_and_empty(tiny):
     tok = tiny[2].tokenizer
     words = tok.encode("keep lane", add_special_tokens=False)
     assert len(words) >= 2 and tok.decode(words) == "keep lane"
-    out = from_vllm_outputs(tok, [completion(words + [IM_END, 5, 6]),           # text after EOS is dropped
-                                  completion(words + [ENDOFTEXT]),               # the other EOS id
-                                  completion(words, "length"),                   # cut at max_tokens
-                                  completion([], "length")], [IM_END, ENDOFTEXT])
+    out = from_vllm_outputs(
+        tok,
+        [
+            completion(words + [IM_END, 5, 6]),  # text after EOS is dropped
+            completion(words + [ENDOFTEXT]),  # the other EOS id
+            completion(words, "length"),  # cut at max_tokens
+            completion([], "length"),
+        ],
+        [IM_END, ENDOFTEXT],
+    )
     assert out[0].token_ids == words + [IM_END] and out[0].finished
     assert out[1].token_ids == words + [ENDOFTEXT] and out[1].finished
     assert out[2].token_ids == words and not out[2].finished
-    assert [r.text for r in out[:3]] == ["keep lane"] * 3   # decoded here, not vLLM's .text
+    assert [r.text for r in out[:3]] == ["keep lane"] * 3  # decoded here, not vLLM's .text
     # offsets: "keep lane" is 9 characters; the EOS is zero-width at the end
     assert out[0].offsets.shape == (len(words) + 1, 2)
     assert out[0].offsets[-1].tolist() == [9, 9] and out[0].offsets[0, 0] == 0 and out[0].offsets[-2, 1] == 9
@@ -96,27 +103,29 @@ def test_request_prompt_is_the_processor_chat_template_text(tiny):
     messages = student_messages("speed 1 m/s", image=Image.new("RGB", (56, 56)))
     (request,) = to_vllm_requests(processor, [messages])
     assert request["prompt"] == processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-    assert request["prompt"] == ("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n"
-                                 "<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>speed 1 m/s"
-                                 "<|im_end|>\n<|im_start|>assistant\n")
+    assert request["prompt"] == (
+        "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n"
+        "<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>speed 1 m/s"
+        "<|im_end|>\n<|im_start|>assistant\n"
+    )
 
 
 def test_requests_match_the_hf_path_texts_and_carry_pil_images(tiny, tmp_path):
     samples, _, processor = tiny
     path = tmp_path / "cam.png"
-    Image.new("L", (84, 56), 7).save(path)           # a grayscale file: opened and converted to RGB
-    batch = [build_messages(samples[0]), student_messages("from a path", image=str(path)),
-             student_messages("no image")]
+    Image.new("L", (84, 56), 7).save(path)  # a grayscale file: opened and converted to RGB
+    batch = [build_messages(samples[0]), student_messages("from a path", image=str(path)), student_messages("no image")]
     requests = to_vllm_requests(processor, batch)
     assert [r["prompt"] for r in requests] == chat_inputs(processor, batch[:2], return_texts=True)["texts"] + [
-        processor.apply_chat_template(batch[2], tokenize=False, add_generation_prompt=True)]
+        processor.apply_chat_template(batch[2], tokenize=False, add_generation_prompt=True)
+    ]
     first, second, third = requests
     (image,) = second["multi_modal_data"]["image"]
     # resized as the HF path resizes it: 84x56 is over the 56*56 budget -> 56x28 (multiples of 28)
     assert isinstance(image, Image.Image) and image.mode == "RGB" and image.size == (56, 28)
     assert first["multi_modal_data"]["image"][0].size == (56, 56)
     assert first["mm_processor_kwargs"] == second["mm_processor_kwargs"] == PIXELS
-    assert third == {"prompt": third["prompt"]}      # text only: no multimodal keys
+    assert third == {"prompt": third["prompt"]}  # text only: no multimodal keys
     assert all(r["prompt"].count("<|image_pad|>") == n for r, n in zip(requests, (1, 1, 0)))
 
 
@@ -132,15 +141,26 @@ def test_requests_refuse_empty_batches_and_unloadable_images(tiny):
 
 
 def test_sampling_kwargs_mirror_the_hf_generate_settings():
-    kwargs = to_sampling_params_kwargs(Sampling(temperature=0.7, top_p=0.9, max_new_tokens=12, seed=5),
-                                       [IM_END, ENDOFTEXT], VISION_IDS)
+    kwargs = to_sampling_params_kwargs(
+        Sampling(temperature=0.7, top_p=0.9, max_new_tokens=12, seed=5), [IM_END, ENDOFTEXT], VISION_IDS
+    )
     # every knob explicit: no repetition/presence/frequency penalty, no min_p (the checkpoint's
     # generation_config.json, e.g. Qwen2.5-VL's repetition_penalty 1.05, must not shape rollouts)
-    assert kwargs == {"n": 1, "temperature": 0.7, "top_p": 0.9, "top_k": -1, "min_p": 0.0,
-                      "repetition_penalty": 1.0, "presence_penalty": 0.0, "frequency_penalty": 0.0,
-                      "max_tokens": 12, "seed": 5,
-                      "stop_token_ids": [2, 0], "detokenize": False,
-                      "logit_bias": {9: -100.0, 10: -100.0, 11: -100.0, 12: -100.0, 13: -100.0}}
+    assert kwargs == {
+        "n": 1,
+        "temperature": 0.7,
+        "top_p": 0.9,
+        "top_k": -1,
+        "min_p": 0.0,
+        "repetition_penalty": 1.0,
+        "presence_penalty": 0.0,
+        "frequency_penalty": 0.0,
+        "max_tokens": 12,
+        "seed": 5,
+        "stop_token_ids": [2, 0],
+        "detokenize": False,
+        "logit_bias": {9: -100.0, 10: -100.0, 11: -100.0, 12: -100.0, 13: -100.0},
+    }
     greedy = to_sampling_params_kwargs(Sampling(temperature=0.0, max_new_tokens=3), [IM_END], [])
     assert greedy["temperature"] == 0.0 and "logit_bias" not in greedy
     # a group repeats its prompt: seeds 5, 6, 7 keep the three samples apart
@@ -148,14 +168,17 @@ def test_sampling_kwargs_mirror_the_hf_generate_settings():
     assert per_request_kwargs(kwargs, 2)[1]["logit_bias"] == kwargs["logit_bias"] and kwargs["seed"] == 5
 
 
-@pytest.mark.parametrize("sampling, eos, match", [
-    (Sampling(temperature=-0.1), [IM_END], "temperature"),
-    (Sampling(temperature=float("nan")), [IM_END], "temperature"),
-    (Sampling(top_p=0.0), [IM_END], "top_p"),
-    (Sampling(top_p=1.5), [IM_END], "top_p"),
-    (Sampling(max_new_tokens=0), [IM_END], "max_new_tokens"),
-    (Sampling(), [], "eos_ids"),
-])
+@pytest.mark.parametrize(
+    "sampling, eos, match",
+    [
+        (Sampling(temperature=-0.1), [IM_END], "temperature"),
+        (Sampling(temperature=float("nan")), [IM_END], "temperature"),
+        (Sampling(top_p=0.0), [IM_END], "top_p"),
+        (Sampling(top_p=1.5), [IM_END], "top_p"),
+        (Sampling(max_new_tokens=0), [IM_END], "max_new_tokens"),
+        (Sampling(), [], "eos_ids"),
+    ],
+)
 def test_sampling_kwargs_refuse_bad_values(sampling, eos, match):
     with pytest.raises(ValueError, match=match):
         to_sampling_params_kwargs(sampling, eos, VISION_IDS)
@@ -179,7 +202,8 @@ class ReloadingLLM:
         assert kwargs["is_checkpoint_format"] is True
         if self.left_out:
             logging.getLogger("vllm.v1.worker.gpu_model_runner").warning(
-                "Following weights were not loaded from checkpoint: %s", set(self.left_out))
+                "Following weights were not loaded from checkpoint: %s", set(self.left_out)
+            )
         return [None]
 
     def reset_prefix_cache(self):
@@ -193,8 +217,8 @@ HF_STATE = {"model.language_model.embed_tokens.weight": torch.ones(2), "model.vi
 def test_sync_weights_reloads_every_tensor_by_reference_then_drops_caches():
     llm = ReloadingLLM()
     assert sync_weights(llm, HF_STATE.items()) == 2
-    assert [n for n, _ in llm.received] == list(HF_STATE)                  # HF names, unmapped
-    assert all(t is HF_STATE[n] for n, t in llm.received)                 # in-process: no copies
+    assert [n for n, _ in llm.received] == list(HF_STATE)  # HF names, unmapped
+    assert all(t is HF_STATE[n] for n, t in llm.received)  # in-process: no copies
     assert llm.calls == ["reload_weights", "prefix", "encoder"]
 
 
@@ -217,7 +241,7 @@ def fake_vllm_module(version):
 
 
 def test_missing_or_old_vllm_gives_one_clear_import_error(monkeypatch):
-    monkeypatch.setitem(sys.modules, "vllm", None)            # `import vllm` now raises ImportError
+    monkeypatch.setitem(sys.modules, "vllm", None)  # `import vllm` now raises ImportError
     with pytest.raises(ImportError, match=r"pip install 'vllm>=0.26.0,<0.32'"):
         require_vllm()
     for outside in ("0.20.1", "0.32.0", "1.0.0"):
@@ -236,7 +260,7 @@ def test_require_vllm_keeps_the_engine_in_process_and_its_store_on_loopback(monk
     require_vllm()
     assert rollout_vllm.os.environ["VLLM_ENABLE_V1_MULTIPROCESSING"] == "0"
     assert rollout_vllm.os.environ["VLLM_HOST_IP"] == "127.0.0.1"
-    monkeypatch.setenv("VLLM_HOST_IP", "10.0.0.5")           # the user's own choice is kept
+    monkeypatch.setenv("VLLM_HOST_IP", "10.0.0.5")  # the user's own choice is kept
     require_vllm()
     assert rollout_vllm.os.environ["VLLM_HOST_IP"] == "10.0.0.5"
 

@@ -17,6 +17,7 @@ def process_group():
     init_process_group(0, 1, rendezvous_file(), "cpu")
     yield
     import torch.distributed as dist
+
     dist.destroy_process_group()
 
 
@@ -26,7 +27,7 @@ def test_bf16_layers_give_fp32_logits_from_an_fp32_root(tmp_path, process_group,
     samples = fake_samples(2)
     path = build_tiny(tmp_path / "m", samples)
     reference, processor = load_model_and_processor(path, dtype=torch.float32)
-    if tied:   # Qwen2.5-VL-3B ties lm_head to the embeddings: the root holds both
+    if tied:  # Qwen2.5-VL-3B ties lm_head to the embeddings: the root holds both
         reference.config.tie_word_embeddings = True
         reference.lm_head.weight = reference.model.language_model.embed_tokens.weight
     batch = chat_inputs(processor, [build_messages(s) for s in samples])
@@ -38,7 +39,7 @@ def test_bf16_layers_give_fp32_logits_from_an_fp32_root(tmp_path, process_group,
         sharded.config.tie_word_embeddings = True
         sharded.lm_head.weight = sharded.model.language_model.embed_tokens.weight
     sharded = shard_model(sharded, "cpu", bf16=True)
-    assert FusedDecoder.of(sharded) is None          # sharded weights: decode steps run the model itself
+    assert FusedDecoder.of(sharded) is None  # sharded weights: decode steps run the model itself
     with torch.no_grad():
         got = sharded(**inputs).logits
     assert got.dtype == torch.float32

@@ -24,9 +24,21 @@ REQUIRED = os.environ.get("FIRE_VLA_REQUIRE_TRACKERS") == "1"
 ALL = ["console", "tensorboard", "wandb", "mlflow"]
 
 # what a FIRE-VLA update logs: ints, floats, a bool, a non-finite value (null in the JSON) and lists
-UPDATES = [{"reward_mean": 0.1 * (k + 1) / 3, "valid_fraction": 0.75, "routed_groups": k, "psd_loss": 1e-9 * k,
-            "grad_norm": 12345.678 + k, "lr": 5e-7, "mean_l2": math.nan if k == 1 else 2.5 - k,
-            "any_routed": k > 0, "prompt_ids": ["s1", "s2"], "routed_reward_mean": [0.1]} for k in range(4)]
+UPDATES = [
+    {
+        "reward_mean": 0.1 * (k + 1) / 3,
+        "valid_fraction": 0.75,
+        "routed_groups": k,
+        "psd_loss": 1e-9 * k,
+        "grad_norm": 12345.678 + k,
+        "lr": 5e-7,
+        "mean_l2": math.nan if k == 1 else 2.5 - k,
+        "any_routed": k > 0,
+        "prompt_ids": ["s1", "s2"],
+        "routed_reward_mean": [0.1],
+    }
+    for k in range(4)
+]
 
 
 def need(module: str) -> None:
@@ -50,9 +62,15 @@ def homes(tmp_path, monkeypatch):
     for var in ("WANDB_MODE", "WANDB_DIR", "WANDB_ERROR_REPORTING", "MLFLOW_TRACKING_URI", "MLFLOW_DISABLE_TELEMETRY"):
         monkeypatch.delenv(var, raising=False)
     home = tmp_path / "home"
-    for var, sub in (("HOME", ""), ("XDG_CONFIG_HOME", ".config"), ("XDG_CACHE_HOME", ".cache"),
-                     ("WANDB_CONFIG_DIR", "wandb/config"), ("WANDB_CACHE_DIR", "wandb/cache"),
-                     ("WANDB_DATA_DIR", "wandb/data"), ("WANDB_ARTIFACT_DIR", "wandb/artifacts")):
+    for var, sub in (
+        ("HOME", ""),
+        ("XDG_CONFIG_HOME", ".config"),
+        ("XDG_CACHE_HOME", ".cache"),
+        ("WANDB_CONFIG_DIR", "wandb/config"),
+        ("WANDB_CACHE_DIR", "wandb/cache"),
+        ("WANDB_DATA_DIR", "wandb/data"),
+        ("WANDB_ARTIFACT_DIR", "wandb/artifacts"),
+    ):
         (home / sub).mkdir(parents=True, exist_ok=True)
         monkeypatch.setenv(var, str(home / sub))
     yield home
@@ -91,7 +109,7 @@ def wandb_records(run_file: Path) -> list:
             pos += block - pos % block
             continue
         length, kind = struct.unpack_from("<HB", data, pos + 4)
-        pending += data[pos + 7:pos + 7 + length]
+        pending += data[pos + 7 : pos + 7 + length]
         pos += 7 + length
         if kind in (1, 4):
             record = wandb_internal_pb2.Record()
@@ -158,18 +176,18 @@ def test_each_tracker_holds_what_metrics_jsonl_holds(tmp_path, homes):
     assert sorted(want) == [0, 1, 2, 3] and "mean_l2" not in want[1] and want[2]["any_routed"] is True
     assert "prompt_ids" not in want[0]
 
-    board = tensorboard_values(job)   # float32 on disk
+    board = tensorboard_values(job)  # float32 on disk
     assert board.keys() == want.keys()
     for step, values in want.items():
         assert board[step] == pytest.approx({k: float(v) for k, v in values.items()}, rel=1e-6, abs=1e-12)
 
-    records = wandb_records(the_wandb_run(job))   # offline by default: nothing left the machine
+    records = wandb_records(the_wandb_run(job))  # offline by default: nothing left the machine
     assert wandb_values(records) == want
     assert wandb_config(records) == asdict(cfg)
     run_record = next(r.run for r in records if r.WhichOneof("record_type") == "run")
     assert (run_record.project, run_record.run_group, run_record.display_name) == ("fire_vla", "run", "run/fire/round1")
 
-    mlflow, history = mlflow_run(tmp_path / "run" / "mlflow.db", "fire_vla", "run/fire/round1")   # RUN/mlflow.db
+    mlflow, history = mlflow_run(tmp_path / "run" / "mlflow.db", "fire_vla", "run/fire/round1")  # RUN/mlflow.db
     assert history == want
     assert mlflow.info.status == "FINISHED"
     assert mlflow.data.params == {key: json.dumps(value) for key, value in _flat(asdict(cfg)).items()}
@@ -199,8 +217,15 @@ def test_an_sft_job_logs_to_every_tracker(tmp_path, homes):
     from recipe.fire_vla.__main__ import run_command
 
     run = tmp_path / "run"
-    run_command(["stage=sft", "preset=smoke", f"run_dir={run}",
-                 "trainer.logger=[console,tensorboard,wandb,mlflow]", "trainer.experiment_name=smoke"])
+    run_command(
+        [
+            "stage=sft",
+            "preset=smoke",
+            f"run_dir={run}",
+            "trainer.logger=[console,tensorboard,wandb,mlflow]",
+            "trainer.experiment_name=smoke",
+        ]
+    )
     job = run / "sft"
     want = expected(job, "step")
     assert sorted(want) == [0, 1, 2] and set(want[0]) == {"loss", "grad_norm", "lr"}

@@ -13,7 +13,7 @@ from recipe.fire_vla.files import atomic_write_json
 
 def _cut_in_half(path):
     data = path.read_bytes()
-    path.write_bytes(data[:len(data) // 2])
+    path.write_bytes(data[: len(data) // 2])
 
 
 def test_tensors_hash_hand_computed_and_layout_independent(tmp_path):
@@ -31,7 +31,10 @@ def test_tensors_hash_hand_computed_and_layout_independent(tmp_path):
     assert weights.dir_weights_hash(one) == weights.dir_weights_hash(two) == expected
     save_file({"a": a, "b": b + 1}, one / "model.safetensors")
     assert weights.dir_weights_hash(one) != expected
-    assert weights.file_sha256(one / "model.safetensors") == hashlib.sha256((one / "model.safetensors").read_bytes()).hexdigest()
+    assert (
+        weights.file_sha256(one / "model.safetensors")
+        == hashlib.sha256((one / "model.safetensors").read_bytes()).hexdigest()
+    )
     with pytest.raises(ValueError, match="no \\*.safetensors"):
         weights.dir_weights_hash(tmp_path)
 
@@ -43,7 +46,7 @@ def test_done_json_is_trusted_only_when_the_weights_hash_matches(tmp_path, caplo
     (model_dir / "config.json").write_text("{}")
     digest = weights.dir_weights_hash(model_dir)
     done = tmp_path / "done.json"
-    assert weights.trusted_summary(done, model_dir, "final_weights_sha256") is None     # not finished
+    assert weights.trusted_summary(done, model_dir, "final_weights_sha256") is None  # not finished
     assert caplog.text == ""
     atomic_write_json(done, {"updates": 3, "final_weights_sha256": digest})
     assert weights.trusted_summary(done, model_dir, "final_weights_sha256")["updates"] == 3

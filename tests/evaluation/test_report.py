@@ -29,35 +29,63 @@ NAMES = ("Common SFT", "Standard GRPO", "FIRE-VLA")
 
 # group offsets per method (default 0.5 m everywhere)
 GROUP = {
-    "sft": {3: [1.5] * 4, 4: [1.5] * 4},                                  # SFT-persistent: s03, s04
-    "grpo": {0: [2.0] * 4,                                              # (a) degradation vs SFT 0.5
-             3: [1.5] * 4,                                              # (b) persistent under GRPO
-             6: [0.2, 0.2, 3.0, 3.0],                                   # (c) large within-sample std
-             10: [0.5, 0.5, 0.5, 30.0]},                                # a catastrophic candidate (> 10 m)
-    "fire": {0: [0.6] * 4, 4: [1.5] * 4,
-             6: [0.4, 0.6, 0.4, 0.6],
-             9: [1.2] * 4,                                              # (d) GRPO clearly better
-             11: [0.5, 0.5, 0.5, None]},                                # one invalid candidate
+    "sft": {3: [1.5] * 4, 4: [1.5] * 4},  # SFT-persistent: s03, s04
+    "grpo": {
+        0: [2.0] * 4,  # (a) degradation vs SFT 0.5
+        3: [1.5] * 4,  # (b) persistent under GRPO
+        6: [0.2, 0.2, 3.0, 3.0],  # (c) large within-sample std
+        10: [0.5, 0.5, 0.5, 30.0],
+    },  # a catastrophic candidate (> 10 m)
+    "fire": {
+        0: [0.6] * 4,
+        4: [1.5] * 4,
+        6: [0.4, 0.6, 0.4, 0.6],
+        9: [1.2] * 4,  # (d) GRPO clearly better
+        11: [0.5, 0.5, 0.5, None],
+    },  # one invalid candidate
 }
-SINGLE = {"sft": 0.2, "grpo": 0.3, "fire": 0.4}      # single-sample offsets; GRPO's s00 answer invalid
-DETECTOR = FrozenDetector(0.5, 0.05, 0.5)             # persistent: reward mean <= 0.5, std <= 0.05
+SINGLE = {"sft": 0.2, "grpo": 0.3, "fire": 0.4}  # single-sample offsets; GRPO's s00 answer invalid
+DETECTOR = FrozenDetector(0.5, 0.05, 0.5)  # persistent: reward mean <= 0.5, std <= 0.05
 
 
 def _cand(offset):
     if offset is None:
-        return {"text": "no answer", "finished": False, "num_tokens": 3, "waypoints": None, "valid": False,
-                "reward": 0.0, "l2": np.linalg.norm(GT, axis=-1).tolist(), "avg_l2": 7.0}
-    return {"text": "<answer>...</answer>", "finished": True, "num_tokens": 9,
-            "waypoints": (GT + [0.0, offset]).tolist(), "valid": True, "reward": 1.0 / (1.0 + offset ** 2),
-            "l2": [abs(offset)] * 6, "avg_l2": abs(offset)}
+        return {
+            "text": "no answer",
+            "finished": False,
+            "num_tokens": 3,
+            "waypoints": None,
+            "valid": False,
+            "reward": 0.0,
+            "l2": np.linalg.norm(GT, axis=-1).tolist(),
+            "avg_l2": 7.0,
+        }
+    return {
+        "text": "<answer>...</answer>",
+        "finished": True,
+        "num_tokens": 9,
+        "waypoints": (GT + [0.0, offset]).tolist(),
+        "valid": True,
+        "reward": 1.0 / (1.0 + offset**2),
+        "l2": [abs(offset)] * 6,
+        "avg_l2": abs(offset),
+    }
 
 
 def _write_method(path, key, order=None):
     rows = []
-    for i in (order or range(12)):
+    for i in order or range(12):
         single = None if (key == "grpo" and i == 0) else SINGLE[key]
-        rows.append({"index": i, "sample_id": IDS[i], "scene_id": SCENES[i], "gt": GT.tolist(),
-                     "single": _cand(single), "group": [_cand(o) for o in GROUP[key].get(i, [0.5] * 4)]})
+        rows.append(
+            {
+                "index": i,
+                "sample_id": IDS[i],
+                "scene_id": SCENES[i],
+                "gt": GT.tolist(),
+                "single": _cand(single),
+                "group": [_cand(o) for o in GROUP[key].get(i, [0.5] * 4)],
+            }
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return path
@@ -71,8 +99,10 @@ def run(tmp_path_factory):
     info = {**DETECTOR.to_dict(), "calibration_scenes": ["Z1", "Z2"], "samples": 8, "eligible_samples": 8}
     (root / "eval" / "detector.json").write_text(json.dumps(info))
     history = [{"t": -0.5, "x": -1.0, "y": 0.0}, {"t": 0.0, "x": 0.0, "y": 0.0}]
-    samples = [DrivingSample(sid, scene, Image.new("RGB", (56, 56), (20 * i, 90, 160)), history, GT)
-               for i, (sid, scene) in enumerate(zip(IDS, SCENES))]
+    samples = [
+        DrivingSample(sid, scene, Image.new("RGB", (56, 56), (20 * i, 90, 160)), history, GT)
+        for i, (sid, scene) in enumerate(zip(IDS, SCENES))
+    ]
     write_records(samples, str(root / "data" / "records.jsonl"))
     result = R.write_report(run_view(root, "eval.n_boot=200", "eval.seed=0"))
     return root, result
@@ -85,11 +115,28 @@ def _row(md: str, start: str) -> str:
 def test_report_files_and_every_table(run):
     root, result = run
     md = result["markdown"].read_text()
-    for label in ("tab:nominal", "tab:stochastic", "tab:all_models", "tab:clustered", "tab:robustness",
-                  "tab:distribution", "tab:winsorized", "tab:correlation", "tab:recovery", "tab:validity"):
+    for label in (
+        "tab:nominal",
+        "tab:stochastic",
+        "tab:all_models",
+        "tab:clustered",
+        "tab:robustness",
+        "tab:distribution",
+        "tab:winsorized",
+        "tab:correlation",
+        "tab:recovery",
+        "tab:validity",
+    ):
         assert f"**{label}**" in md, label
-    for text in ("Metric conventions", "all-zero waypoints (the ego stays put)", "mean_max = 0.5000000000",
-                 "never recalibrated", "(checked)", "cum. L2@1s", "200 replicates"):
+    for text in (
+        "Metric conventions",
+        "all-zero waypoints (the ego stays put)",
+        "mean_max = 0.5000000000",
+        "never recalibrated",
+        "(checked)",
+        "cum. L2@1s",
+        "200 replicates",
+    ):
         assert text in md, text
     page = result["html"].read_text()
     assert page.count("data:image/png;base64,") == 2 and "<table>" in page
@@ -145,14 +192,16 @@ def test_absurd_answers_count_as_invalid_and_the_report_completes(run, tmp_path)
     paths = {k: root / "eval" / k / "evaluation.jsonl" for k in ("sft", "grpo")}
     rows = [json.loads(line) for line in (root / "eval" / "fire" / "evaluation.jsonl").read_text().splitlines()]
     inf = float("inf")
-    rows[5]["single"] = {**_cand(0.4), "waypoints": [[1e154, 1e154]] * 6, "reward": 0.0, "l2": [inf] * 6,
-                         "avg_l2": inf}
-    rows[2]["group"][0] = {**_cand(0.5), "waypoints": [[1e200, 0.0]] * 6, "reward": 0.0, "l2": [inf] * 6,
-                           "avg_l2": inf}
+    rows[5]["single"] = {**_cand(0.4), "waypoints": [[1e154, 1e154]] * 6, "reward": 0.0, "l2": [inf] * 6, "avg_l2": inf}
+    rows[2]["group"][0] = {**_cand(0.5), "waypoints": [[1e200, 0.0]] * 6, "reward": 0.0, "l2": [inf] * 6, "avg_l2": inf}
     paths["fire"] = tmp_path / "fire.jsonl"
     paths["fire"].write_text("".join(json.dumps(r) + "\n" for r in rows))
-    result = R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
-                            out_dir=tmp_path / "out")
+    result = R.write_report(
+        run_view(tmp_path, "eval.n_boot=10"),
+        **paths,
+        detector=root / "eval" / "detector.json",
+        out_dir=tmp_path / "out",
+    )
     md = result["markdown"].read_text()
     # FIRE single: 11 answers 0.4 m off + s05 invalid (fallback errors 2, 4, ..., 12):
     #   reward 11 / 1.16 / 12 = 0.7902; L2@1s (4.4 + 4) / 12 = 0.7000; L2@2s 12.4 / 12 = 1.0333;
@@ -173,8 +222,9 @@ def test_qualitative_protocol_picks_and_distinct_scenes(run):
 
 def test_missing_category_is_reported_without_panel(run, tmp_path):
     root, _ = run
-    result = R.write_report(run_view(root, "eval.n_boot=50"), out_dir=tmp_path / "rep",
-                            criteria=QualitativeCriteria(std_min=100.0))
+    result = R.write_report(
+        run_view(root, "eval.n_boot=50"), out_dir=tmp_path / "rep", criteria=QualitativeCriteria(std_min=100.0)
+    )
     md = result["markdown"].read_text()
     assert "(c) Non-catastrophic stochastic instability" in md
     assert "no eligible sample (no panel)" in _row(md, "- (c)")
@@ -191,11 +241,15 @@ def test_front_images_come_from_the_runs_dataset(run, tmp_path, monkeypatch):
     other = tmp_path / "run"
     shutil.copytree(root / "eval", other / "eval")
     dataset, dataroot = tmp_path / "converted", tmp_path / "dataroot"
-    samples = [DrivingSample(sid, scene, Image.new("RGB", (56, 56), (9, 9, 9)),
-                             [{"t": 0.0, "x": 0.0, "y": 0.0}], GT) for sid, scene in zip(IDS, SCENES)]
+    samples = [
+        DrivingSample(sid, scene, Image.new("RGB", (56, 56), (9, 9, 9)), [{"t": 0.0, "x": 0.0, "y": 0.0}], GT)
+        for sid, scene in zip(IDS, SCENES)
+    ]
     write_records(samples, str(dataset / "records.jsonl"), str(dataroot))
     (other / "sft").mkdir()
-    (other / "sft" / "config.json").write_text(json.dumps({"data": {"root": str(dataset), "image_root": str(dataroot)}}))
+    (other / "sft" / "config.json").write_text(
+        json.dumps({"data": {"root": str(dataset), "image_root": str(dataroot)}})
+    )
     seen = {}
 
     def spy(data, selections, images, out_png):
@@ -208,8 +262,9 @@ def test_front_images_come_from_the_runs_dataset(run, tmp_path, monkeypatch):
     # checkpoints trained elsewhere: no run config, the dataset named on the command line
     (other / "sft" / "config.json").unlink()
     seen.clear()
-    run_command(["stage=report", f"run_dir={other}", f"data.root={dataset}", f"data.image_root={dataroot}",
-                 "eval.n_boot=10"])
+    run_command(
+        ["stage=report", f"run_dir={other}", f"data.root={dataset}", f"data.image_root={dataroot}", "eval.n_boot=10"]
+    )
     assert sorted(seen) == IDS and all(Path(seen[i]).parent == dataroot / "images" for i in IDS)
 
 
@@ -228,22 +283,35 @@ def test_report_refuses_misaligned_or_overlapping_inputs(run, tmp_path):
 
 def test_sampling_settings_must_match(run, tmp_path):
     root, _ = run
-    settings = {"single": {"n": 1, "temperature": 0.2, "top_p": 1.0, "max_new_tokens": 16},
-                "group": {"n": 4, "temperature": 0.8, "top_p": 1.0, "max_new_tokens": 16},
-                "seed": 0, "seed_rule": "r", "batch_size": 8, "max_pixels": None, "min_pixels": None,
-                "fallback": "zeros", "sample_ids_sha256": "h", "prompt_builder": "p"}
+    settings = {
+        "single": {"n": 1, "temperature": 0.2, "top_p": 1.0, "max_new_tokens": 16},
+        "group": {"n": 4, "temperature": 0.8, "top_p": 1.0, "max_new_tokens": 16},
+        "seed": 0,
+        "seed_rule": "r",
+        "batch_size": 8,
+        "max_pixels": None,
+        "min_pixels": None,
+        "fallback": "zeros",
+        "sample_ids_sha256": "h",
+        "prompt_builder": "p",
+    }
     paths = {}
     for key in ("sft", "grpo", "fire"):
         paths[key] = _write_method(tmp_path / key / "evaluation.jsonl", key)
         (tmp_path / key / "evaluation.config.json").write_text(json.dumps({"settings": settings}))
-    result = R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
-                            out_dir=tmp_path / "ok")
+    result = R.write_report(
+        run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json", out_dir=tmp_path / "ok"
+    )
     assert "G=4 at temperature 0.8" in result["markdown"].read_text()
     hotter = {**settings, "group": {**settings["group"], "temperature": 1.0}}
     (tmp_path / "fire" / "evaluation.config.json").write_text(json.dumps({"settings": hotter}))
     with pytest.raises(ValueError, match="different settings \\(group\\)"):
-        R.write_report(run_view(tmp_path, "eval.n_boot=10"), **paths, detector=root / "eval" / "detector.json",
-                       out_dir=tmp_path / "bad")
+        R.write_report(
+            run_view(tmp_path, "eval.n_boot=10"),
+            **paths,
+            detector=root / "eval" / "detector.json",
+            out_dir=tmp_path / "bad",
+        )
 
 
 def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):
@@ -251,9 +319,22 @@ def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):
 
     def log(job, rewards):
         (tmp_path / job).mkdir(parents=True)
-        (tmp_path / job / "metrics.jsonl").write_text("".join(
-            json.dumps({"update": i, "reward_mean": r, "valid_fraction": 1.0, "routed_groups": i, "psd_tokens": 3 * i,
-                        "psd_loss": 0.01 * i}) + "\n" for i, r in enumerate(rewards)))
+        (tmp_path / job / "metrics.jsonl").write_text(
+            "".join(
+                json.dumps(
+                    {
+                        "update": i,
+                        "reward_mean": r,
+                        "valid_fraction": 1.0,
+                        "routed_groups": i,
+                        "psd_tokens": 3 * i,
+                        "psd_loss": 0.01 * i,
+                    }
+                )
+                + "\n"
+                for i, r in enumerate(rewards)
+            )
+        )
 
     log("grpo", [0.1, 0.2, 0.3, 0.4])
     log("fire/round1", [0.1, 0.2])
@@ -262,5 +343,8 @@ def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):
     assert list(series) == ["GRPO", "FIRE-VLA round 1", "FIRE-VLA round 2"]
     assert series["GRPO"]["update"] == [1, 2, 3, 4]
     assert series["FIRE-VLA round 1"]["update"] == [1, 2] and series["FIRE-VLA round 2"]["update"] == [3, 4]
-    assert series["FIRE-VLA round 2"]["reward_mean"] == [0.3, 0.5] and series["FIRE-VLA round 2"]["psd_tokens"] == [0, 3]
+    assert series["FIRE-VLA round 2"]["reward_mean"] == [0.3, 0.5] and series["FIRE-VLA round 2"]["psd_tokens"] == [
+        0,
+        3,
+    ]
     assert training_series(tmp_path / "nothing") == {}

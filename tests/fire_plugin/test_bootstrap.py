@@ -16,8 +16,7 @@ def test_scene_draws_convention_and_first_replicate():
     baseline = {"x": np.zeros(3)}
     draws = np.random.default_rng(7).integers(0, 3, (5, 3))
     np.testing.assert_array_equal(BS.scene_draws(3, 5, 7), draws)
-    res = BS.clustered_paired_bootstrap(BS.SampleMean("x"), method, baseline, scene_ids,
-                                        n_boot=5, seed=7)
+    res = BS.clustered_paired_bootstrap(BS.SampleMean("x"), method, baseline, scene_ids, n_boot=5, seed=7)
     per_scene = np.array([1.0, 10.0, 100.0])  # by sorted scene position
     assert res.replicates[0] == pytest.approx(per_scene[draws[0]].mean())
     assert res.delta == pytest.approx(37.0)  # (1 + 10 + 100) / 3 on the full data
@@ -39,10 +38,10 @@ def _repeat(values, groups, counts_row):
 def test_repeated_quantile_equals_np_quantile_on_repeated_rows(seed):
     rng = np.random.default_rng(seed)
     n_groups = 5
-    values = rng.standard_exponential(40) ** 2          # heavy-ish tail, non-dyadic
-    values[:6] = values[6]                              # ties across groups
+    values = rng.standard_exponential(40) ** 2  # heavy-ish tail, non-dyadic
+    values[:6] = values[6]  # ties across groups
     groups = rng.integers(0, n_groups, 40)
-    counts = rng.integers(0, 4, (30, n_groups))          # zero counts: a scene left out
+    counts = rng.integers(0, 4, (30, n_groups))  # zero counts: a scene left out
     counts[:, groups[0]] += 1
     rv = BS.RepeatedValues(values, groups, n_groups)
     for q in (0.0, 0.1, 0.5, 0.9, 0.95, 0.99, 1.0):
@@ -50,7 +49,7 @@ def test_repeated_quantile_equals_np_quantile_on_repeated_rows(seed):
         for b in range(counts.shape[0]):
             rows = _repeat(values, groups, counts[b])
             want = np.quantile(rows, q)
-            assert got_q[b] == want                      # bit-identical interpolation
+            assert got_q[b] == want  # bit-identical interpolation
             assert got_c[b] == pytest.approx(rows[rows >= want].mean(), rel=1e-13)
 
 
@@ -77,9 +76,13 @@ def _small_data(seed=0):
     def method():
         # multiples of 1/8: every sum is exact, so vectorised and loop agree bit for bit
         cand = rng.integers(0, 160, (n, 3)) / 8.0
-        return {"cand": cand, "avg": np.floor(cand.mean(axis=1) * 8) / 8,
-                "rate": rng.random(n) < 0.4, "ref": rng.random(n) < 0.6,
-                "rec": rng.random(n) < 0.5}
+        return {
+            "cand": cand,
+            "avg": np.floor(cand.mean(axis=1) * 8) / 8,
+            "rate": rng.random(n) < 0.4,
+            "ref": rng.random(n) < 0.6,
+            "rec": rng.random(n) < 0.5,
+        }
 
     return scene_ids, method(), method()
 
@@ -142,25 +145,33 @@ def test_ratio_without_denominator_is_nan_and_counted():
     scene_ids = np.array(["a", "b", "b"])
     dm = {"rec": np.array([1.0, 0, 0]), "ref": np.array([1.0, 0, 0])}
     db = {"rec": np.zeros(3), "ref": np.array([1.0, 0, 0])}
-    res = BS.clustered_paired_bootstrap(BS.SampleRatio("rec", "ref"), dm, db, scene_ids,
-                                        n_boot=40, seed=0, names=("FIRE", "GRPO"))
+    res = BS.clustered_paired_bootstrap(
+        BS.SampleRatio("rec", "ref"), dm, db, scene_ids, n_boot=40, seed=0, names=("FIRE", "GRPO")
+    )
     draws = np.random.default_rng(0).integers(0, 2, (40, 2))
     without_a = ~(draws == 0).any(axis=1)
     assert res.n_nan == int(without_a.sum()) > 0
     np.testing.assert_array_equal(np.isnan(res.replicates), without_a)
     assert (res.delta, res.ci_low, res.ci_high) == (1.0, 1.0, 1.0)
-    assert res.interpretation == "FIRE better"   # recovery: higher is better
+    assert res.interpretation == "FIRE better"  # recovery: higher is better
 
 
 # --- interpretation and identical methods ---------------------------------------------------
 
 
-@pytest.mark.parametrize("low, high, better, want", [
-    (-2.0, -1.0, "lower", "M better"), (-2.0, -1.0, "higher", "B better"),
-    (1.0, 2.0, "lower", "B better"), (1.0, 2.0, "higher", "M better"),
-    (0.0, 1.0, "lower", "Inconclusive"), (-1.0, 0.0, "higher", "Inconclusive"),
-    (-1.0, 1.0, "lower", "Inconclusive"), (np.nan, np.nan, "lower", "Inconclusive"),
-])
+@pytest.mark.parametrize(
+    "low, high, better, want",
+    [
+        (-2.0, -1.0, "lower", "M better"),
+        (-2.0, -1.0, "higher", "B better"),
+        (1.0, 2.0, "lower", "B better"),
+        (1.0, 2.0, "higher", "M better"),
+        (0.0, 1.0, "lower", "Inconclusive"),
+        (-1.0, 0.0, "higher", "Inconclusive"),
+        (-1.0, 1.0, "lower", "Inconclusive"),
+        (np.nan, np.nan, "lower", "Inconclusive"),
+    ],
+)
 def test_interpret(low, high, better, want):
     assert BS.interpret(low, high, better, "M", "B") == want
 
@@ -185,9 +196,21 @@ def _records(rng, gt, g=4, scale=1.0):
     return M.MethodRecords(pred_single=single, pred=pred, reward=reward, valid=valid)
 
 
-ROWS = ["Single-sample Avg. L2", "G=4 Avg. L2", "G=4 reward", "Candidate P90", "Candidate P95",
-        "Candidate P99", "Candidate CVaR95", "Candidate CVaR99", "Worst-of-4 mean",
-        "Within-sample std", "Any >10m rate", "Current persistent rate", "Reference recovery rate"]
+ROWS = [
+    "Single-sample Avg. L2",
+    "G=4 Avg. L2",
+    "G=4 reward",
+    "Candidate P90",
+    "Candidate P95",
+    "Candidate P99",
+    "Candidate CVaR95",
+    "Candidate CVaR99",
+    "Worst-of-4 mean",
+    "Within-sample std",
+    "Any >10m rate",
+    "Current persistent rate",
+    "Reference recovery rate",
+]
 DET = dict(mean_max=0.3, std_max=0.1, min_valid=0.5)
 
 
@@ -210,22 +233,40 @@ def test_tab_clustered_point_deltas_are_the_dataset_metrics():
     rec_m, rec_b = _records(rng, gt, scale=0.5), _records(rng, gt, scale=2.0)
     scene_ids = rng.integers(0, 10, 80)
     ref = rng.random(80) < 0.4
-    table = M.tab_clustered(rec_m, rec_b, gt, scene_ids, ref, n_boot=300, caps=(3.0,),
-                            names=("FIRE-VLA", "Standard GRPO"), threshold=10.0, **DET)
+    table = M.tab_clustered(
+        rec_m,
+        rec_b,
+        gt,
+        scene_ids,
+        ref,
+        n_boot=300,
+        caps=(3.0,),
+        names=("FIRE-VLA", "Standard GRPO"),
+        threshold=10.0,
+        **DET,
+    )
 
     def summary(rec):
         cand = M.candidate_avg_l2(M.waypoint_errors(rec.pred, gt))
         d = M.distribution_summary(cand, 10.0, caps=(3.0,))
         now = M.persistent(rec.reward, rec.valid, **DET)
         single = M.l2_metrics(M.waypoint_errors(rec.pred_single, gt), {})["avg_l2"]
-        return {"Single-sample Avg. L2": single, "G=4 Avg. L2": d["mean"],
-                "G=4 reward": M.sample_group_stats(rec.reward, rec.valid)[0].mean(),
-                "Candidate P90": d["p90"], "Candidate P95": d["p95"], "Candidate P99": d["p99"],
-                "Candidate CVaR95": d["cvar95"], "Candidate CVaR99": d["cvar99"],
-                "Worst-of-4 mean": d["worst_of_g"], "Within-sample std": d["within_std"],
-                "Any >10m rate": d["any_above_rate"], "Current persistent rate": now.mean(),
-                "Reference recovery rate": M.recovery_rate(ref, now),
-                "Winsorized mean @3m": d["winsor@3"]}
+        return {
+            "Single-sample Avg. L2": single,
+            "G=4 Avg. L2": d["mean"],
+            "G=4 reward": M.sample_group_stats(rec.reward, rec.valid)[0].mean(),
+            "Candidate P90": d["p90"],
+            "Candidate P95": d["p95"],
+            "Candidate P99": d["p99"],
+            "Candidate CVaR95": d["cvar95"],
+            "Candidate CVaR99": d["cvar99"],
+            "Worst-of-4 mean": d["worst_of_g"],
+            "Within-sample std": d["within_std"],
+            "Any >10m rate": d["any_above_rate"],
+            "Current persistent rate": now.mean(),
+            "Reference recovery rate": M.recovery_rate(ref, now),
+            "Winsorized mean @3m": d["winsor@3"],
+        }
 
     sm, sb = summary(rec_m), summary(rec_b)
     assert list(table) == ROWS + ["Winsorized mean @3m"]

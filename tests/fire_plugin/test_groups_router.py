@@ -21,6 +21,7 @@ def stats_of(rows):
 
 # ---------------------------------------------------------------- group_stats, Eq. 3
 
+
 def test_group_stats_hand_values_with_invalid_zero_rewards():
     # group 0: r = [1, 0, .5, .5]: mean .5; deviations (.5, -.5, 0, 0): var = .5/4 = .125,
     #          std = sqrt(.125) = 0.35355339059327373 (ddof=0; ddof=1 would give 0.408...).
@@ -44,14 +45,17 @@ def test_group_stats_accepts_numpy_and_01_valid():
     assert s.valid_frac.item() == 0.5
 
 
-@pytest.mark.parametrize("rewards, valid, message", [
-    ([0.1, 0.2], [True, True], "rewards: expected shape"),
-    ([[0.1, 0.2]], [[True]], "valid: shape"),
-    ([[0.1, float("nan")]], [[True, True]], "non-finite"),
-    ([[0.1, 0.2]], [[2, 0]], "valid: expected booleans"),
-    (np.zeros((0, 4)), np.zeros((0, 4), bool), "N, G >= 1"),
-    ([["a", "b"]], [[True, True]], "rewards: cannot be read"),
-])
+@pytest.mark.parametrize(
+    "rewards, valid, message",
+    [
+        ([0.1, 0.2], [True, True], "rewards: expected shape"),
+        ([[0.1, 0.2]], [[True]], "valid: shape"),
+        ([[0.1, float("nan")]], [[True, True]], "non-finite"),
+        ([[0.1, 0.2]], [[2, 0]], "valid: expected booleans"),
+        (np.zeros((0, 4)), np.zeros((0, 4), bool), "N, G >= 1"),
+        ([["a", "b"]], [[True, True]], "rewards: cannot be read"),
+    ],
+)
 def test_group_stats_bad_input(rewards, valid, message):
     with pytest.raises(ValueError, match=message):
         group_stats(rewards, valid)
@@ -63,6 +67,7 @@ def test_groupstats_rejects_mismatched_fields():
 
 
 # ---------------------------------------------------------------- grpo_advantages, Eq. 2
+
 
 def test_advantages_hand_values_eps_outside_sqrt():
     # r = [1, 0, .5, .5]: mean .5, std sqrt(.125) = .35355339059; A = +-.5 / (std + 1e-6):
@@ -175,6 +180,7 @@ def test_route_bad_input():
 
 # ---------------------------------------------------------------- FrozenDetector
 
+
 def test_calibrate_without_valid_groups_is_an_error():
     with pytest.raises(ValueError, match="no group has valid_frac >= 0.5"):
         FrozenDetector.calibrate(stats_of([(0.1, 0.0, 0.25), (0.2, 0.1, 0.0)]))
@@ -187,17 +193,16 @@ def test_paper_thresholds_from_json_classify_hand_made_groups(tmp_path):
     assert detector == FrozenDetector.paper()
     assert (detector.mean_max, detector.std_max, detector.min_valid) == (0.4457839238, 0.0747977498, 0.5)
     groups = [
-        (0.4457839238, 0.0747977498, 0.5),   # exactly at all three thresholds -> marked
-        (0.4457839237, 0.0747977497, 1.0),   # just below                        -> marked
-        (0.4457839239, 0.0, 1.0),            # mean 1e-10 above                  -> not
-        (0.0, 0.0747977499, 1.0),            # std 1e-10 above                   -> not
-        (0.0, 0.0, 0.4999999999),            # validity just below 0.5           -> not
+        (0.4457839238, 0.0747977498, 0.5),  # exactly at all three thresholds -> marked
+        (0.4457839237, 0.0747977497, 1.0),  # just below                        -> marked
+        (0.4457839239, 0.0, 1.0),  # mean 1e-10 above                  -> not
+        (0.0, 0.0747977499, 1.0),  # std 1e-10 above                   -> not
+        (0.0, 0.0, 0.4999999999),  # validity just below 0.5           -> not
     ]
     assert detector(stats_of(groups)).tolist() == [True, True, False, False, False]
     # From rewards: [.4, .4, .45, .45] -> mean .425, std .025: marked. [.2, .2, 0, 0] with the
     # zeros invalid -> mean .1 but std .1 > .0748 (the zeros widen it): not marked.
-    s = group_stats([[0.4, 0.4, 0.45, 0.45], [0.2, 0.2, 0.0, 0.0]],
-                    [[True] * 4, [True, True, False, False]])
+    s = group_stats([[0.4, 0.4, 0.45, 0.45], [0.2, 0.2, 0.0, 0.0]], [[True] * 4, [True, True, False, False]])
     assert detector(s).tolist() == [True, False]
 
 

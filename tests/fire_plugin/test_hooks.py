@@ -12,7 +12,7 @@ from fire_plugin.settings import FireSettings
 
 GT = [[float(i), 0.0] for i in range(1, 7)]
 EXACT = "<answer>(1, 0), (2, 0), (3, 0), (4, 0), (5, 0), (6, 0)</answer>"
-OFF1 = "<answer>(1, 1), (2, 1), (3, 1), (4, 1), (5, 1), (6, 1)</answer>"   # msd 1 -> 0.5
+OFF1 = "<answer>(1, 1), (2, 1), (3, 1), (4, 1), (5, 1), (6, 1)</answer>"  # msd 1 -> 0.5
 
 
 def test_reward_hook_batches_compute_score():
@@ -50,12 +50,12 @@ def test_advantage_hooks():
 def test_psd_term_adds_lambda_times_psd_only_for_routed_tokens():
     torch.manual_seed(0)
     V, k = 17, 16
-    student = torch.randn(2, 3, V, requires_grad=True)       # B=2 responses, T=3 tokens
+    student = torch.randn(2, 3, V, requires_grad=True)  # B=2 responses, T=3 tokens
     teacher = torch.randn(2, 3, V)
     answer = torch.tensor([[False, True, True], [True, False, False]])
     routed = torch.tensor([True, True])
     ids, logp = teacher_topk(teacher[answer], k)
-    term = LOSS_TERMS.get("psd")(FireSettings(psd_lambda=0.1, jsd_beta=0.5, jsd_cap=10.0))   # cap off: plain JSD
+    term = LOSS_TERMS.get("psd")(FireSettings(psd_lambda=0.1, jsd_beta=0.5, jsd_cap=10.0))  # cap off: plain JSD
     policy = torch.tensor(2.0)
     loss, metrics = term(policy, student[answer], PSDBatch(answer, routed, torch.tensor([0, 0]), 3, ids, logp))
     # V = 17 with top-16 + residual is exact: the full-vocabulary JSD, averaged over 3 tokens
@@ -65,16 +65,25 @@ def test_psd_term_adds_lambda_times_psd_only_for_routed_tokens():
     assert metrics["psd_tokens"] == 3
     assert loss.item() == pytest.approx(2.0 + 0.1 * jsd.mean().item(), rel=1e-5)
     loss.backward()
-    assert student.grad[0, 0].abs().sum() == 0          # non-answer token: no PSD gradient
+    assert student.grad[0, 0].abs().sum() == 0  # non-answer token: no PSD gradient
 
 
 def test_psd_term_with_nothing_routed_is_the_policy_loss_with_graph():
     student = torch.randn(2, 0, 5, requires_grad=True).reshape(0, 5)
     term = PSDLossTerm()
     policy = torch.tensor(1.5, requires_grad=True)
-    loss, metrics = term(policy, student, PSDBatch(
-        torch.zeros(2, 3, dtype=torch.bool), torch.tensor([False, False]), torch.tensor([0, 1]), 0,
-        torch.zeros(0, 16, dtype=torch.long), torch.zeros(0, 16)))
+    loss, metrics = term(
+        policy,
+        student,
+        PSDBatch(
+            torch.zeros(2, 3, dtype=torch.bool),
+            torch.tensor([False, False]),
+            torch.tensor([0, 1]),
+            0,
+            torch.zeros(0, 16, dtype=torch.long),
+            torch.zeros(0, 16),
+        ),
+    )
     assert loss.item() == 1.5 and metrics["psd_tokens"] == 0
     loss.backward()
     assert policy.grad.item() == 1.0
@@ -86,16 +95,20 @@ def test_hooks_take_the_settings_object_under_the_config_names():
     from fire_plugin.settings import PAPER
     from recipe.fire_vla.config import as_config, compose_config
 
-    alg = as_config(compose_config(["algorithm.route_quantile=0.5", "algorithm.jsd_cap=0.04",
-                                    "algorithm.psd_lambda=0.3"])).algorithm
+    alg = as_config(
+        compose_config(["algorithm.route_quantile=0.5", "algorithm.jsd_cap=0.04", "algorithm.psd_lambda=0.3"])
+    ).algorithm
     settings = FireSettings.of(alg)
     assert (settings.route_quantile, settings.jsd_cap, settings.psd_lambda) == (0.5, 0.04, 0.3)
     assert FireSettings.of({name: getattr(PAPER, name) for name in vars(PAPER)}) == PAPER
     term, adv = LOSS_TERMS.get("psd")(settings), ADVANTAGES.get("fire_grpo")(settings)
     assert term.settings is settings and adv.settings is settings
     rewards = torch.tensor([[0.5, 0.3], [0.1, 0.1], [0.9, 0.7], [0.0, 0.0]])
-    assert adv(rewards, rewards > 0).routed.tolist() == [False, True, False, False]   # q = 0.5, not 0.3
-    for factory, old in ((LOSS_TERMS.get("psd"), {"lam": 0.3}), (ADVANTAGES.get("fire_grpo"), {"quantile": 0.5}),
-                         (ADVANTAGES.get("grpo"), {"eps": 1e-6})):
+    assert adv(rewards, rewards > 0).routed.tolist() == [False, True, False, False]  # q = 0.5, not 0.3
+    for factory, old in (
+        (LOSS_TERMS.get("psd"), {"lam": 0.3}),
+        (ADVANTAGES.get("fire_grpo"), {"quantile": 0.5}),
+        (ADVANTAGES.get("grpo"), {"eps": 1e-6}),
+    ):
         with pytest.raises(TypeError, match="unexpected keyword"):
             factory(**old)

@@ -8,11 +8,9 @@ import torch
 from fire_plugin.losses import grpo_policy_loss, hybrid_loss
 
 # 2 x 3 example, clip .2 -> ratio range [.8, 1.2]; the last token of row 1 is padding.
-RATIOS = [[1.0, 1.5, 0.5],
-          [0.9, 1.1, 3.0]]
+RATIOS = [[1.0, 1.5, 0.5], [0.9, 1.1, 3.0]]
 ADV = [1.0, -2.0]
-MASK = [[1, 1, 1],
-        [1, 1, 0]]
+MASK = [[1, 1, 1], [1, 1, 0]]
 
 
 def example(requires_grad=False):
@@ -102,6 +100,7 @@ def test_grpo_loss_bad_input():
 
 
 # ---------------------------------------------------------------- hybrid_loss, Eq. 8
+
 
 def test_hybrid_loss_routed_and_not_routed():
     grpo = torch.tensor(0.26, requires_grad=True)

@@ -45,20 +45,23 @@ def test_apply_fallback_explicit_trajectories():
     np.testing.assert_array_equal(pred[1, 0], -shared)
 
 
-@pytest.mark.parametrize("candidates, kw, match", [
-    ([[np.zeros((3, 2))]], {}, "sample 0 candidate 0 has shape"),
-    ([[None, None], [None]], {}, "sample 1 has 1 candidates"),
-    ([[None]], {"fallback": "last"}, "unknown fallback"),
-    ([[None]], {"fallback": np.zeros((5, 2))}, "fallback shape"),
-    ([], {}, "no samples"),
-])
+@pytest.mark.parametrize(
+    "candidates, kw, match",
+    [
+        ([[np.zeros((3, 2))]], {}, "sample 0 candidate 0 has shape"),
+        ([[None, None], [None]], {}, "sample 1 has 1 candidates"),
+        ([[None]], {"fallback": "last"}, "unknown fallback"),
+        ([[None]], {"fallback": np.zeros((5, 2))}, "fallback shape"),
+        ([], {}, "no samples"),
+    ],
+)
 def test_apply_fallback_bad_input(candidates, kw, match):
     with pytest.raises(ValueError, match=match):
         M.apply_fallback(candidates, **kw, num_points=6, dim=2)
 
 
 def test_waypoint_errors_euclidean():
-    gt = np.array([[[0.0, 0.0], [1.0, 1.0]]])                       # S=1, T=2
+    gt = np.array([[[0.0, 0.0], [1.0, 1.0]]])  # S=1, T=2
     pred = np.array([[[[3.0, 4.0], [1.0, 1.0]], [[0.0, 1.0], [1.0, 3.0]]]])  # G=2
     # |(3,4)| = 5, 0; |(0,1)| = 1, |(0,2)| = 2
     np.testing.assert_allclose(M.waypoint_errors(pred, gt), [[[5.0, 0.0], [1.0, 2.0]]])
@@ -71,8 +74,7 @@ def test_waypoint_errors_euclidean():
 # --- L2: AT vs cumulative, within-sample then across ----------------------------------------
 
 # e[S=2, G=2, T=6]
-E = np.array([[[1, 2, 3, 4, 5, 6], [0, 0, 0, 0, 0, 6]],
-              [[2, 2, 2, 2, 2, 2], [0, 2, 0, 2, 0, 2]]], dtype=float)
+E = np.array([[[1, 2, 3, 4, 5, 6], [0, 0, 0, 0, 0, 6]], [[2, 2, 2, 2, 2, 2], [0, 2, 0, 2, 0, 2]]], dtype=float)
 
 
 def test_candidate_avg_l2():
@@ -121,9 +123,9 @@ def test_candidate_percentiles_linear():
 
 
 def test_cvar_definition_includes_ties_at_the_quantile():
-    assert M.cvar(CAND, 0.5) == pytest.approx(6.5)   # values >= 2.5: 3, 10
+    assert M.cvar(CAND, 0.5) == pytest.approx(6.5)  # values >= 2.5: 3, 10
     assert M.cvar(CAND, 0.9) == pytest.approx(10.0)  # values >= 7.9: 10
-    assert M.cvar(CAND, 0.0) == pytest.approx(4.0)   # all values: 16 / 4
+    assert M.cvar(CAND, 0.0) == pytest.approx(4.0)  # all values: 16 / 4
     assert M.cvar(CAND, 1.0) == pytest.approx(10.0)
     # quantile(0.5) of [1, 2, 2, 2] is 2; the three values equal to it are in the tail
     assert M.cvar([1.0, 2.0, 2.0, 2.0], 0.5) == pytest.approx(2.0)
@@ -135,20 +137,32 @@ def test_cvar_definition_includes_ties_at_the_quantile():
 
 def test_per_sample_tail_statistics():
     np.testing.assert_allclose(M.worst_of_g(CAND), [2.0, 10.0])
-    np.testing.assert_allclose(M.within_sample_std(CAND), [0.5, 3.5])   # |a - b| / 2, ddof=0
-    assert M.any_above(CAND, 10.0).tolist() == [False, False]           # 10 is not > 10
+    np.testing.assert_allclose(M.within_sample_std(CAND), [0.5, 3.5])  # |a - b| / 2, ddof=0
+    assert M.any_above(CAND, 10.0).tolist() == [False, False]  # 10 is not > 10
     assert M.any_above(CAND, 5.0).tolist() == [False, True]
-    np.testing.assert_allclose(M.winsorized(CAND, 3.0), [1.5, 3.0])     # 10 -> 3
-    np.testing.assert_allclose(M.winsorized(CAND, 5.0), [1.5, 4.0])     # (3 + 5) / 2
+    np.testing.assert_allclose(M.winsorized(CAND, 3.0), [1.5, 3.0])  # 10 -> 3
+    np.testing.assert_allclose(M.winsorized(CAND, 5.0), [1.5, 4.0])  # (3 + 5) / 2
 
 
 def test_distribution_summary():
     out = M.distribution_summary(CAND, threshold=5.0, caps=(3.0, 5.0))
-    assert out == pytest.approx({
-        "mean": 4.0, "median": 2.5, "p90": 7.9, "p95": 8.95, "p99": 9.79,
-        # CVaR95: values >= 8.95 -> 10; CVaR99 likewise
-        "cvar95": 10.0, "cvar99": 10.0, "worst_of_g": 6.0, "within_std": 2.0,
-        "any_above_rate": 0.5, "winsor@3": 2.25, "winsor@5": 2.75})
+    assert out == pytest.approx(
+        {
+            "mean": 4.0,
+            "median": 2.5,
+            "p90": 7.9,
+            "p95": 8.95,
+            "p99": 9.79,
+            # CVaR95: values >= 8.95 -> 10; CVaR99 likewise
+            "cvar95": 10.0,
+            "cvar99": 10.0,
+            "worst_of_g": 6.0,
+            "within_std": 2.0,
+            "any_above_rate": 0.5,
+            "winsor@3": 2.25,
+            "winsor@5": 2.75,
+        }
+    )
 
 
 # --- persistent detector and recovery -------------------------------------------------------
@@ -157,11 +171,15 @@ DETECTOR = dict(mean_max=0.25, std_max=0.075, min_valid=0.5)
 
 
 def test_persistent_rule_and_invalid_as_zero():
-    rewards = np.array([[0.25, 0.25],   # mean 0.25 <= 0.25 (boundary), std 0 -> persistent
-                        [0.40, 0.10],   # mean 0.25 but std 0.15 > 0.075 -> no
-                        [0.10, 0.90],   # invalid 0.9 counts as 0: mean 0.05, std 0.05, valid 0.5 -> yes
-                        [0.10, 0.10],   # both invalid: valid 0 < 0.5 -> no
-                        [0.30, 0.30]])  # mean 0.3 > 0.25 -> no
+    rewards = np.array(
+        [
+            [0.25, 0.25],  # mean 0.25 <= 0.25 (boundary), std 0 -> persistent
+            [0.40, 0.10],  # mean 0.25 but std 0.15 > 0.075 -> no
+            [0.10, 0.90],  # invalid 0.9 counts as 0: mean 0.05, std 0.05, valid 0.5 -> yes
+            [0.10, 0.10],  # both invalid: valid 0 < 0.5 -> no
+            [0.30, 0.30],
+        ]
+    )  # mean 0.3 > 0.25 -> no
     valid = np.array([[1, 1], [1, 1], [1, 0], [0, 0], [1, 1]], dtype=bool)
     mean, std, frac = M.sample_group_stats(rewards, valid)
     np.testing.assert_allclose(mean, [0.25, 0.25, 0.05, 0.0, 0.3])
@@ -171,8 +189,9 @@ def test_persistent_rule_and_invalid_as_zero():
 
 
 def test_persistent_accepts_group_stats_objects():
-    stats = SimpleNamespace(mean=torch.tensor([0.2, 0.2, 0.2]), std=torch.tensor([0.0, 0.1, 0.0]),
-                            valid_frac=torch.tensor([1.0, 1.0, 0.25]))
+    stats = SimpleNamespace(
+        mean=torch.tensor([0.2, 0.2, 0.2]), std=torch.tensor([0.0, 0.1, 0.0]), valid_frac=torch.tensor([1.0, 1.0, 0.25])
+    )
     assert M.persistent(stats, **DETECTOR).tolist() == [True, False, False]
     with pytest.raises(ValueError, match="pass valid"):
         M.persistent(np.zeros((2, 2)), **DETECTOR)
@@ -215,7 +234,7 @@ def test_spearman_with_ties_matches_scipy():
 def test_reward_l2_correlations_rank_vs_linear():
     # sample rewards 1/(1+msd) saturate; a monotone relation gives Spearman 1 but Pearson < 1
     l2 = np.array([[0.1, 0.1], [1.0, 1.0], [10.0, 10.0], [100.0, 100.0]])
-    reward = 1.0 / (1.0 + l2 ** 2)
+    reward = 1.0 / (1.0 + l2**2)
     out = M.reward_l2_correlations(reward, l2)
     assert out["spearman"] == pytest.approx(1.0)
     assert out["pearson"] == pytest.approx(scipy.stats.pearsonr(reward.mean(1), -l2.mean(1)).statistic)

@@ -24,12 +24,11 @@ def test_teacher_context_is_student_plus_priv():
     student = student_messages("history text", image=image)
     teacher = teacher_messages(student, FUTURE)
     assert student[-1]["content"][:2] == teacher[-1]["content"][:2]
-    assert teacher[-1]["content"][0]["image"] is image          # same observation
+    assert teacher[-1]["content"][0]["image"] is image  # same observation
     priv = teacher[-1]["content"][-1]["text"]
-    assert priv == "<priv>(1.00, 0.00), (2.00, 0.50), (3.00, 1.00), (4.00, 1.50), " \
-                   "(5.00, 2.00), (6.00, 2.50)</priv>"
+    assert priv == "<priv>(1.00, 0.00), (2.00, 0.50), (3.00, 1.00), (4.00, 1.50), (5.00, 2.00), (6.00, 2.50)</priv>"
     assert priv == privileged_text(FUTURE)
-    assert len(student[-1]["content"]) == 2                      # student left unchanged
+    assert len(student[-1]["content"]) == 2  # student left unchanged
     assert_no_leak(student)
     with pytest.raises(PrivilegedLeakError):
         assert_no_leak(teacher)
@@ -56,15 +55,26 @@ def test_leak_guard_text_and_ids():
 
 
 def test_leak_guard_joins_split_markers_and_reads_image_keys():
-    split = [{"role": "user", "content": [{"type": "text", "text": "go <pr"},
-                                          {"type": "text", "text": "iv>(1.00, 0.00)</pr"},
-                                          {"type": "text", "text": "iv> now"}]}]
+    split = [
+        {
+            "role": "user",
+            "content": [
+                {"type": "text", "text": "go <pr"},
+                {"type": "text", "text": "iv>(1.00, 0.00)</pr"},
+                {"type": "text", "text": "iv> now"},
+            ],
+        }
+    ]
     with pytest.raises(PrivilegedLeakError, match="<priv>"):
         assert_no_leak(split)
     with pytest.raises(PrivilegedLeakError, match="<priv>"):
         teacher_messages(split, FUTURE)
-    hidden = [{"role": "user", "content": [{"type": "image", "image": "<priv>(1, 2)</priv>"},
-                                           {"type": "text", "text": "obs"}]}]
+    hidden = [
+        {
+            "role": "user",
+            "content": [{"type": "image", "image": "<priv>(1, 2)</priv>"}, {"type": "text", "text": "obs"}],
+        }
+    ]
     with pytest.raises(PrivilegedLeakError, match="<priv>"):
         assert_no_leak(hidden)
     # role/type labels are not content: "type" between two halves does not hide a marker
@@ -73,9 +83,12 @@ def test_leak_guard_joins_split_markers_and_reads_image_keys():
 
 def test_leak_guard_forbids_the_samples_formatted_future():
     forbidden = forbidden_content(FUTURE)
-    assert forbidden[:3] == ("<priv>", "</priv>", "(1.00, 0.00), (2.00, 0.50), (3.00, 1.00), (4.00, 1.50), "
-                                                  "(5.00, 2.00), (6.00, 2.50)")
-    assert forbidden[3] == FutureValues.of(FUTURE)          # and by value (next test)
+    assert forbidden[:3] == (
+        "<priv>",
+        "</priv>",
+        "(1.00, 0.00), (2.00, 0.50), (3.00, 1.00), (4.00, 1.50), (5.00, 2.00), (6.00, 2.50)",
+    )
+    assert forbidden[3] == FutureValues.of(FUTURE)  # and by value (next test)
     leaky = student_messages("history; the answer is " + format_waypoints(FUTURE) + ".")
     with pytest.raises(PrivilegedLeakError, match="privileged future"):
         assert_no_leak(leaky, forbidden=forbidden)
@@ -87,11 +100,13 @@ def test_leak_guard_matches_marker_token_sequences():
     # Qwen2.5 splits "<priv>" into "<" (27) "priv" (11887) ">" (29) and "</priv>" into "</" (522) "priv" ">"
     marker_ids = [(27, 11887, 29), (522, 11887, 29)]
     with pytest.raises(PrivilegedLeakError, match="ids"):
-        assert_no_leak(None, token_ids=torch.tensor([[5, 6, 7, 8], [9, 27, 11887, 29]]), privileged_token_ids=marker_ids)
+        assert_no_leak(
+            None, token_ids=torch.tensor([[5, 6, 7, 8], [9, 27, 11887, 29]]), privileged_token_ids=marker_ids
+        )
     with pytest.raises(PrivilegedLeakError, match="ids"):
         assert_no_leak(None, token_ids=[1, 522, 11887, 29], privileged_token_ids=marker_ids)
     assert_no_leak(None, token_ids=[27, 11887, 5, 29, 11887, 29], privileged_token_ids=marker_ids)
-    with pytest.raises(PrivilegedLeakError, match="ids"):   # single ids mix with sequences
+    with pytest.raises(PrivilegedLeakError, match="ids"):  # single ids mix with sequences
         assert_no_leak(None, token_ids=[3, 900], privileged_token_ids=[900, (27, 11887, 29)])
 
 
@@ -124,8 +139,8 @@ def test_leak_guard_finds_the_future_by_value_in_any_spelling(spelling):
 
 def test_leak_guard_by_value_leaves_other_numbers_alone():
     forbidden = forbidden_content(FUTURE_VALUES)
-    near_miss = ", ".join(f"({x + 0.02:.2f}, {y:.2f})" for x, y in _XY)          # off by more than the rounding
-    four = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in _XY[:4])                  # 4 of 6: below the threshold
+    near_miss = ", ".join(f"({x + 0.02:.2f}, {y:.2f})" for x, y in _XY)  # off by more than the rounding
+    four = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in _XY[:4])  # 4 of 6: below the threshold
     interleaved = " ".join(f"t={t}: x={x:.2f}, y={y:.2f}, v=3.00" for t, (x, y) in enumerate(_XY))
     for text in (near_miss, four, interleaved, "x1 y1 x2 y2 step3 1.234"):
         assert_no_leak(student_messages(text), forbidden=forbidden)

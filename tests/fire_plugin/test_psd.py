@@ -28,6 +28,7 @@ def full_vocab_jsd(student_logits, teacher_logits, beta=0.5):
 
 # ---------------------------------------------------------------- compact distributions
 
+
 def test_compact_distributions_hand_example():
     # Teacher probs (.1, .4, .2, .3): top-2 ids (1, 3), logprobs ln .4, ln .3, residual .3.
     # Uniform student: .25 at each id, residual 1 - .5 = .5.
@@ -55,8 +56,7 @@ def test_tie_break_goes_to_lower_id():
     assert teacher_topk(torch.zeros(20), top_k=16)[0].tolist() == list(range(16))
     # 5 (id 1) and 3 (id 6) are above; the four tied 1.0's (ids 2, 3, 4, 5) compete for the
     # last slot: id 2. Output order: decreasing logit, then increasing id.
-    logits = torch.tensor([[0.0, 5.0, 1.0, 1.0, 1.0, 1.0, 3.0],
-                           [1.0, 1.0, 2.0, 0.0, 2.0, 2.0, 1.0]])
+    logits = torch.tensor([[0.0, 5.0, 1.0, 1.0, 1.0, 1.0, 3.0], [1.0, 1.0, 2.0, 0.0, 2.0, 2.0, 1.0]])
     ids, _ = teacher_topk(logits, top_k=3)
     assert ids.tolist() == [[1, 6, 2], [2, 4, 5]]
     ids, _ = teacher_topk(logits, top_k=5)
@@ -69,7 +69,7 @@ def test_streaming_form_matches_in_chunks():
     gen = torch.Generator().manual_seed(0)
     student = torch.randn(4, 5, 40, generator=gen)
     teacher = torch.randn(4, 5, 40, generator=gen)
-    chunks = [teacher_topk(teacher[i:i + 2]) for i in (0, 2)]
+    chunks = [teacher_topk(teacher[i : i + 2]) for i in (0, 2)]
     ids = torch.cat([c[0] for c in chunks])
     logprobs = torch.cat([c[1] for c in chunks])
     p_s, p_t = compact_from_topk(student, ids, logprobs)
@@ -119,8 +119,9 @@ def test_residual_is_nonnegative_and_matches_one_minus_sum():
 
 
 def test_low_precision_logits_give_float32_distributions():
-    p_s, p_t = compact_distributions(torch.zeros(2, 30, dtype=torch.bfloat16),
-                                     torch.zeros(2, 30, dtype=torch.bfloat16), top_k=16)
+    p_s, p_t = compact_distributions(
+        torch.zeros(2, 30, dtype=torch.bfloat16), torch.zeros(2, 30, dtype=torch.bfloat16), top_k=16
+    )
     assert p_s.dtype == torch.float32 and p_t.dtype == torch.float32
     assert p_s[0, -1].item() == pytest.approx(14 / 30, abs=1e-6)
 
@@ -137,6 +138,7 @@ def test_compact_bad_input():
 
 
 # ---------------------------------------------------------------- capped_jsd, Eq. 6
+
 
 def test_capped_jsd_hand_values():
     # P_S = (1, 0), P_T = (0, 1), beta = .5: M = (.5, .5); KL(P_S||M) = ln 2 = KL(P_T||M),
@@ -195,19 +197,19 @@ def test_capped_jsd_bad_input():
 
 # ---------------------------------------------------------------- psd_loss, Eq. 7
 
-DIV = [[0.01, 0.02, 0.03, 0.04],
-       [0.05, 0.05, 0.05, 0.05],
-       [0.04, 0.00, 0.02, 0.01]]
-MASK = [[0, 1, 1, 1],
-        [1, 1, 0, 0],
-        [1, 1, 1, 1]]
+DIV = [[0.01, 0.02, 0.03, 0.04], [0.05, 0.05, 0.05, 0.05], [0.04, 0.00, 0.02, 0.01]]
+MASK = [[0, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 1]]
 GROUPS = [0, 0, 1]
 ROUTED = [True, True, False]  # group 0 routed (z broadcast to both of its responses)
 
 
 def psd_inputs(requires_grad=False):
-    return (torch.tensor(DIV, dtype=torch.float64, requires_grad=requires_grad),
-            torch.tensor(MASK, dtype=torch.bool), torch.tensor(GROUPS), torch.tensor(ROUTED))
+    return (
+        torch.tensor(DIV, dtype=torch.float64, requires_grad=requires_grad),
+        torch.tensor(MASK, dtype=torch.bool),
+        torch.tensor(GROUPS),
+        torch.tensor(ROUTED),
+    )
 
 
 def batch(mask, groups, routed, normalizer=None):

@@ -26,20 +26,24 @@ SIX_ARR = np.array([[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]], dtype=fl
 
 # ---- answer_span: the masking rules -------------------------------------------------------
 
-@pytest.mark.parametrize("text, expected", [
-    ("ab<answer>xy</answer>cd", (10, 12)),           # closed: raw content between tags
-    ("<answer> x </answer>", (8, 11)),                # raw content keeps its spaces
-    ("r <answer>xy", (10, 12)),                       # truncated: runs to the end
-    ("<answer>xy</ans", (8, 15)),                     # cut-off closing tag is content
-    ("<answer>a<answer>b</answer>", None),            # two opening tags
-    ("<answer>a</answer>b</answer>", None),           # two closing tags
-    ("</answer>x<answer>y", None),                    # closing before opening
-    ("no tags at all", None),
-    ("<answer>   \n\t</answer>", None),               # whitespace-only content
-    ("<answer>", None),                               # truncated and empty
-    ("<ANSWER>x</ANSWER>", None),                     # tags are case-sensitive
-    ("", None),
-])
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("ab<answer>xy</answer>cd", (10, 12)),  # closed: raw content between tags
+        ("<answer> x </answer>", (8, 11)),  # raw content keeps its spaces
+        ("r <answer>xy", (10, 12)),  # truncated: runs to the end
+        ("<answer>xy</ans", (8, 15)),  # cut-off closing tag is content
+        ("<answer>a<answer>b</answer>", None),  # two opening tags
+        ("<answer>a</answer>b</answer>", None),  # two closing tags
+        ("</answer>x<answer>y", None),  # closing before opening
+        ("no tags at all", None),
+        ("<answer>   \n\t</answer>", None),  # whitespace-only content
+        ("<answer>", None),  # truncated and empty
+        ("<ANSWER>x</ANSWER>", None),  # tags are case-sensitive
+        ("", None),
+    ],
+)
 def test_answer_span_rules(text, expected):
     assert answer_span(text) == expected
 
@@ -54,41 +58,44 @@ def test_truncated_span_is_not_closed():
 
 VALID = [
     (f"reasoning <answer>{SIX}</answer>", SIX_ARR),
-    (f"<answer>{SIX.replace('(', '[').replace(')', ']')}</answer>", SIX_ARR),     # [x, y]
+    (f"<answer>{SIX.replace('(', '[').replace(')', ']')}</answer>", SIX_ARR),  # [x, y]
     (f"<answer>{SIX}</answer> trailing text after the span", SIX_ARR),
     ("<answer>(1e0, 2.0), [3, 4], (5., 6), (7, 8E0), (+9, 10), (11, 1.2e1)</answer>", SIX_ARR),
-    ("<answer>(-0.0, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
-     np.vstack([[-0.0, 2], SIX_ARR[1:]])),
-    ("<answer>\n(1,2)\n(3,4)\n(5,6)\n(7,8)\n(9,10)\n(11,12)\n</answer>", SIX_ARR),   # newlines, no commas
+    ("<answer>(-0.0, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>", np.vstack([[-0.0, 2], SIX_ARR[1:]])),
+    ("<answer>\n(1,2)\n(3,4)\n(5,6)\n(7,8)\n(9,10)\n(11,12)\n</answer>", SIX_ARR),  # newlines, no commas
     ("<answer>( 1 , 2 ),(3,4),(5,6),(7,8),(9,10),(11,12)</answer>", SIX_ARR),
-    ("<answer>(1_0, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",      # Python float syntax
-     np.vstack([[10, 2], SIX_ARR[1:]])),
-    ("<answer>(-1.5e-3, -.5), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
-     np.vstack([[-1.5e-3, -0.5], SIX_ARR[1:]])),
+    (
+        "<answer>(1_0, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # Python float syntax
+        np.vstack([[10, 2], SIX_ARR[1:]]),
+    ),
+    (
+        "<answer>(-1.5e-3, -.5), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
+        np.vstack([[-1.5e-3, -0.5], SIX_ARR[1:]]),
+    ),
 ]
 
 INVALID = [
     "no answer here",
-    f"<answer>{SIX}",                                             # truncated -> format-invalid
-    f"<answer>{SIX}</answer></answer>",                           # two closing tags
-    f"<answer><answer>{SIX}</answer>",                            # nested opening tags
-    f"</answer><answer>{SIX}",                                    # closing before opening
-    "<answer>(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)</answer>",   # 5 pairs
-    f"<answer>{SIX}, (13, 14)</answer>",                          # 7 pairs
+    f"<answer>{SIX}",  # truncated -> format-invalid
+    f"<answer>{SIX}</answer></answer>",  # two closing tags
+    f"<answer><answer>{SIX}</answer>",  # nested opening tags
+    f"</answer><answer>{SIX}",  # closing before opening
+    "<answer>(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)</answer>",  # 5 pairs
+    f"<answer>{SIX}, (13, 14)</answer>",  # 7 pairs
     "<answer>(nan, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
     "<answer>(inf, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
     "<answer>(1e999, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # overflow
-    "<answer>(1, 2], (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",      # mixed brackets
-    "<answer>(1 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",       # no comma
-    "<answer>(1, 2, 0), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",   # 3-tuple
-    "<answer>((1, 2)), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",    # nested brackets
+    "<answer>(1, 2], (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # mixed brackets
+    "<answer>(1 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # no comma
+    "<answer>(1, 2, 0), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # 3-tuple
+    "<answer>((1, 2)), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # nested brackets
     "<answer>(a, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
     "<answer>(1, ), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",
     "<answer>  </answer>",
     f"<Answer>{SIX}</Answer>",
-    "<answer>(1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12</answer>",      # unbalanced
-    "<answer>" + ", ".join(["(1e200, 0)"] * 6) + "</answer>",                   # finite but absurd
-    "<answer>" + ", ".join(["(1e154, 1e154)"] * 6) + "</answer>",               # each square finite, sum overflows
+    "<answer>(1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12</answer>",  # unbalanced
+    "<answer>" + ", ".join(["(1e200, 0)"] * 6) + "</answer>",  # finite but absurd
+    "<answer>" + ", ".join(["(1e154, 1e154)"] * 6) + "</answer>",  # each square finite, sum overflows
     "<answer>(1000001, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>",  # just beyond the bound
 ]
 
@@ -97,30 +104,30 @@ INVALID = [
 LISTED = "[1.0, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]"
 OUTER_VALID = [
     f"<answer>[{LISTED}]</answer>",
-    f"<answer>[{SIX}]</answer>",                                               # a list of tuples
+    f"<answer>[{SIX}]</answer>",  # a list of tuples
     "<answer>\n[\n  [1, 2],\n  [3, 4],\n  [5, 6],\n  [7, 8],\n  [9, 10],\n  [11, 12]\n]\n</answer>",
-    f"<answer>waypoints: [{LISTED}] metres</answer>",                          # text outside the list
+    f"<answer>waypoints: [{LISTED}] metres</answer>",  # text outside the list
     "<answer>[[1,2],[3,4],[5,6],[7,8],[9,10],[11,12]]</answer>",
 ]
 OUTER_INVALID = [
-    "<answer>[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]]</answer>",                        # 5 pairs
-    f"<answer>[{LISTED}, [13, 14]]</answer>",                                            # 7 pairs
-    f"<answer>[{LISTED}</answer>",                                                       # unbalanced: no ]
-    f"<answer>{LISTED}]</answer>",                                                       # unbalanced: no [
-    f"<answer>[{LISTED}]]</answer>",                                                     # one ] too many
-    f"<answer>[[{LISTED}]]</answer>",                                                    # two outer lists deep
-    f"<answer>({LISTED})</answer>",                                                      # outer tuple: not a list
-    "<answer>[[1, 2], [3, 4], [5, 6]], [[7, 8], [9, 10], [11, 12]]</answer>",            # two outer lists
-    "<answer>(1, 2), [[3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",              # a pair outside the list
-    "<answer>[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]], (11, 12)</answer>",              # a pair after the list
-    "<answer>][[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]</answer>",              # brackets reversed
-    f"<answer>[{LISTED}, []]</answer>",                                                  # an empty group inside
-    "<answer>[[1, 2, 0], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",           # 3-tuple inside
-    "<answer>[[[1, 2]], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",            # nested inside
-    "<answer>[[1, 2), [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",              # mixed brackets
-    "<answer>[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]</answer>",                          # flat list
-    "<answer>[[1e200, 0], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",          # beyond the bound
-    f"<answer>[{LISTED}]",                                                               # truncated
+    "<answer>[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]]</answer>",  # 5 pairs
+    f"<answer>[{LISTED}, [13, 14]]</answer>",  # 7 pairs
+    f"<answer>[{LISTED}</answer>",  # unbalanced: no ]
+    f"<answer>{LISTED}]</answer>",  # unbalanced: no [
+    f"<answer>[{LISTED}]]</answer>",  # one ] too many
+    f"<answer>[[{LISTED}]]</answer>",  # two outer lists deep
+    f"<answer>({LISTED})</answer>",  # outer tuple: not a list
+    "<answer>[[1, 2], [3, 4], [5, 6]], [[7, 8], [9, 10], [11, 12]]</answer>",  # two outer lists
+    "<answer>(1, 2), [[3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",  # a pair outside the list
+    "<answer>[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10]], (11, 12)</answer>",  # a pair after the list
+    "<answer>][[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]</answer>",  # brackets reversed
+    f"<answer>[{LISTED}, []]</answer>",  # an empty group inside
+    "<answer>[[1, 2, 0], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",  # 3-tuple inside
+    "<answer>[[[1, 2]], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",  # nested inside
+    "<answer>[[1, 2), [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",  # mixed brackets
+    "<answer>[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]</answer>",  # flat list
+    "<answer>[[1e200, 0], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12]]</answer>",  # beyond the bound
+    f"<answer>[{LISTED}]",  # truncated
 ]
 
 
@@ -155,7 +162,9 @@ def test_parse_invalid(text):
 
 
 def test_coordinate_bound_is_inclusive():
-    edge = f"<answer>({-MAX_ABS_COORDINATE:g}, {MAX_ABS_COORDINATE:g}), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>"
+    edge = (
+        f"<answer>({-MAX_ABS_COORDINATE:g}, {MAX_ABS_COORDINATE:g}), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)</answer>"
+    )
     assert MAX_ABS_COORDINATE == 1e6
     np.testing.assert_array_equal(parse_waypoints(edge)[0], [-1e6, 1e6])
     out = compute_score("x", edge, SIX_ARR.tolist())
@@ -166,7 +175,7 @@ def test_coordinate_bound_is_inclusive():
 def test_absurd_answer_is_invalid_without_overflow(value):
     text = "<answer>" + ", ".join([f"({value}, {value})"] * 6) + "</answer>"
     with warnings.catch_warnings():
-        warnings.simplefilter("error")          # no overflow RuntimeWarning on the way
+        warnings.simplefilter("error")  # no overflow RuntimeWarning on the way
         out = compute_score("x", text, SIX_ARR.tolist())
     assert out["score"] == 0.0 and out["valid"] is False and math.isnan(out["l2"])
 
@@ -203,10 +212,11 @@ def test_format_round_trip_two_decimals():
 
 # ---- reward (Eq. 1) ------------------------------------------------------------------------
 
+
 def test_reward_hand_computed():
     gt = np.zeros((6, 2))
     pred = np.zeros((6, 2))
-    pred[0] = [3, 4]        # squared distance 25 on one waypoint -> mean 25/6
+    pred[0] = [3, 4]  # squared distance 25 on one waypoint -> mean 25/6
     assert trajectory_reward(pred, gt) == pytest.approx(1 / (1 + 25 / 6))
     assert trajectory_reward(gt, gt) == 1.0
     assert trajectory_reward(None, gt) == 0.0
@@ -215,7 +225,7 @@ def test_reward_hand_computed():
 
 
 def test_compute_score_fields():
-    gt = SIX_ARR + np.array([3.0, 4.0])      # every waypoint 5 m off -> msd 25, Avg L2 5
+    gt = SIX_ARR + np.array([3.0, 4.0])  # every waypoint 5 m off -> msd 25, Avg L2 5
     out = compute_score("synthetic", f"<answer>{SIX}</answer>", gt.tolist())
     assert out == {"score": pytest.approx(1 / 26), "valid": True, "l2": pytest.approx(5.0)}
     bad = compute_score("synthetic", "garbage", gt.tolist())
@@ -232,8 +242,7 @@ def test_bad_ground_truth_is_one_clear_error():
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.text(alphabet=st.sampled_from(list("<>/answer()[],.-+e0123456789 nafi\n")) | st.characters(),
-               max_size=200))
+@given(st.text(alphabet=st.sampled_from(list("<>/answer()[],.-+e0123456789 nafi\n")) | st.characters(), max_size=200))
 def test_arbitrary_text_never_raises_and_reward_is_bounded(text):
     span = answer_span(text)
     assert span is None or 0 <= span[0] <= span[1] <= len(text)
@@ -243,9 +252,10 @@ def test_arbitrary_text_never_raises_and_reward_is_bounded(text):
 
 # ---- answer_token_mask ---------------------------------------------------------------------
 
+
 def test_answer_token_mask_overlap_rule():
     text = "go <answer>(1, 2)</answer>"
-    span = answer_span(text)            # content "(1, 2)" at chars [11, 17)
+    span = answer_span(text)  # content "(1, 2)" at chars [11, 17)
     assert span == (11, 17)
     offsets = [(0, 3), (3, 11), (11, 13), (13, 17), (17, 26), (26, 26)]
     # "go " | "<answer>" | "(1" | ", 2)" | "</answer>" | zero-width special token

@@ -30,8 +30,10 @@ def test_cli_overrides_and_round():
             round_index(compose_config([f"+round={bad}"]))
 
 
-@pytest.mark.parametrize("override, key", [("optim.lr=fast", "optim.lr"), ("optim.lrr=1", "optim.lrr"),
-                                           ("trainer.world_size=2.5", "trainer.world_size")])
+@pytest.mark.parametrize(
+    "override, key",
+    [("optim.lr=fast", "optim.lr"), ("optim.lrr=1", "optim.lrr"), ("trainer.world_size=2.5", "trainer.world_size")],
+)
 def test_bad_key_or_type_is_one_clear_error(override, key):
     with pytest.raises(ConfigCompositionException) as err:
         compose_config([override])
@@ -56,7 +58,7 @@ def test_saved_run_config_reloads_through_the_schema(tmp_path):
     save_config(cfg, tmp_path / "fire" / "round1")
     again = load_run_config(tmp_path)
     assert again == cfg and again.round == 2 and again.optim.lr == 1e-6 and again.task.dim == 3
-    assert load_run_config(tmp_path / "empty").rollout.eval_group_temperature == 0.8   # schema defaults
+    assert load_run_config(tmp_path / "empty").rollout.eval_group_temperature == 0.8  # schema defaults
 
 
 def test_a_real_model_without_a_path_is_one_clear_error(tmp_path):
@@ -88,7 +90,7 @@ def test_the_verl_config_takes_the_schema_values_from_the_generated_file():
     assert verl_conf.PATH.read_text() == verl_conf.render(), "run: python -m recipe.fire_vla.hosts.verl_conf"
     generated = OmegaConf.load(verl_conf.PATH)
     for f in fields(FireSettings):
-        if f.name != "top_k":          # verl's own key: distillation.distillation_loss.topk
+        if f.name != "top_k":  # verl's own key: distillation.distillation_loss.topk
             assert generated.algorithm.fire[f.name] == getattr(PAPER, f.name), f.name
     s = FireVLAConfig()
     assert generated.distillation.distillation_loss.topk == PAPER.top_k
@@ -101,7 +103,7 @@ def test_the_verl_config_takes_the_schema_values_from_the_generated_file():
             yield from leaves(value, f"{prefix}{key}.") if isinstance(value, dict) else [prefix + key]
 
     mine = set(leaves(OmegaConf.to_container(main)))
-    assert not mine & set(leaves(OmegaConf.to_container(generated)))   # one home per value
+    assert not mine & set(leaves(OmegaConf.to_container(generated)))  # one home per value
 
 
 def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_path):
@@ -112,24 +114,42 @@ def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_pa
 
     from recipe.fire_vla.config import as_config, stage_config
 
-    trained = as_config(compose_config(["task=reaching", "preset=smoke", "rollout.eval_group_size=3",
-                                        "algorithm.route_quantile=0.4", f"run_dir={tmp_path / 'elsewhere'}"]))
+    trained = as_config(
+        compose_config(
+            [
+                "task=reaching",
+                "preset=smoke",
+                "rollout.eval_group_size=3",
+                "algorithm.route_quantile=0.4",
+                f"run_dir={tmp_path / 'elsewhere'}",
+            ]
+        )
+    )
     from dataclasses import asdict
+
     (tmp_path / "sft").mkdir()
     (tmp_path / "sft" / "config.json").write_text(json.dumps({**asdict(trained), "stage": "sft"}))
     cfg, given = stage_config(["stage=eval", f"run_dir={tmp_path}", "eval.name=grpo", "rollout.eval_group_size=4"])
-    assert (cfg.stage, cfg.eval.name, cfg.run_dir) == ("eval", "grpo", str(tmp_path))   # the command's
-    assert cfg.task.name == "reaching" and cfg.task.num_points == 8                       # the run's
-    assert cfg.algorithm.route_quantile == 0.4 and cfg.rollout.max_response_tokens == trained.rollout.max_response_tokens
-    assert cfg.rollout.eval_group_size == 4        # named on the command line, though it is the default
-    assert "model.max_pixels" in given             # the run saved its pixel limits
-    bare, given = stage_config(["stage=report", f"run_dir={tmp_path / 'none'}"])   # no saved config: defaults
+    assert (cfg.stage, cfg.eval.name, cfg.run_dir) == ("eval", "grpo", str(tmp_path))  # the command's
+    assert cfg.task.name == "reaching" and cfg.task.num_points == 8  # the run's
+    assert (
+        cfg.algorithm.route_quantile == 0.4 and cfg.rollout.max_response_tokens == trained.rollout.max_response_tokens
+    )
+    assert cfg.rollout.eval_group_size == 4  # named on the command line, though it is the default
+    assert "model.max_pixels" in given  # the run saved its pixel limits
+    bare, given = stage_config(["stage=report", f"run_dir={tmp_path / 'none'}"])  # no saved config: defaults
     assert bare.task.name == "driving" and not any(k.startswith("model.") for k in given)
     # a bad value in the read stage's own section: one line, exit 1, before anything is read
-    out = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "stage=report", f"run_dir={tmp_path}",
-                          "eval.names=[a,a,b]"], capture_output=True, text=True)
-    assert out.returncode == 1 and out.stderr.strip().splitlines()[-1] == \
-        "config error: eval.names: expected three distinct labels [reference, baseline, method], got ['a', 'a', 'b']"
+    out = subprocess.run(
+        [sys.executable, "-m", "recipe.fire_vla", "stage=report", f"run_dir={tmp_path}", "eval.names=[a,a,b]"],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        out.returncode == 1
+        and out.stderr.strip().splitlines()[-1]
+        == "config error: eval.names: expected three distinct labels [reference, baseline, method], got ['a', 'a', 'b']"
+    )
 
 
 def test_a_resume_compares_against_the_saved_config_less_removed_keys():

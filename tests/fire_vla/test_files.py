@@ -74,12 +74,19 @@ def test_one_job_per_job_dir_across_real_processes(tmp_path):
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": str(root)}
     run = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run / "grpo")], cwd=root, env=env,
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(run / "grpo")], cwd=root, env=env, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
-        second = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
-                                 f"run_dir={run}"], cwd=root, env=env, capture_output=True, text=True, timeout=300)
+        second = subprocess.run(
+            [sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke", f"run_dir={run}"],
+            cwd=root,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert second.returncode == 1
         last = second.stderr.strip().splitlines()[-1]
         assert last.startswith(f"error: {run / 'grpo'}: another rl job is running on it (pid {holder.pid}: ")
@@ -87,11 +94,11 @@ def test_one_job_per_job_dir_across_real_processes(tmp_path):
         # no data, no config, no job dir (hydra/: Hydra's own log dir, made before the entry runs)
         assert sorted(p.name for p in run.iterdir()) == [".grpo.lock", "hydra"]
     finally:
-        holder.kill()   # SIGKILL: no clean-up code runs; the kernel drops the flock
+        holder.kill()  # SIGKILL: no clean-up code runs; the kernel drops the flock
         holder.wait()
     with files.job_lock(run / "grpo", "rl job"):
         assert f"pid {os.getpid()}: " in (run / ".grpo.lock").read_text()
-    with files.job_lock(run / "data", "dataset writer", wait=True):   # the waiting form, uncontended
+    with files.job_lock(run / "data", "dataset writer", wait=True):  # the waiting form, uncontended
         pass
 
 
@@ -104,12 +111,15 @@ def test_jsonl_logs_are_strict_json_and_read_back_with_nan(tmp_path):
     rows = [{"update": 0, "mean_l2": float("nan"), "list": [1.0, float("inf")]}, {"update": 1, "mean_l2": 0.5}]
     path.write_text("".join(json_line(r) for r in rows))
     assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()
-    assert [json.loads(line) for line in path.read_text().splitlines()][0] == {"update": 0, "mean_l2": None,
-                                                                                "list": [1.0, None]}
+    assert [json.loads(line) for line in path.read_text().splitlines()][0] == {
+        "update": 0,
+        "mean_l2": None,
+        "list": [1.0, None],
+    }
     back = read_jsonl(path, null_as_nan=True)
     assert math.isnan(back[0]["mean_l2"]) and math.isnan(back[0]["list"][1]) and back[1] == rows[1]
     with open(path, "a") as f:
-        f.write('{"update": 2, "rew')                        # the line a kill cut
+        f.write('{"update": 2, "rew')  # the line a kill cut
     with pytest.warns(RuntimeWarning, match=r"metrics.jsonl: line 3 is cut \(a kill mid-write\?\); read without it"):
         assert len(read_jsonl(path)) == 2
     path.write_text('{"update": 0}\nnot json\n{"update": 1}\n')
@@ -130,7 +140,7 @@ def test_a_figure_is_written_whole_or_not_at_all(tmp_path):
     assert old.startswith(b"\x89PNG")
 
     class Dies(Figure):
-        def savefig(self, fname, **kwargs):   # a kill while matplotlib renders and writes
+        def savefig(self, fname, **kwargs):  # a kill while matplotlib renders and writes
             fname.write(b"\x89PNG partial")
             raise KeyboardInterrupt
 

@@ -46,7 +46,7 @@ def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
 
 def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     """One import cycle as a module path ``[a, b, ..., a]``, or None."""
-    state: dict[str, int] = {}   # 1 = on the current path, 2 = done
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
     path: list[str] = []
 
     def visit(node: str) -> list[str] | None:
@@ -54,7 +54,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         path.append(node)
         for nxt in sorted(graph[node]):
             if state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             if nxt not in state and (found := visit(nxt)):
                 return found
         path.pop()
@@ -75,16 +75,18 @@ def test_cycle_finder_reports_a_cycle():
 def test_no_import_cycle_among_project_modules():
     modules = _modules()
     graph = {name: _imports(name, path, modules) for name, path in modules.items()}
-    assert "recipe.fire_vla.data.splits" in graph["recipe.fire_vla.tasks.driving"]   # the graph sees imports
+    assert "recipe.fire_vla.data.splits" in graph["recipe.fire_vla.tasks.driving"]  # the graph sees imports
     assert _cycle(graph) is None
 
 
 def test_plugin_outside_integrations_imports_no_framework():
     plugin = [name for name in _modules() if name.startswith("fire_plugin") and ".integrations" not in name]
     assert "fire_plugin.router" in plugin and "fire_plugin.hooks" in plugin
-    code = ("import importlib, json, sys\n"
-            f"for name in {plugin!r}: importlib.import_module(name)\n"
-            f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {FRAMEWORKS!r})))")
+    code = (
+        "import importlib, json, sys\n"
+        f"for name in {plugin!r}: importlib.import_module(name)\n"
+        f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {FRAMEWORKS!r})))"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
@@ -114,8 +116,11 @@ def test_test_folders_mirror_the_code():
     folders = {p.name for p in (ROOT / "tests").iterdir() if p.is_dir() and p.name not in ("__pycache__",)}
     strays = sorted(folders - set(packages) - set(SUITES))
     assert not strays, f"tests/ folders that name no package ({sorted(packages)}): {strays}"
-    uncovered = sorted(str(path.relative_to(ROOT)) for name, path in packages.items()
-                       if name not in folders and path.parent.name not in folders)
+    uncovered = sorted(
+        str(path.relative_to(ROOT))
+        for name, path in packages.items()
+        if name not in folders and path.parent.name not in folders
+    )
     assert not uncovered, f"packages without a tests/ folder of their name or their parent's: {uncovered}"
     loose = sorted(p.name for p in (ROOT / "tests").glob("test_*.py"))
     assert not loose, f"test files outside a package folder: {loose}"

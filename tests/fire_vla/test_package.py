@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
-PAPER = ROOT.parent / "shared" / "paper" / "fire_vla.tex"   # shared/ lies beside the checkout (README)
+PAPER = ROOT.parent / "shared" / "paper" / "fire_vla.tex"  # shared/ lies beside the checkout (README)
 
 
 def test_licence_is_apache_2_in_the_file_and_the_installed_metadata():
@@ -39,11 +39,13 @@ def test_citation_names_the_paper_and_the_software():
         pytest.skip(f"the paper's source is not at {PAPER}")
     tex = PAPER.read_text()
     title = _latex_text(re.search(r"\\title\{(.*?)\}\n", tex, re.S).group(1))
-    author, affiliation = (_latex_text(part) for part in re.search(r"\\author\{(.*?)\}\n", tex, re.S)
-                           .group(1).split("\\\\"))
+    author, affiliation = (
+        _latex_text(part) for part in re.search(r"\\author\{(.*?)\}\n", tex, re.S).group(1).split("\\\\")
+    )
     assert paper["title"] == title
-    assert [(a["given-names"], a["family-names"], a["affiliation"]) for a in paper["authors"]] == \
-        [(*author.split(" ", 1), affiliation)]
+    assert [(a["given-names"], a["family-names"], a["affiliation"]) for a in paper["authors"]] == [
+        (*author.split(" ", 1), affiliation)
+    ]
 
 
 def _command(*args, cwd: Path, tmp: Path, module: bool = False):
@@ -55,7 +57,7 @@ def _command(*args, cwd: Path, tmp: Path, module: bool = False):
     return subprocess.run([*head, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
 
 
-FIRE_VLA = Path(sys.executable).parent / "fire-vla"   # where pip puts the console script of this venv
+FIRE_VLA = Path(sys.executable).parent / "fire-vla"  # where pip puts the console script of this venv
 BAD = ["trainer.updates=-1"]
 BAD_LINE = "config error: trainer.updates: expected an integer in [0, inf), got -1"
 
@@ -89,22 +91,32 @@ def _verl_checkout(root: Path, package_init: bool = False) -> Path:
 
 def test_from_a_verl_checkout_both_recipes_import(tmp_path):
     checkout = _verl_checkout(tmp_path / "verl")
-    for module in (False, True):   # ours, by either name, with its own configs
+    for module in (False, True):  # ours, by either name, with its own configs
         bad = _command(*BAD, cwd=checkout, tmp=tmp_path / "tmp", module=module)
         assert (bad.returncode, bad.stderr.strip()) == (1, BAD_LINE), bad.stderr
     # verl's recipes and ours in one process: the checkout's folder and the installed package
-    both = subprocess.run([sys.executable, "-c", "import recipe.dapo, recipe.fire_vla.config as c; "
-                           "print(recipe.dapo.__file__); print(c.__file__)"], cwd=checkout, capture_output=True,
-                          text=True, env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})
+    both = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import recipe.dapo, recipe.fire_vla.config as c; print(recipe.dapo.__file__); print(c.__file__)",
+        ],
+        cwd=checkout,
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+    )
     assert both.returncode == 0, both.stderr
-    assert both.stdout.split() == [str(checkout / "recipe" / "dapo" / "__init__.py"),
-                                   str(ROOT / "recipe" / "fire_vla" / "config.py")]
+    assert both.stdout.split() == [
+        str(checkout / "recipe" / "dapo" / "__init__.py"),
+        str(ROOT / "recipe" / "fire_vla" / "config.py"),
+    ]
     dapo = subprocess.run([sys.executable, "-m", "recipe.dapo.main_dapo"], cwd=checkout, capture_output=True, text=True)
     assert dapo.stdout.strip() == f"dapo from {checkout / 'recipe' / 'dapo' / 'main_dapo.py'}"
     # the installed package names recipe.fire_vla itself, so a recipe/ that is a package of its own
     # (not verl's layout) hides ours from neither
     other = _verl_checkout(tmp_path / "other", package_init=True)
-    bad = _command(*BAD, cwd=other, tmp=tmp_path / "tmp", module=True)   # (the command never reads cwd)
+    bad = _command(*BAD, cwd=other, tmp=tmp_path / "tmp", module=True)  # (the command never reads cwd)
     assert (bad.returncode, bad.stderr.strip()) == (1, BAD_LINE), bad.stderr
 
 
@@ -118,7 +130,21 @@ def test_a_run_from_a_verl_checkout(tmp_path):
     grpo = _command("algorithm=grpo", "trainer.updates=1", *smoke, cwd=checkout, tmp=tmp_path / "tmp")
     assert grpo.returncode == 0, grpo.stderr[-3000:]
     assert json.loads((run / "grpo" / "done.json").read_text())["updates"] == 1
-    for model, title in ((run / "sft" / "model", "# FIRE-VLA common SFT checkpoint"),
-                         (run / "grpo" / "model", "# GRPO baseline (`grpo`)")):
+    for model, title in (
+        (run / "sft" / "model", "# FIRE-VLA common SFT checkpoint"),
+        (run / "grpo" / "model", "# GRPO baseline (`grpo`)"),
+    ):
         assert (model / "model.safetensors").exists() and title in (model / "README.md").read_text()
     assert not list(checkout.rglob("*.json")), "the run wrote into the verl checkout"
+
+
+def test_pre_commit_runs_what_make_lint_and_ci_run():
+    """The hooks are the Makefile's lint commands (the venv's pinned ruff), and .ci/run calls make lint."""
+    hooks = yaml.safe_load((ROOT / ".pre-commit-config.yaml").read_text())["repos"][0]["hooks"]
+    entries = [h["entry"].replace(" --force-exclude", "") for h in hooks]
+    make = (ROOT / "Makefile").read_text()
+    lint = make[make.index("\nlint:") + 1 :].split("\n\n")[0]
+    assert [e.replace(".venv/bin/", "$(VENV)/bin/") + " ." for e in entries] == [
+        line.strip() for line in lint.splitlines()[1:]
+    ]
+    assert "make lint" in (ROOT / ".ci" / "run").read_text()

@@ -22,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _run(args, check=True, **kw):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=check,
-                          capture_output=True, text=True, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", *args], cwd=ROOT, env=env, check=check, capture_output=True, text=True, **kw
+    )
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +88,13 @@ def test_a_rerun_of_a_finished_job_says_so_and_keeps_its_config(chain):
     assert "grpo: already finished" in out.stdout
     # a task whose records the run's data cannot satisfy fails before anything is written
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    failed = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "stage=sft", "task=reaching", *common],
-                            cwd=ROOT, env=env, capture_output=True, text=True)
+    failed = subprocess.run(
+        [sys.executable, "-m", "recipe.fire_vla", "stage=sft", "task=reaching", *common],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert failed.returncode != 0
     assert {job: (run / job / "config.json").read_text() for job in ("sft", "grpo")} == before
     assert json.loads(before["grpo"])["optim"]["lr"] != 0.5
@@ -110,13 +116,20 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
     run, common = chain
     # a fresh round 2 in a copy of the run: round 1 finished, round 2 killed mid-way
     import shutil
+
     copy = tmp_path / "copy"
     shutil.copytree(run, copy, ignore=shutil.ignore_patterns("round2", "rounds.json"))
     overrides = ["preset=smoke", f"run_dir={copy}", "rounds=2"]
     r1_mtime = (copy / "fire" / "round1" / "done.json").stat().st_mtime
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla.rounds", *overrides], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "recipe.fire_vla.rounds", *overrides],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     ckpts = copy / "fire" / "round2" / "checkpoints"
     deadline = time.time() + 120
     while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
@@ -128,7 +141,9 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
     out = _run(["recipe.fire_vla.rounds", *overrides]).stdout
     assert "round 1: finished, skipped" in out
     assert (copy / "fire" / "round1" / "done.json").stat().st_mtime == r1_mtime
-    lines = [json.loads(line)["update"] for line in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()]
+    lines = [
+        json.loads(line)["update"] for line in (copy / "fire" / "round2" / "metrics.jsonl").read_text().splitlines()
+    ]
     assert lines == [0, 1]
 
 
@@ -194,12 +209,16 @@ def test_the_demo_refuses_at_start_a_budget_that_cannot_hold_an_answer(tmp_path)
     run = tmp_path / "run"
     out = _run(["recipe.fire_vla.demo", "preset=smoke", f"run_dir={run}"], check=False)
     assert out.returncode == 1
-    assert re.fullmatch(r"demo: rollout.max_response_tokens=16 cannot hold an answer: the longest calibration "
-                        r"answer takes (\d+) tokens .* Pass rollout.max_response_tokens=\1 or more .*",
-                        out.stderr.strip().splitlines()[-1])
+    assert re.fullmatch(
+        r"demo: rollout.max_response_tokens=16 cannot hold an answer: the longest calibration "
+        r"answer takes (\d+) tokens .* Pass rollout.max_response_tokens=\1 or more .*",
+        out.stderr.strip().splitlines()[-1],
+    )
     assert not (run / "sft").exists() and not (run / "grpo").exists()
-    assert answer_budget_problem(compose_config(["preset=smoke", f"run_dir={run}",
-                                                 "rollout.max_response_tokens=128"])) is None
+    assert (
+        answer_budget_problem(compose_config(["preset=smoke", f"run_dir={run}", "rollout.max_response_tokens=128"]))
+        is None
+    )
 
 
 def _cmdline(pid: int) -> str:
@@ -228,9 +247,15 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
     rendezvous = lambda: set(glob.glob(os.path.join(tmp, "fire-rdzv-*")))  # noqa: E731
     before = rendezvous()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
-    controller = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla.rounds", "preset=smoke", f"run_dir={copy}",
-                                   "rounds=2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  text=True, start_new_session=True)
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "recipe.fire_vla.rounds", "preset=smoke", f"run_dir={copy}", "rounds=2"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     ckpts = copy / "fire" / "round2" / "checkpoints"
     deadline = time.time() + 120
     while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
@@ -245,8 +270,14 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
     assert controller.returncode == 128 + signum
     assert f"stopped ({signal.Signals(signum).name}): workers and Ray shut down" in err
     deadline = time.time() + 15
-    alive = lambda: [p for p in job if os.path.exists(f"/proc/{p}")  # noqa: E731
-                     and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+
+    def alive():
+        return [
+            p
+            for p in job
+            if os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+        ]
+
     while alive() and time.time() < deadline:
         time.sleep(0.2)
     assert not alive(), f"left running: {[_cmdline(p) for p in alive()]}"
@@ -265,15 +296,31 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
     copy = tmp_path / "copy"
     shutil.copytree(run, copy, ignore=shutil.ignore_patterns("grpo", "fire", ".*.lock"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    job = subprocess.Popen([sys.executable, "-m", "recipe.fire_vla", "algorithm=grpo", "preset=smoke",
-                            f"run_dir={copy}", "trainer.worker_timeout_s=30"], cwd=ROOT, env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    job = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "recipe.fire_vla",
+            "algorithm=grpo",
+            "preset=smoke",
+            f"run_dir={copy}",
+            "trainer.worker_timeout_s=30",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     # stop the actor rank as soon as it exists: a smoke job's few updates end in about a second
     deadline, actor = time.time() + 120, []
     while time.time() < deadline and not actor and job.poll() is None:
         actor = [p for p in _descendants(job.pid) if _cmdline(p).startswith("ray::ActorWorker")]
         time.sleep(0.05)
-    assert actor, f"no actor rank found; the job: {job.poll()} {job.communicate()[1][-2000:] if job.poll() is not None else ''}"
+    assert actor, (
+        f"no actor rank found; the job: {job.poll()} {job.communicate()[1][-2000:] if job.poll() is not None else ''}"
+    )
     os.kill(actor[0], signal.SIGSTOP)
     try:
         _, err = job.communicate(timeout=120)
@@ -283,7 +330,10 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
                 os.kill(pid, signal.SIGCONT)
     assert job.returncode == 1
     last = err.strip().splitlines()[-1]
-    assert re.fullmatch(r"error: (start-up \(loading the model\)|rollout|update|checkpoint save|merged model save): "
-                        r"actor rank 0 did not answer "
-                        r"within trainer.worker_timeout_s=30 s .*", last), last
+    assert re.fullmatch(
+        r"error: (start-up \(loading the model\)|rollout|update|checkpoint save|merged model save): "
+        r"actor rank 0 did not answer "
+        r"within trainer.worker_timeout_s=30 s .*",
+        last,
+    ), last
     assert not (copy / "grpo" / "done.json").exists()

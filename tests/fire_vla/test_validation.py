@@ -39,10 +39,14 @@ REPORTED = [
     ("model.min_pixels=4000", r"model.min_pixels: 4000 exceeds model.max_pixels=3136"),
     ("data.image_size=50", r"data.image_size: expected a multiple of 28"),
     ("optim.schedule=linear", r"optim.schedule: expected one of constant, cosine, got 'linear'"),
-    ("trainer.logger=[console,swanlab]",
-     r"trainer.logger\[1\]: expected one of console, tensorboard, wandb, mlflow, got 'swanlab'"),
-    ("trainer.logger=[tensorboard,console,tensorboard]",
-     r"trainer.logger: tensorboard is named twice in \['tensorboard', 'console', 'tensorboard'\]"),
+    (
+        "trainer.logger=[console,swanlab]",
+        r"trainer.logger\[1\]: expected one of console, tensorboard, wandb, mlflow, got 'swanlab'",
+    ),
+    (
+        "trainer.logger=[tensorboard,console,tensorboard]",
+        r"trainer.logger: tensorboard is named twice in \['tensorboard', 'console', 'tensorboard'\]",
+    ),
 ]
 
 
@@ -80,10 +84,13 @@ def test_a_tracker_whose_library_is_missing_is_refused_at_start(monkeypatch):
     from recipe.fire_vla.engine import tracking
 
     monkeypatch.setitem(tracking.MODULES, "mlflow", "fire_vla_no_such_module")
-    with pytest.raises(ValueError, match=r"^trainer.logger: mlflow is not installed here \(pip install -e "
-                                         r"'.\[trackers\]'\), or drop it from trainer.logger=\['console', 'mlflow'\]$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^trainer.logger: mlflow is not installed here \(pip install -e "
+        r"'.\[trackers\]'\), or drop it from trainer.logger=\['console', 'mlflow'\]$",
+    ):
         validate_config(compose_config(["preset=smoke", "trainer.logger=[console,mlflow]"]))
-    validate_config(compose_config(["preset=smoke", "trainer.logger=[]"]))   # metrics.jsonl only
+    validate_config(compose_config(["preset=smoke", "trainer.logger=[]"]))  # metrics.jsonl only
 
 
 def test_world_size_needs_an_even_split_and_a_core_per_rank_on_cpu():
@@ -94,18 +101,27 @@ def test_world_size_needs_an_even_split_and_a_core_per_rank_on_cpu():
     validate_config(compose_config(["preset=smoke", "trainer.world_size=2", "trainer.device=cpu"]), cpus=2)
 
 
-@pytest.mark.parametrize("overrides", [[], ["preset=smoke"], ["preset=paper"], ["task=reaching"],
-                                       ["algorithm=grpo"], ["+round=2"]])
+@pytest.mark.parametrize(
+    "overrides", [[], ["preset=smoke"], ["preset=paper"], ["task=reaching"], ["algorithm=grpo"], ["+round=2"]]
+)
 def test_the_shipped_presets_are_valid(overrides):
     validate_config(compose_config(overrides), cpus=2)
 
 
 def test_the_entry_exits_with_one_line_before_any_work(tmp_path):
     run = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "recipe.fire_vla", "preset=smoke", f"run_dir={run}",
-                             "trainer.updates=-1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "recipe.fire_vla", "preset=smoke", f"run_dir={run}", "trainer.updates=-1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 1
-    assert result.stderr.strip().splitlines()[-1] == "config error: trainer.updates: expected an integer in [0, inf), got -1"
+    assert (
+        result.stderr.strip().splitlines()[-1]
+        == "config error: trainer.updates: expected an integer in [0, inf), got -1"
+    )
     assert "Traceback" not in result.stderr and not (run / "data").exists()
 
 
@@ -113,13 +129,22 @@ def test_a_bad_dataset_row_is_one_line_and_the_traceback_is_behind_a_flag(tmp_pa
     data = tmp_path / "data"
     data.mkdir()
     (data / "records.jsonl").write_text('{"sample_id": "s0"\n')
-    command = [sys.executable, "-m", "recipe.fire_vla", "preset=smoke", f"run_dir={tmp_path / 'run'}",
-               f"data.root={data}", "data.name=nuscenes"]
+    command = [
+        sys.executable,
+        "-m",
+        "recipe.fire_vla",
+        "preset=smoke",
+        f"run_dir={tmp_path / 'run'}",
+        f"data.root={data}",
+        "data.name=nuscenes",
+    ]
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1] == (
         f"error: RecordError: {data / 'records.jsonl'}: row 1: invalid JSON (Expecting ',' delimiter) "
-        "(FIRE_VLA_TRACEBACK=1 shows the traceback)")
-    shown = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
-                           env={**os.environ, "FIRE_VLA_TRACEBACK": "1"})
+        "(FIRE_VLA_TRACEBACK=1 shows the traceback)"
+    )
+    shown = subprocess.run(
+        command, cwd=ROOT, capture_output=True, text=True, timeout=120, env={**os.environ, "FIRE_VLA_TRACEBACK": "1"}
+    )
     assert shown.returncode == 1 and "Traceback" in shown.stderr and "RecordError" in shown.stderr

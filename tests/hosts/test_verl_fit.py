@@ -33,8 +33,11 @@ pytest.importorskip("vllm", reason="verl's rollout servers need vLLM (make engin
 ROOT = Path(__file__).resolve().parents[2]
 
 CPU_OVERRIDES = [
-    "trainer.device=cpu", "trainer.total_training_steps=1", "data.dataloader_num_workers=0",
-    "actor_rollout_ref.rollout.enforce_eager=true", "+actor_rollout_ref.rollout.enable_sleep_mode=false",
+    "trainer.device=cpu",
+    "trainer.total_training_steps=1",
+    "data.dataloader_num_workers=0",
+    "actor_rollout_ref.rollout.enforce_eager=true",
+    "+actor_rollout_ref.rollout.enable_sleep_mode=false",
     "distillation.teacher_models.teacher_model.inference.enforce_eager=true",
     "+distillation.teacher_models.teacher_model.inference.enable_sleep_mode=false",
     # the rollout server starts on random weights (verl's default, not the shipped "auto"), so the
@@ -45,24 +48,34 @@ CPU_OVERRIDES = [
     "transfer_queue.backend.SimpleStorage.num_data_storage_units=1",
     # one agent-loop and one reward worker, not verl's 8 each: every one is a process importing
     # torch, vLLM and verl (about 1 GB), and 2 prompts keep one busy
-    "actor_rollout_ref.rollout.agent.num_workers=1", "reward.num_workers=1",
+    "actor_rollout_ref.rollout.agent.num_workers=1",
+    "reward.num_workers=1",
     # Ray started by main_ppo itself (verl's ray_kwargs), with 2 logical GPUs for the trainer and
     # teacher pools (on loopback: LOOPBACK below)
-    "+ray_kwargs.ray_init.num_cpus=8", "+ray_kwargs.ray_init.num_gpus=2", "+ray_kwargs.ray_init.include_dashboard=false",
+    "+ray_kwargs.ray_init.num_cpus=8",
+    "+ray_kwargs.ray_init.num_gpus=2",
+    "+ray_kwargs.ray_init.include_dashboard=false",
 ]
 # Ray's node address is loopback only with its multi-node mode off (recipe/fire_vla/engine/workers/
 # dist.py, LOCAL_ONLY_ENV), and verl's vLLM servers listen on that address (vllm_async_server.py)
 LOOPBACK = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 # GPU-only lines of the GPU check's overrides (vLLM's CPU backend sizes its cache from
 # VLLM_CPU_KVCACHE_SPACE; the GPU check joins a Ray head it started, this run starts its own)
-GPU_ONLY = ("actor_rollout_ref.rollout.gpu_memory_utilization", "distillation.teacher_models.teacher_model.inference."
-            "gpu_memory_utilization", "+ray_kwargs.ray_init.address", "trainer.total_training_steps")
+GPU_ONLY = (
+    "actor_rollout_ref.rollout.gpu_memory_utilization",
+    "distillation.teacher_models.teacher_model.inference.gpu_memory_utilization",
+    "+ray_kwargs.ray_init.address",
+    "trainer.total_training_steps",
+)
 
 
 def gpu_check_overrides() -> list[str]:
     lines = (ROOT / "bench/gpu_check_verl.overrides").read_text().splitlines()
-    return [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")
-            and not line.strip().startswith(GPU_ONLY)]
+    return [
+        line.strip()
+        for line in lines
+        if line.strip() and not line.lstrip().startswith("#") and not line.strip().startswith(GPU_ONLY)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -73,22 +86,55 @@ def fit_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("verl_fit")
     # its own process, as on the GPU machine (verl patches the Qwen2.5-VL forward of any process
     # that built an actor, such as this one after the flow test)
-    prep = subprocess.run([sys.executable, str(ROOT / "bench/gpu_check_verl_prep.py"), "--out", str(tmp / "prep"),
-                           "--device", "cpu", "--steps", "120", "--lr", "2e-3", "--rl-prompts", "2"],
-                          capture_output=True, text=True, timeout=600)
+    prep = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench/gpu_check_verl_prep.py"),
+            "--out",
+            str(tmp / "prep"),
+            "--device",
+            "cpu",
+            "--steps",
+            "120",
+            "--lr",
+            "2e-3",
+            "--rl-prompts",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert prep.returncode == 0, prep.stderr[-3000:]
     inputs = json.loads(prep.stdout.strip().splitlines()[-1])
     assert inputs["loss"] < 0.05, f"the tiny model did not learn the answer (loss {inputs['loss']})"
     metrics = tmp / "metrics.jsonl"
-    env = {**os.environ, **cpu_site(tmp / "site"), **LOOPBACK, "VERL_FILE_LOGGER_PATH": str(metrics),
-           "VLLM_CPU_KVCACHE_SPACE": "1", "VLLM_NO_USAGE_STATS": "1", "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_OFFLINE": "1", "RAY_USAGE_STATS_ENABLED": "0"}
-    command = [sys.executable, "-m", "verl.trainer.main_ppo", f"--config-path={ROOT / 'conf/verl'}",
-               "--config-name=fire_vla", f"data.train_files={tmp / 'prep/parquet/train.parquet'}",
-               f"data.val_files={tmp / 'prep/parquet/val.parquet'}", f"actor_rollout_ref.model.path={inputs['model']}",
-               f"trainer.default_local_dir={tmp / 'ckpt'}", f"trainer.rollout_data_dir={tmp / 'rollouts'}",
-               *gpu_check_overrides(), *CPU_OVERRIDES]
-    (tmp / "run").mkdir()   # outside the repo: see cpu_site on plugin order
+    env = {
+        **os.environ,
+        **cpu_site(tmp / "site"),
+        **LOOPBACK,
+        "VERL_FILE_LOGGER_PATH": str(metrics),
+        "VLLM_CPU_KVCACHE_SPACE": "1",
+        "VLLM_NO_USAGE_STATS": "1",
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+        "RAY_USAGE_STATS_ENABLED": "0",
+    }
+    command = [
+        sys.executable,
+        "-m",
+        "verl.trainer.main_ppo",
+        f"--config-path={ROOT / 'conf/verl'}",
+        "--config-name=fire_vla",
+        f"data.train_files={tmp / 'prep/parquet/train.parquet'}",
+        f"data.val_files={tmp / 'prep/parquet/val.parquet'}",
+        f"actor_rollout_ref.model.path={inputs['model']}",
+        f"trainer.default_local_dir={tmp / 'ckpt'}",
+        f"trainer.rollout_data_dir={tmp / 'rollouts'}",
+        *gpu_check_overrides(),
+        *CPU_OVERRIDES,
+    ]
+    (tmp / "run").mkdir()  # outside the repo: see cpu_site on plugin order
     returncode, log, seen = watch_job(command, env, cwd=tmp / "run", timeout=1200)
     (tmp / "main_ppo.log").write_text(log)
     assert returncode == 0, f"main_ppo exit {returncode}; log {tmp / 'main_ppo.log'}:\n{log[-4000:]}"
@@ -109,14 +155,16 @@ def test_main_ppo_runs_a_fire_step_on_the_vision_language_model(fit_run):
     data = step["data"]
     assert step["step"] == 1
     # (verl's Pearson correlation of the token probabilities is undefined when all are ~1, as here)
-    agreement = {key: data[key] for key in ("rollout_corr/kl", "rollout_corr/log_ppl_abs_diff",
-                                             "training/rollout_actor_probs_pearson_corr")}
+    agreement = {
+        key: data[key]
+        for key in ("rollout_corr/kl", "rollout_corr/log_ppl_abs_diff", "training/rollout_actor_probs_pearson_corr")
+    }
     assert abs(agreement["rollout_corr/kl"]) < 0.01 and agreement["rollout_corr/log_ppl_abs_diff"] < 0.01, agreement
     # the memorised answer, from the server: every sample starts with it, and they parse
     assert len(rollouts) == 4 and all(r["output"].startswith("<answer>(1.00, 0.00), (1.00, 0.00)") for r in rollouts)
-    assert sum(r["score"] > 0 for r in rollouts) >= 2, [r["output"] for r in rollouts]   # valid: reward > 0
+    assert sum(r["score"] > 0 for r in rollouts) >= 2, [r["output"] for r in rollouts]  # valid: reward > 0
     assert data["fire/routed_fraction"] > 0 and data["fire/psd_tokens"] > 0
-    assert data["actor/fire_psd_tokens"] == data["fire/psd_tokens"]   # the loss saw D_B's tokens
+    assert data["actor/fire_psd_tokens"] == data["fire/psd_tokens"]  # the loss saw D_B's tokens
     assert data["actor/fire_psd_loss"] > 0
 
 
@@ -130,4 +178,6 @@ def test_main_ppo_listens_on_loopback_but_for_verls_process_group_stores(fit_run
     assert {name for name, _ in ray_servers} == {"gcs_server", "raylet"} and all(lb for _, lb in ray_servers), seen
     assert {name for name, _, loopback in seen if not loopback} <= {"worker"}, seen
     servers = re.findall(r"LLMServerManager: \[([^\]]*)\]", log)
-    assert servers and all(address.strip("' ").startswith("127.0.0.1:") for line in servers for address in line.split(","))
+    assert servers and all(
+        address.strip("' ").startswith("127.0.0.1:") for line in servers for address in line.split(",")
+    )

@@ -37,7 +37,7 @@ from omegaconf import OmegaConf  # noqa: E402
 from fire_plugin.privileged import PrivilegedLeakError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "bench"))   # gpu_check_verl_prep: the GPU check's model, made here on CPU
+sys.path.insert(0, str(ROOT / "bench"))  # gpu_check_verl_prep: the GPU check's model, made here on CPU
 RESPONSE_TOKENS = 96
 STEPS, LR = 120, 4e-3
 
@@ -55,8 +55,19 @@ def _dataset(tmp: Path) -> list:
     from recipe.fire_vla.data.splits import SplitManifest, round_prompts
 
     data = tmp / "data"
-    synthetic.main([f"data.root={data}", "data.num_scenes=6", "data.samples_per_scene=4", "data.eval_scenes=1",
-                    "data.calib_scenes=1", "data.calib_samples=2", "data.rl_prompts=2", "rounds=1", "trainer.seed=0"])
+    synthetic.main(
+        [
+            f"data.root={data}",
+            "data.num_scenes=6",
+            "data.samples_per_scene=4",
+            "data.eval_scenes=1",
+            "data.calib_scenes=1",
+            "data.calib_samples=2",
+            "data.rl_prompts=2",
+            "rounds=1",
+            "trainer.seed=0",
+        ]
+    )
     to_verl.convert(data, tmp, round_index=1, val_samples=2)
     records = {s.sample_id: s for s in load_records(str(data / "records.jsonl"))}
     return [records[i] for i in round_prompts(SplitManifest.load(str(data / "splits.json")), 1, 1)]
@@ -72,8 +83,9 @@ def _memorising_model(path: Path, train: list):
     from recipe.fire_vla.data.prompts import text_corpus
     from recipe.fire_vla.engine.tiny_model import build_tiny_model
 
-    _, model, processor = build_tiny_model(path, list(text_corpus(train)) + [ANSWER] * 4, vocab_size=400,
-                                           return_objects=True, **PIXELS)
+    _, model, processor = build_tiny_model(
+        path, list(text_corpus(train)) + [ANSWER] * 4, vocab_size=400, return_objects=True, **PIXELS
+    )
     loss = memorise(model, processor, train, STEPS, "cpu", lr=LR)
     assert loss < 0.05, f"the tiny model did not learn the answer (loss {loss:.3f})"
     model.save_pretrained(path, safe_serialization=True)
@@ -82,22 +94,34 @@ def _memorising_model(path: Path, train: list):
 
 def _config(tmp: Path, model_path: Path):
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
-        cfg = compose("fire_vla", overrides=[
-            f"data.train_files={tmp / 'train.parquet'}", f"data.val_files={tmp / 'val.parquet'}",
-            "data.train_batch_size=2", "data.max_prompt_length=1024", f"data.max_response_length={RESPONSE_TOKENS}",
-            "data.dataloader_num_workers=0",
-            f"actor_rollout_ref.model.path={model_path}",
-            "actor_rollout_ref.actor.ppo_mini_batch_size=2", "actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu=2",
-            "actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu=2", "actor_rollout_ref.rollout.n=2",
-            "actor_rollout_ref.rollout.prompt_length=1024", f"actor_rollout_ref.rollout.response_length={RESPONSE_TOKENS}",
-            "actor_rollout_ref.actor.optim.lr=1e-4",
-            # two groups: at the paper's 0.3 whether one routes depends on the samples; at 1 every
-            # group with >= half valid answers routes, so the step has PSD tokens to check
-            "algorithm.fire.route_quantile=1.0",
-            "distillation.teacher_models.teacher_model.inference.prompt_length=1152",
-            "trainer.n_gpus_per_node=1", "distillation.n_gpus_per_node=1",
-            f"trainer.default_local_dir={tmp / 'ckpt'}", "trainer.logger=[console]",
-            "transfer_queue.backend.SimpleStorage.num_data_storage_units=1"])   # one storage actor
+        cfg = compose(
+            "fire_vla",
+            overrides=[
+                f"data.train_files={tmp / 'train.parquet'}",
+                f"data.val_files={tmp / 'val.parquet'}",
+                "data.train_batch_size=2",
+                "data.max_prompt_length=1024",
+                f"data.max_response_length={RESPONSE_TOKENS}",
+                "data.dataloader_num_workers=0",
+                f"actor_rollout_ref.model.path={model_path}",
+                "actor_rollout_ref.actor.ppo_mini_batch_size=2",
+                "actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu=2",
+                "actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu=2",
+                "actor_rollout_ref.rollout.n=2",
+                "actor_rollout_ref.rollout.prompt_length=1024",
+                f"actor_rollout_ref.rollout.response_length={RESPONSE_TOKENS}",
+                "actor_rollout_ref.actor.optim.lr=1e-4",
+                # two groups: at the paper's 0.3 whether one routes depends on the samples; at 1 every
+                # group with >= half valid answers routes, so the step has PSD tokens to check
+                "algorithm.fire.route_quantile=1.0",
+                "distillation.teacher_models.teacher_model.inference.prompt_length=1152",
+                "trainer.n_gpus_per_node=1",
+                "distillation.n_gpus_per_node=1",
+                f"trainer.default_local_dir={tmp / 'ckpt'}",
+                "trainer.logger=[console]",
+                "transfer_queue.backend.SimpleStorage.num_data_storage_units=1",
+            ],
+        )  # one storage actor
     OmegaConf.resolve(cfg)
     return cfg
 
@@ -115,8 +139,10 @@ class _LoopThread:
 
     def construct(self, cls, *args):
         """``cls(*args)`` inside the loop (verl's reward worker keeps the loop it was made in)."""
+
         async def make():
             return cls(*args)
+
         return self.run(make())
 
     def stop(self):
@@ -146,7 +172,7 @@ def verl_step(tmp_path_factory):
     from recipe.fire_vla.hosts.verl import FireAgentLoopWorker, FireTrainer
 
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)   # tiny tensors: a second OpenMP thread only waits on a busy machine
+    torch.set_num_threads(1)  # tiny tensors: a second OpenMP thread only waits on a busy machine
     tmp = tmp_path_factory.mktemp("verl_flow")
     train = _dataset(tmp)
     model, processor = _memorising_model(tmp / "model", train)
@@ -156,8 +182,13 @@ def verl_step(tmp_path_factory):
     port = _free_port()
     with pytest.MonkeyPatch.context() as env:
         # verl's Worker reads its rank from the environment, as a Ray worker group sets it
-        for key, value in {"WORLD_SIZE": "1", "RANK": "0", "LOCAL_RANK": "0", "MASTER_ADDR": "127.0.0.1",
-                           "MASTER_PORT": str(port)}.items():
+        for key, value in {
+            "WORLD_SIZE": "1",
+            "RANK": "0",
+            "LOCAL_RANK": "0",
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(port),
+        }.items():
             env.setenv(key, value)
         if not torch.distributed.is_initialized():
             torch.distributed.init_process_group("gloo", rank=0, world_size=1, init_method=f"tcp://127.0.0.1:{port}")
@@ -170,25 +201,37 @@ def verl_step(tmp_path_factory):
             trainer.replay_buffer.poll_interval = 0.1
             trainer._init_tokenizer()
             trainer._init_dataloader()
-            actor = ActorRolloutRefWorker(config=cfg.actor_rollout_ref, role="actor", distillation_config=cfg.distillation)
+            actor = ActorRolloutRefWorker(
+                config=cfg.actor_rollout_ref, role="actor", distillation_config=cfg.distillation
+            )
             actor.init_model()
-            actor_inputs = []   # what verl's FSDP engine hands the model, per micro-batch forward
+            actor_inputs = []  # what verl's FSDP engine hands the model, per micro-batch forward
             actor.actor.engine.module.register_forward_pre_hook(
-                lambda module, args, kwargs: actor_inputs.append({k: v for k, v in kwargs.items()
-                                                                  if isinstance(v, torch.Tensor)}),
-                with_kwargs=True)
+                lambda module, args, kwargs: actor_inputs.append(
+                    {k: v for k, v in kwargs.items() if isinstance(v, torch.Tensor)}
+                ),
+                with_kwargs=True,
+            )
             trainer.actor_rollout_wg = InProcessWorkerGroup(actor)
             trainer.checkpoint_manager = NoWeightSync()
             trainer.distillation_config = omega_conf_to_dataclass(cfg.distillation)
             trainer.global_steps, trainer.curr_step_profile = 1, False
             trainer.on_init_end()
 
-            server = HFServer(model, RESPONSE_TOKENS, generation_eos_ids(processor.tokenizer),
-                              image_processor=processor.image_processor)
+            server = HFServer(
+                model,
+                RESPONSE_TOKENS,
+                generation_eos_ids(processor.tokenizer),
+                image_processor=processor.image_processor,
+            )
             reward = loop.construct(RewardLoopWorker, cfg)
             trainer.reward_loop_manager = type("Rewards", (), {"reward_loop_worker_handles": [reward]})()
-            worker = FireAgentLoopWorker(cfg, llm_client=server, teacher_client={"default": server},
-                                         reward_loop_worker_handles=[InProcessHandle(reward)])
+            worker = FireAgentLoopWorker(
+                cfg,
+                llm_client=server,
+                teacher_client={"default": server},
+                reward_loop_worker_handles=[InProcessHandle(reward)],
+            )
             trainer.agent_loop_manager = _AgentLoopManager(worker, loop)
             trainer.actor_inputs = actor_inputs
             yield trainer
@@ -216,9 +259,9 @@ def test_one_fire_step_through_verls_data_flow(verl_step):
     trainer.actor_inputs.clear()
     metrics, timing = {}, {}
     batch = trainer.step(metrics, timing)
-    assert len(batch) == 4                                         # 2 prompts x rollout.n 2
-    assert metrics["fire/psd_tokens"] > 0                          # ... some answer tokens are routed ...
-    assert metrics["actor/fire_psd_tokens"] == metrics["fire/psd_tokens"]   # ... and the loss saw them all
+    assert len(batch) == 4  # 2 prompts x rollout.n 2
+    assert metrics["fire/psd_tokens"] > 0  # ... some answer tokens are routed ...
+    assert metrics["actor/fire_psd_tokens"] == metrics["fire/psd_tokens"]  # ... and the loss saw them all
     assert metrics["actor/fire_psd_loss"] > 0
 
     # the rollouts and the teacher saw the image: the same expanded image tokens, the same one image
@@ -246,7 +289,7 @@ def test_one_fire_step_through_verls_data_flow(verl_step):
 
 
 def _contains(ids: list[int], part: list[int]) -> bool:
-    return any(ids[i:i + len(part)] == part for i in range(len(ids) - len(part) + 1))
+    return any(ids[i : i + len(part)] == part for i in range(len(ids) - len(part) + 1))
 
 
 def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
@@ -258,7 +301,7 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
 
     trainer = verl_step
     rows = pq.read_table(trainer.config.data.train_files).to_pylist()
-    for row in rows:   # the converter's rows (image and all), the hint leaked into the text
+    for row in rows:  # the converter's rows (image and all), the hint leaked into the text
         row["prompt"][0]["content"] += " <priv>(1.00, 0.00)</priv>"
     to_verl.write_parquet(rows, tmp_path / "leak.parquet")
     train_files = trainer.config.data.train_files
@@ -274,7 +317,7 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
         listed = (tq.kv_list("train") or {}).get("train", {})
         if listed:
             tq.kv_clear(keys=list(listed), partition_id="train")
-        trainer.config.data.train_files = train_files   # the next test draws the real prompts again
+        trainer.config.data.train_files = train_files  # the next test draws the real prompts again
         trainer._init_dataloader()
         trainer.replay_buffer.refill_fn = trainer._add_prompts_to_generate
 
@@ -284,7 +327,7 @@ def test_a_rollout_error_stops_the_step_with_the_original_error(verl_step):
     a response; verl would mark the group failed and train without it. The step raises the
     original error instead."""
     trainer = verl_step
-    server = trainer.agent_loop_manager.worker.llm_client   # the CPU stand-in of verl's vLLM server
+    server = trainer.agent_loop_manager.worker.llm_client  # the CPU stand-in of verl's vLLM server
     calls = []
     original = server.generate
 
@@ -296,9 +339,12 @@ def test_a_rollout_error_stops_the_step_with_the_original_error(verl_step):
 
     server.generate = aborted_once
     try:
-        with pytest.raises(RuntimeError, match=r"rollout failed for 1 prompt group.*ConnectionResetError: "
-                                               r"vLLM server aborted the request "
-                                               r"\(raised at .*test_verl_flow.py:\d+, in aborted_once\)"):
+        with pytest.raises(
+            RuntimeError,
+            match=r"rollout failed for 1 prompt group.*ConnectionResetError: "
+            r"vLLM server aborted the request "
+            r"\(raised at .*test_verl_flow.py:\d+, in aborted_once\)",
+        ):
             trainer.step({}, {})
     finally:
         server.generate = original

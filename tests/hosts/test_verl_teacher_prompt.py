@@ -31,5 +31,6 @@ def test_teacher_prompt_ids_equal_the_recipes(qwen_vocab_dir, text):
         return batch["input_ids"][0][batch["attention_mask"][0].bool()].tolist()
 
     sample = {"raw_prompt": student, "reward_model": {"ground_truth": future.tolist()}}
-    assert teacher_prompt_ids(processor.tokenizer, ids(student), sample, fv.FireSettings()) == \
-        teacher_ids(teacher_messages(student, future))
+    assert teacher_prompt_ids(processor.tokenizer, ids(student), sample, fv.FireSettings()) == teacher_ids(
+        teacher_messages(student, future)
+    )

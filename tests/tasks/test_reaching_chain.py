@@ -24,8 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _run(args):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=True,
-                          capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, check=True, capture_output=True, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -67,9 +66,12 @@ def test_evaluation_scores_with_the_reaching_reward(run):
 def test_report_uses_the_task_horizons_and_scale(run, tmp_path):
     # a smoke model answers nothing valid, so no detector can be calibrated: pass one; the
     # baseline column reuses the SFT records (the chain ran no GRPO job)
-    result = R.write_report(run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
-                            grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
-                            detector=FrozenDetector(0.5, 0.05, 0.5))
+    result = R.write_report(
+        run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
+        grpo=run / "eval" / "sft" / "evaluation.jsonl",
+        out_dir=tmp_path / "rep",
+        detector=FrozenDetector(0.5, 0.05, 0.5),
+    )
     md = result["markdown"].read_text()
     assert "| Method | Reward | L2@0.5s | L2@1s | L2@2s | Avg. L2 | Invalid |" in md
     assert "| Any >0.1m rate |" in md and "end-effector waypoint" in md and "reaching_3d" in md
@@ -82,17 +84,20 @@ def test_report_draws_the_training_curves_from_the_metrics_files(run, tmp_path):
     """Issue 23: the report's training curves are each job's metrics.jsonl, update by update."""
     from recipe.fire_vla.evaluation.curves import KEYS
 
-    result = R.write_report(run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
-                            grpo=run / "eval" / "sft" / "evaluation.jsonl", out_dir=tmp_path / "rep",
-                            detector=FrozenDetector(0.5, 0.05, 0.5))
+    result = R.write_report(
+        run_view(run, "eval.n_boot=20", "eval.names=[Common SFT,SFT again,FIRE-VLA]"),
+        grpo=run / "eval" / "sft" / "evaluation.jsonl",
+        out_dir=tmp_path / "rep",
+        detector=FrozenDetector(0.5, 0.05, 0.5),
+    )
     written = {p.name: p for p in result["figures"]}
     assert {"training_reward.png", "training_psd.png"} <= set(written)
     assert all(written[name].stat().st_size > 0 for name in ("training_reward.png", "training_psd.png"))
     md = result["markdown"].read_text()
     assert "## Training curves" in md and "_Rollout reward mean and valid-answer rate per update" in md
-    assert "**tab:teacher_probe**" in md and "| round 1 |" in md   # the mechanism row of the round
+    assert "**tab:teacher_probe**" in md and "| round 1 |" in md  # the mechanism row of the round
     series = json.loads(result["tables"].read_text())["training_curves"]
-    assert list(series) == ["FIRE-VLA round 1"]          # the chain ran no GRPO job
+    assert list(series) == ["FIRE-VLA round 1"]  # the chain ran no GRPO job
     rows = [json.loads(line) for line in (run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()]
     drawn = series["FIRE-VLA round 1"]
     assert drawn["update"] == [r["update"] + 1 for r in rows]
@@ -110,8 +115,9 @@ def test_teacher_probe_answers_a_sample_of_the_rounds_routed_prompts(run):
     probe = json.loads((run / "fire" / "round1" / "teacher_probe.json").read_text())
     assert json.loads((run / "fire" / "round1" / "done.json").read_text())["teacher_probe"] == probe
     assert probe["routed_prompts"] == len(routed) and probe["prompts"] == min(16, len(routed))
-    futures = {r["sample_id"]: r["future"] for r in
-               map(json.loads, (run / "data" / "records.jsonl").read_text().splitlines())}
+    futures = {
+        r["sample_id"]: r["future"] for r in map(json.loads, (run / "data" / "records.jsonl").read_text().splitlines())
+    }
     for p in probe["per_prompt"]:
         assert p["student_reward"] == routed[p["sample_id"]]
         assert p["teacher_reward"] == reaching_score("probe", p["teacher_answer"], futures[p["sample_id"]])["score"]
@@ -128,9 +134,12 @@ def test_every_model_dir_the_run_wrote_has_its_card(run):
     assert "# FIRE-VLA common SFT checkpoint" in sft and f"| start | `{run / 'base_model'}` |" in sft
     assert "task `reaching` (reward `reaching_3d`)" in sft and "split `sft_train`" in sft
     assert "# FIRE-VLA round 1 (`fire/round1`)" in fire
-    assert f"| start | `{run / 'sft' / 'model'}` |" in fire and f"| teacher | `{run / 'sft' / 'model'}` (frozen) |" in fire
+    assert (
+        f"| start | `{run / 'sft' / 'model'}` |" in fire and f"| teacher | `{run / 'sft' / 'model'}` (frozen) |" in fire
+    )
     assert "| updates | 2 x 2 prompts x G=2 = 8 rollouts; " in fire and "task `reaching`" in fire
     last = json.loads((run / "fire" / "round1" / "metrics.jsonl").read_text().splitlines()[-1])
     assert f"| {last['update']} | {last['reward_mean']:.4g} | {last['valid_fraction']:.4g} |" in fire
     assert json.loads(fire.split("```json\n")[1].split("\n```")[0]) == json.loads(
-        (run / "fire" / "round1" / "config.json").read_text())
+        (run / "fire" / "round1" / "config.json").read_text()
+    )

@@ -37,6 +37,7 @@ def _answer(points) -> str:
 
 # ---- config group and registry --------------------------------------------------------------
 
+
 def test_task_group_selects_the_settings():
     driving, reaching = compose_config([]).task, compose_config(["task=reaching"]).task
     assert (driving.name, driving.reward, driving.num_points, driving.dim) == ("driving", "trajectory", 6, 2)
@@ -58,7 +59,7 @@ def test_driving_task_is_the_existing_code_unchanged():
 
 def test_make_task_refuses_settings_its_data_cannot_meet():
     with pytest.raises(ValueError, match="task.num_points=8"):
-        make_task({"num_points": 8})                        # driving records hold 6 x 2
+        make_task({"num_points": 8})  # driving records hold 6 x 2
     with pytest.raises(ValueError, match="reaching answers"):
         make_task({**REACHING, "dim": 2})
     with pytest.raises(ValueError, match="'2s' is waypoint index 7, outside 0..3"):
@@ -70,6 +71,7 @@ def test_make_task_refuses_settings_its_data_cannot_meet():
 
 
 # ---- reaching reward ------------------------------------------------------------------------
+
 
 def test_reaching_reward_hand_computed_and_registered():
     assert REWARDS.get("reaching_3d") is RCH.reaching_score
@@ -84,8 +86,11 @@ def test_reaching_reward_hand_computed_and_registered():
     # the driving reward on the same answer would be 1 / (1 + 0.00125) ~ 0.9988: not what is used
     assert compute_score("r", _answer(pred), gt)["score"] == pytest.approx(1 / 1.00125)
     for bad in (_answer(gt[:7]), _answer(gt[:, :2]), _answer(gt)[:-3], "no answer"):
-        assert RCH.reaching_score("r", bad, gt) == {"score": 0.0, "valid": False, "l2": pytest.approx(float("nan"),
-                                                                                                   nan_ok=True)}
+        assert RCH.reaching_score("r", bad, gt) == {
+            "score": 0.0,
+            "valid": False,
+            "l2": pytest.approx(float("nan"), nan_ok=True),
+        }
     with pytest.raises(ValueError, match="dimension 3"):
         RCH.reaching_score("r", _answer(gt), np.zeros((6, 2)))
 
@@ -96,20 +101,21 @@ def test_score_candidate_uses_the_given_reward():
     assert c["valid"] and c["reward"] == pytest.approx(0.5) and c["avg_l2"] == pytest.approx(0.05)
     # invalid: reward 0, L2 from the all-zero fallback = |gt_t| = sqrt(0.01 + 0.04 + 0.0025)
     c = E.score_candidate(_answer(gt[:, :2]), gt, np.zeros((8, 3)), RCH.reaching_score)
-    assert not c["valid"] and c["reward"] == 0.0 and c["avg_l2"] == pytest.approx(0.0525 ** 0.5)
+    assert not c["valid"] and c["reward"] == 0.0 and c["avg_l2"] == pytest.approx(0.0525**0.5)
 
 
 # ---- reaching scenes, renderer, records, prompts ---------------------------------------------
+
 
 def test_renderer_pixels_hand_computed():
     # 112 px: top view rows 0..74 (x 0.75 -> 0.15 m), front view rows 75..111 (z 0.40 -> 0 m);
     # column of y: (0.35 - y) / 0.7 * 111
     img = render_table_view([Block("red", 0.45, 0.0, 0.06, 0.05)], (0.30, 0.20, 0.10), 112)
     assert img.size == (112, 112)
-    assert img.getpixel((55, 37)) == COLOURS["red"]          # x 0.45 -> row 37, y 0 -> col 55.5
-    assert img.getpixel((55, 108)) == COLOURS["red"]         # z 0.025 -> row 75 + 0.375/0.4*36 = 108.75
-    assert img.getpixel((55, 100)) != COLOURS["red"]         # z 0.12, above the 5 cm block
-    assert img.getpixel((24, 102)) == (20, 20, 20)           # end effector: y 0.2 -> col 23.8, z 0.1 -> row 102
+    assert img.getpixel((55, 37)) == COLOURS["red"]  # x 0.45 -> row 37, y 0 -> col 55.5
+    assert img.getpixel((55, 108)) == COLOURS["red"]  # z 0.025 -> row 75 + 0.375/0.4*36 = 108.75
+    assert img.getpixel((55, 100)) != COLOURS["red"]  # z 0.12, above the 5 cm block
+    assert img.getpixel((24, 102)) == (20, 20, 20)  # end effector: y 0.2 -> col 23.8, z 0.1 -> row 102
     same = render_table_view([Block("red", 0.45, 0.0, 0.06, 0.05)], (0.30, 0.20, 0.10), 112)
     assert same.tobytes() == img.tobytes()
 
@@ -126,20 +132,27 @@ def test_scenes_are_deterministic_and_consistent():
         # the end effector never goes below the target block's top, and ends above it or on the way
         assert path[:, 2].min() >= s.meta["target"][2] - 1e-3
     # consecutive samples see the same motion: sample k+1's "now" is sample k's first waypoint
-    np.testing.assert_allclose(np.asarray(a[1].meta["end_effector"]),
-                               np.asarray(a[0].meta["end_effector"]) + a[0].future[0], atol=1e-3)
+    np.testing.assert_allclose(
+        np.asarray(a[1].meta["end_effector"]), np.asarray(a[0].meta["end_effector"]) + a[0].future[0], atol=1e-3
+    )
 
 
 def test_reaching_records_round_trip_with_their_schema(tmp_path):
-    summary = RCH.write_dataset(str(tmp_path), 4, seed=0, cfg=RCH.ReachingConfig(3, 56), split_sizes={
-        "eval_scenes": 1, "calib_scenes": 1, "calib_samples": 2, "rl_prompts": 2, "num_rounds": 1}, split_seed=42)
+    summary = RCH.write_dataset(
+        str(tmp_path),
+        4,
+        seed=0,
+        cfg=RCH.ReachingConfig(3, 56),
+        split_sizes={"eval_scenes": 1, "calib_scenes": 1, "calib_samples": 2, "rl_prompts": 2, "num_rounds": 1},
+        split_seed=42,
+    )
     assert summary["samples"] == 12
     task = make_task(REACHING)
     records = load_records(str(tmp_path / "records.jsonl"), schema=task.schema)
     fresh = RCH.scene_samples(0, 0, RCH.ReachingConfig(3, 56))
     np.testing.assert_allclose(records[0].future, fresh[0].future, atol=1e-6)
     with pytest.raises(RecordError, match="row 1: field 'history\\[0\\]' has unknown keys \\['z'\\]"):
-        load_records(str(tmp_path / "records.jsonl"))       # the driving schema
+        load_records(str(tmp_path / "records.jsonl"))  # the driving schema
 
 
 def test_reaching_prompts():
@@ -160,6 +173,7 @@ def test_reaching_prompts():
 
 # ---- the trainer scores with the configured task's reward ----------------------------------
 
+
 class CannedWorkers:
     """Rollout stand-in: per prompt, one answer of 8 zero triples and one driving-style answer."""
 
@@ -169,8 +183,9 @@ class CannedWorkers:
 
     def generate(self, messages, sampling, chunk, forbidden=None):
         texts = [self.valid if i % 2 == 0 else self.driving for i in range(len(messages))]
-        return [Response(list(range(len(t))), t, torch.tensor([[i, i + 1] for i in range(len(t))]), True)
-                for t in texts]
+        return [
+            Response(list(range(len(t))), t, torch.tensor([[i, i + 1] for i in range(len(t))]), True) for t in texts
+        ]
 
     def teacher_topk(self, messages, token_ids, masks, micro, privileged=True):
         return [(torch.zeros((int(m.sum()), 16), dtype=torch.long), torch.zeros((int(m.sum()), 16))) for m in masks]
@@ -190,10 +205,17 @@ def test_trainer_uses_the_task_reward(tmp_path):
     # ground truths by hand: A all at (3, 4, 0) cm -> |gt|^2 = 0.0025 (1 tolerance^2) -> r = 1/2;
     # B all at (6, 0, 8) cm -> |gt|^2 = 0.01 (4 tolerance^2) -> r = 1/5
     samples[0].future, samples[1].future = np.tile([0.03, 0.04, 0.0], (8, 1)), np.tile([0.06, 0.0, 0.08], (8, 1))
-    job = Job(name="fire/round1", out_dir=tmp_path, task=task, samples=samples, init_path="unused",
-              teacher_path="unused", shuffle_seed=0)
+    job = Job(
+        name="fire/round1",
+        out_dir=tmp_path,
+        task=task,
+        samples=samples,
+        init_path="unused",
+        teacher_path="unused",
+        shuffle_seed=0,
+    )
     trainer = Trainer(cfg, job)
-    trainer._tokenizer = build_tokenizer(task.text_corpus(samples), vocab_size=400)   # the routed prompts' targets
+    trainer._tokenizer = build_tokenizer(task.text_corpus(samples), vocab_size=400)  # the routed prompts' targets
     metrics = trainer.step(CannedWorkers(), 0)
     # (1/2 + 0 + 1/5 + 0) / 4: the driving-format answers are invalid for the 3-D task
     assert metrics["reward_mean"] == pytest.approx(0.175)
@@ -201,6 +223,7 @@ def test_trainer_uses_the_task_reward(tmp_path):
 
 
 # ---- the plugin did not change behaviour for driving ---------------------------------------
+
 
 def test_plugin_driving_values_frozen():
     gt = [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0], [6.0, 0.0]]
@@ -245,6 +268,7 @@ def test_value_leak_guard_has_no_false_positive_on_the_built_in_datasets():
     reaching = [s for i in range(40) for s in RCH.scene_samples(i, 42, RCH.ReachingConfig(samples_per_scene=12))]
     for name, samples in (("driving", driving), ("reaching", reaching)):
         task = make_task(compose_config([f"task={name}"]).task)
-        flagged = [s.sample_id for s in samples
-                   if FutureValues.of(s.future).found_in("".join(_texts(task.student_context(s))))]
+        flagged = [
+            s.sample_id for s in samples if FutureValues.of(s.future).found_in("".join(_texts(task.student_context(s))))
+        ]
         assert len(samples) == 480 and flagged == [], f"{name}: {len(flagged)} false positives: {flagged[:5]}"

@@ -50,5 +50,6 @@ def engine(tiny):
     """One real vLLM engine on the tiny model: fp32, eager, the budget build_tiny gives it."""
     from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
 
-    return VLLMRollout(tiny[1], dtype="float32", enforce_eager=True, max_model_len=1024, seed=0,
-                       max_pixels=56 * 56, min_pixels=28 * 28)
+    return VLLMRollout(
+        tiny[1], dtype="float32", enforce_eager=True, max_model_len=1024, seed=0, max_pixels=56 * 56, min_pixels=28 * 28
+    )

@@ -44,8 +44,9 @@ def noise_image(width, height, seed=0):
 
 def batch(samples):
     """The samples' prompts plus one with a textured 150x90 image, which the processors resize."""
-    return [build_messages(s) for s in samples] + [student_messages("speed 3.10 m/s. Plan six waypoints.",
-                                                                    image=noise_image(150, 90))]
+    return [build_messages(s) for s in samples] + [
+        student_messages("speed 3.10 m/s. Plan six waypoints.", image=noise_image(150, 90))
+    ]
 
 
 @pytest.fixture
@@ -93,8 +94,8 @@ def test_written_dirs_load_as_stock_qwen2_5_vl(tiny, hf, tmp_path):
 def test_both_paths_see_the_same_pixels(tiny, size):
     from transformers import AutoProcessor
 
-    ours = load_processor(tiny[1]).image_processor                      # the HF path: PIL
-    stock = AutoProcessor.from_pretrained(tiny[1], local_files_only=True).image_processor   # vLLM's: torchvision
+    ours = load_processor(tiny[1]).image_processor  # the HF path: PIL
+    stock = AutoProcessor.from_pretrained(tiny[1], local_files_only=True).image_processor  # vLLM's: torchvision
     image = noise_image(*size)
     hf_path = ours(images=[image], return_tensors="pt")
     vllm_path = stock(images=[resized_like_hf(image, ours)], return_tensors="pt")
@@ -115,7 +116,7 @@ def test_greedy_tokens_equal_hf_before_and_after_a_push(engine_at_start, hf, tin
         for p in model.parameters():
             p.add_(torch.randn(p.shape, generator=generator) * 0.05)
     after = ids(generate(model, processor, messages, GREEDY))
-    assert after != before                      # the change shows in the tokens: a skipped push would fail below
+    assert after != before  # the change shows in the tokens: a skipped push would fail below
     engine_at_start.sync_weights(full_model_state_dict(model).items())
     assert ids(engine_at_start.generate(processor, messages, GREEDY)) == after
 
@@ -138,16 +139,20 @@ def test_vllm_logprobs_equal_the_update_paths(engine_at_start, hf, tiny, tempera
     model, processor = hf
     messages = batch(tiny[0])
     tokenizer = processor.tokenizer
-    kwargs = to_sampling_params_kwargs(Sampling(temperature=temperature, max_new_tokens=16, seed=3),
-                                       generation_eos_ids(tokenizer), vision_token_ids(tokenizer))
-    outputs = engine_at_start.llm.generate(to_vllm_requests(processor, messages),
-                                           [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False)
+    kwargs = to_sampling_params_kwargs(
+        Sampling(temperature=temperature, max_new_tokens=16, seed=3),
+        generation_eos_ids(tokenizer),
+        vision_token_ids(tokenizer),
+    )
+    outputs = engine_at_start.llm.generate(
+        to_vllm_requests(processor, messages), [SamplingParams(**kwargs, logprobs=0)] * len(messages), use_tqdm=False
+    )
     sampled = [list(o.outputs[0].token_ids) for o in outputs]
     theirs = sampled_logprobs(outputs)
     with torch.no_grad():
         logits, padded, mask = grouped_response_logits(model, processor, messages, sampled)
     ours = token_logprobs(logits, padded, temperature, banned_ids=vision_token_ids(tokenizer))
-    worst = max((ours[i, :len(t)] - t).abs().max().item() for i, t in enumerate(theirs))
+    worst = max((ours[i, : len(t)] - t).abs().max().item() for i, t in enumerate(theirs))
     assert worst < LOGPROB_BOUND, worst
 
 
@@ -160,8 +165,12 @@ def test_the_leak_guard_stops_requests_before_the_engine(engine_at_start, hf, ti
         engine_at_start.generate(processor, split, GREEDY)
     future = tiny[0][0].future
     with pytest.raises(PrivilegedLeakError, match="privileged future"):
-        engine_at_start.generate(processor, [student_messages("x " + format_waypoints(future))], GREEDY,
-                                 forbidden=[forbidden_content(future)])
+        engine_at_start.generate(
+            processor,
+            [student_messages("x " + format_waypoints(future))],
+            GREEDY,
+            forbidden=[forbidden_content(future)],
+        )
     assert reached == []
 
 
@@ -176,20 +185,34 @@ def test_a_tied_model_follows_a_pushed_embedding(tiny, tmp_path_factory):
     from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
     from recipe.fire_vla.engine.tiny_model import build_tiny_model
 
-    path = str(build_tiny_model(tmp_path_factory.mktemp("tied") / "m", corpus(tiny[0]), seed=0, vocab_size=512,
-                                max_pixels=56 * 56, min_pixels=28 * 28, tie_word_embeddings=True))
+    path = str(
+        build_tiny_model(
+            tmp_path_factory.mktemp("tied") / "m",
+            corpus(tiny[0]),
+            seed=0,
+            vocab_size=512,
+            max_pixels=56 * 56,
+            min_pixels=28 * 28,
+            tie_word_embeddings=True,
+        )
+    )
     model, processor = load_model_and_processor(path, dtype=torch.float32)
     embedding = model.get_input_embeddings().weight
     assert model.config.tie_word_embeddings and model.lm_head.weight.data_ptr() == embedding.data_ptr()
-    assert "lm_head.weight" not in json.loads(open(f"{path}/model.safetensors", "rb").read(8 + int.from_bytes(
-        open(f"{path}/model.safetensors", "rb").read(8), "little"))[8:])      # one tensor on disk, as the 3B's
-    engine = VLLMRollout(path, dtype="float32", enforce_eager=True, max_model_len=1024, seed=0,
-                         max_pixels=56 * 56, min_pixels=28 * 28)
+    assert "lm_head.weight" not in json.loads(
+        open(f"{path}/model.safetensors", "rb").read(
+            8 + int.from_bytes(open(f"{path}/model.safetensors", "rb").read(8), "little")
+        )[8:]
+    )  # one tensor on disk, as the 3B's
+    engine = VLLMRollout(
+        path, dtype="float32", enforce_eager=True, max_model_len=1024, seed=0, max_pixels=56 * 56, min_pixels=28 * 28
+    )
     messages = batch(tiny[0])
     before = ids(generate(model, processor, messages, GREEDY))
     assert ids(engine.generate(processor, messages, GREEDY)) == before
     # a token no prompt holds gets 3x the greedy token's row: its logit h . e is then 3x the top one
     from recipe.fire_vla.engine.model import chat_inputs
+
     seen = set(chat_inputs(processor, messages)["input_ids"].flatten().tolist())
     top = before[0][0]
     target = next(t for t in range(embedding.shape[0]) if t not in seen and t != top)

@@ -16,8 +16,14 @@ from listening import assert_loopback_or_documented, watch_job
 ROOT = Path(__file__).resolve().parents[2]
 # smoke's data with answers long enough to finish (targets are ~100 tiny-tokenizer tokens) and an
 # SFT long enough that some RL prompts get valid answers (measured: 1 in 4 held-out at T=0.8)
-COMMON = ["preset=smoke", "rollout.max_response_tokens=128", "sft.epochs=80", "sft.max_steps=0", "sft.lr=5e-3",
-          "sft.eval_samples=4"]
+COMMON = [
+    "preset=smoke",
+    "rollout.max_response_tokens=128",
+    "sft.epochs=80",
+    "sft.max_steps=0",
+    "sft.lr=5e-3",
+    "sft.eval_samples=4",
+]
 RL = ["rollout.backend=vllm", "trainer.updates=2", "trainer.prompts_per_update=4", "algorithm.group_size=4"]
 
 
@@ -43,8 +49,8 @@ def run_dir(tmp_path_factory):
 def test_grpo_runs_on_vllm_and_listens_on_loopback_only(run_dir):
     returncode, log, seen = watch_job(job(run_dir, "algorithm=grpo", *RL), env())
     assert returncode == 0, log[-4000:]
-    assert "vllm" in log.lower()                       # the engine did start in the actor
-    assert "Traceback" not in log                      # and shut down cleanly with the job
+    assert "vllm" in log.lower()  # the engine did start in the actor
+    assert "Traceback" not in log  # and shut down cleanly with the job
     lines = metrics(run_dir / "grpo")
     assert [line["update"] for line in lines] == [0, 1]
     assert all(line["tokens_per_s"] > 0 for line in lines)
@@ -55,9 +61,13 @@ def test_grpo_runs_on_vllm_and_listens_on_loopback_only(run_dir):
 
 def test_fire_round_one_on_vllm_distils_on_routed_answers(run_dir):
     # one round holds all 8 RL prompts; every group routes, so valid answers give PSD tokens
-    proc = subprocess.run(job(run_dir, "+round=1", "rounds=1", *RL, "algorithm.route_quantile=1.0",
-                              "algorithm.route_min_valid=0.0"),
-                          cwd=ROOT, env=env(), capture_output=True, text=True)
+    proc = subprocess.run(
+        job(run_dir, "+round=1", "rounds=1", *RL, "algorithm.route_quantile=1.0", "algorithm.route_min_valid=0.0"),
+        cwd=ROOT,
+        env=env(),
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
     lines = metrics(run_dir / "fire" / "round1")
     assert [line["update"] for line in lines] == [0, 1]

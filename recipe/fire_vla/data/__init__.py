@@ -12,7 +12,21 @@ from .records import DRIVING_SCHEMA, DrivingSample, RecordError, RecordSchema, S
 from .splits import SplitError, SplitManifest, check_splits, make_splits, round_prompts
 
 __all__ = [
-    "DRIVING_SCHEMA", "DrivingSample", "RecordError", "RecordSchema", "Sample", "load_records", "write_records",
-    "SplitError", "SplitManifest", "check_splits", "make_splits", "round_prompts",
-    "prompt_text", "sft_target", "student_context", "teacher_context", "text_corpus",
+    "DRIVING_SCHEMA",
+    "DrivingSample",
+    "RecordError",
+    "RecordSchema",
+    "Sample",
+    "load_records",
+    "write_records",
+    "SplitError",
+    "SplitManifest",
+    "check_splits",
+    "make_splits",
+    "round_prompts",
+    "prompt_text",
+    "sft_target",
+    "student_context",
+    "teacher_context",
+    "text_corpus",
 ]

@@ -40,9 +40,8 @@ def history_features(sample: DrivingSample) -> np.ndarray:
     cur = sample.current
     past = [c for s in sample.history[:-1] for c in (s["x"], s["y"])]
     v, a, omega = cur.get("v", 0.0), cur.get("a", 0.0), cur.get("yaw_rate", 0.0)
-    accel_x = np.maximum(v * _HORIZONS + 0.5 * a * _HORIZONS ** 2, 0.0)
-    return np.concatenate([[v, a, omega, v * omega], past,
-                           constant_velocity_yaw_rate(sample).reshape(-1), accel_x])
+    accel_x = np.maximum(v * _HORIZONS + 0.5 * a * _HORIZONS**2, 0.0)
+    return np.concatenate([[v, a, omega, v * omega], past, constant_velocity_yaw_rate(sample).reshape(-1), accel_x])
 
 
 def _runs(mask_row: np.ndarray, gap: int = 3) -> list[tuple[int, int]]:
@@ -110,8 +109,9 @@ def _design(samples: Sequence[DrivingSample], use_image: bool, cam: Camera | Non
     return np.asarray(rows)
 
 
-def fit_planner(samples: Sequence[DrivingSample], use_image: bool, ridge: float = 1e-3,
-                cam: Camera | None = None) -> np.ndarray:
+def fit_planner(
+    samples: Sequence[DrivingSample], use_image: bool, ridge: float = 1e-3, cam: Camera | None = None
+) -> np.ndarray:
     """Ridge least-squares weights ``[F, 12]`` mapping features to the flattened future."""
     design = _design(samples, use_image, cam)
     target = np.stack([np.asarray(s.future).reshape(-1) for s in samples])
@@ -119,8 +119,9 @@ def fit_planner(samples: Sequence[DrivingSample], use_image: bool, ridge: float 
     return np.linalg.solve(gram, design.T @ target)
 
 
-def predict(weights: np.ndarray, samples: Sequence[DrivingSample], use_image: bool,
-            cam: Camera | None = None) -> np.ndarray:
+def predict(
+    weights: np.ndarray, samples: Sequence[DrivingSample], use_image: bool, cam: Camera | None = None
+) -> np.ndarray:
     """Predicted futures ``[N, 6, 2]``."""
     return (_design(samples, use_image, cam) @ weights).reshape(len(samples), NUM_WAYPOINTS, 2)
 

@@ -112,11 +112,13 @@ class _Tables:
 def quaternion_to_rotation(q) -> np.ndarray:
     """Rotation matrix of the unit quaternion ``(w, x, y, z)`` (nuScenes order)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def to_ego_frame(rotation: np.ndarray, origin: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -130,9 +132,10 @@ def _yaw(rotation: np.ndarray) -> float:
 
 def _camera_key_frames(t: _Tables, channel: str) -> dict[str, dict]:
     """sample token -> its key-frame ``sample_data`` row on ``channel``."""
-    channel_of_calib = {row["token"]: t.get("sensor", t.follow("calibrated_sensor", row, "sensor_token", "sensor"),
-                                            "channel")
-                        for row in t.rows["calibrated_sensor"]}
+    channel_of_calib = {
+        row["token"]: t.get("sensor", t.follow("calibrated_sensor", row, "sensor_token", "sensor"), "channel")
+        for row in t.rows["calibrated_sensor"]
+    }
     frames: dict[str, dict] = {}
     for row in t.rows["sample_data"]:
         calib = t.follow("sample_data", row, "calibrated_sensor_token", "calibrated_sensor")
@@ -175,13 +178,22 @@ def _motion(poses: list[tuple], times: list[float], k: int) -> dict:
     return out
 
 
-def load_nuscenes(dataroot: str, version: str = "v1.0-trainval", channel: str = "CAM_FRONT",
-                  history_steps: int = 3) -> tuple[list[DrivingSample], dict]:
+def load_nuscenes(
+    dataroot: str, version: str = "v1.0-trainval", channel: str = "CAM_FRONT", history_steps: int = 3
+) -> tuple[list[DrivingSample], dict]:
     """Samples of every scene (sorted by scene name) and a report of what was kept and dropped."""
     t = _Tables(dataroot, version)
     frames = _camera_key_frames(t, channel)
-    report = {"version": version, "channel": channel, "scenes": 0, "key_frames": 0, "samples": 0,
-              "dropped_short_future": 0, "dropped_no_camera": 0, "dropped_missing_image": 0}
+    report = {
+        "version": version,
+        "channel": channel,
+        "scenes": 0,
+        "key_frames": 0,
+        "samples": 0,
+        "dropped_short_future": 0,
+        "dropped_no_camera": 0,
+        "dropped_missing_image": 0,
+    }
     records: list[DrivingSample] = []
     for scene in sorted(t.rows["scene"], key=lambda row: t.get("scene", row, "name", str)):
         chain = _walk(t, scene)
@@ -192,8 +204,13 @@ def load_nuscenes(dataroot: str, version: str = "v1.0-trainval", channel: str = 
         report["dropped_no_camera"] += len(chain) - len(with_camera)
         data = [frames[s["token"]] for s in with_camera]
         pose_rows = [t.follow("sample_data", d, "ego_pose_token", "ego_pose") for d in data]
-        rt = [(quaternion_to_rotation(t.numbers("ego_pose", p, "rotation", 4)),
-               t.numbers("ego_pose", p, "translation", 3)) for p in pose_rows]
+        rt = [
+            (
+                quaternion_to_rotation(t.numbers("ego_pose", p, "rotation", 4)),
+                t.numbers("ego_pose", p, "translation", 3),
+            )
+            for p in pose_rows
+        ]
         times = [t.numbers("sample_data", d, "timestamp") / 1e6 for d in data]
         for i, (sample, frame) in enumerate(zip(with_camera, data)):
             if i + NUM_WAYPOINTS >= len(data):
@@ -206,14 +223,29 @@ def load_nuscenes(dataroot: str, version: str = "v1.0-trainval", channel: str = 
             rot0, pos0 = rt[i]
             past = range(max(0, i - history_steps), i + 1)
             xy = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in past]))
-            history = [{"t": round(times[k] - times[i], 6), "x": float(x), "y": float(y), **_motion(rt, times, k)}
-                       for k, (x, y) in zip(past, xy)]
+            history = [
+                {"t": round(times[k] - times[i], 6), "x": float(x), "y": float(y), **_motion(rt, times, k)}
+                for k, (x, y) in zip(past, xy)
+            ]
             history[-1].update(x=0.0, y=0.0)
             future = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in range(i + 1, i + 1 + NUM_WAYPOINTS)]))
-            meta = {"source": "nuscenes", "version": version, "scene_token": scene["token"],
-                    "location": location, "timestamp": frame["timestamp"]}
-            records.append(DrivingSample(sample_id=sample["token"], scene_id=scene["name"], image=image,
-                                         history=history, future=future, meta=meta))
+            meta = {
+                "source": "nuscenes",
+                "version": version,
+                "scene_token": scene["token"],
+                "location": location,
+                "timestamp": frame["timestamp"],
+            }
+            records.append(
+                DrivingSample(
+                    sample_id=sample["token"],
+                    scene_id=scene["name"],
+                    image=image,
+                    history=history,
+                    future=future,
+                    meta=meta,
+                )
+            )
     report["samples"] = len(records)
     return records, report
 
@@ -230,8 +262,9 @@ def scene_lists(path: str | None = None) -> dict[str, list[str]]:
     try:
         from nuscenes.utils.splits import create_splits_scenes  # optional dependency
     except ImportError:
-        raise ValueError("scene_lists: pass a scene list JSON file, or install nuscenes-devkit for the "
-                         "official lists") from None
+        raise ValueError(
+            "scene_lists: pass a scene list JSON file, or install nuscenes-devkit for the official lists"
+        ) from None
     return {str(k): list(v) for k, v in create_splits_scenes().items()}
 
 
@@ -245,8 +278,10 @@ def main(argv: list[str] | None = None) -> dict:
     composed = compose_config(["data=nuscenes", *(sys.argv[1:] if argv is None else argv)])
     for key in ("root", "image_root"):
         if OmegaConf.is_missing(composed.data, key) or not composed.data[key]:
-            raise ValueError(f"data.{key}: required (data.image_root=DATAROOT: the nuScenes download; "
-                             "data.root=OUT: where records.jsonl and splits.json go)")
+            raise ValueError(
+                f"data.{key}: required (data.image_root=DATAROOT: the nuScenes download; "
+                "data.root=OUT: where records.jsonl and splits.json go)"
+            )
     validate_config(composed)
     cfg = as_config(composed)
     d, source = cfg.data, cfg.data.nuscenes
@@ -255,14 +290,23 @@ def main(argv: list[str] | None = None) -> dict:
     for key, name in (("eval_list", source.eval_list), ("train_list", source.train_list)):
         if name not in lists:
             raise ValueError(f"data.nuscenes.{key}: scene list {name!r} not found; available: {sorted(lists)}")
-    sizes = {k: v for k, v in split_sizes(d, cfg.rounds).items() if k != "eval_scenes"}   # eval: the list
+    sizes = {k: v for k, v in split_sizes(d, cfg.rounds).items() if k != "eval_scenes"}  # eval: the list
     # Splits first, then both files atomically: a failed conversion leaves no partial output.
-    manifest = make_splits(records, eval_scenes=lists[source.eval_list], train_scenes=lists[source.train_list],
-                           seed=d.split_seed, source_report=report, **sizes)
+    manifest = make_splits(
+        records,
+        eval_scenes=lists[source.eval_list],
+        train_scenes=lists[source.train_list],
+        seed=d.split_seed,
+        source_report=report,
+        **sizes,
+    )
     write_records(records, os.path.join(d.root, "records.jsonl"), root=d.image_root)
     manifest.save(os.path.join(d.root, "splits.json"))
-    summary = {"records": os.path.join(d.root, "records.jsonl"), "image_root": os.path.abspath(d.image_root),
-               **manifest.summary()}
+    summary = {
+        "records": os.path.join(d.root, "records.jsonl"),
+        "image_root": os.path.abspath(d.image_root),
+        **manifest.summary(),
+    }
     print(json.dumps(summary, indent=2))
     return summary
 
@@ -270,5 +314,5 @@ def main(argv: list[str] | None = None) -> dict:
 if __name__ == "__main__":
     try:
         main()
-    except ValueError as err:   # a bad key, value or table: one line, as the job's entry says it
+    except ValueError as err:  # a bad key, value or table: one line, as the job's entry says it
         raise SystemExit(f"error: {err}") from None

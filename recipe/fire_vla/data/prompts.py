@@ -20,12 +20,14 @@ from fire_plugin.trajectory import format_answer, format_number
 from .records import WAYPOINT_DT, DrivingSample
 
 HISTORY_HEADER = "Ego history (x forward, y left, m):"
-TASK_TEXT = ("Reason briefly about the road, speed and obstacles, then give the next 6 ego waypoints "
-             "(x forward, y left, m, 0.5 s apart) as <answer>(x1, y1), ..., (x6, y6)</answer>.")
+TASK_TEXT = (
+    "Reason briefly about the road, speed and obstacles, then give the next 6 ego waypoints "
+    "(x forward, y left, m, 0.5 s apart) as <answer>(x1, y1), ..., (x6, y6)</answer>."
+)
 EVENT_WORDS = {"stop_line": "stop line", "obstacle": "obstacle in lane"}
 
 
-_num = format_number   # tiny negatives never print as "-0.00"
+_num = format_number  # tiny negatives never print as "-0.00"
 
 
 def history_text(history: list[dict]) -> str:
@@ -79,7 +81,7 @@ def reasoning_text(sample: DrivingSample) -> str:
     if reach < 2.0:
         road = "Ego stays nearly in place"
     else:
-        curvature = 2.0 * end[1] / reach ** 2  # circle through the origin tangent to x, through the end
+        curvature = 2.0 * end[1] / reach**2  # circle through the origin tangent to x, through the end
         side = "left" if curvature > 0 else "right"
         if abs(curvature) < 0.004:
             road = "Road ahead is straight"

@@ -40,6 +40,7 @@ class RecordError(ValueError):
 class RecordSchema:
     """What one task's rows hold: ``future`` is ``[num_points, len(coords)]``; every history state
     has ``t`` + ``coords`` (+ any of ``optional``) and the last one is the origin at t = 0."""
+
     num_points: int = NUM_WAYPOINTS
     coords: tuple[str, ...] = ("x", "y")
     optional: tuple[str, ...] = HISTORY_OPTIONAL
@@ -98,8 +99,10 @@ def _special_tokens(value: Any, where: str, name: str) -> None:
     if isinstance(value, str):
         hit = SPECIAL_TOKEN.search(value)
         if hit:
-            raise RecordError(f"{where}: field {name!r} holds {hit.group()!r}, a special token of the model's chat "
-                              "template: text from data must not open, close or fake chat turns or images")
+            raise RecordError(
+                f"{where}: field {name!r} holds {hit.group()!r}, a special token of the model's chat "
+                "template: text from data must not open, close or fake chat turns or images"
+            )
     elif isinstance(value, dict):
         for key, item in value.items():
             _special_tokens(item, where, f"{name}.{key}" if name else str(key))
@@ -192,8 +195,9 @@ def record_from_dict(row_data: Any, root: str, where: str, schema: RecordSchema 
     )
 
 
-def load_records(path_jsonl: str, root: str | None = None,
-                 schema: RecordSchema = DRIVING_SCHEMA) -> list[DrivingSample]:
+def load_records(
+    path_jsonl: str, root: str | None = None, schema: RecordSchema = DRIVING_SCHEMA
+) -> list[DrivingSample]:
     """Read and validate a JSONL dataset; ``root`` (default: the JSONL's directory) is the directory
     image paths are relative to. Raises :class:`RecordError` naming the row (1-based line) and field."""
     root = os.path.dirname(os.path.abspath(path_jsonl)) if root is None else root
@@ -211,8 +215,9 @@ def load_records(path_jsonl: str, root: str | None = None,
             _special_tokens(data, where, "")
             sample = record_from_dict(data, root, where, schema)
             if sample.sample_id in seen:
-                raise RecordError(f"{where}: field 'sample_id' {sample.sample_id!r} duplicates row "
-                                  f"{seen[sample.sample_id]}")
+                raise RecordError(
+                    f"{where}: field 'sample_id' {sample.sample_id!r} duplicates row {seen[sample.sample_id]}"
+                )
             seen[sample.sample_id] = row
             records.append(sample)
     return records
@@ -242,8 +247,9 @@ def record_to_dict(sample: DrivingSample, root: str, image_dir: str = "images") 
     }
 
 
-def write_records(records: Iterable[DrivingSample], path_jsonl: str, root: str | None = None,
-                  schema: RecordSchema = DRIVING_SCHEMA) -> int:
+def write_records(
+    records: Iterable[DrivingSample], path_jsonl: str, root: str | None = None, schema: RecordSchema = DRIVING_SCHEMA
+) -> int:
     """Write samples as JSONL (image paths relative to ``root``, default the JSONL's directory);
     returns the number written. Every row is validated so a bad sample never reaches disk silently,
     and the file appears whole or not at all."""

@@ -61,6 +61,7 @@ class Camera:
 @dataclass
 class RoadView:
     """What lies ahead, in the current ego frame (arrays ordered near -> far, ``ROAD_STEP`` apart)."""
+
     centre: np.ndarray  # [N, 2] lane-centre points
     normal: np.ndarray  # [N, 2] unit left normals at those points
     stop_line: int | None = None  # index into centre where the stop line starts, or None
@@ -86,8 +87,7 @@ def _polyline(draw: ImageDraw.ImageDraw, cam: Camera, ground: np.ndarray) -> Non
         draw.line([tuple(pix[k]), tuple(pix[k + 1])], fill=MARKING, width=width)
 
 
-def _ground_polygon(draw: ImageDraw.ImageDraw, cam: Camera, left: np.ndarray, right: np.ndarray,
-                    fill: tuple) -> None:
+def _ground_polygon(draw: ImageDraw.ImageDraw, cam: Camera, left: np.ndarray, right: np.ndarray, fill: tuple) -> None:
     keep = (left[:, 0] > NEAR_CLIP) & (right[:, 0] > NEAR_CLIP)
     if keep.sum() < 2:
         return

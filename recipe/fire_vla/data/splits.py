@@ -56,18 +56,25 @@ class SplitManifest:
 
     def summary(self) -> dict:
         out = {name: {"scenes": len(s["scenes"]), "samples": len(s["samples"])} for name, s in self.splits.items()}
-        out["rounds"] = [len(round_prompts(self, k, self.sizes["num_rounds"]))
-                         for k in range(1, self.sizes["num_rounds"] + 1)]
+        out["rounds"] = [
+            len(round_prompts(self, k, self.sizes["num_rounds"])) for k in range(1, self.sizes["num_rounds"] + 1)
+        ]
         out["rl_shares_sft_scenes"] = self.rl_shares_sft_scenes
         out["source_report"] = self.source_report
         return out
 
     def to_dict(self) -> dict:
-        data = {"seed": self.seed, "sizes": self.sizes, "rl_shares_sft_scenes": self.rl_shares_sft_scenes,
-                "source_report": self.source_report, "splits": self.splits,
-                "rounds": [round_prompts(self, k, self.sizes["num_rounds"])
-                           for k in range(1, self.sizes["num_rounds"] + 1)],
-                "sample_scene": self.sample_scene}
+        data = {
+            "seed": self.seed,
+            "sizes": self.sizes,
+            "rl_shares_sft_scenes": self.rl_shares_sft_scenes,
+            "source_report": self.source_report,
+            "splits": self.splits,
+            "rounds": [
+                round_prompts(self, k, self.sizes["num_rounds"]) for k in range(1, self.sizes["num_rounds"] + 1)
+            ],
+            "sample_scene": self.sample_scene,
+        }
         return data
 
     def save(self, path: str) -> None:
@@ -78,17 +85,27 @@ class SplitManifest:
     def load(cls, path: str) -> SplitManifest:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-        manifest = cls(seed=data["seed"], sizes=data["sizes"], splits=data["splits"],
-                       sample_scene=data["sample_scene"], rl_shares_sft_scenes=data["rl_shares_sft_scenes"],
-                       source_report=data.get("source_report", {}))
+        manifest = cls(
+            seed=data["seed"],
+            sizes=data["sizes"],
+            splits=data["splits"],
+            sample_scene=data["sample_scene"],
+            rl_shares_sft_scenes=data["rl_shares_sft_scenes"],
+            source_report=data.get("source_report", {}),
+        )
         check_splits(manifest)
         return manifest
 
 
 def split_sizes(data: DataConfig, num_rounds: int) -> dict:
     """:func:`make_splits`' size arguments from a run's ``data`` config section and ``rounds``."""
-    return {"eval_scenes": data.eval_scenes, "calib_scenes": data.calib_scenes,
-            "calib_samples": data.calib_samples, "rl_prompts": data.rl_prompts, "num_rounds": num_rounds}
+    return {
+        "eval_scenes": data.eval_scenes,
+        "calib_scenes": data.calib_scenes,
+        "calib_samples": data.calib_samples,
+        "rl_prompts": data.rl_prompts,
+        "num_rounds": num_rounds,
+    }
 
 
 def _ids(record: Any) -> tuple[str, str]:
@@ -117,10 +134,19 @@ def _round_robin(by_scene: dict, scenes: Sequence[str], count: int, rng: np.rand
     return picked
 
 
-def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str], calib_scenes: int,
-                calib_samples: int, rl_prompts: int, num_rounds: int,
-                train_scenes: Sequence[str] | None = None, rl_scenes: int | None = None, seed: int,
-                source_report: dict | None = None) -> SplitManifest:
+def make_splits(
+    records: Iterable[Any],
+    *,
+    eval_scenes: int | Sequence[str],
+    calib_scenes: int,
+    calib_samples: int,
+    rl_prompts: int,
+    num_rounds: int,
+    train_scenes: Sequence[str] | None = None,
+    rl_scenes: int | None = None,
+    seed: int,
+    source_report: dict | None = None,
+) -> SplitManifest:
     """Build the four splits (module doc). ``records`` are samples (``.sample_id``, ``.scene_id``)
     or ``(sample_id, scene_id)`` pairs. The sizes and the seed come from the run's ``data`` section
     (:func:`split_sizes`, ``data.split_seed``: the one home of the paper's sizes is config.DataConfig).
@@ -174,8 +200,7 @@ def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str], cal
     if rl_prompts > len(rl_pool):
         raise SplitError(f"make_splits: {rl_prompts} RL prompts requested, the RL pool has {len(rl_pool)} samples")
     # App. B: the frozen prompt set, sampled without replacement with the split seed (42).
-    rl_ids = np.random.default_rng(seed).choice(np.asarray(rl_pool, dtype=object), rl_prompts,
-                                                replace=False).tolist()
+    rl_ids = np.random.default_rng(seed).choice(np.asarray(rl_pool, dtype=object), rl_prompts, replace=False).tolist()
     splits = {
         "sft_train": {"scenes": sft, "samples": sft_ids},
         "rl_prompts": {"scenes": sorted({sample_scene[s] for s in rl_ids}), "samples": rl_ids},
@@ -183,11 +208,22 @@ def make_splits(records: Iterable[Any], *, eval_scenes: int | Sequence[str], cal
         "evaluation": {"scenes": evaluation, "samples": in_order(evaluation)},
     }
     used = {sid for split in splits.values() for sid in split["samples"]}
-    sizes = {"eval_scenes": len(evaluation), "calib_scenes": calib_scenes, "calib_samples": calib_samples,
-             "rl_prompts": rl_prompts, "num_rounds": num_rounds, "rl_scenes": rl_scenes or 0}
-    manifest = SplitManifest(seed=seed, sizes=sizes, splits=splits,
-                             sample_scene={sid: sample_scene[sid] for sid in order if sid in used},
-                             rl_shares_sft_scenes=not rl_scenes, source_report=dict(source_report or {}))
+    sizes = {
+        "eval_scenes": len(evaluation),
+        "calib_scenes": calib_scenes,
+        "calib_samples": calib_samples,
+        "rl_prompts": rl_prompts,
+        "num_rounds": num_rounds,
+        "rl_scenes": rl_scenes or 0,
+    }
+    manifest = SplitManifest(
+        seed=seed,
+        sizes=sizes,
+        splits=splits,
+        sample_scene={sid: sample_scene[sid] for sid in order if sid in used},
+        rl_shares_sft_scenes=not rl_scenes,
+        source_report=dict(source_report or {}),
+    )
     check_splits(manifest)
     return manifest
 
@@ -202,7 +238,7 @@ def round_prompts(manifest: SplitManifest, round_index: int, num_rounds: int = 2
     if not 1 <= round_index <= num_rounds:
         raise SplitError(f"round_prompts: round_index must be in 1..{num_rounds}, got {round_index}")
     size = len(prompts) // num_rounds
-    return list(prompts[(round_index - 1) * size: round_index * size])
+    return list(prompts[(round_index - 1) * size : round_index * size])
 
 
 def check_splits(manifest: SplitManifest) -> None:
@@ -223,8 +259,13 @@ def check_splits(manifest: SplitManifest) -> None:
                 raise SplitError(f"check_splits: sample {sid!r} of split {name!r} is not in its scenes")
     scenes = {n: set(splits[n]["scenes"]) for n in SPLIT_NAMES}
     samples = {n: set(splits[n]["samples"]) for n in SPLIT_NAMES}
-    pairs = [("evaluation", "sft_train"), ("evaluation", "rl_prompts"), ("evaluation", "calibration"),
-             ("calibration", "sft_train"), ("calibration", "rl_prompts")]
+    pairs = [
+        ("evaluation", "sft_train"),
+        ("evaluation", "rl_prompts"),
+        ("evaluation", "calibration"),
+        ("calibration", "sft_train"),
+        ("calibration", "rl_prompts"),
+    ]
     if not manifest.rl_shares_sft_scenes:
         pairs.append(("rl_prompts", "sft_train"))
     for a, b in pairs:
@@ -238,11 +279,14 @@ def check_splits(manifest: SplitManifest) -> None:
     expected = {"rl_prompts": sizes["rl_prompts"], "calibration": sizes["calib_samples"]}
     for name, count in expected.items():
         if len(splits[name]["samples"]) != count:
-            raise SplitError(f"check_splits: split {name!r} has {len(splits[name]['samples'])} samples, "
-                             f"expected {count}")
+            raise SplitError(
+                f"check_splits: split {name!r} has {len(splits[name]['samples'])} samples, expected {count}"
+            )
     if len(scenes["calibration"]) != sizes["calib_scenes"]:
-        raise SplitError(f"check_splits: calibration has {len(scenes['calibration'])} scenes, "
-                         f"expected {sizes['calib_scenes']}")
+        raise SplitError(
+            f"check_splits: calibration has {len(scenes['calibration'])} scenes, expected {sizes['calib_scenes']}"
+        )
     if sizes["rl_prompts"] % sizes["num_rounds"]:
-        raise SplitError(f"check_splits: {sizes['rl_prompts']} RL prompts do not split into "
-                         f"{sizes['num_rounds']} equal rounds")
+        raise SplitError(
+            f"check_splits: {sizes['rl_prompts']} RL prompts do not split into {sizes['num_rounds']} equal rounds"
+        )

@@ -77,8 +77,7 @@ class _Road:
         return kappa
 
     def pose(self, s):
-        return (np.interp(s, self.s, self.x), np.interp(s, self.s, self.y),
-                np.interp(s, self.s, self.heading))
+        return (np.interp(s, self.s, self.x), np.interp(s, self.s, self.y), np.interp(s, self.s, self.heading))
 
     def curvature(self, s):
         return np.interp(s, self.s, self.kappa)
@@ -103,7 +102,7 @@ def _drive(rng: np.random.Generator, cfg: SyntheticConfig) -> dict:
         last_sample_t = first_sample_t + (cfg.samples_per_scene - 1) * WAYPOINT_DT
         arrive = rng.uniform(first_sample_t + 1.0, last_sample_t + 3.0)
         # Far enough that braking starts after t = 0 at a normal deceleration.
-        position = max(cruise * arrive, cruise ** 2 / (2 * decel) + STOP_MARGIN[kind] + 10.0)
+        position = max(cruise * arrive, cruise**2 / (2 * decel) + STOP_MARGIN[kind] + 10.0)
         event = {"kind": kind, "s": position, "wait": rng.uniform(1.0, 2.5)}
 
     s, v, a = 0.0, cruise + amplitude * np.sin(phase), 0.0
@@ -128,7 +127,7 @@ def _drive(rng: np.random.Generator, cfg: SyntheticConfig) -> dict:
         else:
             target = cruise + amplitude * np.sin(2 * np.pi * t / period + phase)
             a = float(np.clip(SPEED_GAIN * (target - v), -MAX_CRUISE_ACCEL, MAX_CRUISE_ACCEL))
-        s += max(v * SIM_DT + 0.5 * a * SIM_DT ** 2, 0.0)
+        s += max(v * SIM_DT + 0.5 * a * SIM_DT**2, 0.0)
         v = max(v + a * SIM_DT, 0.0)
     out = {key: np.asarray(value) for key, value in frames.items()}
     out["event"] = event
@@ -165,21 +164,42 @@ def scene_samples(index: int, seed: int, cfg: SyntheticConfig = SyntheticConfig(
         j = cfg.history_steps + k  # current key frame
         pose0 = (px[j], py[j], heading[j])
         past = range(j - cfg.history_steps, j + 1)
-        hist_xy = _to_ego(px[past.start:j + 1], py[past.start:j + 1], *pose0)
-        history = [{"t": round((i - j) * WAYPOINT_DT, 6), "x": float(hist_xy[n, 0]), "y": float(hist_xy[n, 1]),
-                    "v": float(drive["v"][i]), "a": float(drive["a"][i]), "yaw_rate": float(yaw_rate[i])}
-                   for n, i in enumerate(past)]
+        hist_xy = _to_ego(px[past.start : j + 1], py[past.start : j + 1], *pose0)
+        history = [
+            {
+                "t": round((i - j) * WAYPOINT_DT, 6),
+                "x": float(hist_xy[n, 0]),
+                "y": float(hist_xy[n, 1]),
+                "v": float(drive["v"][i]),
+                "a": float(drive["a"][i]),
+                "yaw_rate": float(yaw_rate[i]),
+            }
+            for n, i in enumerate(past)
+        ]
         history[-1].update(x=0.0, y=0.0)
-        future = _to_ego(px[j + 1:j + 1 + NUM_WAYPOINTS], py[j + 1:j + 1 + NUM_WAYPOINTS], *pose0)
+        future = _to_ego(px[j + 1 : j + 1 + NUM_WAYPOINTS], py[j + 1 : j + 1 + NUM_WAYPOINTS], *pose0)
         view, seen = _road_view(road, drive["s"][j], pose0, drive["event"], bool(drive["pending"][j]))
-        meta = {"source": "synthetic", "seed": seed, "scene_index": index, "frame": j,
-                "speed": round(float(drive["v"][j]), 3),
-                "curvature": round(float(road.curvature(drive["s"][j])), 5),
-                "curvature_ahead": round(float(road.curvature(drive["s"][j] + 20.0)), 5),
-                "brakes_in_future": bool(drive["braking"][j + 1:j + 1 + NUM_WAYPOINTS].any()), **seen}
-        samples.append(DrivingSample(sample_id=f"{scene_id}-{k:02d}", scene_id=scene_id,
-                                     image=render_front_view(view, cam), history=history,
-                                     future=future, meta=meta))
+        meta = {
+            "source": "synthetic",
+            "seed": seed,
+            "scene_index": index,
+            "frame": j,
+            "speed": round(float(drive["v"][j]), 3),
+            "curvature": round(float(road.curvature(drive["s"][j])), 5),
+            "curvature_ahead": round(float(road.curvature(drive["s"][j] + 20.0)), 5),
+            "brakes_in_future": bool(drive["braking"][j + 1 : j + 1 + NUM_WAYPOINTS].any()),
+            **seen,
+        }
+        samples.append(
+            DrivingSample(
+                sample_id=f"{scene_id}-{k:02d}",
+                scene_id=scene_id,
+                image=render_front_view(view, cam),
+                history=history,
+                future=future,
+                meta=meta,
+            )
+        )
     return samples
 
 
@@ -190,8 +210,9 @@ def generate_scenes(num_scenes: int, seed: int = 0, cfg: SyntheticConfig = Synth
     return [sample for i in range(num_scenes) for sample in scene_samples(i, seed, cfg)]
 
 
-def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: SyntheticConfig, split_sizes: dict,
-                  split_seed: int) -> dict:
+def write_dataset(
+    out_dir: str, num_scenes: int, seed: int, cfg: SyntheticConfig, split_sizes: dict, split_seed: int
+) -> dict:
     """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary.
     ``split_sizes``: :func:`~recipe.fire_vla.data.splits.split_sizes` of the run's ``data`` section."""
     from .splits import make_splits  # local: splits is independent of the generator
@@ -199,15 +220,23 @@ def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: SyntheticConfig
     records = generate_scenes(num_scenes, seed, cfg)
     os.makedirs(out_dir, exist_ok=True)
     write_records(records, os.path.join(out_dir, "records.jsonl"), root=out_dir)
-    manifest = make_splits(records, seed=split_seed, **split_sizes,
-                           source_report={"source": "synthetic", "seed": seed, "dropped_short_future": 0})
+    manifest = make_splits(
+        records,
+        seed=split_seed,
+        **split_sizes,
+        source_report={"source": "synthetic", "seed": seed, "dropped_short_future": 0},
+    )
     manifest.save(os.path.join(out_dir, "splits.json"))
     events = [r.meta["event"] for r in records]
-    return {"out": out_dir, "scenes": num_scenes, "samples": len(records),
-            "samples_seeing_stop_line": events.count("stop_line"),
-            "samples_seeing_obstacle": events.count("obstacle"),
-            "samples_braking_in_future": sum(r.meta["brakes_in_future"] for r in records),
-            "splits": manifest.summary()}
+    return {
+        "out": out_dir,
+        "scenes": num_scenes,
+        "samples": len(records),
+        "samples_seeing_stop_line": events.count("stop_line"),
+        "samples_seeing_obstacle": events.count("obstacle"),
+        "samples_braking_in_future": sum(r.meta["brakes_in_future"] for r in records),
+        "splits": manifest.summary(),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -223,8 +252,9 @@ def main(argv: list[str] | None = None) -> dict:
     validate_config(composed)
     cfg = as_config(composed)
     if not cfg.data.root:
-        raise ValueError("data.root: expected the directory to write the dataset to (records.jsonl, images/, "
-                         "splits.json)")
+        raise ValueError(
+            "data.root: expected the directory to write the dataset to (records.jsonl, images/, splits.json)"
+        )
     started = time.perf_counter()
     summary = make_task(cfg.task).write_synthetic(cfg, cfg.data.root)
     summary["seconds"] = round(time.perf_counter() - started, 2)
@@ -235,5 +265,5 @@ def main(argv: list[str] | None = None) -> dict:
 if __name__ == "__main__":
     try:
         main()
-    except ValueError as err:   # a bad key or value: one line, as the job's entry says it
+    except ValueError as err:  # a bad key or value: one line, as the job's entry says it
         raise SystemExit(f"error: {err}") from None

@@ -32,7 +32,7 @@ from .records import DrivingSample, load_records
 from .splits import SplitManifest, round_prompts
 
 DATA_SOURCE = "fire_vla"
-IMAGE_PLACEHOLDER = "<image>"   # verl's RLHFDataset marker for the next entry of ``images``
+IMAGE_PLACEHOLDER = "<image>"  # verl's RLHFDataset marker for the next entry of ``images``
 
 
 def verl_row(sample: DrivingSample, index: int, split: str) -> dict:
@@ -74,8 +74,10 @@ def convert(data_dir: str | Path, out_dir: str | Path, round_index: int = 1, val
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     for name in ("records.jsonl", "splits.json"):
         if not (data_dir / name).is_file():
-            raise FileNotFoundError(f"to_verl: {data_dir / name} not found (a dataset dir has records.jsonl "
-                                    "and splits.json, e.g. from python -m recipe.fire_vla.data.synthetic)")
+            raise FileNotFoundError(
+                f"to_verl: {data_dir / name} not found (a dataset dir has records.jsonl "
+                "and splits.json, e.g. from python -m recipe.fire_vla.data.synthetic)"
+            )
     records = {s.sample_id: s for s in load_records(str(data_dir / "records.jsonl"))}
     manifest = SplitManifest.load(str(data_dir / "splits.json"))
     num_rounds = manifest.sizes["num_rounds"]
@@ -89,10 +91,10 @@ def convert(data_dir: str | Path, out_dir: str | Path, round_index: int = 1, val
     for split, ids in split_ids.items():
         missing = [i for i in ids if i not in records]
         if missing:
-            raise ValueError(f"to_verl: splits.json names {len(missing)} samples not in records.jsonl, "
-                             f"e.g. {missing[:3]}")
-        write_parquet([verl_row(records[i], index, split) for index, i in enumerate(ids)],
-                      out_dir / f"{split}.parquet")
+            raise ValueError(
+                f"to_verl: splits.json names {len(missing)} samples not in records.jsonl, e.g. {missing[:3]}"
+            )
+        write_parquet([verl_row(records[i], index, split) for index, i in enumerate(ids)], out_dir / f"{split}.parquet")
         counts[split] = len(ids)
     return counts
 
@@ -102,8 +104,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", required=True, help="dataset dir with records.jsonl and splits.json")
     p.add_argument("--out", required=True, help="output dir for train.parquet and val.parquet")
     p.add_argument("--round", type=int, default=1, help="RL round whose prompts form train.parquet (default 1)")
-    p.add_argument("--val-samples", type=int, default=0,
-                   help="keep the first N evaluation samples in val.parquet (default: all)")
+    p.add_argument(
+        "--val-samples", type=int, default=0, help="keep the first N evaluation samples in val.parquet (default: all)"
+    )
     args = p.parse_args(argv)
     counts = convert(args.data, args.out, args.round, args.val_samples)
     print(json.dumps({"out": str(args.out), **counts}))

@@ -147,8 +147,9 @@ def _step_dirs(root: str | os.PathLike) -> list[tuple[int, Path]]:
     root = Path(root)
     if not root.is_dir():
         return []
-    return sorted((int(m.group(1)), child) for child in root.iterdir()
-                  if (m := _STEP_DIR.match(child.name)) and child.is_dir())
+    return sorted(
+        (int(m.group(1)), child) for child in root.iterdir() if (m := _STEP_DIR.match(child.name)) and child.is_dir()
+    )
 
 
 def _shard_problem(dcp_dir: Path) -> str | None:
@@ -184,8 +185,10 @@ def checkpoint_problem(path: str | os.PathLike) -> str | None:
     try:
         meta = read_json(path / META_FILE)
         if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-            return f"{path / META_FILE}: format {meta.get('format') if isinstance(meta, dict) else meta!r}, " \
-                   f"expected {CHECKPOINT_FORMAT}"
+            return (
+                f"{path / META_FILE}: format {meta.get('format') if isinstance(meta, dict) else meta!r}, "
+                f"expected {CHECKPOINT_FORMAT}"
+            )
         for name in ["extra.json", *sorted(f"rng/{p.name}" for p in (path / "rng").glob("*.json"))]:
             read_json(path / name)
     except (OSError, ValueError) as e:
@@ -270,8 +273,7 @@ def save_training_state(
 
         model_sd, optim_sd = get_state_dict(model, optimizer)
         with _single_process_quiet():
-            dcp.save({"model": model_sd, "optim": optim_sd}, checkpoint_id=staging / "dcp",
-                     no_dist=not _distributed())
+            dcp.save({"model": model_sd, "optim": optim_sd}, checkpoint_id=staging / "dcp", no_dist=not _distributed())
         atomic_write_json(staging / "rng" / f"rank_{rank:05d}.json", capture_rng_state())
         _barrier()
 
@@ -283,7 +285,7 @@ def save_training_state(
             meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
             atomic_write_json(staging / META_FILE, meta)
             publish_dir(staging, final)
-    except (Exception, CheckpointException) as err:   # torch's CheckpointException is a BaseException
+    except (Exception, CheckpointException) as err:  # torch's CheckpointException is a BaseException
         raise _write_error(final, staging, err) from err
     if rank == 0:
         _prune(root, step, keep)
@@ -305,8 +307,9 @@ def check_finite(where: str, terms: dict, hint: str) -> None:
     for name, value in terms.items():
         value = float(value)
         if not math.isfinite(value):
-            raise NonFiniteError(f"{where}: {name} is {value}: stopped before the step, nothing applied or "
-                                 f"saved; {hint}")
+            raise NonFiniteError(
+                f"{where}: {name} is {value}: stopped before the step, nothing applied or saved; {hint}"
+            )
 
 
 def _os_errors(err: BaseException):
@@ -337,8 +340,9 @@ def _write_error(final: Path, staging: Path, err: Exception) -> CheckpointWriteE
     else:
         cause = causes[0] if causes else err
         code, why = getattr(cause, "errno", None), f"{type(cause).__name__}: {cause}"
-    return CheckpointWriteError(code, f"checkpoint {final}: {why}; removed the partial save {staging.name}, "
-                                      f"older checkpoints are intact")
+    return CheckpointWriteError(
+        code, f"checkpoint {final}: {why}; removed the partial save {staging.name}, older checkpoints are intact"
+    )
 
 
 def load_training_state(
@@ -373,7 +377,9 @@ def load_training_state(
     if restore_rng and rng_file.is_file():
         restore_rng_state(read_json(rng_file))
     elif restore_rng:
-        log.warning("checkpoint %s has no RNG state for rank %d (saved with world size %s)", path, rank, meta["world_size"])
+        log.warning(
+            "checkpoint %s has no RNG state for rank %d (saved with world size %s)", path, rank, meta["world_size"]
+        )
     if meta["world_size"] != world_size:
         log.warning("resuming %s saved with world size %s on world size %s", path, meta["world_size"], world_size)
     return read_json(path / "extra.json")
@@ -438,7 +444,11 @@ def save_merged_hf(
         if config_source is not None:
             from transformers import AutoConfig
 
-            config = config_source if not isinstance(config_source, (str, os.PathLike)) else AutoConfig.from_pretrained(config_source)
+            config = (
+                config_source
+                if not isinstance(config_source, (str, os.PathLike))
+                else AutoConfig.from_pretrained(config_source)
+            )
         saved_config, model.config = model.config, config
         try:
             with atomic_dir(out_dir) as staging:

@@ -34,12 +34,12 @@ _QWEN_TEXT_MODELS = ("qwen2", "qwen2_vl_text", "qwen2_5_vl_text")
 @dataclass
 class _Layer:
     norm1: torch.Tensor
-    qkv: torch.Tensor         # [(H + 2 KV) * D, hidden]: q, k, v projections stacked
+    qkv: torch.Tensor  # [(H + 2 KV) * D, hidden]: q, k, v projections stacked
     qkv_bias: torch.Tensor
-    out: torch.Tensor         # [hidden, H * D]
+    out: torch.Tensor  # [hidden, H * D]
     norm2: torch.Tensor
-    gate_up: torch.Tensor     # [2 I, hidden]: gate, up stacked
-    down: torch.Tensor        # [hidden, I]
+    gate_up: torch.Tensor  # [2 I, hidden]: gate, up stacked
+    down: torch.Tensor  # [hidden, I]
 
 
 def _language_model(model):
@@ -60,20 +60,26 @@ class FusedDecoder:
         config = text.config
         self.heads, self.kv_heads = config.num_attention_heads, config.num_key_value_heads
         self.head_dim = config.hidden_size // config.num_attention_heads
-        self.scaling = self.head_dim ** -0.5
+        self.scaling = self.head_dim**-0.5
         self.eps = config.rms_norm_eps
         self.embed, self.rotary = text.embed_tokens.weight, text.rotary_emb
         # Qwen2-VL's mrope: the channel sections taken from the temporal, height and width tables
         self.mrope_section = (getattr(config, "rope_parameters", None) or {}).get("mrope_section")
         self.norm, self.lm_head = text.norm.weight, model.lm_head.weight
         with torch.no_grad():
-            self.layers = [_Layer(
-                layer.input_layernorm.weight,
-                torch.cat([a.q_proj.weight, a.k_proj.weight, a.v_proj.weight]),
-                torch.cat([a.q_proj.bias, a.k_proj.bias, a.v_proj.bias]),
-                a.o_proj.weight, layer.post_attention_layernorm.weight,
-                torch.cat([layer.mlp.gate_proj.weight, layer.mlp.up_proj.weight]), layer.mlp.down_proj.weight,
-            ) for layer in text.layers for a in [layer.self_attn]]
+            self.layers = [
+                _Layer(
+                    layer.input_layernorm.weight,
+                    torch.cat([a.q_proj.weight, a.k_proj.weight, a.v_proj.weight]),
+                    torch.cat([a.q_proj.bias, a.k_proj.bias, a.v_proj.bias]),
+                    a.o_proj.weight,
+                    layer.post_attention_layernorm.weight,
+                    torch.cat([layer.mlp.gate_proj.weight, layer.mlp.up_proj.weight]),
+                    layer.mlp.down_proj.weight,
+                )
+                for layer in text.layers
+                for a in [layer.self_attn]
+            ]
 
     @classmethod
     def of(cls, model) -> FusedDecoder | None:
@@ -86,14 +92,19 @@ class FusedDecoder:
             return None
         if config.model_type != "qwen2" and not (getattr(config, "rope_parameters", None) or {}).get("mrope_section"):
             return None
-        if config.hidden_act != "silu" or getattr(config, "use_sliding_window", False) \
-                or config._attn_implementation != "sdpa":
+        if (
+            config.hidden_act != "silu"
+            or getattr(config, "use_sliding_window", False)
+            or config._attn_implementation != "sdpa"
+        ):
             return None
         attn = [layer.self_attn for layer in text.layers]
         mlps = [layer.mlp for layer in text.layers]
-        if any(a.q_proj.bias is None or a.o_proj.bias is not None for a in attn) \
-                or any(m.gate_proj.bias is not None or m.down_proj.bias is not None for m in mlps) \
-                or model.lm_head.bias is not None:
+        if (
+            any(a.q_proj.bias is None or a.o_proj.bias is not None for a in attn)
+            or any(m.gate_proj.bias is not None or m.down_proj.bias is not None for m in mlps)
+            or model.lm_head.bias is not None
+        ):
             return None
         return cls(model) if _plain(model.parameters()) else None
 
@@ -110,23 +121,25 @@ class FusedDecoder:
         if cos.dim() == 3:
             return cos, sin
         sections = list(self.mrope_section) * 2
-        return tuple(torch.cat([part[i % 3] for i, part in enumerate(table.split(sections, dim=-1))], dim=-1)
-                     for table in (cos, sin))
+        return tuple(
+            torch.cat([part[i % 3] for i, part in enumerate(table.split(sections, dim=-1))], dim=-1)
+            for table in (cos, sin)
+        )
 
     @torch.no_grad()
     def step(self, state: DecodeState, ids: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """Logits ``[B, V]`` after feeding one token per row (``ids [B, 1]``) at ``positions``
         (``[3, B, 1]`` for mrope, else ``[B, 1]``); advances ``state`` by one column."""
-        h = F.embedding(ids[:, 0], self.embed)                                # [B, hidden]
+        h = F.embedding(ids[:, 0], self.embed)  # [B, hidden]
         rows, heads, kv, dim = h.shape[0], self.heads, self.kv_heads, self.head_dim
-        cos, sin = self._rotary(h, positions)                                # [B, 1, D]
+        cos, sin = self._rotary(h, positions)  # [B, 1, D]
         half = dim // 2
         for index, layer in enumerate(self.layers):
             qkv = F.linear(self._rms(h, layer.norm1), layer.qkv, layer.qkv_bias)
-            qk = qkv[:, :(heads + kv) * dim].view(rows, heads + kv, dim)
+            qk = qkv[:, : (heads + kv) * dim].view(rows, heads + kv, dim)
             rotated = torch.cat([-qk[..., half:], qk[..., :half]], dim=-1)
-            qk = qk * cos + rotated * sin                                     # rotary on q and k at once
-            v = qkv[:, (heads + kv) * dim:].view(rows, kv, dim)
+            qk = qk * cos + rotated * sin  # rotary on q and k at once
+            v = qkv[:, (heads + kv) * dim :].view(rows, kv, dim)
             attended = state.attend_rows(index, qk[:, :heads], qk[:, heads:], v, self.scaling)
             h = torch.addmm(h, attended, layer.out.t())
             gate, up = F.linear(self._rms(h, layer.norm2), layer.gate_up).chunk(2, dim=-1)

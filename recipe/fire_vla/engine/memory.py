@@ -17,15 +17,15 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-GIB = 2 ** 30
+GIB = 2**30
 # fp32 master weights 4 + fp32 gradients 4 + AdamW's two fp32 moments 8, sharded over the ranks by FSDP2
 TRAINED_BYTES_PER_PARAM = 16
-TEACHER_BYTES_PER_PARAM = 2          # the frozen teacher in bf16, whole on rank 0's GPU
+TEACHER_BYTES_PER_PARAM = 2  # the frozen teacher in bf16, whole on rank 0's GPU
 # kept free for what the plan does not itemise: the layer FSDP2 gathers, the CUDA context, the
 # allocator's fragmentation
 HEADROOM = 0.10
-COMPUTE_BYTES = 2                    # bf16 activations on GPUs
-PATCH_PIXELS = 14 * 14               # Qwen2.5-VL's vision patch
+COMPUTE_BYTES = 2  # bf16 activations on GPUs
+PATCH_PIXELS = 14 * 14  # Qwen2.5-VL's vision patch
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ class ModelShape:
     """What the activation count needs of a Qwen2.5-VL ``config.json``."""
 
     hidden: int
-    kv_hidden: int                   # key/value heads x head size
+    kv_hidden: int  # key/value heads x head size
     intermediate: int
     layers: int
     vocab: int
@@ -46,10 +46,16 @@ class ModelShape:
         config = json.loads((Path(model_dir) / "config.json").read_text())
         text, vision = config.get("text_config") or config, config["vision_config"]
         head = text.get("head_dim") or text["hidden_size"] // text["num_attention_heads"]
-        return cls(hidden=text["hidden_size"], kv_hidden=text["num_key_value_heads"] * head,
-                   intermediate=text["intermediate_size"], layers=text["num_hidden_layers"],
-                   vocab=text.get("vocab_size") or config["vocab_size"], vision_hidden=vision["hidden_size"],
-                   vision_intermediate=vision["intermediate_size"], vision_layers=vision["depth"])
+        return cls(
+            hidden=text["hidden_size"],
+            kv_hidden=text["num_key_value_heads"] * head,
+            intermediate=text["intermediate_size"],
+            layers=text["num_hidden_layers"],
+            vocab=text.get("vocab_size") or config["vocab_size"],
+            vision_hidden=vision["hidden_size"],
+            vision_intermediate=vision["intermediate_size"],
+            vision_layers=vision["depth"],
+        )
 
 
 def layer_activation_bytes(hidden: int, kv_hidden: int, intermediate: int) -> int:
@@ -61,8 +67,14 @@ def layer_activation_bytes(hidden: int, kv_hidden: int, intermediate: int) -> in
     return 22 * hidden + 6 * kv_hidden + 8 * intermediate
 
 
-def activation_bytes(shape: ModelShape, samples: int, tokens_per_sample: int, response_tokens: int,
-                     pixels_per_image: int, checkpointing: bool) -> float:
+def activation_bytes(
+    shape: ModelShape,
+    samples: int,
+    tokens_per_sample: int,
+    response_tokens: int,
+    pixels_per_image: int,
+    checkpointing: bool,
+) -> float:
     """Peak activation bytes of one micro-batch's forward and backward (``samples`` sequences of
     ``tokens_per_sample`` tokens, one image of ``pixels_per_image`` each).
 
@@ -70,6 +82,7 @@ def activation_bytes(shape: ModelShape, samples: int, tokens_per_sample: int, re
     block keeps only its input (2h per token) and one block at a time recomputes the rest. The
     logits of the response tokens cost 12 bytes per vocabulary entry: the fp32 logits, their
     log-softmax and the PSD term's softmax."""
+
     def tower(tokens: int, hidden: int, kv: int, inter: int, layers: int) -> float:
         per_layer = layer_activation_bytes(hidden, kv, inter)
         kept = COMPUTE_BYTES * hidden * layers + per_layer if checkpointing else per_layer * layers
@@ -100,17 +113,24 @@ def count_parameters(model_dir) -> int:
     return total
 
 
-def rank0_plan(params: int, world_size: int, gpu_bytes: int, with_teacher: bool,
-               vllm_share: float = 0.0, activations: float = 0.0) -> dict[str, float]:
+def rank0_plan(
+    params: int, world_size: int, gpu_bytes: int, with_teacher: bool, vllm_share: float = 0.0, activations: float = 0.0
+) -> dict[str, float]:
     """Bytes on rank 0's GPU at its peak, by holder: ``actor`` (trained state / ranks),
     ``activations`` (one micro-batch's, :func:`activation_bytes`), ``teacher``, ``vllm``
     (``vllm_share`` x the GPU), ``headroom`` (:data:`HEADROOM` x the GPU)."""
     if params <= 0 or world_size < 1 or gpu_bytes <= 0 or not 0 <= vllm_share < 1 or activations < 0:
-        raise ValueError(f"rank0_plan: bad inputs params={params} world_size={world_size} gpu_bytes={gpu_bytes} "
-                         f"vllm_share={vllm_share} activations={activations}")
-    return {"actor": TRAINED_BYTES_PER_PARAM * params / world_size, "activations": float(activations),
-            "teacher": TEACHER_BYTES_PER_PARAM * params if with_teacher else 0.0,
-            "vllm": vllm_share * gpu_bytes, "headroom": HEADROOM * gpu_bytes}
+        raise ValueError(
+            f"rank0_plan: bad inputs params={params} world_size={world_size} gpu_bytes={gpu_bytes} "
+            f"vllm_share={vllm_share} activations={activations}"
+        )
+    return {
+        "actor": TRAINED_BYTES_PER_PARAM * params / world_size,
+        "activations": float(activations),
+        "teacher": TEACHER_BYTES_PER_PARAM * params if with_teacher else 0.0,
+        "vllm": vllm_share * gpu_bytes,
+        "headroom": HEADROOM * gpu_bytes,
+    }
 
 
 def check_plan(plan: dict[str, float], gpu_bytes: int, where: str) -> None:
@@ -119,19 +139,26 @@ def check_plan(plan: dict[str, float], gpu_bytes: int, where: str) -> None:
     if total <= gpu_bytes:
         return
     parts = ", ".join(f"{name} {value / GIB:.1f}" for name, value in plan.items())
-    raise ValueError(f"GPU memory plan: rank 0 needs {total / GIB:.1f} GiB ({parts}) of its {gpu_bytes / GIB:.1f} GiB "
-                     f"for {where}; raise trainer.world_size, set trainer.gradient_checkpointing=true, lower "
-                     "trainer.micro_batch_size or rollout.gpu_memory_utilization, or use rollout.backend=hf "
-                     "(docs/vllm.md, GPU memory)")
+    raise ValueError(
+        f"GPU memory plan: rank 0 needs {total / GIB:.1f} GiB ({parts}) of its {gpu_bytes / GIB:.1f} GiB "
+        f"for {where}; raise trainer.world_size, set trainer.gradient_checkpointing=true, lower "
+        "trainer.micro_batch_size or rollout.gpu_memory_utilization, or use rollout.backend=hf "
+        "(docs/vllm.md, GPU memory)"
+    )
 
 
 def gpu_total_bytes() -> int | None:
     """GPU 0's memory from ``nvidia-smi`` (the driver process keeps CUDA uninitialised: a CUDA
     context here would take memory from rank 0's GPU); None where it cannot tell."""
     try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=memory.total", "--format=csv,noheader,nounits", "-i", "0"],
-                             capture_output=True, text=True, timeout=30, check=True).stdout
-        return int(float(out.strip().splitlines()[0])) * 2 ** 20
+        out = subprocess.run(
+            ["nvidia-smi", "--query-gpu=memory.total", "--format=csv,noheader,nounits", "-i", "0"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=True,
+        ).stdout
+        return int(float(out.strip().splitlines()[0])) * 2**20
     except (OSError, subprocess.SubprocessError, ValueError, IndexError):
         return None
 
@@ -141,9 +168,14 @@ def job_activation_bytes(cfg, model_path) -> float:
     sequences of ``data.max_prompt_tokens`` (image tokens included) + ``rollout.max_response_tokens``,
     one image of ``model.max_pixels`` each, ``trainer.gradient_checkpointing``."""
     response = cfg.rollout.max_response_tokens
-    return activation_bytes(ModelShape.of(model_path), cfg.trainer.micro_batch_size,
-                            cfg.data.max_prompt_tokens + response, response, cfg.model.max_pixels,
-                            cfg.trainer.gradient_checkpointing)
+    return activation_bytes(
+        ModelShape.of(model_path),
+        cfg.trainer.micro_batch_size,
+        cfg.data.max_prompt_tokens + response,
+        response,
+        cfg.model.max_pixels,
+        cfg.trainer.gradient_checkpointing,
+    )
 
 
 def check_job_memory(cfg, model_path, with_teacher: bool, gpu_bytes: int | None = None) -> dict[str, float] | None:
@@ -152,11 +184,20 @@ def check_job_memory(cfg, model_path, with_teacher: bool, gpu_bytes: int | None 
     if gpu_bytes is None:
         return None
     world_size, backend = cfg.trainer.world_size, cfg.rollout.backend
-    plan = rank0_plan(count_parameters(model_path), world_size, gpu_bytes, with_teacher,
-                      cfg.rollout.gpu_memory_utilization if backend == "vllm" else 0.0,
-                      job_activation_bytes(cfg, model_path))
-    check_plan(plan, gpu_bytes, f"{Path(model_path).name} at trainer.world_size={world_size}, micro_batch_size="
-                                f"{cfg.trainer.micro_batch_size}, gradient_checkpointing="
-                                f"{str(cfg.trainer.gradient_checkpointing).lower()}"
-                                f"{' with the teacher' if with_teacher else ''}, rollout.backend={backend}")
+    plan = rank0_plan(
+        count_parameters(model_path),
+        world_size,
+        gpu_bytes,
+        with_teacher,
+        cfg.rollout.gpu_memory_utilization if backend == "vllm" else 0.0,
+        job_activation_bytes(cfg, model_path),
+    )
+    check_plan(
+        plan,
+        gpu_bytes,
+        f"{Path(model_path).name} at trainer.world_size={world_size}, micro_batch_size="
+        f"{cfg.trainer.micro_batch_size}, gradient_checkpointing="
+        f"{str(cfg.trainer.gradient_checkpointing).lower()}"
+        f"{' with the teacher' if with_teacher else ''}, rollout.backend={backend}",
+    )
     return plan

@@ -33,9 +33,20 @@ from ..files import atomic_write_json, open_rgb, read_json
 # Qwen2.5-VL's special tokens, in its order. The vision ones must be single tokens: the
 # processor expands <|image_pad|> and the model finds image positions by its id.
 QWEN_SPECIAL_TOKENS = (
-    "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>",
-    "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>",
-    "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|object_ref_start|>",
+    "<|object_ref_end|>",
+    "<|box_start|>",
+    "<|box_end|>",
+    "<|quad_start|>",
+    "<|quad_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|vision_pad|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
 )
 DEFAULT_SYSTEM = "You are a helpful assistant."
 
@@ -117,8 +128,7 @@ def load_tokenizer(path):
     return tokenizer
 
 
-def load_processor(path, max_pixels: int | None = None,
-                   min_pixels: int | None = None) -> ImageOnlyQwen2_5_VLProcessor:
+def load_processor(path, max_pixels: int | None = None, min_pixels: int | None = None) -> ImageOnlyQwen2_5_VLProcessor:
     """Image-only processor from a local directory (tiny or real Qwen2.5-VL); never downloads.
 
     ``max_pixels``/``min_pixels`` override the directory's image budget (the paper: 196,608).
@@ -128,14 +138,20 @@ def load_processor(path, max_pixels: int | None = None,
     image_processor = Qwen2VLImageProcessorPil.from_pretrained(path, local_files_only=True, **pixel_overrides)
     tokenizer = load_tokenizer(path)
     processor = ImageOnlyQwen2_5_VLProcessor.from_pretrained(
-        path, local_files_only=True, image_processor=image_processor, tokenizer=tokenizer)
+        path, local_files_only=True, image_processor=image_processor, tokenizer=tokenizer
+    )
     if processor.chat_template is None:
         processor.chat_template = tokenizer.chat_template or CHAT_TEMPLATE
     return processor
 
 
-def load_model_and_processor(path, dtype: torch.dtype | str | None = None, device: str | torch.device = "cpu",
-                             max_pixels: int | None = None, min_pixels: int | None = None):
+def load_model_and_processor(
+    path,
+    dtype: torch.dtype | str | None = None,
+    device: str | torch.device = "cpu",
+    max_pixels: int | None = None,
+    min_pixels: int | None = None,
+):
     """``(model, processor)`` from a local Qwen2.5-VL HF directory (the tiny one or a real one),
     checked first (:func:`check_model_dir`).
 
@@ -147,7 +163,8 @@ def load_model_and_processor(path, dtype: torch.dtype | str | None = None, devic
         if not isinstance(dtype, torch.dtype):
             raise ValueError(f"load_model_and_processor: unknown dtype {name!r} for {path}")
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        path, local_files_only=True, dtype=dtype if dtype is not None else "auto")
+        path, local_files_only=True, dtype=dtype if dtype is not None else "auto"
+    )
     model.to(device)
     return model, load_processor(path, max_pixels=max_pixels, min_pixels=min_pixels)
 
@@ -172,9 +189,11 @@ def check_model_dir(path) -> str:
     config_file = os.path.join(path, "config.json")
     config = read_json(config_file)
     if config.get("model_type") != MODEL_TYPE:
-        raise ValueError(f"{config_file}: model_type {config.get('model_type')!r} (architectures "
-                         f"{config.get('architectures')}) is not Qwen2.5-VL ({MODEL_TYPE!r})")
-    has = lambda name: os.path.isfile(os.path.join(path, name))   # noqa: E731
+        raise ValueError(
+            f"{config_file}: model_type {config.get('model_type')!r} (architectures "
+            f"{config.get('architectures')}) is not Qwen2.5-VL ({MODEL_TYPE!r})"
+        )
+    has = lambda name: os.path.isfile(os.path.join(path, name))  # noqa: E731
     missing = [name for name in ("tokenizer_config.json",) if not has(name)]
     if not (has("tokenizer.json") or (has("vocab.json") and has("merges.txt"))):
         missing.append("tokenizer.json (or vocab.json + merges.txt)")
@@ -200,8 +219,10 @@ def check_finite_tensors(file) -> None:
             tensor = f.get_tensor(key)
             if tensor.is_floating_point() and not torch.isfinite(tensor).all():
                 bad = int((~torch.isfinite(tensor)).sum())
-                raise ValueError(f"{file}: tensor {key} holds {bad} non-finite (NaN/inf) values of "
-                                 f"{tensor.numel()}: not a usable model (a diverged run or a damaged file)")
+                raise ValueError(
+                    f"{file}: tensor {key} holds {bad} non-finite (NaN/inf) values of "
+                    f"{tensor.numel()}: not a usable model (a diverged run or a damaged file)"
+                )
 
 
 def check_safetensors_header(file) -> None:
@@ -212,17 +233,20 @@ def check_safetensors_header(file) -> None:
         head = f.read(8)
         length = int.from_bytes(head, "little") if len(head) == 8 else -1
         if not 0 < length <= size - 8:
-            raise ValueError(f"{file}: not a readable safetensors file (header length {length}, "
-                             f"file size {size} bytes)")
+            raise ValueError(
+                f"{file}: not a readable safetensors file (header length {length}, file size {size} bytes)"
+            )
         try:
             header = json.loads(f.read(length))
         except ValueError as err:
             raise ValueError(f"{file}: unreadable safetensors header ({err})") from None
-    ends = [entry["data_offsets"][1] for key, entry in header.items()
-            if key != "__metadata__" and isinstance(entry, dict) and "data_offsets" in entry]
+    ends = [
+        entry["data_offsets"][1]
+        for key, entry in header.items()
+        if key != "__metadata__" and isinstance(entry, dict) and "data_offsets" in entry
+    ]
     if max(ends, default=0) > size - 8 - length:
-        raise ValueError(f"{file}: truncated: its tensors end at byte {8 + length + max(ends)}, "
-                         f"the file has {size}")
+        raise ValueError(f"{file}: truncated: its tensors end at byte {8 + length + max(ends)}, the file has {size}")
 
 
 def _images_of(messages: Sequence[dict]) -> list:
@@ -239,15 +263,21 @@ def _images_of(messages: Sequence[dict]) -> list:
                 if isinstance(image, (str, os.PathLike)):
                     image = open_rgb(image)
                 if not isinstance(image, Image.Image):
-                    raise ValueError(f"chat_inputs: an image part holds {type(image).__name__}, "
-                                     "expected a PIL image or a path")
+                    raise ValueError(
+                        f"chat_inputs: an image part holds {type(image).__name__}, expected a PIL image or a path"
+                    )
                 images.append(image)
     return images
 
 
-def chat_inputs(processor, messages_list: Sequence[Sequence[dict]], add_generation_prompt: bool = True,
-                return_texts: bool = False, forbidden: Sequence[Sequence[str]] | None = None,
-                privileged: bool = False) -> dict:
+def chat_inputs(
+    processor,
+    messages_list: Sequence[Sequence[dict]],
+    add_generation_prompt: bool = True,
+    return_texts: bool = False,
+    forbidden: Sequence[Sequence[str]] | None = None,
+    privileged: bool = False,
+) -> dict:
     """Left-padded model inputs for a batch of chat message lists (images as PIL or paths).
 
     Returns ``input_ids``, ``attention_mask``, ``pixel_values``, ``image_grid_thw`` and
@@ -261,11 +291,13 @@ def chat_inputs(processor, messages_list: Sequence[Sequence[dict]], add_generati
         raise ValueError("chat_inputs: messages_list is empty")
     if forbidden is not None and len(forbidden) != len(messages_list):
         raise ValueError(f"chat_inputs: {len(forbidden)} forbidden lists for {len(messages_list)} prompts")
-    if not privileged:   # the early, cheap check on the messages
+    if not privileged:  # the early, cheap check on the messages
         for i, messages in enumerate(messages_list):
             assert_no_leak(messages, forbidden=forbidden[i] if forbidden is not None else ())
-    texts = [processor.apply_chat_template(list(m), tokenize=False, add_generation_prompt=add_generation_prompt)
-             for m in messages_list]
+    texts = [
+        processor.apply_chat_template(list(m), tokenize=False, add_generation_prompt=add_generation_prompt)
+        for m in messages_list
+    ]
     images = [img for m in messages_list for img in _images_of(m)]
     processor.tokenizer.padding_side = "left"
     batch = processor(text=texts, images=images or None, padding=True, return_tensors="pt")
@@ -277,8 +309,9 @@ def chat_inputs(processor, messages_list: Sequence[Sequence[dict]], add_generati
     return out
 
 
-def assert_student_inputs(tokenizer, texts: Sequence[str], input_ids, attention_mask=None,
-                          forbidden: Sequence[Sequence[str]] | None = None) -> None:
+def assert_student_inputs(
+    tokenizer, texts: Sequence[str], input_ids, attention_mask=None, forbidden: Sequence[Sequence[str]] | None = None
+) -> None:
     """The leak guard on what the model receives: per prompt, the rendered text, the token ids
     against the markers' id sequences (:func:`privileged_token_ids`) and the ids decoded back to
     text (in context a tokenizer may merge a marker's edges with its neighbours: Qwen2.5 reads
@@ -307,13 +340,13 @@ def _decode_piece(tokenizer, ids: list[int], start: int, context: int | None) ->
     full = tokenizer.decode(ids[lo:], skip_special_tokens=False, clean_up_tokenization_spaces=False)
     if not full.startswith(base):
         return "", False
-    piece = full[len(base):]
+    piece = full[len(base) :]
     return piece, not piece.endswith("\ufffd")
 
 
 def _offsets(tokenizer, ids: list[int], special: set[int], context: int | None):
     text, offsets = "", []
-    kept: list[int] = []     # the non-special ids so far
+    kept: list[int] = []  # the non-special ids so far
     pending: list[int] = []  # positions (in ids) of kept tokens still waiting for a whole character
     last_kept = max((i for i, t in enumerate(ids) if t not in special), default=-1)
     for i, tid in enumerate(ids):
@@ -328,7 +361,7 @@ def _offsets(tokenizer, ids: list[int], special: set[int], context: int | None):
             continue
         if not complete:  # the response ends inside a character: keep its U+FFFD
             full = tokenizer.decode(kept, skip_special_tokens=False, clean_up_tokenization_spaces=False)
-            piece = full[len(text):] if full.startswith(text) else ""
+            piece = full[len(text) :] if full.startswith(text) else ""
         # Tokens that together make up one character all overlap it.
         for j in pending:
             offsets[j] = (len(text), len(text) + len(piece))

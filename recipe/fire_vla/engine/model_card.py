@@ -22,13 +22,22 @@ SHOWN = ("reward_mean", "valid_fraction", "mean_l2", "routed_groups", "psd_loss"
 def _version() -> str:
     try:
         return importlib.metadata.version("fire-vla")
-    except importlib.metadata.PackageNotFoundError:   # run from a source tree that was never installed
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree that was never installed
         return "source tree"
 
 
 def _front_matter(tags: list[str]) -> str:
-    return "\n".join(["---", "library_name: transformers", "pipeline_tag: image-text-to-text", "tags:",
-                      *[f"  - {t}" for t in tags], "---", ""])
+    return "\n".join(
+        [
+            "---",
+            "library_name: transformers",
+            "pipeline_tag: image-text-to-text",
+            "tags:",
+            *[f"  - {t}" for t in tags],
+            "---",
+            "",
+        ]
+    )
 
 
 def _table(rows: list[tuple[str, str]]) -> list[str]:
@@ -42,28 +51,48 @@ def _metrics(rows: list[dict], step_key: str) -> list[str]:
     first, last = rows[0], rows[-1]
     keys = [k for k in SHOWN if k in last]
     cell = lambda v: "n/a" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    return [f"| {step_key} | " + " | ".join(keys) + " |", "| --- " * (len(keys) + 1) + "|",
-            *[f"| {row[step_key]} | " + " | ".join(cell(row.get(k)) for k in keys) + " |"
-              for row in ((first, last) if len(rows) > 1 else (last,))], ""]
+    return [
+        f"| {step_key} | " + " | ".join(keys) + " |",
+        "| --- " * (len(keys) + 1) + "|",
+        *[
+            f"| {row[step_key]} | " + " | ".join(cell(row.get(k)) for k in keys) + " |"
+            for row in ((first, last) if len(rows) > 1 else (last,))
+        ],
+        "",
+    ]
 
 
 def _load(path: Path) -> list[str]:
     path_hint = str(path)
-    return ["## Load it", "",
-            "A stock Qwen2.5-VL directory, read offline (nothing is downloaded):", "",
-            "```python",
-            "from transformers import AutoModelForImageTextToText, AutoProcessor",
-            f'model = AutoModelForImageTextToText.from_pretrained("{path_hint}", local_files_only=True)',
-            f'processor = AutoProcessor.from_pretrained("{path_hint}", local_files_only=True)   # needs torchvision',
-            "# without torchvision: recipe.fire_vla.engine.model.load_model_and_processor(path)",
-            "```", "",
-            f"vLLM: `vllm serve {path_hint}`; verl: `actor_rollout_ref.model.path={path_hint}`; this recipe: "
-            f"`init_checkpoint={path_hint}` or `stage=eval eval.model={path_hint}`.", ""]
+    return [
+        "## Load it",
+        "",
+        "A stock Qwen2.5-VL directory, read offline (nothing is downloaded):",
+        "",
+        "```python",
+        "from transformers import AutoModelForImageTextToText, AutoProcessor",
+        f'model = AutoModelForImageTextToText.from_pretrained("{path_hint}", local_files_only=True)',
+        f'processor = AutoProcessor.from_pretrained("{path_hint}", local_files_only=True)   # needs torchvision',
+        "# without torchvision: recipe.fire_vla.engine.model.load_model_and_processor(path)",
+        "```",
+        "",
+        f"vLLM: `vllm serve {path_hint}`; verl: `actor_rollout_ref.model.path={path_hint}`; this recipe: "
+        f"`init_checkpoint={path_hint}` or `stage=eval eval.model={path_hint}`.",
+        "",
+    ]
 
 
 def _config(cfg: JobConfig) -> list[str]:
-    return ["## The run's config", "", "Resolved, as the job ran (the same as the job's `config.json`):", "",
-            "```json", json.dumps(asdict(cfg), indent=1), "```", ""]
+    return [
+        "## The run's config",
+        "",
+        "Resolved, as the job ran (the same as the job's `config.json`):",
+        "",
+        "```json",
+        json.dumps(asdict(cfg), indent=1),
+        "```",
+        "",
+    ]
 
 
 def _data(cfg: JobConfig) -> str:
@@ -71,56 +100,112 @@ def _data(cfg: JobConfig) -> str:
     return f"task `{cfg.task.name}` (reward `{cfg.task.reward}`), `{cfg.data.name}` records at `{root}`"
 
 
-def sft_card(cfg: JobConfig, path: Path, start: str, samples: int, steps: int, rows: list[dict],
-             held_out: dict) -> str:
+def sft_card(cfg: JobConfig, path: Path, start: str, samples: int, steps: int, rows: list[dict], held_out: dict) -> str:
     """The SFT model's card: the common initial checkpoint of GRPO and FIRE-VLA."""
     s = cfg.sft
-    lines = [_front_matter(["fire-vla", "sft", "vision-language-action", cfg.task.name]),
-             "# FIRE-VLA common SFT checkpoint", "",
-             f"Supervised fine-tuning by the FIRE-VLA recipe (fire-vla {_version()}, `stage=sft`): the start "
-             "checkpoint of the GRPO baseline and of FIRE-VLA round 1 (paper Sec. 4.1).", "",
-             *_table([("start", f"`{start}`"), ("data", f"{_data(cfg)}, {samples} samples of split `sft_train`"),
-                      ("steps", f"{steps} x batch {s.batch_size}"),
-                      ("settings", f"lr {s.lr:g} (cosine after warm-up), weight decay {cfg.optim.weight_decay:g}, "
-                                   f"grad clip {cfg.optim.grad_clip:g}, seed {cfg.trainer.seed}"),
-                      ("held-out check", f"{held_out['n']} calibration prompts at T={cfg.rollout.eval_group_temperature:g}: "
-                                         f"valid {held_out['valid_fraction']:.3f}, reward {held_out['reward_mean']:.4f}")]),
-             "## Metrics", "", *_metrics(rows, "step"), *_load(path), *_config(cfg)]
+    lines = [
+        _front_matter(["fire-vla", "sft", "vision-language-action", cfg.task.name]),
+        "# FIRE-VLA common SFT checkpoint",
+        "",
+        f"Supervised fine-tuning by the FIRE-VLA recipe (fire-vla {_version()}, `stage=sft`): the start "
+        "checkpoint of the GRPO baseline and of FIRE-VLA round 1 (paper Sec. 4.1).",
+        "",
+        *_table(
+            [
+                ("start", f"`{start}`"),
+                ("data", f"{_data(cfg)}, {samples} samples of split `sft_train`"),
+                ("steps", f"{steps} x batch {s.batch_size}"),
+                (
+                    "settings",
+                    f"lr {s.lr:g} (cosine after warm-up), weight decay {cfg.optim.weight_decay:g}, "
+                    f"grad clip {cfg.optim.grad_clip:g}, seed {cfg.trainer.seed}",
+                ),
+                (
+                    "held-out check",
+                    f"{held_out['n']} calibration prompts at T={cfg.rollout.eval_group_temperature:g}: "
+                    f"valid {held_out['valid_fraction']:.3f}, reward {held_out['reward_mean']:.4f}",
+                ),
+            ]
+        ),
+        "## Metrics",
+        "",
+        *_metrics(rows, "step"),
+        *_load(path),
+        *_config(cfg),
+    ]
     return "\n".join(lines)
 
 
-def rl_card(cfg: JobConfig, path: Path, job: str, start: str, teacher: str | None, prompts: int, updates: int,
-            rows: list[dict], totals: dict) -> str:
+def rl_card(
+    cfg: JobConfig,
+    path: Path,
+    job: str,
+    start: str,
+    teacher: str | None,
+    prompts: int,
+    updates: int,
+    rows: list[dict],
+    totals: dict,
+) -> str:
     """A GRPO or FIRE-VLA round model's card (``job``: ``grpo`` or ``fire/round<k>``)."""
     a, fire = cfg.algorithm, job.startswith("fire/")
-    what = (f"FIRE-VLA round {cfg.round or 1} of {cfg.rounds}: GRPO plus privileged self-distillation (PSD) on "
-            f"the routed groups (route `{a.route}`, quantile {a.route_quantile:g}, min valid {a.route_min_valid:g}; "
-            f"PSD lambda {a.psd_lambda:g}, top-{a.top_k}, JSD beta {a.jsd_beta:g}, cap {a.jsd_cap:g}) from a frozen "
-            f"teacher reading the `{a.teacher_context}` context" if fire else "standard GRPO, one continuous run")
+    what = (
+        f"FIRE-VLA round {cfg.round or 1} of {cfg.rounds}: GRPO plus privileged self-distillation (PSD) on "
+        f"the routed groups (route `{a.route}`, quantile {a.route_quantile:g}, min valid {a.route_min_valid:g}; "
+        f"PSD lambda {a.psd_lambda:g}, top-{a.top_k}, JSD beta {a.jsd_beta:g}, cap {a.jsd_cap:g}) from a frozen "
+        f"teacher reading the `{a.teacher_context}` context"
+        if fire
+        else "standard GRPO, one continuous run"
+    )
     rows_ = [("algorithm", what), ("start", f"`{start}`")]
     if teacher:
         rows_.append(("teacher", f"`{teacher}` (frozen)"))
     rollouts = updates * cfg.trainer.prompts_per_update * a.group_size
-    rows_ += [("data", f"{_data(cfg)}, {prompts} prompts"),
-              ("updates", f"{updates} x {cfg.trainer.prompts_per_update} prompts x G={a.group_size} = {rollouts} "
-                          f"rollouts; {totals.get('routed_groups', 0)} groups routed to PSD in all"),
-              ("settings", f"lr {cfg.optim.lr:g} ({cfg.optim.schedule} after {cfg.optim.warmup_ratio:g} warm-up), "
-                           f"clip {a.clip_ratio:g}, KL {a.kl_coef:g}, rollout T={cfg.rollout.temperature:g} top-p "
-                           f"{cfg.rollout.top_p:g}, {cfg.rollout.max_response_tokens} response tokens, "
-                           f"{cfg.trainer.world_size} rank(s), seed {cfg.trainer.seed}")]
+    rows_ += [
+        ("data", f"{_data(cfg)}, {prompts} prompts"),
+        (
+            "updates",
+            f"{updates} x {cfg.trainer.prompts_per_update} prompts x G={a.group_size} = {rollouts} "
+            f"rollouts; {totals.get('routed_groups', 0)} groups routed to PSD in all",
+        ),
+        (
+            "settings",
+            f"lr {cfg.optim.lr:g} ({cfg.optim.schedule} after {cfg.optim.warmup_ratio:g} warm-up), "
+            f"clip {a.clip_ratio:g}, KL {a.kl_coef:g}, rollout T={cfg.rollout.temperature:g} top-p "
+            f"{cfg.rollout.top_p:g}, {cfg.rollout.max_response_tokens} response tokens, "
+            f"{cfg.trainer.world_size} rank(s), seed {cfg.trainer.seed}",
+        ),
+    ]
     title = f"FIRE-VLA round {cfg.round or 1}" if fire else "GRPO baseline"
-    lines = [_front_matter(["fire-vla", *(["psd"] if fire else []), "grpo", "vision-language-action", cfg.task.name]),
-             f"# {title} (`{job}`)", "",
-             f"Trained by the FIRE-VLA recipe (fire-vla {_version()}, job `{job}`).", "",
-             *_table(rows_), "## Metrics", "", *_metrics(rows, "update"), *_load(path), *_config(cfg)]
+    lines = [
+        _front_matter(["fire-vla", *(["psd"] if fire else []), "grpo", "vision-language-action", cfg.task.name]),
+        f"# {title} (`{job}`)",
+        "",
+        f"Trained by the FIRE-VLA recipe (fire-vla {_version()}, job `{job}`).",
+        "",
+        *_table(rows_),
+        "## Metrics",
+        "",
+        *_metrics(rows, "update"),
+        *_load(path),
+        *_config(cfg),
+    ]
     return "\n".join(lines)
 
 
 def base_card(path: Path, seed: int, sizes: dict) -> str:
     """The tiny random model's card: built offline, never trained."""
-    return "\n".join([_front_matter(["fire-vla", "random-init", "tiny"]), "# Tiny random Qwen2.5-VL", "",
-                      f"Built offline by the FIRE-VLA recipe (fire-vla {_version()}, "
-                      "`recipe.fire_vla.engine.tiny_model`): random weights (seed "
-                      f"{seed}) and a byte-level BPE tokenizer trained on the task's prompt and target texts. "
-                      "Not trained: the start of the recipe's CPU runs (`model=tiny`), for testing the machinery.", "",
-                      *_table([(k, str(v)) for k, v in sizes.items()]), *_load(path)])
+    return "\n".join(
+        [
+            _front_matter(["fire-vla", "random-init", "tiny"]),
+            "# Tiny random Qwen2.5-VL",
+            "",
+            f"Built offline by the FIRE-VLA recipe (fire-vla {_version()}, "
+            "`recipe.fire_vla.engine.tiny_model`): random weights (seed "
+            f"{seed}) and a byte-level BPE tokenizer trained on the task's prompt and target texts. "
+            "Not trained: the start of the recipe's CPU runs (`model=tiny`), for testing the machinery.",
+            "",
+            *_table([(k, str(v)) for k, v in sizes.items()]),
+            *_load(path),
+        ]
+    )

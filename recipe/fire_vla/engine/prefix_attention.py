@@ -54,6 +54,7 @@ class DecodeState:
     ``[P, KV, Lp, D]`` with their padding as an additive bias ``[P, 1, 1, Lp]``, each prompt read by
     ``rows_per_prompt`` consecutive rows, and the rows' response keys and values ``[B, KV, N, D]``
     (``filled`` columns so far)."""
+
     prompt_keys: list
     prompt_values: list
     prompt_bias: torch.Tensor
@@ -77,8 +78,14 @@ class DecodeState:
             keys, values = [k.index_select(0, index) for k in keys], [v.index_select(0, index) for v in values]
             bias, r = bias.index_select(0, index), 1
         columns = max(1, max_new_tokens)
-        return cls(keys, values, bias, r, [k.new_empty(rows, k.shape[1], columns, k.shape[3]) for k in keys],
-                   [v.new_empty(rows, v.shape[1], columns, v.shape[3]) for v in values])
+        return cls(
+            keys,
+            values,
+            bias,
+            r,
+            [k.new_empty(rows, k.shape[1], columns, k.shape[3]) for k in keys],
+            [v.new_empty(rows, v.shape[1], columns, v.shape[3]) for v in values],
+        )
 
     def keep(self, rows: torch.Tensor) -> None:
         """Only ``rows`` go on (finished rows leave); their prompts become one copy per row."""
@@ -89,16 +96,18 @@ class DecodeState:
         self.response_keys = [k.index_select(0, rows) for k in self.response_keys]
         self.response_values = [v.index_select(0, rows) for v in self.response_values]
 
-    def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
-               scaling: float) -> torch.Tensor:
+    def attend(
+        self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, scaling: float
+    ) -> torch.Tensor:
         """One decode step of layer ``layer`` as SDPA's forward takes it: ``query [B, H, 1, D]``, the
         new token's ``key`` and ``value [B, KV, 1, D]``; returns ``[B, 1, H, D]``."""
         rows, heads, _, dim = query.shape
         out = self.attend_rows(layer, query[:, :, 0], key[:, :, 0], value[:, :, 0], scaling)
         return out.view(rows, 1, heads, dim)
 
-    def attend_rows(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
-                    scaling: float) -> torch.Tensor:
+    def attend_rows(
+        self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, scaling: float
+    ) -> torch.Tensor:
         """One decode step of layer ``layer``: ``query [B, H, D]``, the new token's ``key`` and
         ``value [B, KV, D]`` (stored as column ``filled``); returns ``[B, H * D]``."""
         rows, heads, dim = query.shape
@@ -108,12 +117,11 @@ class DecodeState:
         t = self.filled
         self.response_keys[layer][:, :, t] = key
         self.response_values[layer][:, :, t] = value
-        own_k, own_v = self.response_keys[layer][:, :, :t + 1], self.response_values[layer][:, :, :t + 1]
-        q = query.reshape(rows, kv, g, dim)              # head h reads key/value head h // g
+        own_k, own_v = self.response_keys[layer][:, :, : t + 1], self.response_values[layer][:, :, : t + 1]
+        q = query.reshape(rows, kv, g, dim)  # head h reads key/value head h // g
         # the prompt part: all r rows x g heads of a prompt against its one copy
         qp = q.view(prompts, r, kv, g, dim).transpose(1, 2).reshape(prompts, kv, r * g, dim)
-        op, lp = attention_with_lse(qp, self.prompt_keys[layer], self.prompt_values[layer], scaling,
-                                    self.prompt_bias)
+        op, lp = attention_with_lse(qp, self.prompt_keys[layer], self.prompt_values[layer], scaling, self.prompt_bias)
         op = op.view(prompts, kv, r, g, dim).transpose(1, 2).reshape(rows, kv, g, dim)
         lp = lp.view(prompts, kv, r, g).transpose(1, 2).reshape(rows, kv, g)
         # the response part: each row against its own columns (all of them, so no mask)
@@ -128,8 +136,9 @@ def attention(module, query, key, value, attention_mask, scaling=None, **kwargs)
     state = _ACTIVE.get()
     if state is None or query.shape[2] != 1:
         return sdpa_attention_forward(module, query, key, value, attention_mask, scaling=scaling, **kwargs)
-    return state.attend(module.layer_idx, query, key, value,
-                        scaling if scaling is not None else query.shape[-1] ** -0.5), None
+    return state.attend(
+        module.layer_idx, query, key, value, scaling if scaling is not None else query.shape[-1] ** -0.5
+    ), None
 
 
 AttentionInterface.register(NAME, attention)

@@ -37,32 +37,46 @@ def probe_sample(routed: dict[str, float], n: int, seed: int) -> list[str]:
     return [ids[i] for i in keep]
 
 
-def teacher_probe(workers, job, reward_hook, metrics_path: Path, n: int, seed: int, max_new_tokens: int,
-                  privileged: bool = True) -> dict:
+def teacher_probe(
+    workers, job, reward_hook, metrics_path: Path, n: int, seed: int, max_new_tokens: int, privileged: bool = True
+) -> dict:
     """Greedy answers of the teacher on ``n`` routed prompts of the round, from the context it trains
     with (c^T; c^S under ``algorithm.teacher_context=student``), vs the student's group mean reward
     there; the returned dict is what ``teacher_probe.json`` holds."""
     routed = routed_prompts(metrics_path)
     ids = probe_sample(routed, n, seed)
     context = "privileged context c^T" if privileged else "student context c^S"
-    out = {"routed_prompts": len(routed), "prompts": len(ids), "sample_ids": ids,
-           "teacher": f"greedy, {context}", "student": "mean reward of its G rollouts (routing statistic)"}
+    out = {
+        "routed_prompts": len(routed),
+        "prompts": len(ids),
+        "sample_ids": ids,
+        "teacher": f"greedy, {context}",
+        "student": "mean reward of its G rollouts (routing statistic)",
+    }
     if not ids:
         return {**out, "teacher_reward": None, "teacher_valid": None, "student_reward": None, "per_prompt": []}
     by_id = {s.sample_id: s for s in job.samples}
     samples = [by_id[i] for i in ids]
     task = job.task
-    messages = [task.teacher_context(s, task.student_context(s)) if privileged else task.student_context(s)
-                for s in samples]
-    answers = workers.teacher_generate(messages, Sampling(temperature=0.0, max_new_tokens=max_new_tokens, seed=seed),
-                                       privileged=privileged)
+    messages = [
+        task.teacher_context(s, task.student_context(s)) if privileged else task.student_context(s) for s in samples
+    ]
+    answers = workers.teacher_generate(
+        messages, Sampling(temperature=0.0, max_new_tokens=max_new_tokens, seed=seed), privileged=privileged
+    )
     reward = reward_hook([a.text for a in answers], [s.future.tolist() for s in samples])
     teacher = [float(x) for x in reward.scores]
     student = [routed[i] for i in ids]
-    return {**out, "teacher_reward": float(np.mean(teacher)), "teacher_valid": float(reward.valid.float().mean()),
-            "student_reward": float(np.mean(student)),
-            "per_prompt": [{"sample_id": i, "teacher_reward": t, "student_reward": s, "teacher_answer": a.text}
-                           for i, t, s, a in zip(ids, teacher, student, answers)]}
+    return {
+        **out,
+        "teacher_reward": float(np.mean(teacher)),
+        "teacher_valid": float(reward.valid.float().mean()),
+        "student_reward": float(np.mean(student)),
+        "per_prompt": [
+            {"sample_id": i, "teacher_reward": t, "student_reward": s, "teacher_answer": a.text}
+            for i, t, s, a in zip(ids, teacher, student, answers)
+        ],
+    }
 
 
 # ---- does PSD move the answers where it is applied? --------------------------------------------
@@ -109,20 +123,38 @@ def psd_movement(start: dict, end: dict, routed: list[str], scene_of: dict, n_bo
 
     routed = [i for i in routed if i in start and i in end]
     if not routed or len(routed) == len(start):
-        return {"pairs": 0, "why": "no routed prompt measured at both ends" if not routed
-                else "every prompt was routed: nothing to match"}
+        return {
+            "pairs": 0,
+            "why": "no routed prompt measured at both ends"
+            if not routed
+            else "every prompt was routed: nothing to match",
+        }
     controls = matched_controls(start, routed)
     moved = np.array([end[i] - start[i] for i in routed])
     control = np.array([end[i] - start[i] for i in controls])
-    boot = clustered_paired_bootstrap(SampleMean("change", better="higher"), {"change": moved},
-                                      {"change": control}, [scene_of[i] for i in routed], n_boot=n_boot, seed=seed,
-                                      names=("routed", "matched never-routed"))
-    return {"pairs": len(routed), "distinct_controls": len(set(controls)),
-            "routed_start": float(np.mean([start[i] for i in routed])),
-            "routed_end": float(np.mean([end[i] for i in routed])),
-            "control_start": float(np.mean([start[i] for i in controls])),
-            "control_end": float(np.mean([end[i] for i in controls])),
-            "difference": boot.delta, "ci_low": boot.ci_low, "ci_high": boot.ci_high,
-            "interpretation": boot.interpretation, "n_boot": n_boot,
-            "per_pair": [{"routed": r, "control": c, "routed_change": float(a), "control_change": float(b)}
-                         for r, c, a, b in zip(routed, controls, moved, control)]}
+    boot = clustered_paired_bootstrap(
+        SampleMean("change", better="higher"),
+        {"change": moved},
+        {"change": control},
+        [scene_of[i] for i in routed],
+        n_boot=n_boot,
+        seed=seed,
+        names=("routed", "matched never-routed"),
+    )
+    return {
+        "pairs": len(routed),
+        "distinct_controls": len(set(controls)),
+        "routed_start": float(np.mean([start[i] for i in routed])),
+        "routed_end": float(np.mean([end[i] for i in routed])),
+        "control_start": float(np.mean([start[i] for i in controls])),
+        "control_end": float(np.mean([end[i] for i in controls])),
+        "difference": boot.delta,
+        "ci_low": boot.ci_low,
+        "ci_high": boot.ci_high,
+        "interpretation": boot.interpretation,
+        "n_boot": n_boot,
+        "per_pair": [
+            {"routed": r, "control": c, "routed_change": float(a), "control_change": float(b)}
+            for r, c, a, b in zip(routed, controls, moved, control)
+        ],
+    }

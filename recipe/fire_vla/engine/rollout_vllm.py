@@ -55,8 +55,8 @@ BANNED_LOGIT_BIAS = -100.0
 
 
 # Set before vLLM is imported (its settings are read from the environment and then cached).
-ENGINE_ENVIRONMENT = {"VLLM_ENABLE_V1_MULTIPROCESSING": "0"}   # engine in this process
-ENGINE_ENVIRONMENT_DEFAULTS = {"VLLM_HOST_IP": "127.0.0.1"}       # its TCP store on loopback
+ENGINE_ENVIRONMENT = {"VLLM_ENABLE_V1_MULTIPROCESSING": "0"}  # engine in this process
+ENGINE_ENVIRONMENT_DEFAULTS = {"VLLM_HOST_IP": "127.0.0.1"}  # its TCP store on loopback
 
 
 def require_vllm():
@@ -67,13 +67,17 @@ def require_vllm():
     try:
         import vllm
     except ImportError as e:
-        raise ImportError(f"rollout.backend=vllm needs vLLM, which is not installed: {INSTALL_HINT} "
-                          "(GPU machine; or set rollout.backend=hf)") from e
+        raise ImportError(
+            f"rollout.backend=vllm needs vLLM, which is not installed: {INSTALL_HINT} "
+            "(GPU machine; or set rollout.backend=hf)"
+        ) from e
     match = re.match(r"(\d+)\.(\d+)", getattr(vllm, "__version__", ""))
     version = tuple(int(g) for g in match.groups()) if match else None
     if version is not None and not VLLM_MIN_VERSION <= version < VLLM_BELOW_VERSION:
-        raise ImportError(f"rollout.backend=vllm needs vLLM >= 0.26.0 and < 0.32 (the releases its API was read "
-                          f"in and tested on), found {vllm.__version__}: {INSTALL_HINT}")
+        raise ImportError(
+            f"rollout.backend=vllm needs vLLM >= 0.26.0 and < 0.32 (the releases its API was read "
+            f"in and tested on), found {vllm.__version__}: {INSTALL_HINT}"
+        )
     return vllm
 
 
@@ -86,8 +90,10 @@ def image_pixel_kwargs(processor) -> dict:
     image_processor = processor.image_processor
     size = getattr(image_processor, "size", None) or {}
     get = size.get if isinstance(size, dict) else lambda key: getattr(size, key, None)
-    out = {"max_pixels": get("longest_edge") or getattr(image_processor, "max_pixels", None),
-           "min_pixels": get("shortest_edge") or getattr(image_processor, "min_pixels", None)}
+    out = {
+        "max_pixels": get("longest_edge") or getattr(image_processor, "max_pixels", None),
+        "min_pixels": get("shortest_edge") or getattr(image_processor, "min_pixels", None),
+    }
     return {k: int(v) for k, v in out.items() if v is not None}
 
 
@@ -104,9 +110,13 @@ def resized_like_hf(image, image_processor):
 
     size = image_processor.size
     get = size.get if isinstance(size, dict) else lambda key: getattr(size, key, None)
-    height, width = smart_resize(image.height, image.width,
-                                 factor=image_processor.patch_size * image_processor.merge_size,
-                                 min_pixels=get("shortest_edge"), max_pixels=get("longest_edge"))
+    height, width = smart_resize(
+        image.height,
+        image.width,
+        factor=image_processor.patch_size * image_processor.merge_size,
+        min_pixels=get("shortest_edge"),
+        max_pixels=get("longest_edge"),
+    )
     if (width, height) == image.size:
         return image
     return image.resize((width, height), resample=Image.Resampling(image_processor.resample))
@@ -122,8 +132,7 @@ def to_vllm_requests(processor, messages_list: Sequence[Sequence[dict]]) -> list
     pixels = image_pixel_kwargs(processor)
     requests = []
     for messages in messages_list:
-        request = {"prompt": processor.apply_chat_template(list(messages), tokenize=False,
-                                                           add_generation_prompt=True)}
+        request = {"prompt": processor.apply_chat_template(list(messages), tokenize=False, add_generation_prompt=True)}
         images = [resized_like_hf(image, processor.image_processor) for image in _images_of(messages)]
         if images:
             request["multi_modal_data"] = {"image": images}
@@ -162,10 +171,18 @@ def to_sampling_params_kwargs(sampling: Sampling, eos_ids: Sequence[int], suppre
     if not eos_ids:
         raise ValueError("to_sampling_params_kwargs: eos_ids is empty; a response could never finish")
     kwargs = {
-        "n": 1, "temperature": float(sampling.temperature), "top_p": float(sampling.top_p), "top_k": -1,
-        "min_p": 0.0, "repetition_penalty": 1.0, "presence_penalty": 0.0, "frequency_penalty": 0.0,
-        "max_tokens": int(sampling.max_new_tokens), "seed": int(sampling.seed),
-        "stop_token_ids": [int(i) for i in eos_ids], "detokenize": False,
+        "n": 1,
+        "temperature": float(sampling.temperature),
+        "top_p": float(sampling.top_p),
+        "top_k": -1,
+        "min_p": 0.0,
+        "repetition_penalty": 1.0,
+        "presence_penalty": 0.0,
+        "frequency_penalty": 0.0,
+        "max_tokens": int(sampling.max_new_tokens),
+        "seed": int(sampling.seed),
+        "stop_token_ids": [int(i) for i in eos_ids],
+        "detokenize": False,
     }
     if suppress_ids:
         kwargs["logit_bias"] = {int(i): BANNED_LOGIT_BIAS for i in suppress_ids}
@@ -210,7 +227,9 @@ def sampled_logprobs(outputs: Sequence) -> list[torch.Tensor]:
         completion = output.outputs[0]
         if completion.logprobs is None:
             raise ValueError(f"sampled_logprobs: request {k} returned no log-probs (SamplingParams(logprobs=0))")
-        out.append(torch.tensor([step[token].logprob for step, token in zip(completion.logprobs, completion.token_ids)]))
+        out.append(
+            torch.tensor([step[token].logprob for step, token in zip(completion.logprobs, completion.token_ids)])
+        )
     return out
 
 
@@ -298,13 +317,24 @@ class VLLMRollout:
     elsewhere it does nothing.
     """
 
-    def __init__(self, model_path, tensor_parallel_size: int = 1, gpu_memory_utilization: float = 0.4,
-                 max_model_len: int = 4096, seed: int = 0, max_pixels: int | None = None,
-                 min_pixels: int | None = None, dtype: str = "bfloat16", enforce_eager: bool = False,
-                 images_per_prompt: int = 1):
+    def __init__(
+        self,
+        model_path,
+        tensor_parallel_size: int = 1,
+        gpu_memory_utilization: float = 0.4,
+        max_model_len: int = 4096,
+        seed: int = 0,
+        max_pixels: int | None = None,
+        min_pixels: int | None = None,
+        dtype: str = "bfloat16",
+        enforce_eager: bool = False,
+        images_per_prompt: int = 1,
+    ):
         if tensor_parallel_size != 1:
-            raise ValueError(f"VLLMRollout: tensor_parallel_size must be 1 (weights are pushed in-process), "
-                             f"got {tensor_parallel_size}")
+            raise ValueError(
+                f"VLLMRollout: tensor_parallel_size must be 1 (weights are pushed in-process), "
+                f"got {tensor_parallel_size}"
+            )
         if not 0 < gpu_memory_utilization < 1:
             raise ValueError(f"VLLMRollout: gpu_memory_utilization must be in (0, 1), got {gpu_memory_utilization}")
         vllm = require_vllm()
@@ -316,12 +346,20 @@ class VLLMRollout:
         self._sampling_params = vllm.SamplingParams
         with _process_state_kept():
             self.llm = vllm.LLM(
-                model=os.fspath(model_path), tensor_parallel_size=1, distributed_executor_backend="uni",
-                gpu_memory_utilization=gpu_memory_utilization, max_model_len=max_model_len, seed=seed, dtype=dtype,
-                enforce_eager=enforce_eager, limit_mm_per_prompt={"image": images_per_prompt, "video": 0},
-                mm_processor_kwargs=pixels or None, logprobs_mode="processed_logprobs",
+                model=os.fspath(model_path),
+                tensor_parallel_size=1,
+                distributed_executor_backend="uni",
+                gpu_memory_utilization=gpu_memory_utilization,
+                max_model_len=max_model_len,
+                seed=seed,
+                dtype=dtype,
+                enforce_eager=enforce_eager,
+                limit_mm_per_prompt={"image": images_per_prompt, "video": 0},
+                mm_processor_kwargs=pixels or None,
+                logprobs_mode="processed_logprobs",
                 enable_sleep_mode=self.can_sleep,
-                generation_config="vllm")   # vLLM's neutral defaults, never the checkpoint's generation_config.json
+                generation_config="vllm",
+            )  # vLLM's neutral defaults, never the checkpoint's generation_config.json
 
     def close(self) -> None:
         """Shut the engine down. vLLM's cleanup also destroys this process's torch.distributed
@@ -346,8 +384,13 @@ class VLLMRollout:
         self.wake()
         return sync_weights(self.llm, state_dict_items)
 
-    def generate(self, processor, messages: Sequence[Sequence[dict]], sampling: Sampling,
-                 forbidden: Sequence[Sequence[str]] | None = None) -> list[Response]:
+    def generate(
+        self,
+        processor,
+        messages: Sequence[Sequence[dict]],
+        sampling: Sampling,
+        forbidden: Sequence[Sequence[str]] | None = None,
+    ) -> list[Response]:
         """One response per message list (request ``i`` seeded ``sampling.seed + i``); the
         prompts pass the same leak guard as the HF path (``forbidden``: see ``model.chat_inputs``)."""
         if self.asleep:

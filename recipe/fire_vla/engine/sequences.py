@@ -30,10 +30,10 @@ class Sampling:
 
 @dataclass
 class Response:
-    token_ids: list[int]          # generated ids, up to and including the first EOS
-    text: str                     # decoded without special tokens
-    offsets: torch.Tensor         # [T, 2] character offsets into `text`
-    finished: bool                # ended with EOS (False = cut at max_new_tokens)
+    token_ids: list[int]  # generated ids, up to and including the first EOS
+    text: str  # decoded without special tokens
+    offsets: torch.Tensor  # [T, 2] character offsets into `text`
+    finished: bool  # ended with EOS (False = cut at max_new_tokens)
 
     @property
     def answer_mask(self) -> torch.Tensor:
@@ -68,17 +68,29 @@ def generation_settings(sampling: Sampling, tokenizer) -> dict:
     (0), no repetition penalty (1.0), ``top_p`` as configured (1.0 = none). temperature 0 is
     greedy (sampling knobs at HF's neutral values). Evaluation saves this dict as what was used."""
     do_sample = sampling.temperature > 0
-    return {"do_sample": do_sample, "temperature": float(sampling.temperature) if do_sample else 1.0,
-            "top_p": float(sampling.top_p) if do_sample else 1.0, "top_k": 0 if do_sample else 50,
-            "repetition_penalty": 1.0, "max_new_tokens": int(sampling.max_new_tokens),
-            "eos_token_id": generation_eos_ids(tokenizer), "pad_token_id": tokenizer.pad_token_id,
-            "suppress_tokens": vision_token_ids(tokenizer) or None}
+    return {
+        "do_sample": do_sample,
+        "temperature": float(sampling.temperature) if do_sample else 1.0,
+        "top_p": float(sampling.top_p) if do_sample else 1.0,
+        "top_k": 0 if do_sample else 50,
+        "repetition_penalty": 1.0,
+        "max_new_tokens": int(sampling.max_new_tokens),
+        "eos_token_id": generation_eos_ids(tokenizer),
+        "pad_token_id": tokenizer.pad_token_id,
+        "suppress_tokens": vision_token_ids(tokenizer) or None,
+    }
 
 
 @torch.no_grad()
-def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sampling,
-             synced_gpus: bool = False, forbidden: Sequence[Sequence[str]] | None = None,
-             privileged: bool = False) -> list[Response]:
+def generate(
+    model,
+    processor,
+    messages: Sequence[Sequence[dict]],
+    sampling: Sampling,
+    synced_gpus: bool = False,
+    forbidden: Sequence[Sequence[str]] | None = None,
+    privileged: bool = False,
+) -> list[Response]:
     """Sample one response per message list; equal consecutive message lists (a group's G copies)
     share one prompt forward (:mod:`.shared_prompt`). ``synced_gpus`` keeps FSDP ranks stepping
     together until every rank has finished (otherwise a rank that stops early deadlocks the
@@ -93,10 +105,19 @@ def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sam
     inputs = chat_inputs(processor, prompts, forbidden=merged_forbidden(forbidden, index), privileged=privileged)
     batch = {k: v.to(device) for k, v in _model_inputs(inputs).items()}
     settings = generation_settings(sampling, tok)
-    rows = sample(model, batch, index, temperature=settings["temperature"] if settings["do_sample"] else 0.0,
-                  top_p=settings["top_p"], max_new_tokens=settings["max_new_tokens"],
-                  eos_ids=settings["eos_token_id"], pad_id=settings["pad_token_id"],
-                  banned_ids=settings["suppress_tokens"] or (), seed=sampling.seed, synced_gpus=synced_gpus)
+    rows = sample(
+        model,
+        batch,
+        index,
+        temperature=settings["temperature"] if settings["do_sample"] else 0.0,
+        top_p=settings["top_p"],
+        max_new_tokens=settings["max_new_tokens"],
+        eos_ids=settings["eos_token_id"],
+        pad_id=settings["pad_token_id"],
+        banned_ids=settings["suppress_tokens"] or (),
+        seed=sampling.seed,
+        synced_gpus=synced_gpus,
+    )
     eos = set(settings["eos_token_id"])
     responses = []
     for ids in rows:
@@ -105,9 +126,14 @@ def generate(model, processor, messages: Sequence[Sequence[dict]], sampling: Sam
     return responses
 
 
-def grouped_response_logits(model, processor, messages: Sequence[Sequence[dict]],
-                            responses: Sequence[Sequence[int]], forbidden: Sequence[Sequence[str]] | None = None,
-                            privileged: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def grouped_response_logits(
+    model,
+    processor,
+    messages: Sequence[Sequence[dict]],
+    responses: Sequence[Sequence[int]],
+    forbidden: Sequence[Sequence[str]] | None = None,
+    privileged: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(logits [B, R, V], response_ids [B, R], response_mask [B, R])``: what
     ``response_logits(model, teacher_forced_batch(...))`` gives, with each run of equal consecutive
     prompts forwarded once (:mod:`.shared_prompt`). Gradients flow as through the full sequences."""
@@ -128,38 +154,51 @@ def pad_responses(responses: Sequence[Sequence[int]], pad: int) -> tuple[torch.T
     ids = torch.full((len(responses), width), pad, dtype=torch.long)
     mask = torch.zeros((len(responses), width), dtype=torch.long)
     for i, r in enumerate(responses):
-        ids[i, :len(r)] = torch.as_tensor(list(r), dtype=torch.long)
-        mask[i, :len(r)] = 1
+        ids[i, : len(r)] = torch.as_tensor(list(r), dtype=torch.long)
+        mask[i, : len(r)] = 1
     return ids, mask
 
 
-def response_budget(tokenizer, futures: Iterable, max_new_tokens: int, where: str,
-                    targets: Iterable[str] = ()) -> dict:
+def response_budget(tokenizer, futures: Iterable, max_new_tokens: int, where: str, targets: Iterable[str] = ()) -> dict:
     """Warn at start-up when ``max_new_tokens`` cannot hold the task's answer for this tokenizer.
 
     Measured with the actual tokenizer: the longest ground-truth answer in the answer format
     (``format_answer(future)`` + EOS; below it no response can ever be a valid answer) and the
     longest of ``targets`` (SFT targets: reasoning + answer, what the SFT policy imitates; Qwen2.5
     reads every digit as a token, so a driving target is about 100 tokens). Returns both lengths."""
+
     def longest(texts) -> int:
         return max((len(tokenizer.encode(t, add_special_tokens=False)) + 1 for t in texts), default=0)
 
     out = {"answer_tokens": longest(format_answer(f) for f in futures), "target_tokens": longest(targets)}
     if out["answer_tokens"] > max_new_tokens:
-        warnings.warn(f"{where}: max_response_tokens={max_new_tokens} cannot hold a valid answer: the longest "
-                      f"ground-truth answer takes {out['answer_tokens']} tokens with this tokenizer (<answer>..."
-                      f"</answer> + EOS); every response it cuts scores 0. Raise it to at least "
-                      f"{max(out['answer_tokens'], out['target_tokens'])}.", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"{where}: max_response_tokens={max_new_tokens} cannot hold a valid answer: the longest "
+            f"ground-truth answer takes {out['answer_tokens']} tokens with this tokenizer (<answer>..."
+            f"</answer> + EOS); every response it cuts scores 0. Raise it to at least "
+            f"{max(out['answer_tokens'], out['target_tokens'])}.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     elif out["target_tokens"] > max_new_tokens:
-        warnings.warn(f"{where}: max_response_tokens={max_new_tokens} is shorter than the longest SFT target "
-                      f"({out['target_tokens']} tokens with this tokenizer): responses in the trained format "
-                      "are cut before their answer closes.", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"{where}: max_response_tokens={max_new_tokens} is shorter than the longest SFT target "
+            f"({out['target_tokens']} tokens with this tokenizer): responses in the trained format "
+            "are cut before their answer closes.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return out
 
 
-def teacher_forced_batch(processor, messages: Sequence[Sequence[dict]],
-                         responses: Sequence[Sequence[int]], pad_id: int | None = None,
-                         forbidden: Sequence[Sequence[str]] | None = None, privileged: bool = False) -> dict:
+def teacher_forced_batch(
+    processor,
+    messages: Sequence[Sequence[dict]],
+    responses: Sequence[Sequence[int]],
+    pad_id: int | None = None,
+    forbidden: Sequence[Sequence[str]] | None = None,
+    privileged: bool = False,
+) -> dict:
     """Prompt + response batch for a forward pass: model inputs plus ``response_ids [B, R]``,
     ``response_mask [B, R]`` and ``prompt_len`` (the column of the first response token).
     The prompts are student inputs under the leak guard unless ``privileged`` (the teacher's c^T)."""
@@ -170,9 +209,10 @@ def teacher_forced_batch(processor, messages: Sequence[Sequence[dict]],
     out = dict(batch)
     out["input_ids"] = torch.cat([batch["input_ids"], resp], dim=1)
     out["attention_mask"] = torch.cat([batch["attention_mask"], mask], dim=1)
-    if "mm_token_type_ids" in batch:   # response tokens are text tokens (type 0)
+    if "mm_token_type_ids" in batch:  # response tokens are text tokens (type 0)
         out["mm_token_type_ids"] = torch.cat(
-            [batch["mm_token_type_ids"], torch.zeros_like(resp, dtype=batch["mm_token_type_ids"].dtype)], dim=1)
+            [batch["mm_token_type_ids"], torch.zeros_like(resp, dtype=batch["mm_token_type_ids"].dtype)], dim=1
+        )
     out["response_ids"], out["response_mask"] = resp, mask
     out["prompt_len"] = batch["input_ids"].shape[1]
     return out
@@ -188,8 +228,9 @@ def response_logits(model, batch: dict) -> torch.Tensor:
     return logits[:, :-1, :]
 
 
-def token_logprobs(logits: torch.Tensor, ids: torch.Tensor, temperature: float = 1.0,
-                   banned_ids: Sequence[int] = ()) -> torch.Tensor:
+def token_logprobs(
+    logits: torch.Tensor, ids: torch.Tensor, temperature: float = 1.0, banned_ids: Sequence[int] = ()
+) -> torch.Tensor:
     """log pi(ids) under ``softmax(logits / temperature)`` with ``banned_ids`` at probability 0,
     ``[B, R]``: with the vision ids banned, exactly the distribution :func:`generate` samples."""
     scaled = logits.float() / temperature
@@ -206,7 +247,7 @@ def group_prompts(task, samples, group_size: int) -> tuple[list, list]:
     for s in samples:
         m = task.student_context(s)
         banned = forbidden_content(s.future)
-        assert_no_leak(m, forbidden=banned)    # early; the rendered prompts are checked where they are built
+        assert_no_leak(m, forbidden=banned)  # early; the rendered prompts are checked where they are built
         messages += [m] * group_size
         forbidden += [banned] * group_size
     return messages, forbidden

@@ -38,8 +38,9 @@ def target_ids(tokenizer, text: str) -> list[int]:
     return tokenizer.encode(text, add_special_tokens=False) + [tokenizer.convert_tokens_to_ids("<|im_end|>")]
 
 
-def sft_loss(model, processor, messages: Sequence, targets: Sequence[list[int]],
-             forbidden: Sequence[Sequence[str]] | None = None) -> torch.Tensor:
+def sft_loss(
+    model, processor, messages: Sequence, targets: Sequence[list[int]], forbidden: Sequence[Sequence[str]] | None = None
+) -> torch.Tensor:
     """Token-mean cross-entropy on the target tokens only (prompt tokens are context; the
     leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught)."""
     batch = teacher_forced_batch(processor, messages, targets, forbidden=forbidden)
@@ -50,16 +51,27 @@ def sft_loss(model, processor, messages: Sequence, targets: Sequence[list[int]],
 
 
 @torch.no_grad()
-def format_validity(model, processor, messages: Sequence, futures: Sequence, temperature: float,
-                    max_new_tokens: int, seed: int, batch_size: int = 8, score_fn: Callable = compute_score) -> dict:
+def format_validity(
+    model,
+    processor,
+    messages: Sequence,
+    futures: Sequence,
+    temperature: float,
+    max_new_tokens: int,
+    seed: int,
+    batch_size: int = 8,
+    score_fn: Callable = compute_score,
+) -> dict:
     """Fraction of format-valid answers and mean reward (``score_fn``, verl's signature) of sampled responses."""
     model.eval()
     scores, valid = [], []
     for lo in range(0, len(messages), batch_size):
         sampling = Sampling(temperature=temperature, max_new_tokens=max_new_tokens, seed=derive_seed(seed, offset=lo))
-        banned = [forbidden_content(f) for f in futures[lo:lo + batch_size]]
-        for resp, fut in zip(generate(model, processor, messages[lo:lo + batch_size], sampling, forbidden=banned),
-                             futures[lo:lo + batch_size]):
+        banned = [forbidden_content(f) for f in futures[lo : lo + batch_size]]
+        for resp, fut in zip(
+            generate(model, processor, messages[lo : lo + batch_size], sampling, forbidden=banned),
+            futures[lo : lo + batch_size],
+        ):
             out = score_fn("sft-eval", resp.text, np.asarray(fut).tolist())
             scores.append(out["score"])
             valid.append(out["valid"])
@@ -72,16 +84,19 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     done_file = out_dir / "done.json"
     finished = weights.trusted_summary(done_file, out_dir / "model", "weights_sha256")
     if finished is not None:
-        print(f"sft: already finished ({done_file} matches {out_dir / 'model'}); nothing to do, "
-              f"its config.json is the one it ran with", flush=True)
+        print(
+            f"sft: already finished ({done_file} matches {out_dir / 'model'}); nothing to do, "
+            f"its config.json is the one it ran with",
+            flush=True,
+        )
         return finished
-    save_config(cfg, out_dir)   # only for a stage that runs, after its data loaded
+    save_config(cfg, out_dir)  # only for a stage that runs, after its data loaded
     out_dir.mkdir(parents=True, exist_ok=True)
     sft, seed = cfg.sft, cfg.trainer.seed
     torch.manual_seed(seed)
-    model, processor = load_model_and_processor(init_path, dtype=torch.float32,
-                                                max_pixels=cfg.model.max_pixels,
-                                                min_pixels=cfg.model.min_pixels)
+    model, processor = load_model_and_processor(
+        init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels
+    )
     tok = processor.tokenizer
     messages = [task.student_context(s) for s in train]
     forbidden = [forbidden_content(s.future) for s in train]
@@ -95,7 +110,7 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
     rng = np.random.default_rng(seed)
     log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
-    log.truncate_after(-1)   # SFT keeps no training state: a rerun starts over, and so does its log
+    log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
     start, order = time.perf_counter(), np.array([], dtype=int)
     model.train()
     try:
@@ -103,12 +118,16 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
             if len(order) < bs:
                 order = np.concatenate([order, rng.permutation(len(train))])
             idx, order = order[:bs], order[bs:]
-            loss = sft_loss(model, processor, [messages[i] for i in idx], [targets[i] for i in idx],
-                            [forbidden[i] for i in idx])
+            loss = sft_loss(
+                model, processor, [messages[i] for i in idx], [targets[i] for i in idx], [forbidden[i] for i in idx]
+            )
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
-            checkpoint.check_finite(f"sft step {step}", {"loss": loss.detach(), "grad_norm": grad_norm},
-                                    f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})")
+            checkpoint.check_finite(
+                f"sft step {step}",
+                {"loss": loss.detach(), "grad_norm": grad_norm},
+                f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})",
+            )
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
@@ -116,17 +135,28 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     finally:
         log.close()
     n_eval = min(len(held_out), sft.eval_samples)
-    check = format_validity(model, processor, [task.student_context(s) for s in held_out[:n_eval]],
-                            [s.future for s in held_out[:n_eval]],
-                            temperature=cfg.rollout.eval_group_temperature,
-                            max_new_tokens=cfg.rollout.max_response_tokens, seed=seed,
-                            score_fn=REWARDS.get(task.reward))
+    check = format_validity(
+        model,
+        processor,
+        [task.student_context(s) for s in held_out[:n_eval]],
+        [s.future for s in held_out[:n_eval]],
+        temperature=cfg.rollout.eval_group_temperature,
+        max_new_tokens=cfg.rollout.max_response_tokens,
+        seed=seed,
+        score_fn=REWARDS.get(task.reward),
+    )
     card = sft_card(cfg, out_dir / "model", init_path, len(train), total, log.rows(), check)
     checkpoint.save_merged_hf(model, out_dir / "model", processor=processor, card=card)
     model_bytes = weights.dir_bytes(out_dir / "model")
     print(f"sft: merged model {out_dir / 'model'}: {model_bytes / 1e9:.2f} GB", flush=True)
-    summary = {"steps": total, "train_samples": len(train), "final_loss": loss.item(),
-               "seconds": time.perf_counter() - start, "held_out_t0.8": check, "model_bytes": model_bytes,
-               "weights_sha256": weights.dir_weights_hash(out_dir / "model")}
+    summary = {
+        "steps": total,
+        "train_samples": len(train),
+        "final_loss": loss.item(),
+        "seconds": time.perf_counter() - start,
+        "held_out_t0.8": check,
+        "model_bytes": model_bytes,
+        "weights_sha256": weights.dir_weights_hash(out_dir / "model"),
+    }
     atomic_write_json(done_file, summary)
     return summary

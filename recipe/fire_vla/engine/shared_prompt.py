@@ -70,8 +70,9 @@ def prompt_positions(model, inputs: dict) -> tuple[torch.Tensor, torch.Tensor, b
     if "image_grid_thw" in inputs and hasattr(core, "get_rope_index"):
         params = inspect.signature(core.get_rope_index).parameters
         extra = {k: inputs[k] for k in ("mm_token_type_ids",) if k in params and k in inputs}
-        positions, delta = core.get_rope_index(inputs["input_ids"], image_grid_thw=inputs["image_grid_thw"],
-                                               attention_mask=mask, **extra)
+        positions, delta = core.get_rope_index(
+            inputs["input_ids"], image_grid_thw=inputs["image_grid_thw"], attention_mask=mask, **extra
+        )
         # delta is relative to the attended (unpadded) length: text continues at that length + delta
         attended = mask.long().sum(dim=-1, keepdim=True)
         return positions, attended + delta.reshape(-1, 1).to(mask.device), True
@@ -82,12 +83,13 @@ def prompt_positions(model, inputs: dict) -> tuple[torch.Tensor, torch.Tensor, b
 @dataclass
 class Prefix:
     """Prompt state, one row per response: the cache, the mask so far, where text continues."""
+
     cache: object
-    attention_mask: torch.Tensor      # [B, columns so far]
-    next_position: torch.Tensor       # [B, 1] text position of the next token
+    attention_mask: torch.Tensor  # [B, columns so far]
+    next_position: torch.Tensor  # [B, 1] text position of the next token
     mrope: bool
-    last_logits: torch.Tensor         # [B, V] the prompt's last column: predicts the first response token
-    cache_kwarg: str                  # the forward's name for the cache
+    last_logits: torch.Tensor  # [B, V] the prompt's last column: predicts the first response token
+    cache_kwarg: str  # the forward's name for the cache
 
 
 def prefill(model, inputs: dict, index: torch.Tensor) -> Prefix:
@@ -97,26 +99,38 @@ def prefill(model, inputs: dict, index: torch.Tensor) -> Prefix:
     out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
     cache = _output_cache(out)
     cache.reorder_cache(index)
-    return Prefix(cache, inputs["attention_mask"].index_select(0, index), next_position.index_select(0, index),
-                  mrope, out.logits[:, -1].index_select(0, index), _cache_kwarg(model))
+    return Prefix(
+        cache,
+        inputs["attention_mask"].index_select(0, index),
+        next_position.index_select(0, index),
+        mrope,
+        out.logits[:, -1].index_select(0, index),
+        _cache_kwarg(model),
+    )
 
 
 def extend(model, prefix: Prefix, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Feed ``ids [B, L]`` (``mask`` 0 at padding) after the prefix; returns their logits ``[B, L, V]``
     and advances the prefix (cache, mask, positions)."""
     steps = torch.arange(ids.shape[1], device=ids.device)
-    positions = prefix.next_position.to(ids.device) + steps                 # [B, L]
+    positions = prefix.next_position.to(ids.device) + steps  # [B, L]
     if prefix.mrope:
         positions = positions.unsqueeze(0).expand(3, -1, -1)
     prefix.attention_mask = torch.cat([prefix.attention_mask, mask.to(prefix.attention_mask.dtype)], dim=1)
-    out = model(input_ids=ids, attention_mask=prefix.attention_mask, position_ids=positions,
-                use_cache=True, **{prefix.cache_kwarg: prefix.cache})
+    out = model(
+        input_ids=ids,
+        attention_mask=prefix.attention_mask,
+        position_ids=positions,
+        use_cache=True,
+        **{prefix.cache_kwarg: prefix.cache},
+    )
     prefix.next_position = prefix.next_position + ids.shape[1]
     return out.logits
 
 
-def continuation_logits(model, inputs: dict, index: torch.Tensor, responses: torch.Tensor,
-                        response_mask: torch.Tensor) -> torch.Tensor:
+def continuation_logits(
+    model, inputs: dict, index: torch.Tensor, responses: torch.Tensor, response_mask: torch.Tensor
+) -> torch.Tensor:
     """Logits ``[B, R, V]`` predicting each response token: column 0 from the prompt's last
     position, column j from response token j - 1 (what a full-sequence forward gives)."""
     prefix = prefill(model, inputs, index)
@@ -127,8 +141,9 @@ def continuation_logits(model, inputs: dict, index: torch.Tensor, responses: tor
     return torch.cat([first, rest], dim=1)
 
 
-def pick_tokens(logits: torch.Tensor, temperature: float, top_p: float, banned: torch.Tensor | None,
-                generator: torch.Generator) -> torch.Tensor:
+def pick_tokens(
+    logits: torch.Tensor, temperature: float, top_p: float, banned: torch.Tensor | None, generator: torch.Generator
+) -> torch.Tensor:
     """One token per row from ``logits [B, V]``: greedy at temperature 0, else a draw from the
     tempered softmax without ``banned`` ids, restricted to the top-p nucleus (HF's TopPLogitsWarper:
     the smallest set whose probability reaches ``top_p``; 1.0 = all)."""
@@ -142,7 +157,7 @@ def pick_tokens(logits: torch.Tensor, temperature: float, top_p: float, banned: 
         ordered, order = torch.sort(scaled, descending=False, dim=-1)
         cumulative = ordered.softmax(dim=-1).cumsum(dim=-1)
         drop = cumulative <= 1 - top_p
-        drop[..., -1] = False   # keep at least the most likely token
+        drop[..., -1] = False  # keep at least the most likely token
         scaled = scaled.masked_fill(drop.scatter(-1, order, drop), float("-inf"))
     return torch.multinomial(scaled.softmax(dim=-1), 1, generator=generator).squeeze(-1)
 
@@ -157,9 +172,20 @@ def _everyone_finished(finished: torch.Tensor, synced: bool) -> bool:
 
 
 @torch.no_grad()
-def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_p: float, max_new_tokens: int,
-           eos_ids: Sequence[int], pad_id: int | None, banned_ids: Sequence[int] = (), seed: int = 0,
-           synced_gpus: bool = False) -> list[list[int]]:
+def sample(
+    model,
+    inputs: dict,
+    index: torch.Tensor,
+    *,
+    temperature: float,
+    top_p: float,
+    max_new_tokens: int,
+    eos_ids: Sequence[int],
+    pad_id: int | None,
+    banned_ids: Sequence[int] = (),
+    seed: int = 0,
+    synced_gpus: bool = False,
+) -> list[list[int]]:
     """Sampled responses, one per row of ``index``, up to and including the first EOS.
 
     The prompts run once; decode steps read each prompt's keys and values once for its rows
@@ -181,10 +207,10 @@ def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_
     generator = torch.Generator(device=device).manual_seed(int(seed))
     banned = torch.tensor(list(banned_ids), dtype=torch.long, device=device) if banned_ids else None
     eos = torch.tensor(list(eos_ids), dtype=torch.long, device=device)
-    pad = pad_id if pad_id is not None else int(eos_ids[0])   # fills rows that have finished
+    pad = pad_id if pad_id is not None else int(eos_ids[0])  # fills rows that have finished
     rows = len(index)
     tokens = torch.full((rows, max(1, max_new_tokens)), pad, dtype=torch.long, device=device)
-    active = torch.arange(rows, device=device)                 # the batch's rows, as rows of `tokens`
+    active = torch.arange(rows, device=device)  # the batch's rows, as rows of `tokens`
     finished = torch.zeros(rows, dtype=torch.bool, device=device)
     steps = 0
     for step in range(max_new_tokens):
@@ -206,7 +232,7 @@ def sample(model, inputs: dict, index: torch.Tensor, *, temperature: float, top_
         next_position = next_position + 1
     eos_set = set(int(e) for e in eos_ids)
     responses = []
-    for row in (tokens[:, :steps].tolist() if max_new_tokens else [[] for _ in range(rows)]):
+    for row in tokens[:, :steps].tolist() if max_new_tokens else [[] for _ in range(rows)]:
         ids = []
         for t in row:
             ids.append(t)

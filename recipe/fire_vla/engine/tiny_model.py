@@ -27,21 +27,27 @@ from .model_card import base_card
 TAG_TOKENS = (OPEN_TAG, CLOSE_TAG) + tuple(PRIV_MARKERS)
 
 # Qwen2's pre-tokenizer split: single digits, letter runs, punctuation runs, whitespace.
-_QWEN_SPLIT = (r"""(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}|"""
-               r""" ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+""")
+_QWEN_SPLIT = (
+    r"""(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}|"""
+    r""" ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"""
+)
 
 
 def _train_tokenizer(corpus: Iterable[str], vocab_size: int) -> Tokenizer:
     """Byte-level BPE with Qwen2's normalizer/pre-tokenizer/decoder, trained on ``corpus``."""
     tok = Tokenizer(models.BPE())
     tok.normalizer = normalizers.NFC()
-    tok.pre_tokenizer = pre_tokenizers.Sequence([
-        pre_tokenizers.Split(Regex(_QWEN_SPLIT), behavior="isolated", invert=False),
-        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
-    ])
+    tok.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Split(Regex(_QWEN_SPLIT), behavior="isolated", invert=False),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ]
+    )
     tok.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(
-        vocab_size=vocab_size, special_tokens=list(QWEN_SPECIAL_TOKENS), show_progress=False,
+        vocab_size=vocab_size,
+        special_tokens=list(QWEN_SPECIAL_TOKENS),
+        show_progress=False,
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
     )
     texts = [t for t in corpus if isinstance(t, str) and t]
@@ -57,29 +63,48 @@ def build_tokenizer(corpus: Iterable[str], vocab_size: int = 1536) -> PreTrained
         raise ValueError(f"build_tokenizer: vocab_size must be in [300, 65536], got {vocab_size}")
     tokenizer = PreTrainedTokenizerFast(
         tokenizer_object=_train_tokenizer(corpus, vocab_size),
-        eos_token="<|im_end|>", pad_token="<|endoftext|>", unk_token=None, bos_token=None,
+        eos_token="<|im_end|>",
+        pad_token="<|endoftext|>",
+        unk_token=None,
+        bos_token=None,
         additional_special_tokens=[t for t in QWEN_SPECIAL_TOKENS if t not in ("<|im_end|>", "<|endoftext|>")],
-        clean_up_tokenization_spaces=False, padding_side="left", model_max_length=32768,
+        clean_up_tokenization_spaces=False,
+        padding_side="left",
+        model_max_length=32768,
     )
     tokenizer.add_tokens(list(TAG_TOKENS), special_tokens=False)
     tokenizer.chat_template = CHAT_TEMPLATE
     return tokenizer
 
 
-def tiny_config(tokenizer, hidden: int = 128, layers: int = 2, heads: int = 4, kv_heads: int = 2,
-                intermediate: int | None = None, vision_depth: int = 2, vision_hidden: int = 64,
-                vision_heads: int = 2, max_positions: int = 8192, vocab_size: int | None = None,
-                tie_word_embeddings: bool = False) -> Qwen2_5_VLConfig:
+def tiny_config(
+    tokenizer,
+    hidden: int = 128,
+    layers: int = 2,
+    heads: int = 4,
+    kv_heads: int = 2,
+    intermediate: int | None = None,
+    vision_depth: int = 2,
+    vision_hidden: int = 64,
+    vision_heads: int = 2,
+    max_positions: int = 8192,
+    vocab_size: int | None = None,
+    tie_word_embeddings: bool = False,
+) -> Qwen2_5_VLConfig:
     """A tiny ``Qwen2_5_VLConfig`` whose token ids match ``tokenizer``.
 
     ``vocab_size`` (default: the tokenizer's size) may pad the embedding rows past the tokenizer,
     as real Qwen2.5-VL checkpoints do (151,936 rows for 151,665 tokens)."""
     if hidden % heads or heads % kv_heads or (hidden // heads) % 8:
-        raise ValueError(f"tiny_config: need hidden % heads == 0, heads % kv_heads == 0 and head_dim % 8 == 0; "
-                         f"got hidden={hidden}, heads={heads}, kv_heads={kv_heads}")
+        raise ValueError(
+            f"tiny_config: need hidden % heads == 0, heads % kv_heads == 0 and head_dim % 8 == 0; "
+            f"got hidden={hidden}, heads={heads}, kv_heads={kv_heads}"
+        )
     if vision_hidden % vision_heads or (vision_hidden // vision_heads) % 4:
-        raise ValueError(f"tiny_config: vision_hidden={vision_hidden} must split into vision_heads={vision_heads} "
-                         "heads with a head size divisible by 4")
+        raise ValueError(
+            f"tiny_config: vision_hidden={vision_hidden} must split into vision_heads={vision_heads} "
+            "heads with a head size divisible by 4"
+        )
     half = hidden // heads // 2
     # Split the rotary half-dim over (time, height, width) as Qwen2.5-VL does ([16, 24, 24] of 64):
     # a quarter for time, the rest halved. The sections must sum to head_dim / 2.
@@ -89,37 +114,68 @@ def tiny_config(tokenizer, hidden: int = 128, layers: int = 2, heads: int = 4, k
     if vocab_size is not None and vocab_size < len(tokenizer):
         raise ValueError(f"tiny_config: vocab_size={vocab_size} is smaller than the tokenizer ({len(tokenizer)})")
     text = dict(
-        vocab_size=vocab_size or len(tokenizer), tie_word_embeddings=tie_word_embeddings, hidden_size=hidden, intermediate_size=intermediate or 4 * hidden,
-        num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=kv_heads,
-        max_position_embeddings=max_positions, rms_norm_eps=1e-6,
+        vocab_size=vocab_size or len(tokenizer),
+        tie_word_embeddings=tie_word_embeddings,
+        hidden_size=hidden,
+        intermediate_size=intermediate or 4 * hidden,
+        num_hidden_layers=layers,
+        num_attention_heads=heads,
+        num_key_value_heads=kv_heads,
+        max_position_embeddings=max_positions,
+        rms_norm_eps=1e-6,
         rope_parameters={"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": mrope_section},
-        bos_token_id=ids["<|endoftext|>"], eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"],
+        bos_token_id=ids["<|endoftext|>"],
+        eos_token_id=ids["<|im_end|>"],
+        pad_token_id=ids["<|endoftext|>"],
     )
     vision = dict(
-        depth=vision_depth, hidden_size=vision_hidden, intermediate_size=2 * vision_hidden,
-        num_heads=vision_heads, out_hidden_size=hidden, patch_size=14, spatial_merge_size=2,
-        temporal_patch_size=2, window_size=112, fullatt_block_indexes=[vision_depth - 1],
+        depth=vision_depth,
+        hidden_size=vision_hidden,
+        intermediate_size=2 * vision_hidden,
+        num_heads=vision_heads,
+        out_hidden_size=hidden,
+        patch_size=14,
+        spatial_merge_size=2,
+        temporal_patch_size=2,
+        window_size=112,
+        fullatt_block_indexes=[vision_depth - 1],
     )
     return Qwen2_5_VLConfig(
-        text_config=text, vision_config=vision, tie_word_embeddings=tie_word_embeddings,
-        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
+        text_config=text,
+        vision_config=vision,
+        tie_word_embeddings=tie_word_embeddings,
+        image_token_id=ids["<|image_pad|>"],
+        video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"],
+        vision_end_token_id=ids["<|vision_end|>"],
     )
 
 
 def build_image_processor(max_pixels: int = 112 * 112, min_pixels: int = 56 * 56) -> Qwen2VLImageProcessorPil:
     """PIL image processor (14 px patches, 2x2 merge): a 112x112 image -> 64 patches -> 16 tokens."""
     if min_pixels <= 0 or max_pixels < min_pixels:
-        raise ValueError("build_image_processor: need 0 < min_pixels <= max_pixels, "
-                         f"got {min_pixels}, {max_pixels}")
-    return Qwen2VLImageProcessorPil(min_pixels=min_pixels, max_pixels=max_pixels,
-                                    patch_size=14, temporal_patch_size=2, merge_size=2)
+        raise ValueError(f"build_image_processor: need 0 < min_pixels <= max_pixels, got {min_pixels}, {max_pixels}")
+    return Qwen2VLImageProcessorPil(
+        min_pixels=min_pixels, max_pixels=max_pixels, patch_size=14, temporal_patch_size=2, merge_size=2
+    )
 
 
-def build_tiny_model(out_dir, corpus: Iterable[str], seed: int = 0, vocab_size: int = 1536,
-                     hidden: int = 128, layers: int = 2, heads: int = 4, kv_heads: int = 2,
-                     vision_depth: int = 2, vision_hidden: int = 64, max_pixels: int = 112 * 112,
-                     min_pixels: int = 56 * 56, return_objects: bool = False, **config_kwargs):
+def build_tiny_model(
+    out_dir,
+    corpus: Iterable[str],
+    seed: int = 0,
+    vocab_size: int = 1536,
+    hidden: int = 128,
+    layers: int = 2,
+    heads: int = 4,
+    kv_heads: int = 2,
+    vision_depth: int = 2,
+    vision_hidden: int = 64,
+    max_pixels: int = 112 * 112,
+    min_pixels: int = 56 * 56,
+    return_objects: bool = False,
+    **config_kwargs,
+):
     """Build a random tiny Qwen2.5-VL + tokenizer + processor offline and save it to ``out_dir``.
 
     The directory has the layout of a real HF checkpoint (config.json, model.safetensors,
@@ -131,20 +187,34 @@ def build_tiny_model(out_dir, corpus: Iterable[str], seed: int = 0, vocab_size: 
     """
     out = Path(out_dir)
     tokenizer = build_tokenizer(corpus, vocab_size)
-    config = tiny_config(tokenizer, hidden=hidden, layers=layers, heads=heads, kv_heads=kv_heads,
-                         vision_depth=vision_depth, vision_hidden=vision_hidden, **config_kwargs)
+    config = tiny_config(
+        tokenizer,
+        hidden=hidden,
+        layers=layers,
+        heads=heads,
+        kv_heads=kv_heads,
+        vision_depth=vision_depth,
+        vision_hidden=vision_hidden,
+        **config_kwargs,
+    )
     torch.manual_seed(seed)
     model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32)
     model.generation_config.pad_token_id = config.text_config.pad_token_id
-    model.generation_config.eos_token_id = [tokenizer.convert_tokens_to_ids("<|im_end|>"),
-                                            tokenizer.convert_tokens_to_ids("<|endoftext|>")]
+    model.generation_config.eos_token_id = [
+        tokenizer.convert_tokens_to_ids("<|im_end|>"),
+        tokenizer.convert_tokens_to_ids("<|endoftext|>"),
+    ]
     processor = ImageOnlyQwen2_5_VLProcessor(
-        image_processor=build_image_processor(max_pixels, min_pixels), tokenizer=tokenizer,
-        chat_template=CHAT_TEMPLATE)
+        image_processor=build_image_processor(max_pixels, min_pixels), tokenizer=tokenizer, chat_template=CHAT_TEMPLATE
+    )
     out.mkdir(parents=True, exist_ok=True)
-    sizes = {"parameters": f"{sum(p.numel() for p in model.parameters()):,}", "vocabulary": len(tokenizer),
-             "text": f"hidden {hidden}, {layers} layers, {heads} heads ({kv_heads} kv)",
-             "vision": f"hidden {vision_hidden}, depth {vision_depth}", "pixels": f"{min_pixels} to {max_pixels}"}
+    sizes = {
+        "parameters": f"{sum(p.numel() for p in model.parameters()):,}",
+        "vocabulary": len(tokenizer),
+        "text": f"hidden {hidden}, {layers} layers, {heads} heads ({kv_heads} kv)",
+        "vision": f"hidden {vision_hidden}, depth {vision_depth}",
+        "pixels": f"{min_pixels} to {max_pixels}",
+    }
     # before config.json, whose presence marks a finished build (pipeline.prepare_base_model)
     (out / "README.md").write_text(base_card(out, seed, sizes))
     model.save_pretrained(out, safe_serialization=True)

@@ -41,14 +41,15 @@ def check_trackers(names: Sequence[str]) -> None:
     (checked at the entry, before a job has trained for hours)."""
     missing = [name for name in names if name in MODULES and importlib.util.find_spec(MODULES[name]) is None]
     if missing:
-        raise ValueError(f"trainer.logger: {', '.join(missing)} is not installed here ({INSTALL}), "
-                         f"or drop it from trainer.logger={list(names)}")
+        raise ValueError(
+            f"trainer.logger: {', '.join(missing)} is not installed here ({INSTALL}), "
+            f"or drop it from trainer.logger={list(names)}"
+        )
 
 
 def scalars(metrics: dict) -> dict[str, float]:
     """The values a tracker can draw: finite ints and floats (bools as 0/1)."""
-    return {key: value for key, value in metrics.items()
-            if isinstance(value, (int, float)) and math.isfinite(value)}
+    return {key: value for key, value in metrics.items() if isinstance(value, (int, float)) and math.isfinite(value)}
 
 
 class TensorBoard:
@@ -68,13 +69,14 @@ class TensorBoard:
 
 class Wandb:
     def __init__(self, out_dir: Path, run: TrackerRun):
-        os.environ.setdefault("WANDB_ERROR_REPORTING", "false")   # wandb-core's error reports: network
+        os.environ.setdefault("WANDB_ERROR_REPORTING", "false")  # wandb-core's error reports: network
         import wandb
 
         # offline unless the user chose a mode (WANDB_MODE=online after `wandb login`)
         mode = None if os.environ.get("WANDB_MODE") else "offline"
-        self.run = wandb.init(project=run.project, group=run.experiment, name=run.name, dir=str(out_dir),
-                              config=run.config, mode=mode)
+        self.run = wandb.init(
+            project=run.project, group=run.experiment, name=run.name, dir=str(out_dir), config=run.config, mode=mode
+        )
 
     def log(self, values: dict, step: int) -> None:
         self.run.log(values, step=step)
@@ -88,20 +90,20 @@ class Mlflow:
     BATCH = 100
 
     def __init__(self, out_dir: Path, run: TrackerRun):
-        os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")   # MLflow's usage telemetry: network
+        os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")  # MLflow's usage telemetry: network
         from mlflow.entities import Param
         from mlflow.tracking import MlflowClient
 
         store = run.run_dir / "mlflow.db"
         uri = os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{store}"
         self.client = MlflowClient(tracking_uri=uri)
-        with job_lock(store, "MLflow store writer", wait=True):   # two jobs creating the store or experiment
+        with job_lock(store, "MLflow store writer", wait=True):  # two jobs creating the store or experiment
             experiment = self.client.get_experiment_by_name(run.project)
             experiment_id = experiment.experiment_id if experiment else self.client.create_experiment(run.project)
             self.run_id = self.client.create_run(experiment_id, run_name=run.name).info.run_id
         params = [Param(key, json.dumps(value)) for key, value in _flat(run.config).items()]
         for lo in range(0, len(params), self.BATCH):
-            self.client.log_batch(self.run_id, params=params[lo:lo + self.BATCH])
+            self.client.log_batch(self.run_id, params=params[lo : lo + self.BATCH])
 
     def log(self, values: dict, step: int) -> None:
         from mlflow.entities import Metric
@@ -120,6 +122,7 @@ TRACKER_CLASSES = {"tensorboard": TensorBoard, "wandb": Wandb, "mlflow": Mlflow}
 class TrackerRun:
     """Who a job is in the trackers: its run ``<experiment>/<job>`` in ``project``, the run dir that
     holds the local stores, and the run's config (wandb's config, MLflow's params)."""
+
     project: str = "fire_vla"
     experiment: str = "run"
     job: str = "job"
@@ -138,14 +141,19 @@ class MetricsLog:
     """``<out_dir>/metrics.jsonl``, one line per step (``step_key``: ``update``, or SFT's ``step``),
     and each step's :func:`scalars` to the trackers named in ``trackers`` as ``run``."""
 
-    def __init__(self, out_dir: Path, trackers: Sequence[str] = ("tensorboard",), run: TrackerRun | None = None,
-                 step_key: str = "update"):
+    def __init__(
+        self,
+        out_dir: Path,
+        trackers: Sequence[str] = ("tensorboard",),
+        run: TrackerRun | None = None,
+        step_key: str = "update",
+    ):
         self.path = Path(out_dir) / "metrics.jsonl"
         self.step_key = step_key
         self.console = "console" in trackers
         self.trackers = []
         run = run or TrackerRun(run_dir=Path(out_dir).resolve())
-        try:   # one at a time, so that those started are ended if a later one fails to start
+        try:  # one at a time, so that those started are ended if a later one fails to start
             for tracker in trackers:
                 if tracker in TRACKER_CLASSES:
                     self.trackers.append(TRACKER_CLASSES[tracker](Path(out_dir), run))
@@ -196,6 +204,9 @@ class MetricsLog:
         atomic_write_text(self.path, "".join(line + "\n" for line in keep))
         if lost := sorted(set(range(step + 1)) - kept):
             key = self.step_key
-            warnings.warn(f"{self.path}: the checkpoint covers {key}s 0-{step}, but {key}s {lost} have no "
-                          "metrics record (a line cut by a kill or a full disk): resuming without them",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"{self.path}: the checkpoint covers {key}s 0-{step}, but {key}s {lost} have no "
+                "metrics record (a line cut by a kill or a full disk): resuming without them",
+                RuntimeWarning,
+                stacklevel=2,
+            )

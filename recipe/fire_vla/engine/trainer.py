@@ -48,12 +48,13 @@ MOVEMENT_SEED = 60_013
 class Job:
     """What one training launch does: which prompts, from which weights, with which teacher; the
     task (built once per launch) turns its samples into prompts, teacher contexts and targets."""
-    name: str                     # "grpo" or "fire/round1", ...
+
+    name: str  # "grpo" or "fire/round1", ...
     out_dir: Path
     task: Task
-    samples: list                 # prompt samples (.sample_id, .future = ground truth [T, D], ...)
-    init_path: str                # round-start weights (HF dir)
-    teacher_path: str | None      # frozen round-start copy; None for GRPO
+    samples: list  # prompt samples (.sample_id, .future = ground truth [T, D], ...)
+    init_path: str  # round-start weights (HF dir)
+    teacher_path: str | None  # frozen round-start copy; None for GRPO
     shuffle_seed: int
     provenance: dict = field(default_factory=dict)
 
@@ -61,19 +62,22 @@ class Job:
 def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: int) -> np.ndarray:
     """Seeded shuffle without replacement; one epoch = every prompt once (App. B schedule)."""
     order = np.random.default_rng(seed).permutation(num_samples)
-    return order[:updates * prompts_per_update].reshape(updates, prompts_per_update)
+    return order[: updates * prompts_per_update].reshape(updates, prompts_per_update)
 
 
 def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
     """The job's update count: ``trainer.updates``, or 0 for one epoch; more than one epoch's
     worth is refused (the entry calls this as soon as the data is read, before SFT or any worker)."""
     if trainer.updates * trainer.prompts_per_update > num_samples:
-        raise ValueError(f"trainer.updates={trainer.updates} x trainer.prompts_per_update="
-                         f"{trainer.prompts_per_update} exceeds the {num_samples} prompts of this job "
-                         "(one epoch without replacement)")
+        raise ValueError(
+            f"trainer.updates={trainer.updates} x trainer.prompts_per_update="
+            f"{trainer.prompts_per_update} exceeds the {num_samples} prompts of this job "
+            "(one epoch without replacement)"
+        )
     if num_samples < trainer.prompts_per_update:
-        raise ValueError(f"trainer.prompts_per_update={trainer.prompts_per_update} exceeds the {num_samples} "
-                         "prompts of this job")
+        raise ValueError(
+            f"trainer.prompts_per_update={trainer.prompts_per_update} exceeds the {num_samples} prompts of this job"
+        )
     return trainer.updates or num_samples // trainer.prompts_per_update
 
 
@@ -97,9 +101,13 @@ class Trainer:
     def _rollout(self, workers, samples, step: int):
         messages, forbidden = group_prompts(self.job.task, samples, self.G)
         roll = self.cfg.rollout
-        sampling = Sampling(temperature=roll.temperature, top_p=roll.top_p,
-                            max_new_tokens=roll.max_response_tokens, seed=derive_seed(self.cfg.trainer.seed, step=step))
-        chunk = roll.batch_size or len(messages)   # 0: each rank generates its whole share in one call
+        sampling = Sampling(
+            temperature=roll.temperature,
+            top_p=roll.top_p,
+            max_new_tokens=roll.max_response_tokens,
+            seed=derive_seed(self.cfg.trainer.seed, step=step),
+        )
+        chunk = roll.batch_size or len(messages)  # 0: each rank generates its whole share in one call
         return messages, forbidden, workers.generate(messages, sampling, chunk, forbidden=forbidden)
 
     def step(self, workers, step: int) -> dict:
@@ -120,9 +128,13 @@ class Trainer:
         if self.uses_teacher and routed_groups:
             idx = [i for i in range(len(responses)) if routed_resp[i] and answer_masks[i].any()]
             t_msgs = [self.teacher_messages(samples[i // self.G], messages[i]) for i in idx]
-            tops = workers.teacher_topk(t_msgs, [responses[i].token_ids for i in idx],
-                                        [answer_masks[i] for i in idx], self.cfg.trainer.micro_batch_size,
-                                        privileged=self.privileged_teacher)
+            tops = workers.teacher_topk(
+                t_msgs,
+                [responses[i].token_ids for i in idx],
+                [answer_masks[i] for i in idx],
+                self.cfg.trainer.micro_batch_size,
+                privileged=self.privileged_teacher,
+            )
             teacher_out = dict(zip(idx, tops))
             t_mech = time.perf_counter()
             mechanism = self.routed_answer_nll(workers, [samples[g] for g in routed_groups])
@@ -135,25 +147,41 @@ class Trainer:
             routed = self.uses_teacher and bool(routed_resp[i])
             # a routed response without a usable span has N_ig = 0: no teacher rows (Eq. 7)
             top = teacher_out.get(i, no_tokens) if routed else (None, None)
-            items.append({"messages": messages[i], "forbidden": forbidden[i], "response_ids": r.token_ids,
-                          "advantage": float(adv.advantages.view(-1)[i]), "answer_mask": answer_masks[i],
-                          "routed": routed, "group_id": i // self.G,
-                          "teacher_ids": top[0], "teacher_logprobs": top[1]})
-        totals = {"response_tokens": sum(len(r.token_ids) for r in responses),
-                  "psd_tokens": routed_answer_tokens([it["answer_mask"] for it in items],
-                                                     [it["routed"] for it in items])}
+            items.append(
+                {
+                    "messages": messages[i],
+                    "forbidden": forbidden[i],
+                    "response_ids": r.token_ids,
+                    "advantage": float(adv.advantages.view(-1)[i]),
+                    "answer_mask": answer_masks[i],
+                    "routed": routed,
+                    "group_id": i // self.G,
+                    "teacher_ids": top[0],
+                    "teacher_logprobs": top[1],
+                }
+            )
+        totals = {
+            "response_tokens": sum(len(r.token_ids) for r in responses),
+            "psd_tokens": routed_answer_tokens([it["answer_mask"] for it in items], [it["routed"] for it in items]),
+        }
         actor = workers.update(items, totals, self.cfg.trainer.micro_batch_size)
         t_upd = time.perf_counter()
         l2 = [x for x in reward.extras.get("l2", []) if x == x]
         return {
-            "reward_mean": float(rewards.mean()), "valid_fraction": float(valid.float().mean()),
+            "reward_mean": float(rewards.mean()),
+            "valid_fraction": float(valid.float().mean()),
             "mean_l2": float(np.mean(l2)) if l2 else float("nan"),
-            "routed_groups": int(adv.routed.sum()), "routed_responses": int(routed_resp.sum()),
-            **actor,   # then the global counts of the whole batch, never one rank's share
-            "psd_tokens": totals["psd_tokens"], "response_tokens": totals["response_tokens"],
+            "routed_groups": int(adv.routed.sum()),
+            "routed_responses": int(routed_resp.sum()),
+            **actor,  # then the global counts of the whole batch, never one rank's share
+            "psd_tokens": totals["psd_tokens"],
+            "response_tokens": totals["response_tokens"],
             "tokens_per_s": totals["response_tokens"] / max(1e-9, t_upd - t0),
-            "time_generate_s": t_gen - t0, "time_reward_s": t_rew - t_gen, "time_teacher_s": t_teach - t_rew,
-            "time_update_s": t_upd - t_teach, "time_total_s": t_upd - t0,
+            "time_generate_s": t_gen - t0,
+            "time_reward_s": t_rew - t_gen,
+            "time_teacher_s": t_teach - t_rew,
+            "time_update_s": t_upd - t_teach,
+            "time_total_s": t_upd - t0,
             "prompt_ids": [s.sample_id for s in samples],
             # what the teacher probe (probe.py) reads back at the round's end, resumed or not
             "routed_prompt_ids": [samples[g].sample_id for g in routed_groups],
@@ -182,12 +210,21 @@ class Trainer:
         targets = [target_ids(tok, self.job.task.sft_target(s)) for s in samples]
         masks = [answer_mask_of(tok, t) for t in targets]
         micro = self.cfg.trainer.micro_batch_size
-        priv = workers.teacher_answer_nll([self.job.task.teacher_context(s, m) for s, m in zip(samples, student)],
-                                          targets, masks, micro, privileged=True)
+        priv = workers.teacher_answer_nll(
+            [self.job.task.teacher_context(s, m) for s, m in zip(samples, student)],
+            targets,
+            masks,
+            micro,
+            privileged=True,
+        )
         plain = workers.teacher_answer_nll(student, targets, masks, micro, privileged=False)
-        return {"teacher_nll_privileged": float(np.mean(priv)), "teacher_nll_student": float(np.mean(plain)),
-                "teacher_nll_halved_fraction": float(np.mean([p <= 0.5 * q for p, q in zip(priv, plain)])),
-                "routed_nll_privileged": priv, "routed_nll_student": plain}
+        return {
+            "teacher_nll_privileged": float(np.mean(priv)),
+            "teacher_nll_student": float(np.mean(plain)),
+            "teacher_nll_halved_fraction": float(np.mean([p <= 0.5 * q for p, q in zip(priv, plain)])),
+            "routed_nll_privileged": priv,
+            "routed_nll_student": plain,
+        }
 
     @property
     def tokenizer(self):
@@ -203,8 +240,13 @@ class Trainer:
         from .model import load_tokenizer
 
         targets = [self.job.task.sft_target(s) for s in self.job.samples]
-        return response_budget(load_tokenizer(self.job.init_path), [s.future for s in self.job.samples],
-                               self.cfg.rollout.max_response_tokens, self.job.name, targets)
+        return response_budget(
+            load_tokenizer(self.job.init_path),
+            [s.future for s in self.job.samples],
+            self.cfg.rollout.max_response_tokens,
+            self.job.name,
+            targets,
+        )
 
     def teacher_probe(self, workers, metrics_path: Path) -> dict | None:
         """FIRE rounds: the frozen teacher's greedy privileged answers on a seeded sample of the
@@ -214,21 +256,35 @@ class Trainer:
             return None
         from .probe import FILE, teacher_probe
 
-        probe = teacher_probe(workers, self.job, self.reward_hook, metrics_path, n, self.job.shuffle_seed,
-                              self.cfg.rollout.max_response_tokens, privileged=self.privileged_teacher)
+        probe = teacher_probe(
+            workers,
+            self.job,
+            self.reward_hook,
+            metrics_path,
+            n,
+            self.job.shuffle_seed,
+            self.cfg.rollout.max_response_tokens,
+            privileged=self.privileged_teacher,
+        )
         atomic_write_json(self.job.out_dir / FILE, probe)
         if probe["prompts"]:
-            print(f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
-                  f"prompts: teacher (greedy, privileged) reward {probe['teacher_reward']:.3f} "
-                  f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
-                  flush=True)
+            print(
+                f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
+                f"prompts: teacher (greedy, privileged) reward {probe['teacher_reward']:.3f} "
+                f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
+                flush=True,
+            )
         return probe
 
     def movement_sampling(self) -> Sampling:
         """The rollout's own sampling with one fixed seed, the same at the round's start and end."""
         roll = self.cfg.rollout
-        return Sampling(temperature=roll.temperature, top_p=roll.top_p, max_new_tokens=roll.max_response_tokens,
-                        seed=derive_seed(self.job.shuffle_seed, offset=MOVEMENT_SEED))
+        return Sampling(
+            temperature=roll.temperature,
+            top_p=roll.top_p,
+            max_new_tokens=roll.max_response_tokens,
+            seed=derive_seed(self.job.shuffle_seed, offset=MOVEMENT_SEED),
+        )
 
     def round_start_rewards(self, workers, start: int) -> dict | None:
         """FIRE rounds with the probe on (``trainer.teacher_probe_prompts`` > 0): the student's mean reward
@@ -241,11 +297,15 @@ class Trainer:
         path = self.job.out_dir / START_FILE
         if start == 0:
             t0 = time.perf_counter()
-            rewards = prompt_rewards(workers, self.job, self.reward_hook, self.G, self.movement_sampling(),
-                                     self.cfg.trainer.world_size)
+            rewards = prompt_rewards(
+                workers, self.job, self.reward_hook, self.G, self.movement_sampling(), self.cfg.trainer.world_size
+            )
             atomic_write_json(path, rewards)
-            print(f"{self.job.name}: round-start rewards of {len(rewards)} prompts x {self.G} samples in "
-                  f"{time.perf_counter() - t0:.1f} s ({path.name})", flush=True)
+            print(
+                f"{self.job.name}: round-start rewards of {len(rewards)} prompts x {self.G} samples in "
+                f"{time.perf_counter() - t0:.1f} s ({path.name})",
+                flush=True,
+            )
             return rewards
         return read_json(path) if path.exists() else None
 
@@ -260,18 +320,27 @@ class Trainer:
             movement = {"pairs": 0, "why": "the round resumed past update 0 without its round-start rewards"}
         else:
             t0 = time.perf_counter()
-            end = prompt_rewards(workers, self.job, self.reward_hook, self.G, self.movement_sampling(),
-                                 self.cfg.trainer.world_size)
-            movement = psd_movement(start_rewards, end, list(routed_prompts(metrics_path)),
-                                    {s.sample_id: s.scene_id for s in self.job.samples},
-                                    n_boot=self.cfg.eval.n_boot, seed=self.cfg.eval.seed)
+            end = prompt_rewards(
+                workers, self.job, self.reward_hook, self.G, self.movement_sampling(), self.cfg.trainer.world_size
+            )
+            movement = psd_movement(
+                start_rewards,
+                end,
+                list(routed_prompts(metrics_path)),
+                {s.sample_id: s.scene_id for s in self.job.samples},
+                n_boot=self.cfg.eval.n_boot,
+                seed=self.cfg.eval.seed,
+            )
             movement["end_seconds"] = time.perf_counter() - t0
         atomic_write_json(self.job.out_dir / MOVEMENT_FILE, movement)
         if movement["pairs"]:
-            print(f"{self.job.name}: reward change over the round, {movement['pairs']} routed prompts "
-                  f"{movement['routed_end'] - movement['routed_start']:+.4f} vs matched never-routed "
-                  f"{movement['control_end'] - movement['control_start']:+.4f}: difference {movement['difference']:+.4f} "
-                  f"[{movement['ci_low']:+.4f}, {movement['ci_high']:+.4f}] ({movement['interpretation']})", flush=True)
+            print(
+                f"{self.job.name}: reward change over the round, {movement['pairs']} routed prompts "
+                f"{movement['routed_end'] - movement['routed_start']:+.4f} vs matched never-routed "
+                f"{movement['control_end'] - movement['control_start']:+.4f}: difference {movement['difference']:+.4f} "
+                f"[{movement['ci_low']:+.4f}, {movement['ci_high']:+.4f}] ({movement['interpretation']})",
+                flush=True,
+            )
         return movement
 
     # ---- the loop --------------------------------------------------------------------------
@@ -284,22 +353,27 @@ class Trainer:
         final = out / "model"
         finished = weights.trusted_summary(out / "done.json", final, "final_weights_sha256")
         if finished is not None:
-            print(f"{self.job.name}: already finished ({out / 'done.json'} matches {final}); nothing to do, "
-                  f"its config.json is the one it ran with", flush=True)
+            print(
+                f"{self.job.name}: already finished ({out / 'done.json'} matches {final}); nothing to do, "
+                f"its config.json is the one it ran with",
+                flush=True,
+            )
             return finished
         from .model import check_model_dir
 
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
-            check_model_dir(path)   # here, in seconds, not inside a worker after minutes of building
+            check_model_dir(path)  # here, in seconds, not inside a worker after minutes of building
         resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
-        if resume is not None:   # the run it resumes is the run it continues: same settings (config.check_resume)
+        if resume is not None:  # the run it resumes is the run it continues: same settings (config.check_resume)
             changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
             if changed:
                 earlier = read_json(out / RESUMES_FILE) if (out / RESUMES_FILE).exists() else []
                 atomic_write_json(out / RESUMES_FILE, [*earlier, {"checkpoint": str(resume), "changed": changed}])
-                print(f"{self.job.name}: resuming with changed {', '.join(changed)} (recorded in "
-                      f"{out / RESUMES_FILE})", flush=True)
-        save_config(self.cfg, out)   # only for a job that runs: a finished job keeps the config it ran with
+                print(
+                    f"{self.job.name}: resuming with changed {', '.join(changed)} (recorded in {out / RESUMES_FILE})",
+                    flush=True,
+                )
+        save_config(self.cfg, out)  # only for a job that runs: a finished job keeps the config it ran with
         self.check_response_budget()
         factory = self.workers_factory or WorkerGroup
         workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
@@ -311,49 +385,80 @@ class Trainer:
             if start:
                 logger.info("%s: resuming from %s at update %d", self.job.name, resume, start)
         elif log.path.exists() and log.path.stat().st_size:
-            why = ("trainer.resume=never" if self.cfg.trainer.resume == "never"
-                   else f"no intact checkpoint under {out / 'checkpoints'}")
+            why = (
+                "trainer.resume=never"
+                if self.cfg.trainer.resume == "never"
+                else f"no intact checkpoint under {out / 'checkpoints'}"
+            )
             logger.warning("%s: %s: restarting from update 0 (%s emptied)", self.job.name, why, log.path)
         log.truncate_after(start - 1)
         start_rewards = self.round_start_rewards(workers, start)
         save_every = self.cfg.trainer.save_every
         disk = {}
         try:
-            bar = tqdm(range(start, self.updates), initial=start, total=self.updates, desc=self.job.name,
-                       dynamic_ncols=True, disable=not log.console)
+            bar = tqdm(
+                range(start, self.updates),
+                initial=start,
+                total=self.updates,
+                desc=self.job.name,
+                dynamic_ncols=True,
+                disable=not log.console,
+            )
             for step in bar:
                 metrics = self.step(workers, step)
                 totals["routed_groups"] += metrics["routed_groups"]
                 totals["routed_responses"] += metrics["routed_responses"]
                 log.write(step, metrics)
-                bar.set_postfix(reward=f"{metrics['reward_mean']:.3f}", valid=f"{metrics['valid_fraction']:.2f}",
-                                routed=metrics["routed_groups"])
+                bar.set_postfix(
+                    reward=f"{metrics['reward_mean']:.3f}",
+                    valid=f"{metrics['valid_fraction']:.2f}",
+                    routed=metrics["routed_groups"],
+                )
                 done = step + 1
                 if done == self.updates or (save_every and done % save_every == 0):
                     keep = self.cfg.trainer.keep_checkpoints
                     saved = workers.save(str(out / "checkpoints"), done, {"update": done, "totals": totals}, keep)
                     disk["checkpoint_bytes"] = weights.dir_bytes(saved)
-                    print(f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
-                          f"(the newest {keep} kept: trainer.keep_checkpoints)", flush=True)
+                    print(
+                        f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
+                        f"(the newest {keep} kept: trainer.keep_checkpoints)",
+                        flush=True,
+                    )
             probe = self.teacher_probe(workers, log.path)
             movement = self.psd_movement(workers, log.path, start_rewards)
-            card = rl_card(self.cfg, final, self.job.name, self.job.init_path, self.job.teacher_path,
-                           len(self.job.samples), self.updates, log.rows(), totals)
+            card = rl_card(
+                self.cfg,
+                final,
+                self.job.name,
+                self.job.init_path,
+                self.job.teacher_path,
+                len(self.job.samples),
+                self.updates,
+                log.rows(),
+                totals,
+            )
             workers.save_merged(str(final), card)
             disk["model_bytes"] = weights.dir_bytes(final)
         finally:
             log.close()
             workers.shutdown()
-        summary = {"job": self.job.name, "reward": self.cfg.task.reward, "updates": self.updates,
-                   "prompts": len(self.job.samples),
-                   "rollouts": self.updates * self.P * self.G, **totals,
-                   "init_weights_sha256": weights.dir_weights_hash(self.job.init_path),
-                   "teacher_weights_sha256": weights.dir_weights_hash(self.job.teacher_path)
-                   if self.job.teacher_path else None,
-                   "final_weights_sha256": weights.dir_weights_hash(final),
-                   "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
-                   **disk, **({"teacher_probe": probe} if probe else {}),
-                   **({"psd_movement": {k: v for k, v in movement.items() if k != "per_pair"}} if movement else {}),
-                   **self.job.provenance}
+        summary = {
+            "job": self.job.name,
+            "reward": self.cfg.task.reward,
+            "updates": self.updates,
+            "prompts": len(self.job.samples),
+            "rollouts": self.updates * self.P * self.G,
+            **totals,
+            "init_weights_sha256": weights.dir_weights_hash(self.job.init_path),
+            "teacher_weights_sha256": weights.dir_weights_hash(self.job.teacher_path)
+            if self.job.teacher_path
+            else None,
+            "final_weights_sha256": weights.dir_weights_hash(final),
+            "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
+            **disk,
+            **({"teacher_probe": probe} if probe else {}),
+            **({"psd_movement": {k: v for k, v in movement.items() if k != "per_pair"}} if movement else {}),
+            **self.job.provenance,
+        }
         atomic_write_json(out / "done.json", summary)
         return summary

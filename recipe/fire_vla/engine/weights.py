@@ -85,7 +85,12 @@ def trusted_summary(done_file: str | os.PathLike, model_dir: str | os.PathLike, 
         log.warning("not trusting %s: %s; redoing the job", done_file, e)
         return None
     if actual != expected:
-        log.warning("not trusting %s: the weights in %s hash to %s, it says %s; redoing the job",
-                    done_file, model_dir, actual, expected)
+        log.warning(
+            "not trusting %s: the weights in %s hash to %s, it says %s; redoing the job",
+            done_file,
+            model_dir,
+            actual,
+            expected,
+        )
         return None
     return summary

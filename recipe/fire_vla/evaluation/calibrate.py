@@ -67,8 +67,9 @@ def check_disjoint(manifest: SplitManifest, sample_ids=(), scene_ids=()) -> None
         raise CalibrationOverlapError("calibration/evaluation overlap: " + "; ".join(problems))
 
 
-def calibrate_detector(calib_jsonl, manifest, out_json, quantile: float = PAPER.route_quantile,
-                       min_valid: float = PAPER.route_min_valid) -> dict:
+def calibrate_detector(
+    calib_jsonl, manifest, out_json, quantile: float = PAPER.route_quantile, min_valid: float = PAPER.route_min_valid
+) -> dict:
     """Calibrate :class:`FrozenDetector` on the G=4 records of ``calib_jsonl`` and freeze it to ``out_json``.
 
     ``manifest`` is a :class:`SplitManifest` or the path of ``splits.json``. The JSON holds the
@@ -82,12 +83,18 @@ def calibrate_detector(calib_jsonl, manifest, out_json, quantile: float = PAPER.
     stats = group_stats(records.reward, records.valid)
     detector = FrozenDetector.calibrate(stats, quantile=quantile, min_valid=min_valid)
     eligible = int((stats.valid_frac >= min_valid).sum())
-    result = {**detector.to_dict(), "quantile": quantile, "source": str(Path(calib_jsonl).resolve()),
-              "samples": len(ids), "eligible_samples": eligible, "group_size": int(records.reward.shape[1]),
-              "calibration_scenes": sorted(set(scenes)),
-              "sample_ids_sha256": hashlib.sha256("\n".join(ids).encode()).hexdigest(),
-              "flagged_on_calibration": int(detector(stats).sum()),
-              "note": "frozen: load with FrozenDetector.load; never recalibrate per method"}
+    result = {
+        **detector.to_dict(),
+        "quantile": quantile,
+        "source": str(Path(calib_jsonl).resolve()),
+        "samples": len(ids),
+        "eligible_samples": eligible,
+        "group_size": int(records.reward.shape[1]),
+        "calibration_scenes": sorted(set(scenes)),
+        "sample_ids_sha256": hashlib.sha256("\n".join(ids).encode()).hexdigest(),
+        "flagged_on_calibration": int(detector(stats).sum()),
+        "note": "frozen: load with FrozenDetector.load; never recalibrate per method",
+    }
     atomic_write_json(out_json, result)
     return result
 
@@ -111,8 +118,12 @@ def run_calibrate(cfg: JobConfig) -> dict:
     calibration split (``RUN/eval/sft/calibration.jsonl``) with the run's ``algorithm.route_quantile``
     and ``route_min_valid``; ``cfg`` comes from :func:`config.stage_config`."""
     view = RunView.of(cfg)
-    result = calibrate_detector(view.layout.eval_records("sft", "calibration"), view.dataset()[0] / "splits.json",
-                                view.layout.detector, quantile=cfg.algorithm.route_quantile,
-                                min_valid=cfg.algorithm.route_min_valid)
+    result = calibrate_detector(
+        view.layout.eval_records("sft", "calibration"),
+        view.dataset()[0] / "splits.json",
+        view.layout.detector,
+        quantile=cfg.algorithm.route_quantile,
+        min_valid=cfg.algorithm.route_min_valid,
+    )
     print(json.dumps({k: v for k, v in result.items() if k != "calibration_scenes"}, indent=1))
     return result

@@ -17,8 +17,16 @@ from ..files import atomic_savefig, read_jsonl
 from ..layout import RunLayout
 
 #: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
-KEYS = ("reward_mean", "valid_fraction", "routed_groups", "psd_tokens", "psd_loss", "teacher_nll_privileged",
-        "teacher_nll_student", "psd_capped_fraction")
+KEYS = (
+    "reward_mean",
+    "valid_fraction",
+    "routed_groups",
+    "psd_tokens",
+    "psd_loss",
+    "teacher_nll_privileged",
+    "teacher_nll_student",
+    "psd_capped_fraction",
+)
 
 
 def fire_rounds(run_dir, file: str) -> list[tuple[int, Path]]:
@@ -42,8 +50,10 @@ def training_series(run_dir) -> dict[str, dict[str, list]]:
         if not rows:
             continue
         start = offset if label.startswith("FIRE") else 0
-        series[label] = {"update": [start + int(r["update"]) + 1 for r in rows],
-                         **{k: [float(r.get(k, math.nan)) for r in rows] for k in KEYS}}
+        series[label] = {
+            "update": [start + int(r["update"]) + 1 for r in rows],
+            **{k: [float(r.get(k, math.nan)) for r in rows] for k in KEYS},
+        }
         if label.startswith("FIRE"):
             offset = series[label]["update"][-1]
     return series
@@ -73,8 +83,13 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
     fig.tight_layout()
     path = figures_dir / "training_reward.png"
     atomic_savefig(fig, path, dpi=110)
-    out.append((path, "Rollout reward mean and valid-answer rate per update, GRPO and each FIRE-VLA round on "
-                      "one update axis (from each job's metrics.jsonl)."))
+    out.append(
+        (
+            path,
+            "Rollout reward mean and valid-answer rate per update, GRPO and each FIRE-VLA round on "
+            "one update axis (from each job's metrics.jsonl).",
+        )
+    )
     fire = {label: s for label, s in series.items() if label.startswith("FIRE")}
     if fire:
         fig = Figure(figsize=(12, 3.4))
@@ -82,16 +97,23 @@ def curve_figures(series: dict, figures_dir: Path) -> list[tuple[Path, str]]:
         for label, s in fire.items():
             for ax, key in zip(axes, ("routed_groups", "psd_tokens", "psd_loss")):
                 ax.plot(s["update"], s[key], marker=".", lw=1.2, label=label)
-        for ax, name in zip(axes, ("routed groups (Eq. 4)", "routed answer tokens (D_B)",
-                                   "capped JSD on routed answer tokens (Eq. 6-7)")):
+        for ax, name in zip(
+            axes,
+            ("routed groups (Eq. 4)", "routed answer tokens (D_B)", "capped JSD on routed answer tokens (Eq. 6-7)"),
+        ):
             ax.set_title(name, fontsize=9)
         _update_axes(axes)
         axes[0].legend(fontsize=8)
         fig.tight_layout()
         path = figures_dir / "training_psd.png"
         atomic_savefig(fig, path, dpi=110)
-        out.append((path, "FIRE-VLA per update: prompt groups routed to PSD, routed answer tokens, and the "
-                          "token-mean capped JSD on them (the PSD loss before lambda)."))
+        out.append(
+            (
+                path,
+                "FIRE-VLA per update: prompt groups routed to PSD, routed answer tokens, and the "
+                "token-mean capped JSD on them (the PSD loss before lambda).",
+            )
+        )
         out.append(_mechanism_figure(fire, figures_dir / "training_mechanism.png"))
     return out
 
@@ -103,10 +125,10 @@ def _mechanism_figure(fire: dict, path: Path) -> tuple[Path, str]:
     nll_ax, cap_ax = fig.subplots(1, 2)
     for n, (label, s) in enumerate(fire.items()):
         colour = f"C{n}"
-        nll_ax.plot(s["update"], s["teacher_nll_privileged"], marker=".", lw=1.2, color=colour,
-                    label=f"{label}, c^T")
-        nll_ax.plot(s["update"], s["teacher_nll_student"], marker="x", lw=1.0, ls="--", color=colour,
-                    label=f"{label}, c^S")
+        nll_ax.plot(s["update"], s["teacher_nll_privileged"], marker=".", lw=1.2, color=colour, label=f"{label}, c^T")
+        nll_ax.plot(
+            s["update"], s["teacher_nll_student"], marker="x", lw=1.0, ls="--", color=colour, label=f"{label}, c^S"
+        )
         cap_ax.plot(s["update"], s["psd_capped_fraction"], marker=".", lw=1.2, color=colour, label=label)
     nll_ax.set_title("teacher NLL of the true answer, routed prompts (nats/token)", fontsize=9)
     cap_ax.set_title("routed answer tokens at the JSD cap", fontsize=9)
@@ -114,6 +136,8 @@ def _mechanism_figure(fire: dict, path: Path) -> tuple[Path, str]:
     nll_ax.legend(fontsize=7)
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
-    return path, ("FIRE-VLA per update: the frozen teacher's teacher-forced NLL of the true answer on the routed "
-                  "prompts with its privileged context c^T (solid) and with the student's c^S (dashed), and the "
-                  "share of routed answer tokens whose capped JSD is at the cap.")
+    return path, (
+        "FIRE-VLA per update: the frozen teacher's teacher-forced NLL of the true answer on the routed "
+        "prompts with its privileged context c^T (solid) and with the student's c^S (dashed), and the "
+        "share of routed answer tokens whose capped JSD is at the cap."
+    )

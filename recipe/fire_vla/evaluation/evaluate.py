@@ -55,6 +55,7 @@ FALLBACK = "zeros"
 
 # --- scoring ---------------------------------------------------------------------------------
 
+
 def derive_seed(seed: int, batch_index: int, mode: str) -> int:
     """The generation seed of one batch: a function of ``(seed, batch index, mode)`` only."""
     if mode not in MODES:
@@ -63,8 +64,9 @@ def derive_seed(seed: int, batch_index: int, mode: str) -> int:
     return schedule.derive_seed(int(seed), step=int(batch_index), rank=MODES.index(mode))
 
 
-def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, score_fn: Callable, finished: bool = True,
-                    num_tokens: int = 0) -> dict:
+def score_candidate(
+    text: str, gt: np.ndarray, fallback: np.ndarray, score_fn: Callable, finished: bool = True, num_tokens: int = 0
+) -> dict:
     """The JSONL candidate record of one response (see module docstring); ``score_fn`` is the
     task's reward (verl's ``compute_score`` signature), valid only when the answer also parses."""
     gt = np.asarray(gt, dtype=np.float64)
@@ -73,12 +75,20 @@ def score_candidate(text: str, gt: np.ndarray, fallback: np.ndarray, score_fn: C
     valid = pred is not None and bool(scored["valid"])
     used = pred if valid else fallback
     l2 = np.linalg.norm(used - gt, axis=-1)
-    return {"text": text, "finished": bool(finished), "num_tokens": int(num_tokens),
-            "waypoints": pred.tolist() if valid else None, "valid": valid,
-            "reward": float(scored["score"]) if valid else 0.0, "l2": l2.tolist(), "avg_l2": float(l2.mean())}
+    return {
+        "text": text,
+        "finished": bool(finished),
+        "num_tokens": int(num_tokens),
+        "waypoints": pred.tolist() if valid else None,
+        "valid": valid,
+        "reward": float(scored["score"]) if valid else 0.0,
+        "l2": l2.tolist(),
+        "avg_l2": float(l2.mean()),
+    }
 
 
 # --- the runner ------------------------------------------------------------------------------
+
 
 def _sample_ids_digest(samples) -> str:
     return hashlib.sha256("\n".join(s.sample_id for s in samples).encode()).hexdigest()
@@ -116,18 +126,35 @@ def eval_settings(view: RunView, model_path, samples: Sequence, pixels=None, con
     cfg, task = view.config, view.task
     build = task.student_context
     return {
-        "schema_version": SCHEMA_VERSION, "model_path": os.path.abspath(os.fspath(model_path)),
-        "split": cfg.eval.split, "num_samples": len(samples), "sample_ids_sha256": _sample_ids_digest(samples),
-        "seed": cfg.eval.seed, "seed_rule": "seed + 100003 * batch_index + 7919 * mode (0=single, 1=group)",
-        "batch_size": cfg.eval.batch_size, "max_pixels": pixels and pixels.max_pixels,
-        "min_pixels": pixels and pixels.min_pixels, "fallback": FALLBACK,
-        "prompt_builder": f"{build.__module__}.{build.__qualname__}", "reward": task.reward, "dtype": "None",
+        "schema_version": SCHEMA_VERSION,
+        "model_path": os.path.abspath(os.fspath(model_path)),
+        "split": cfg.eval.split,
+        "num_samples": len(samples),
+        "sample_ids_sha256": _sample_ids_digest(samples),
+        "seed": cfg.eval.seed,
+        "seed_rule": "seed + 100003 * batch_index + 7919 * mode (0=single, 1=group)",
+        "batch_size": cfg.eval.batch_size,
+        "max_pixels": pixels and pixels.max_pixels,
+        "min_pixels": pixels and pixels.min_pixels,
+        "fallback": FALLBACK,
+        "prompt_builder": f"{build.__module__}.{build.__qualname__}",
+        "reward": task.reward,
+        "dtype": "None",
         "config": config or {},
     }
 
 
-def evaluate_checkpoint(view: RunView, model_path, samples: Sequence, out_jsonl, *, pixels=None,
-                        config: dict | None = None, resume: bool = True, progress: bool = False) -> dict:
+def evaluate_checkpoint(
+    view: RunView,
+    model_path,
+    samples: Sequence,
+    out_jsonl,
+    *,
+    pixels=None,
+    config: dict | None = None,
+    resume: bool = True,
+    progress: bool = False,
+) -> dict:
     """Generate and score single-sample and G-sample responses for ``samples``; write the JSONL.
 
     ``samples`` are task records (``future`` = ground truth) in the evaluation order, sampled and
@@ -150,21 +177,27 @@ def evaluate_checkpoint(view: RunView, model_path, samples: Sequence, out_jsonl,
     with job_lock(out, f"evaluation of {model_path}"):
         started = time.perf_counter()
         dev = _device(view.config.trainer.device)
-        model, processor = load_model_and_processor(model_path, device=dev, max_pixels=settings["max_pixels"],
-                                                    min_pixels=settings["min_pixels"])
+        model, processor = load_model_and_processor(
+            model_path, device=dev, max_pixels=settings["max_pixels"], min_pixels=settings["min_pixels"]
+        )
         model.eval()
         # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
-        sampling = {mode: Sampling(t, roll.top_p, roll.max_response_tokens) for mode, t in
-                    (("single", roll.eval_single_temperature), ("group", roll.eval_group_temperature))}
+        sampling = {
+            mode: Sampling(t, roll.top_p, roll.max_response_tokens)
+            for mode, t in (("single", roll.eval_single_temperature), ("group", roll.eval_group_temperature))
+        }
         for mode, n in (("single", 1), ("group", roll.eval_group_size)):
             settings[mode] = {"n": n, **generation_settings(sampling[mode], processor.tokenizer)}
-        response_budget(processor.tokenizer, [s.future for s in samples], roll.max_response_tokens,
-                        f"evaluation {out.name}")
+        response_budget(
+            processor.tokenizer, [s.future for s in samples], roll.max_response_tokens, f"evaluation {out.name}"
+        )
         config_path, partial = sidecar(out, "config"), out.with_name(out.name + ".partial")
         same_run = config_path.exists() and json.loads(config_path.read_text()).get("settings") == settings
         done = _resume_rows(partial, samples, batch_size) if resume and same_run else []
-        atomic_write_json(config_path, {"settings": settings, "versions": {
-            "torch": torch.__version__, "transformers": transformers.__version__}})
+        atomic_write_json(
+            config_path,
+            {"settings": settings, "versions": {"torch": torch.__version__, "transformers": transformers.__version__}},
+        )
         atomic_write_text(partial, "".join(line + "\n" for line in done))
         n_batches = -(-len(samples) // batch_size)
         batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
@@ -176,8 +209,13 @@ def evaluate_checkpoint(view: RunView, model_path, samples: Sequence, out_jsonl,
                 os.fsync(fh.fileno())
         os.replace(partial, out)
         summary = summarize(read_jsonl(out))
-        summary.update(seconds=round(time.perf_counter() - started, 3), resumed_samples=len(done),
-                       jsonl=str(out), config=str(config_path), device=str(dev))
+        summary.update(
+            seconds=round(time.perf_counter() - started, 3),
+            resumed_samples=len(done),
+            jsonl=str(out),
+            config=str(config_path),
+            device=str(dev),
+        )
         atomic_write_json(sidecar(out, "summary"), summary)
         return summary
 
@@ -189,22 +227,41 @@ def _batch_lines(view: RunView, model, processor, samples: Sequence, b: int, sam
     from ..engine.sequences import Sampling, generate
 
     size, G, seed = view.config.eval.batch_size, view.config.rollout.eval_group_size, view.config.eval.seed
-    batch = samples[b * size:(b + 1) * size]
+    batch = samples[b * size : (b + 1) * size]
     messages = [view.task.student_context(s) for s in batch]
     banned = [forbidden_content(s.future) for s in batch]
-    seeded = {mode: Sampling(sp.temperature, sp.top_p, sp.max_new_tokens, derive_seed(seed, b, mode))
-              for mode, sp in sampling.items()}
+    seeded = {
+        mode: Sampling(sp.temperature, sp.top_p, sp.max_new_tokens, derive_seed(seed, b, mode))
+        for mode, sp in sampling.items()
+    }
     single = generate(model, processor, messages, seeded["single"], forbidden=banned)
-    group = generate(model, processor, [m for m in messages for _ in range(G)], seeded["group"],
-                     forbidden=[f for f in banned for _ in range(G)])
+    group = generate(
+        model,
+        processor,
+        [m for m in messages for _ in range(G)],
+        seeded["group"],
+        forbidden=[f for f in banned for _ in range(G)],
+    )
     score_fn, lines = REWARDS.get(view.task.reward), []
     for i, sample in enumerate(batch):
         gt = np.asarray(sample.future, dtype=np.float64)
-        fill = np.zeros(gt.shape)   # FALLBACK: the ego stays put
-        cands = [score_candidate(r.text, gt, fill, score_fn, r.finished, len(r.token_ids))
-                 for r in [single[i], *group[i * G:(i + 1) * G]]]
-        lines.append(json.dumps({"index": b * size + i, "sample_id": sample.sample_id, "scene_id": sample.scene_id,
-                                 "gt": gt.tolist(), "single": cands[0], "group": cands[1:]}))
+        fill = np.zeros(gt.shape)  # FALLBACK: the ego stays put
+        cands = [
+            score_candidate(r.text, gt, fill, score_fn, r.finished, len(r.token_ids))
+            for r in [single[i], *group[i * G : (i + 1) * G]]
+        ]
+        lines.append(
+            json.dumps(
+                {
+                    "index": b * size + i,
+                    "sample_id": sample.sample_id,
+                    "scene_id": sample.scene_id,
+                    "gt": gt.tolist(),
+                    "single": cands[0],
+                    "group": cands[1:],
+                }
+            )
+        )
     return lines
 
 
@@ -212,16 +269,25 @@ def summarize(rows: Sequence[dict]) -> dict:
     """Headline numbers of a JSONL: means, invalid counts (every candidate counted)."""
     single = [r["single"] for r in rows]
     group = [c for r in rows for c in r["group"]]
-    return {"samples": len(rows),
-            "single": {"reward": float(np.mean([c["reward"] for c in single])),
-                       "avg_l2": float(np.mean([c["avg_l2"] for c in single])),
-                       "invalid": sum(not c["valid"] for c in single), "candidates": len(single)},
-            "group": {"reward": float(np.mean([np.mean([c["reward"] for c in r["group"]]) for r in rows])),
-                      "avg_l2": float(np.mean([np.mean([c["avg_l2"] for c in r["group"]]) for r in rows])),
-                      "invalid": sum(not c["valid"] for c in group), "candidates": len(group)}}
+    return {
+        "samples": len(rows),
+        "single": {
+            "reward": float(np.mean([c["reward"] for c in single])),
+            "avg_l2": float(np.mean([c["avg_l2"] for c in single])),
+            "invalid": sum(not c["valid"] for c in single),
+            "candidates": len(single),
+        },
+        "group": {
+            "reward": float(np.mean([np.mean([c["reward"] for c in r["group"]]) for r in rows])),
+            "avg_l2": float(np.mean([np.mean([c["avg_l2"] for c in r["group"]]) for r in rows])),
+            "invalid": sum(not c["valid"] for c in group),
+            "candidates": len(group),
+        },
+    }
 
 
 # --- the stage -------------------------------------------------------------------------------------
+
 
 def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     """``stage=eval``: one checkpoint (``eval.model``, else the run layout's for ``eval.name``) on
@@ -241,10 +307,15 @@ def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     if e.split not in manifest.splits:
         raise ValueError(f"eval.split: {e.split!r} not in {sorted(manifest.splits)}")
     ids = manifest.samples(e.split)
-    samples = [records[i] for i in (ids[:e.limit] if e.limit else ids)]
-    summary = evaluate_checkpoint(view, Path(e.model) if e.model else layout.method_model(e.name), samples,
-                                  layout.eval_records(e.name, e.split), pixels=pixels,
-                                  config={"run_dir": str(layout.root), "name": e.name, "limit": e.limit},
-                                  progress=True)
+    samples = [records[i] for i in (ids[: e.limit] if e.limit else ids)]
+    summary = evaluate_checkpoint(
+        view,
+        Path(e.model) if e.model else layout.method_model(e.name),
+        samples,
+        layout.eval_records(e.name, e.split),
+        pixels=pixels,
+        config={"run_dir": str(layout.root), "name": e.name, "limit": e.limit},
+        progress=True,
+    )
     print(json.dumps(summary, indent=1))
     return summary

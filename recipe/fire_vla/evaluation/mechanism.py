@@ -26,22 +26,51 @@ def teacher_probe_table(run_dir) -> Table | None:
     rows, values, worse = [], [], []
     for r, p in rounds:
         gap = p["teacher_reward"] - p["student_reward"]
-        rows.append([f"round {r}", f"{p['prompts']} of {p['routed_prompts']}", f4(p["teacher_reward"]),
-                     f"{p['teacher_valid']:.2f}", f4(p["student_reward"]), f"{gap:+.4f}"])
-        values.append({"round": r, **{k: p[k] for k in ("prompts", "routed_prompts", "teacher_reward",
-                                                         "teacher_valid", "student_reward")}, "gap": gap})
+        rows.append(
+            [
+                f"round {r}",
+                f"{p['prompts']} of {p['routed_prompts']}",
+                f4(p["teacher_reward"]),
+                f"{p['teacher_valid']:.2f}",
+                f4(p["student_reward"]),
+                f"{gap:+.4f}",
+            ]
+        )
+        values.append(
+            {
+                "round": r,
+                **{k: p[k] for k in ("prompts", "routed_prompts", "teacher_reward", "teacher_valid", "student_reward")},
+                "gap": gap,
+            }
+        )
         if gap <= 0:
             worse.append(r)
-    verdict = ("The teacher is no better than the student on the routed prompts in round(s) "
-               f"{', '.join(map(str, worse))}: there PSD pulls the student toward answers that score no higher."
-               if worse else "In every round the privileged teacher scores higher than the student on the "
-                             "prompts PSD was applied to.")
-    return Table("tab:teacher_probe", "Privileged teacher vs student on routed prompts (reward, Eq. 1)",
-                 ["FIRE-VLA", "prompts probed (of routed)", "teacher reward (greedy, c^T)", "teacher valid",
-                  "student reward (group mean)", "teacher - student"], rows, values,
-                 ["Teacher: the round's frozen start policy, answering greedily from its privileged context; "
-                  "student: the mean reward of the G rollouts that routed the prompt (Eq. 4). A seeded sample "
-                  "of each round's routed prompts (trainer.teacher_probe_prompts).", verdict])
+    verdict = (
+        "The teacher is no better than the student on the routed prompts in round(s) "
+        f"{', '.join(map(str, worse))}: there PSD pulls the student toward answers that score no higher."
+        if worse
+        else "In every round the privileged teacher scores higher than the student on the prompts PSD was applied to."
+    )
+    return Table(
+        "tab:teacher_probe",
+        "Privileged teacher vs student on routed prompts (reward, Eq. 1)",
+        [
+            "FIRE-VLA",
+            "prompts probed (of routed)",
+            "teacher reward (greedy, c^T)",
+            "teacher valid",
+            "student reward (group mean)",
+            "teacher - student",
+        ],
+        rows,
+        values,
+        [
+            "Teacher: the round's frozen start policy, answering greedily from its privileged context; "
+            "student: the mean reward of the G rollouts that routed the prompt (Eq. 4). A seeded sample "
+            "of each round's routed prompts (trainer.teacher_probe_prompts).",
+            verdict,
+        ],
+    )
 
 
 def _round_metrics(run_dir) -> list[tuple[int, list[dict]]]:
@@ -61,36 +90,76 @@ def teacher_nll_table(run_dir) -> Table | None:
         if not priv:
             continue
         tokens = sum(row.get("psd_tokens", 0) for row in lines)
-        capped = (sum(row.get("psd_capped_fraction", 0.0) * row.get("psd_tokens", 0) for row in lines) / tokens
-                  if tokens else float("nan"))
+        capped = (
+            sum(row.get("psd_capped_fraction", 0.0) * row.get("psd_tokens", 0) for row in lines) / tokens
+            if tokens
+            else float("nan")
+        )
         halved = sum(p <= 0.5 * q for p, q in zip(priv, plain)) / len(priv)
         better = sum(p < q for p, q in zip(priv, plain)) / len(priv)
-        v = {"round": r, "routed_prompts": len(priv), "nll_privileged": sum(priv) / len(priv),
-             "nll_student": sum(plain) / len(plain), "halved_fraction": halved, "better_fraction": better,
-             "capped_fraction": capped, "psd_tokens": tokens}
+        v = {
+            "round": r,
+            "routed_prompts": len(priv),
+            "nll_privileged": sum(priv) / len(priv),
+            "nll_student": sum(plain) / len(plain),
+            "halved_fraction": halved,
+            "better_fraction": better,
+            "capped_fraction": capped,
+            "psd_tokens": tokens,
+        }
         values.append(v)
-        rows.append([f"round {r}", str(len(priv)), f4(v["nll_privileged"]), f4(v["nll_student"]),
-                     f"{better:.2f}", f"{halved:.2f}", f"{capped:.2f}"])
+        rows.append(
+            [
+                f"round {r}",
+                str(len(priv)),
+                f4(v["nll_privileged"]),
+                f4(v["nll_student"]),
+                f"{better:.2f}",
+                f"{halved:.2f}",
+                f"{capped:.2f}",
+            ]
+        )
     if not rows:
         return None
     worse = [v["round"] for v in values if v["better_fraction"] < 0.5]
     weak = [v["round"] for v in values if v["halved_fraction"] < 0.8 and v["round"] not in worse]
     notes = []
     if worse:
-        notes.append(f"In round(s) {', '.join(map(str, worse))} the privileged context raises the teacher's NLL of the "
-                     "true answer on most routed prompts: there the teacher knows less than the student, and PSD pulls "
-                     "the student toward it.")
+        notes.append(
+            f"In round(s) {', '.join(map(str, worse))} the privileged context raises the teacher's NLL of the "
+            "true answer on most routed prompts: there the teacher knows less than the student, and PSD pulls "
+            "the student toward it."
+        )
     if weak:
-        notes.append(f"In round(s) {', '.join(map(str, weak))} the privileged context halves the teacher's NLL on fewer "
-                     "than 80% of routed prompts: there the teacher knows little more than the student.")
-    verdict = " ".join(notes) or ("In every round the privileged context at least halves the teacher's NLL of the true "
-                                  "answer on at least 80% of routed prompts: the teacher knows better where PSD applies it.")
-    return Table("tab:teacher_nll", "Teacher-forced NLL of the true answer on routed prompts (nats/token)",
-                 ["FIRE-VLA", "routed prompts", "NLL with c^T", "NLL with c^S", "c^T lower", "c^T <= half",
-                  "tokens at the JSD cap"], rows, values,
-                 ["The round's frozen teacher, teacher-forced on the answer span of the task's SFT target, with its "
-                  "privileged context c^T and with the student's context c^S (same weights), on each update's routed "
-                  "prompts; JSD cap share: routed answer tokens whose capped JSD (Eq. 6) equals the cap.", verdict])
+        notes.append(
+            f"In round(s) {', '.join(map(str, weak))} the privileged context halves the teacher's NLL on fewer "
+            "than 80% of routed prompts: there the teacher knows little more than the student."
+        )
+    verdict = " ".join(notes) or (
+        "In every round the privileged context at least halves the teacher's NLL of the true "
+        "answer on at least 80% of routed prompts: the teacher knows better where PSD applies it."
+    )
+    return Table(
+        "tab:teacher_nll",
+        "Teacher-forced NLL of the true answer on routed prompts (nats/token)",
+        [
+            "FIRE-VLA",
+            "routed prompts",
+            "NLL with c^T",
+            "NLL with c^S",
+            "c^T lower",
+            "c^T <= half",
+            "tokens at the JSD cap",
+        ],
+        rows,
+        values,
+        [
+            "The round's frozen teacher, teacher-forced on the answer span of the task's SFT target, with its "
+            "privileged context c^T and with the student's context c^S (same weights), on each update's routed "
+            "prompts; JSD cap share: routed answer tokens whose capped JSD (Eq. 6) equals the cap.",
+            verdict,
+        ],
+    )
 
 
 def movement_table(run_dir) -> Table | None:
@@ -106,17 +175,37 @@ def movement_table(run_dir) -> Table | None:
             rows.append([f"round {r}", "0", "", "", "", m.get("why", "")])
             values.append({"round": r, **m})
             continue
-        rows.append([f"round {r}", str(m["pairs"]), f"{f4(m['routed_start'])} -> {f4(m['routed_end'])}",
-                     f"{f4(m['control_start'])} -> {f4(m['control_end'])}",
-                     f"{m['difference']:+.4f} [{m['ci_low']:+.4f}, {m['ci_high']:+.4f}]", m["interpretation"]])
+        rows.append(
+            [
+                f"round {r}",
+                str(m["pairs"]),
+                f"{f4(m['routed_start'])} -> {f4(m['routed_end'])}",
+                f"{f4(m['control_start'])} -> {f4(m['control_end'])}",
+                f"{m['difference']:+.4f} [{m['ci_low']:+.4f}, {m['ci_high']:+.4f}]",
+                m["interpretation"],
+            ]
+        )
         values.append({"round": r, **{k: v for k, v in m.items() if k != "per_pair"}})
     if not rows:
         return None
-    return Table("tab:psd_movement", "Does PSD move the answers where it is applied? (student reward, Eq. 1)",
-                 ["FIRE-VLA", "routed prompts", "routed: start -> end", "matched never-routed: start -> end",
-                  "difference in change [95% CI]", "reading"], rows, values,
-                 ["Student mean reward over G fresh samples (the rollout's temperature, one fixed seed at both ends) on "
-                  "the round's routed prompts and, for each, the never-routed prompt of the round with the nearest "
-                  "round-start reward. Difference: routed change minus matched change; scene-clustered paired "
-                  "bootstrap (pairs clustered by the routed prompt's scene). Routing is not random: the matched "
-                  "controls share the start reward, not every other property of a routed prompt."])
+    return Table(
+        "tab:psd_movement",
+        "Does PSD move the answers where it is applied? (student reward, Eq. 1)",
+        [
+            "FIRE-VLA",
+            "routed prompts",
+            "routed: start -> end",
+            "matched never-routed: start -> end",
+            "difference in change [95% CI]",
+            "reading",
+        ],
+        rows,
+        values,
+        [
+            "Student mean reward over G fresh samples (the rollout's temperature, one fixed seed at both ends) on "
+            "the round's routed prompts and, for each, the never-routed prompt of the round with the nearest "
+            "round-start reward. Difference: routed change minus matched change; scene-clustered paired "
+            "bootstrap (pairs clustered by the routed prompt's scene). Routing is not random: the matched "
+            "controls share the start reward, not every other property of a routed prompt."
+        ],
+    )

@@ -31,38 +31,47 @@ from .tables import ReportData
 
 @dataclass(frozen=True)
 class QualitativeCriteria:
-    cap: float = 10.0             # m; normal-scale cap on every candidate Avg. L2
-    degrade_min: float = 0.5      # (a) baseline - reference >= max(degrade_min, degrade_ratio * reference)
+    cap: float = 10.0  # m; normal-scale cap on every candidate Avg. L2
+    degrade_min: float = 0.5  # (a) baseline - reference >= max(degrade_min, degrade_ratio * reference)
     degrade_ratio: float = 0.5
-    near: float = 0.25            # (a) |method - reference| <= near * (baseline - reference)
-    std_min: float = 0.25         # (c) baseline within-sample std >= std_min
-    std_factor: float = 2.0       # (c) baseline std >= std_factor * method std
-    counter_min: float = 0.25     # (d) method - baseline >= max(counter_min, counter_ratio * baseline)
+    near: float = 0.25  # (a) |method - reference| <= near * (baseline - reference)
+    std_min: float = 0.25  # (c) baseline within-sample std >= std_min
+    std_factor: float = 2.0  # (c) baseline std >= std_factor * method std
+    counter_min: float = 0.25  # (d) method - baseline >= max(counter_min, counter_ratio * baseline)
     counter_ratio: float = 0.25
 
     def scaled(self, factor: float) -> QualitativeCriteria:
         """The same criteria with every length (m) times ``factor`` (ratios unchanged), for a task
         whose errors live on another scale (reaching: 0.01, errors of centimetres)."""
-        return replace(self, cap=self.cap * factor, degrade_min=self.degrade_min * factor,
-                       std_min=self.std_min * factor, counter_min=self.counter_min * factor)
+        return replace(
+            self,
+            cap=self.cap * factor,
+            degrade_min=self.degrade_min * factor,
+            std_min=self.std_min * factor,
+            counter_min=self.counter_min * factor,
+        )
 
     def describe(self) -> dict[str, str]:
         return {
             "a": f"baseline mean L2 - reference mean L2 >= max({self.degrade_min:g} m, "
-                 f"{self.degrade_ratio:g} x reference) and |method - reference| <= {self.near:g} x that "
-                 "gap; ranked by the gap minus |method - reference|",
+            f"{self.degrade_ratio:g} x reference) and |method - reference| <= {self.near:g} x that "
+            "gap; ranked by the gap minus |method - reference|",
             "b": "frozen detector positive for the baseline and negative for the method; ranked by "
-                 "baseline mean L2 - method mean L2",
+            "baseline mean L2 - method mean L2",
             "c": f"all candidates < {self.cap:g} m, baseline within-sample std >= {self.std_min:g} m and "
-                 f">= {self.std_factor:g} x the method's, method mean L2 below the baseline's; ranked by "
-                 "the std reduction",
+            f">= {self.std_factor:g} x the method's, method mean L2 below the baseline's; ranked by "
+            "the std reduction",
             "d": f"method mean L2 - baseline mean L2 >= max({self.counter_min:g} m, {self.counter_ratio:g} x "
-                 "baseline); ranked by that difference",
+            "baseline); ranked by that difference",
         }
 
 
-CATEGORIES = {"a": "RL-induced degradation", "b": "Persistent failure",
-              "c": "Non-catastrophic stochastic instability", "d": "Counterexample"}
+CATEGORIES = {
+    "a": "RL-induced degradation",
+    "b": "Persistent failure",
+    "c": "Non-catastrophic stochastic instability",
+    "d": "Counterexample",
+}
 
 
 @dataclass
@@ -70,7 +79,7 @@ class Selection:
     key: str
     title: str
     criterion: str
-    eligible: int                 # samples meeting the criterion (before the distinct-scene rule)
+    eligible: int  # samples meeting the criterion (before the distinct-scene rule)
     index: int | None = None
     sample_id: str | None = None
     scene_id: str | None = None
@@ -84,8 +93,13 @@ def _per_sample(data: ReportData) -> dict:
     out = {}
     for name in data.names:
         cand = data.cand_l2(name)
-        out[name] = {"mean": cand.mean(1), "std": cand.std(1), "max": cand.max(1),
-                     "valid": data.records[name].valid.all(1), "persistent": data.persistent(name)}
+        out[name] = {
+            "mean": cand.mean(1),
+            "std": cand.std(1),
+            "max": cand.max(1),
+            "valid": data.records[name].valid.all(1),
+            "persistent": data.persistent(name),
+        }
     return out
 
 
@@ -99,13 +113,23 @@ def select_qualitative(data: ReportData, criteria: QualitativeCriteria = Qualita
     ok = np.all([s[n]["valid"] for n in data.names], axis=0) & (worst <= c.cap)
     gap, near = b["mean"] - r["mean"], np.abs(m["mean"] - r["mean"])
     rules = {
-        "a": (ok & (gap >= np.maximum(c.degrade_min, c.degrade_ratio * r["mean"])) & (near <= c.near * gap),
-              gap - near),
+        "a": (
+            ok & (gap >= np.maximum(c.degrade_min, c.degrade_ratio * r["mean"])) & (near <= c.near * gap),
+            gap - near,
+        ),
         "b": (ok & b["persistent"] & ~m["persistent"], b["mean"] - m["mean"]),
-        "c": (ok & (worst < c.cap) & (b["std"] >= c.std_min) & (b["std"] >= c.std_factor * m["std"])
-              & (m["mean"] < b["mean"]), b["std"] - m["std"]),
-        "d": (ok & (m["mean"] - b["mean"] >= np.maximum(c.counter_min, c.counter_ratio * b["mean"])),
-              m["mean"] - b["mean"]),
+        "c": (
+            ok
+            & (worst < c.cap)
+            & (b["std"] >= c.std_min)
+            & (b["std"] >= c.std_factor * m["std"])
+            & (m["mean"] < b["mean"]),
+            b["std"] - m["std"],
+        ),
+        "d": (
+            ok & (m["mean"] - b["mean"] >= np.maximum(c.counter_min, c.counter_ratio * b["mean"])),
+            m["mean"] - b["mean"],
+        ),
     }
     text, used, picks = c.describe(), set(), []
     for key, (eligible, score) in rules.items():
@@ -158,13 +182,30 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
         for ax, name in zip(row[1:], data.names):
             rec, st = data.records[name], stats[name]
             # ground truth under the candidates: on a straight road they run along the same line
-            ax.plot(np.r_[0.0, gt[:, 1]], np.r_[0.0, gt[:, 0]], "k-o", lw=2.2, ms=3, alpha=0.6,
-                    label="ground truth", zorder=2)
+            ax.plot(
+                np.r_[0.0, gt[:, 1]],
+                np.r_[0.0, gt[:, 0]],
+                "k-o",
+                lw=2.2,
+                ms=3,
+                alpha=0.6,
+                label="ground truth",
+                zorder=2,
+            )
             for g in range(rec.pred.shape[1]):
                 if rec.valid[i, g]:
                     p = rec.pred[i, g][:, :2]
-                    ax.plot(np.r_[0.0, p[:, 1]], np.r_[0.0, p[:, 0]], "-", marker="o", lw=1.2, ms=3,
-                            color=COLORS[g % len(COLORS)], label=f"candidate {g + 1}", zorder=3)
+                    ax.plot(
+                        np.r_[0.0, p[:, 1]],
+                        np.r_[0.0, p[:, 0]],
+                        "-",
+                        marker="o",
+                        lw=1.2,
+                        ms=3,
+                        color=COLORS[g % len(COLORS)],
+                        label=f"candidate {g + 1}",
+                        zorder=3,
+                    )
             ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)
             flags = ", persistent" if st["persistent"][i] else ""
             invalid = int((~rec.valid[i]).sum())

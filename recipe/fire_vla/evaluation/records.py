@@ -58,8 +58,10 @@ def _ground_truth(row: dict, where: str, shape: tuple | None) -> np.ndarray:
     except (TypeError, ValueError):
         raise ValueError(f"{where}: 'gt' is not a list of numbers") from None
     if gt.ndim != 2 or (shape is not None and gt.shape != shape):
-        raise ValueError(f"{where}: 'gt' has shape {gt.shape}, expected " + (
-            f"{shape} (line 1's)" if shape is not None else "[T, D] waypoints"))
+        raise ValueError(
+            f"{where}: 'gt' has shape {gt.shape}, expected "
+            + (f"{shape} (line 1's)" if shape is not None else "[T, D] waypoints")
+        )
     if not plausible_points(gt):
         raise ValueError(f"{where}: 'gt' must be finite and within +-{MAX_ABS_COORDINATE:g}")
     return gt
@@ -104,6 +106,16 @@ def load_eval_records(path, fallback=None):
     fill = fallback if isinstance(fallback, str) else np.asarray(fallback, dtype=np.float64)
     pred_single, valid_single = apply_fallback(single, fill, num_points=T, dim=D)
     pred, valid = apply_fallback(group, fill, num_points=T, dim=D)
-    return ids, scenes, gt, EvalRecords(pred_single=pred_single, pred=pred, reward=np.where(valid, reward, 0.0),
-                                        valid=valid, reward_single=np.where(valid_single, reward_single, 0.0),
-                                        valid_single=valid_single)
+    return (
+        ids,
+        scenes,
+        gt,
+        EvalRecords(
+            pred_single=pred_single,
+            pred=pred,
+            reward=np.where(valid, reward, 0.0),
+            valid=valid,
+            reward_single=np.where(valid_single, reward_single, 0.0),
+            valid_single=valid_single,
+        ),
+    )

@@ -37,8 +37,19 @@ from .view import RunView
 
 RUN_KEYS = ("sft", "grpo", "fire")
 # Settings that must agree across methods (identical sampling for every checkpoint).
-SHARED_SETTINGS = ("single", "group", "seed", "seed_rule", "batch_size", "max_pixels", "min_pixels",
-                   "fallback", "sample_ids_sha256", "prompt_builder", "reward")
+SHARED_SETTINGS = (
+    "single",
+    "group",
+    "seed",
+    "seed_rule",
+    "batch_size",
+    "max_pixels",
+    "min_pixels",
+    "fallback",
+    "sample_ids_sha256",
+    "prompt_builder",
+    "reward",
+)
 
 
 def _settings(path) -> dict | None:
@@ -46,8 +57,7 @@ def _settings(path) -> dict | None:
     return json.loads(cfg.read_text())["settings"] if cfg.exists() else None
 
 
-def load_report_data(paths: dict, detector, threshold: float, horizons: dict,
-                     caps) -> tuple[RT.ReportData, dict]:
+def load_report_data(paths: dict, detector, threshold: float, horizons: dict, caps) -> tuple[RT.ReportData, dict]:
     """Load ``{name: jsonl}`` (ordered reference, baseline, method), check that they hold the same
     ordered samples, ground truth and sampling settings; returns ``(data, settings by name)``.
     ``threshold``, ``horizons`` and ``caps`` are the task's (conf/task)."""
@@ -56,8 +66,9 @@ def load_report_data(paths: dict, detector, threshold: float, horizons: dict,
     loaded, settings = {}, {}
     for name, path in paths.items():
         if not Path(path).exists():
-            raise FileNotFoundError(f"report: no eval records for {name!r} at {path} "
-                                    "(run python -m recipe.fire_vla stage=eval first)")
+            raise FileNotFoundError(
+                f"report: no eval records for {name!r} at {path} (run python -m recipe.fire_vla stage=eval first)"
+            )
         loaded[name] = load_eval_records(path)
         settings[name] = _settings(path)
     first = next(iter(paths))
@@ -76,8 +87,9 @@ def load_report_data(paths: dict, detector, threshold: float, horizons: dict,
         if diff:
             raise ValueError(f"report: {name!r} was evaluated with different settings ({', '.join(diff)})")
     det = detector if isinstance(detector, FrozenDetector) else FrozenDetector.load(detector)
-    data = RT.ReportData(ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold,
-                         dict(horizons), tuple(caps))
+    data = RT.ReportData(
+        ids, scenes, gt, {n: loaded[n][3] for n in paths}, tuple(paths), det, threshold, dict(horizons), tuple(caps)
+    )
     return data, settings
 
 
@@ -150,18 +162,24 @@ def _fallback_text(settings: dict, agent: str = "ego") -> str:
 def _detector_text(d: FrozenDetector, info: dict, source: str) -> str:
     where = source
     if info:
-        where += (f", calibrated on {info.get('samples')} samples ({info.get('eligible_samples')} with enough "
-                  f"valid candidates) from {len(info.get('calibration_scenes', []))} scenes")
-    return (f"Thresholds mean_max = {d.mean_max:.10f}, std_max = {d.std_max:.10f}, min_valid = {d.min_valid:g}, "
-            f"loaded unchanged from {where}. The same thresholds apply to every method and are never "
-            "recalibrated. " + ("The evaluation records share no scene with the calibration records (checked)."
-                                if info.get("calibration_scenes") else
-                                "Calibration scenes not recorded with the detector: disjointness not checked here."))
+        where += (
+            f", calibrated on {info.get('samples')} samples ({info.get('eligible_samples')} with enough "
+            f"valid candidates) from {len(info.get('calibration_scenes', []))} scenes"
+        )
+    return (
+        f"Thresholds mean_max = {d.mean_max:.10f}, std_max = {d.std_max:.10f}, min_valid = {d.min_valid:g}, "
+        f"loaded unchanged from {where}. The same thresholds apply to every method and are never "
+        "recalibrated. "
+        + (
+            "The evaluation records share no scene with the calibration records (checked)."
+            if info.get("calibration_scenes")
+            else "Calibration scenes not recorded with the detector: disjointness not checked here."
+        )
+    )
 
 
 def _md_table(t: RT.Table) -> str:
-    lines = [f"**{t.label}** — {t.title}", "", "| " + " | ".join(t.header) + " |",
-             "|" + "---|" * len(t.header)]
+    lines = [f"**{t.label}** — {t.title}", "", "| " + " | ".join(t.header) + " |", "|" + "---|" * len(t.header)]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in t.rows]
     return "\n".join(lines + [""] + [f"_{n}_" for n in t.notes])
 
@@ -170,8 +188,10 @@ def _html_table(t: RT.Table) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in t.header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in t.rows)
     notes = "".join(f"<p class='note'>{html.escape(n)}</p>" for n in t.notes)
-    return (f"<table><caption><b>{html.escape(t.label)}</b> — {html.escape(t.title)}</caption>"
-            f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>{notes}")
+    return (
+        f"<table><caption><b>{html.escape(t.label)}</b> — {html.escape(t.title)}</caption>"
+        f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>{notes}"
+    )
 
 
 def render(blocks: list) -> tuple[str, str]:
@@ -194,14 +214,20 @@ def render(blocks: list) -> tuple[str, str]:
             path, caption = Path(args[0]), args[1]
             md.append(f"![{caption}](figures/{path.name})\n\n_{caption}_")
             data = base64.b64encode(path.read_bytes()).decode("ascii")
-            page.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(caption)}'>"
-                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
-    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;"
-             "margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child,"
-             "th:first-child{text-align:left}caption{text-align:left;padding:4px}img{max-width:100%}"
-             ".note{font-size:90%;color:#555}")
-    doc = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>FIRE-VLA evaluation report</title>"
-           f"<style>{style}</style></head><body>{''.join(page)}</body></html>\n")
+            page.append(
+                f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(caption)}'>"
+                f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+            )
+    style = (
+        "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;"
+        "margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child,"
+        "th:first-child{text-align:left}caption{text-align:left;padding:4px}img{max-width:100%}"
+        ".note{font-size:90%;color:#555}"
+    )
+    doc = (
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>FIRE-VLA evaluation report</title>"
+        f"<style>{style}</style></head><body>{''.join(page)}</body></html>\n"
+    )
     return "\n\n".join(md) + "\n", doc
 
 
@@ -210,8 +236,9 @@ def _frozen_detector(detector) -> tuple[FrozenDetector, dict, str]:
     if isinstance(detector, FrozenDetector):
         return detector, {}, "the FrozenDetector passed in"
     if not Path(detector).exists():
-        raise FileNotFoundError(f"report: no frozen detector at {detector} (run python -m "
-                                "recipe.fire_vla stage=calibrate first)")
+        raise FileNotFoundError(
+            f"report: no frozen detector at {detector} (run python -m recipe.fire_vla stage=calibrate first)"
+        )
     return (*load_detector(detector), str(detector))
 
 
@@ -222,12 +249,21 @@ def _front_images(view: RunView) -> dict:
     data_dir, image_root = view.dataset()
     if not (data_dir / "records.jsonl").exists():
         return {}
-    return {r.sample_id: r.image for r in load_records(str(data_dir / "records.jsonl"), image_root,
-                                                        schema=view.task.schema)}
+    return {
+        r.sample_id: r.image for r in load_records(str(data_dir / "records.jsonl"), image_root, schema=view.task.schema)
+    }
 
 
-def write_report(view: RunView, *, sft=None, grpo=None, fire=None, detector=None, out_dir=None,
-                 criteria: QualitativeCriteria | None = None) -> dict:
+def write_report(
+    view: RunView,
+    *,
+    sft=None,
+    grpo=None,
+    fire=None,
+    detector=None,
+    out_dir=None,
+    criteria: QualitativeCriteria | None = None,
+) -> dict:
     """Write report.md, report.html, figures/*.png and tables.json; returns their paths.
 
     ``view``: the run (its config's ``eval.names``, ``eval.split``, ``eval.n_boot`` and ``eval.seed``,
@@ -255,8 +291,18 @@ def write_report(view: RunView, *, sft=None, grpo=None, fire=None, detector=None
     nominal, stochastic, full = RT.nominal_and_stochastic(data)
     clustered, winsor = RT.clustered(data, n_boot, seed)
     tail, dist = RT.robustness(data)
-    tables = [nominal, stochastic, full, clustered, tail, dist, winsor, RT.correlations(data),
-              RT.recovery(data), RT.validity(data, fallback_text)]
+    tables = [
+        nominal,
+        stochastic,
+        full,
+        clustered,
+        tail,
+        dist,
+        winsor,
+        RT.correlations(data),
+        RT.recovery(data),
+        RT.validity(data, fallback_text),
+    ]
     selections = select_qualitative(data, criteria)
     dist_png, bev_png = figures / "candidate_errors.png", figures / "qualitative_bev.png"
     error_distribution_figure(data, dist_png)
@@ -270,52 +316,102 @@ def write_report(view: RunView, *, sft=None, grpo=None, fire=None, detector=None
 
     d = data.detector
     s0 = next((s for s in settings.values() if s), None)
-    sampling = ("Sampling: single n=1 at temperature {single[temperature]}, G={group[n]} at temperature "
-                "{group[temperature]}, top_p {group[top_p]}, at most {group[max_new_tokens]} new tokens, "
-                "seed {seed}, batch size {batch_size}; identical for every method.".format(**s0)
-                if s0 else "Sampling settings: no config sidecars found next to the records.")
-    blocks = [("h", "FIRE-VLA evaluation report", 1),
-              ("p", f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
-                    f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. " + sampling),
-              ("ul", [f"{n}: {p}" for n, p in paths.items()]),
-              ("h", "Metric conventions", 2), ("ul", conventions(data, fallback_text, n_boot, seed, task)),
-              ("h", "Frozen persistent-failure detector", 2),
-              ("p", _detector_text(data.detector, det_info, detector_source)),
-              ("h", "Validity and fallback", 2),
-              ("p", f"Invalid answers are kept and counted; their L2 uses {fallback_text}."),
-              ("table", tables[-1]), ("h", "Planning results", 2), ("table", nominal), ("table", stochastic),
-              ("table", full), ("h", "Paired comparisons", 2), ("table", clustered), ("table", winsor),
-              ("h", "Severe tail", 2), ("table", tail), ("table", dist),
-              ("h", "Reward/L2 correlation and recovery", 2), ("table", tables[7]), ("table", tables[8]),
-              ("h", "Training curves", 2),
-              *([("img", png, caption) for png, caption in curves] or
-                [("p", "No training metrics (metrics.jsonl) under the run dir.")]),
-              ("h", "Where PSD applies: does the teacher know better?", 2),
-              ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
-              *[("table", t) for t in mechanism],
-              ("h", "Figures", 2), ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
-              ("h", "Qualitative panel", 2),
-              ("p", "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
-                    f"records; common filter: every candidate of every method valid and at most {criteria.cap:g} m; "
-                    "distinct scenes; all G candidates shown, no candidate selection. The paper's manual roadway "
-                    "audit is not automated."),
-              ("ul", [f"({s.key}) {s.title} [{s.criterion}]: " +
-                      (f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
-                       if s.index is not None else "no eligible sample (no panel)") for s in selections])]
+    sampling = (
+        "Sampling: single n=1 at temperature {single[temperature]}, G={group[n]} at temperature "
+        "{group[temperature]}, top_p {group[top_p]}, at most {group[max_new_tokens]} new tokens, "
+        "seed {seed}, batch size {batch_size}; identical for every method.".format(**s0)
+        if s0
+        else "Sampling settings: no config sidecars found next to the records."
+    )
+    blocks = [
+        ("h", "FIRE-VLA evaluation report", 1),
+        (
+            "p",
+            f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
+            f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. " + sampling,
+        ),
+        ("ul", [f"{n}: {p}" for n, p in paths.items()]),
+        ("h", "Metric conventions", 2),
+        ("ul", conventions(data, fallback_text, n_boot, seed, task)),
+        ("h", "Frozen persistent-failure detector", 2),
+        ("p", _detector_text(data.detector, det_info, detector_source)),
+        ("h", "Validity and fallback", 2),
+        ("p", f"Invalid answers are kept and counted; their L2 uses {fallback_text}."),
+        ("table", tables[-1]),
+        ("h", "Planning results", 2),
+        ("table", nominal),
+        ("table", stochastic),
+        ("table", full),
+        ("h", "Paired comparisons", 2),
+        ("table", clustered),
+        ("table", winsor),
+        ("h", "Severe tail", 2),
+        ("table", tail),
+        ("table", dist),
+        ("h", "Reward/L2 correlation and recovery", 2),
+        ("table", tables[7]),
+        ("table", tables[8]),
+        ("h", "Training curves", 2),
+        *(
+            [("img", png, caption) for png, caption in curves]
+            or [("p", "No training metrics (metrics.jsonl) under the run dir.")]
+        ),
+        ("h", "Where PSD applies: does the teacher know better?", 2),
+        ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
+        *[("table", t) for t in mechanism],
+        ("h", "Figures", 2),
+        ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
+        ("h", "Qualitative panel", 2),
+        (
+            "p",
+            "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
+            f"records; common filter: every candidate of every method valid and at most {criteria.cap:g} m; "
+            "distinct scenes; all G candidates shown, no candidate selection. The paper's manual roadway "
+            "audit is not automated.",
+        ),
+        (
+            "ul",
+            [
+                f"({s.key}) {s.title} [{s.criterion}]: "
+                + (
+                    f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
+                    if s.index is not None
+                    else "no eligible sample (no panel)"
+                )
+                for s in selections
+            ],
+        ),
+    ]
     if has_bev:
-        blocks.append(("img", bev_png, "Input image and top-down view, x forward up, y left (ground truth "
-                       "black, all G candidates coloured), one shared extent per row."))
+        blocks.append(
+            (
+                "img",
+                bev_png,
+                "Input image and top-down view, x forward up, y left (ground truth "
+                "black, all G candidates coloured), one shared extent per row.",
+            )
+        )
     md, page = render(blocks)
-    result = {"markdown": out / "report.md", "html": out / "report.html", "tables": out / "tables.json",
-              "figures": [dist_png] + ([bev_png] if has_bev else []) + [png for png, _ in curves]}
+    result = {
+        "markdown": out / "report.md",
+        "html": out / "report.html",
+        "tables": out / "tables.json",
+        "figures": [dist_png] + ([bev_png] if has_bev else []) + [png for png, _ in curves],
+    }
     atomic_write_text(result["markdown"], md)
     atomic_write_text(result["html"], page)
-    atomic_write_json(result["tables"], {
-        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else []) + mechanism},
-        "qualitative": [s.to_dict() for s in selections],
-        "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
-        "inputs": {n: str(p) for n, p in paths.items()}, "n_boot": n_boot, "seed": seed,
-        "training_curves": series})
+    atomic_write_json(
+        result["tables"],
+        {
+            "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else []) + mechanism},
+            "qualitative": [s.to_dict() for s in selections],
+            "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
+            "inputs": {n: str(p) for n, p in paths.items()},
+            "n_boot": n_boot,
+            "seed": seed,
+            "training_curves": series,
+        },
+    )
     return result
 
 

@@ -15,6 +15,7 @@ class RunView:
     """One run as the read stages see it (the read-side twin of the trainer's ``Job``): the config
     (:func:`config.stage_config`: the run's saved settings with the command's keys on top), its
     layout and its task (built from ``config.task``: never a default the run did not name)."""
+
     config: JobConfig
     layout: RunLayout
     task: Task

@@ -34,19 +34,32 @@ def verl_values(s: FireVLAConfig | None = None) -> dict:
     s = FireVLAConfig() if s is None else s
     one_round_updates = s.data.rl_prompts // s.rounds // s.trainer.prompts_per_update
     return {
-        "data": {"train_batch_size": s.trainer.prompts_per_update, "max_prompt_length": s.data.max_prompt_tokens,
-                 "max_response_length": s.rollout.max_response_tokens},
+        "data": {
+            "train_batch_size": s.trainer.prompts_per_update,
+            "max_prompt_length": s.data.max_prompt_tokens,
+            "max_response_length": s.rollout.max_response_tokens,
+        },
         "actor_rollout_ref": {
             "actor": {
                 # one actor minibatch per step (the paper's global batch of prompts): D_B is per step
                 "ppo_mini_batch_size": s.trainer.prompts_per_update,
-                "clip_ratio": s.algorithm.clip_ratio, "grad_clip": s.optim.grad_clip,
-                "optim": {"lr": s.optim.lr, "weight_decay": s.optim.weight_decay,
-                          "lr_warmup_steps_ratio": s.optim.warmup_ratio, "clip_grad": s.optim.grad_clip},
+                "clip_ratio": s.algorithm.clip_ratio,
+                "grad_clip": s.optim.grad_clip,
+                "optim": {
+                    "lr": s.optim.lr,
+                    "weight_decay": s.optim.weight_decay,
+                    "lr_warmup_steps_ratio": s.optim.warmup_ratio,
+                    "clip_grad": s.optim.grad_clip,
+                },
             },
-            "rollout": {"n": s.algorithm.group_size, "temperature": s.rollout.temperature, "top_p": s.rollout.top_p,
-                        "prompt_length": s.data.max_prompt_tokens, "response_length": s.rollout.max_response_tokens,
-                        "val_kwargs": {"temperature": s.rollout.eval_single_temperature}},
+            "rollout": {
+                "n": s.algorithm.group_size,
+                "temperature": s.rollout.temperature,
+                "top_p": s.rollout.top_p,
+                "prompt_length": s.data.max_prompt_tokens,
+                "response_length": s.rollout.max_response_tokens,
+                "val_kwargs": {"temperature": s.rollout.eval_single_temperature},
+            },
         },
         # the recipe's algorithm.<name> FIRE knobs under the same names (top_k is verl's own key below)
         "algorithm": {"fire": {f.name: getattr(PAPER, f.name) for f in fields(FireSettings) if f.name != "top_k"}},

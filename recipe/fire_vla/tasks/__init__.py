@@ -27,17 +27,17 @@ class Task:
     """One task's code and settings (``settings`` = the resolved ``task`` config section)."""
 
     settings: TaskConfig
-    schema: RecordSchema                                  # record rows: future [num_points, dim], history keys
-    write_synthetic: Callable[[Any, str], dict]           # (JobConfig, out dir) -> summary; writes
-                                                          # records.jsonl + images/ + splits.json
-    student_context: Callable[[Any], list]                # sample -> chat messages c^S (Eq. 5)
-    teacher_context: Callable[[Any, list], list]          # (sample, student messages) -> c^T (Eq. 5)
-    sft_target: Callable[[Any], str]                      # sample -> reasoning + <answer>...</answer>
+    schema: RecordSchema  # record rows: future [num_points, dim], history keys
+    write_synthetic: Callable[[Any, str], dict]  # (JobConfig, out dir) -> summary; writes
+    # records.jsonl + images/ + splits.json
+    student_context: Callable[[Any], list]  # sample -> chat messages c^S (Eq. 5)
+    teacher_context: Callable[[Any, list], list]  # (sample, student messages) -> c^T (Eq. 5)
+    sft_target: Callable[[Any], str]  # sample -> reasoning + <answer>...</answer>
     text_corpus: Callable[[Iterable[Any]], Iterable[str]]  # samples -> texts for the tiny tokenizer
     # report wording
-    frame_text: str                                       # what the coordinates are, the waypoint spacing
-    reward_text: str                                      # what the reward is
-    agent: str = "ego"                                    # who "stays put" under the all-zero fallback
+    frame_text: str  # what the coordinates are, the waypoint spacing
+    reward_text: str  # what the reward is
+    agent: str = "ego"  # who "stays put" under the all-zero fallback
 
     @property
     def name(self) -> str:
@@ -103,14 +103,15 @@ def make_task(settings: TaskConfig | Mapping | None = None) -> Task:
     full = TaskConfig(**{**asdict(TaskConfig()), **given})
     task = _factory(full.name)(full)
     if (task.schema.num_points, task.schema.dim) != (task.num_points, task.dim):
-        raise ValueError(f"task {task.name!r}: records hold {task.schema.num_points} x {task.schema.dim} "
-                         f"waypoints but task.num_points={task.num_points}, task.dim={task.dim}")
+        raise ValueError(
+            f"task {task.name!r}: records hold {task.schema.num_points} x {task.schema.dim} "
+            f"waypoints but task.num_points={task.num_points}, task.dim={task.dim}"
+        )
     if not task.horizons:
         raise ValueError(f"task.horizons: task {task.name!r} names no metric horizon")
     for name, index in task.horizons.items():
         if not 0 <= int(index) < task.num_points:
-            raise ValueError(f"task.horizons: {name!r} is waypoint index {index}, outside "
-                             f"0..{task.num_points - 1}")
+            raise ValueError(f"task.horizons: {name!r} is waypoint index {index}, outside 0..{task.num_points - 1}")
     return task
 
 
@@ -118,4 +119,3 @@ def task_of_run(run_dir) -> Task:
     """The task a run was trained on (its resolved config, :func:`config.run_config`); a run dir
     without one (records made by hand) is the default driving task."""
     return make_task(run_config(run_dir).get("task", {}))
-

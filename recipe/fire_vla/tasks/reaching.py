@@ -35,18 +35,24 @@ from ..data.splits import make_splits, split_sizes
 from . import TASKS, Task
 from .reaching_render import COLOURS, Block, render_table_view
 
-DT = 0.25                 # s between key frames (and answer waypoints)
-HISTORY_STEPS = 3         # past key frames per sample, plus the current one
-HOVER = 0.10              # m above the block top where the descent starts
-LIFT = 0.15               # m lifted after the grasp
-SPEED = 0.15              # m/s mean speed of the approach
+DT = 0.25  # s between key frames (and answer waypoints)
+HISTORY_STEPS = 3  # past key frames per sample, plus the current one
+HOVER = 0.10  # m above the block top where the descent starts
+LIFT = 0.15  # m lifted after the grasp
+SPEED = 0.15  # m/s mean speed of the approach
 DESCEND_S, GRASP_S, LIFT_S = 1.0, 0.5, 1.0
-REACH_TOLERANCE = 0.05    # m: the reward's length scale
-PHASE_WORDS = {"approach": "move above it", "descend": "descend onto it", "grasp": "close the gripper",
-               "lift": "lift it", "hold": "hold it up"}
+REACH_TOLERANCE = 0.05  # m: the reward's length scale
+PHASE_WORDS = {
+    "approach": "move above it",
+    "descend": "descend onto it",
+    "grasp": "close the gripper",
+    "lift": "lift it",
+    "hold": "hold it up",
+}
 
 
 # ---- reward -------------------------------------------------------------------------------
+
 
 def reaching_reward(pred: np.ndarray | None, gt: np.ndarray, tolerance: float = REACH_TOLERANCE) -> float:
     """``r = 1 / (1 + (1/T) sum_t ||p_t - p*_t||_2^2 / tolerance^2)``; 0 for an invalid answer.
@@ -59,8 +65,9 @@ def reaching_reward(pred: np.ndarray | None, gt: np.ndarray, tolerance: float = 
     return trajectory_reward(None if pred is None else np.asarray(pred, dtype=np.float64) / tolerance, gt)
 
 
-def reaching_score(data_source: str, solution_str: str, ground_truth: Any, extra_info: dict | None = None,
-                   **kwargs) -> dict:
+def reaching_score(
+    data_source: str, solution_str: str, ground_truth: Any, extra_info: dict | None = None, **kwargs
+) -> dict:
     """verl's custom-reward signature for ``(x, y, z)`` answers: ``{"score", "valid", "l2"}``.
 
     ``ground_truth`` must be ``[T, 3]`` (a ValueError names it otherwise); the answer must hold
@@ -70,7 +77,7 @@ def reaching_score(data_source: str, solution_str: str, ground_truth: Any, extra
     pred = parse_waypoints(solution_str, num_points=gt.shape[0], dim=3)
     l2 = answer_l2(pred, gt)
     if math.isnan(l2):
-        pred = None       # an error that overflows is an invalid answer, as in compute_score
+        pred = None  # an error that overflows is an invalid answer, as in compute_score
     return {"score": reaching_reward(pred, gt), "valid": pred is not None, "l2": l2}
 
 
@@ -78,6 +85,7 @@ REWARDS.register("reaching_3d", reaching_score)
 
 
 # ---- scenes -------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ReachingConfig:
@@ -92,7 +100,7 @@ class ReachingConfig:
 
 def _min_jerk(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
-    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
+    return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 def _plan(start: np.ndarray, block: Block) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
@@ -100,8 +108,12 @@ def _plan(start: np.ndarray, block: Block) -> list[tuple[str, float, np.ndarray,
     top = np.array([block.x, block.y, block.height])
     hover, lifted = top + [0.0, 0.0, HOVER], top + [0.0, 0.0, LIFT]
     approach = max(1.5, float(np.linalg.norm(hover - start)) / SPEED)
-    return [("approach", approach, start, hover), ("descend", DESCEND_S, hover, top),
-            ("grasp", GRASP_S, top, top), ("lift", LIFT_S, top, lifted)]
+    return [
+        ("approach", approach, start, hover),
+        ("descend", DESCEND_S, hover, top),
+        ("grasp", GRASP_S, top, top),
+        ("lift", LIFT_S, top, lifted),
+    ]
 
 
 def _position(plan, t: float) -> tuple[np.ndarray, str]:
@@ -143,17 +155,28 @@ def scene_samples(index: int, seed: int, cfg: ReachingConfig = ReachingConfig())
             history.append({"t": round((i - j) * DT, 6), "x": float(rel[0]), "y": float(rel[1]), "z": float(rel[2])})
         history[-1].update(x=0.0, y=0.0, z=0.0)
         future = np.stack([_position(plan, (j + m) * DT)[0] - now for m in range(1, cfg.num_points + 1)])
-        meta = {"source": "synthetic-reaching", "seed": seed, "scene_index": index, "frame": j,
-                "target_colour": target.colour, "phase": phase, "blocks": len(blocks),
-                "end_effector": [round(float(v), 4) for v in now],
-                "target": [round(target.x, 4), round(target.y, 4), round(target.height, 4)]}
-        samples.append(Sample(f"{scene_id}-{k:02d}", scene_id, render_table_view(blocks, now, cfg.image_size),
-                              history, future, meta))
+        meta = {
+            "source": "synthetic-reaching",
+            "seed": seed,
+            "scene_index": index,
+            "frame": j,
+            "target_colour": target.colour,
+            "phase": phase,
+            "blocks": len(blocks),
+            "end_effector": [round(float(v), 4) for v in now],
+            "target": [round(target.x, 4), round(target.y, 4), round(target.height, 4)],
+        }
+        samples.append(
+            Sample(
+                f"{scene_id}-{k:02d}", scene_id, render_table_view(blocks, now, cfg.image_size), history, future, meta
+            )
+        )
     return samples
 
 
-def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: ReachingConfig, split_sizes: dict,
-                  split_seed: int) -> dict:
+def write_dataset(
+    out_dir: str, num_scenes: int, seed: int, cfg: ReachingConfig, split_sizes: dict, split_seed: int
+) -> dict:
     """Generate, write ``records.jsonl`` + ``images/`` + ``splits.json``; return a summary.
     ``split_sizes``: :func:`~recipe.fire_vla.data.splits.split_sizes` of the run's ``data`` section."""
     if num_scenes < 1:
@@ -161,36 +184,51 @@ def write_dataset(out_dir: str, num_scenes: int, seed: int, cfg: ReachingConfig,
     records = [s for i in range(num_scenes) for s in scene_samples(i, seed, cfg)]
     os.makedirs(out_dir, exist_ok=True)
     write_records(records, os.path.join(out_dir, "records.jsonl"), root=out_dir, schema=cfg.schema)
-    manifest = make_splits(records, seed=split_seed, **split_sizes,
-                           source_report={"source": "synthetic-reaching", "seed": seed})
+    manifest = make_splits(
+        records, seed=split_seed, **split_sizes, source_report={"source": "synthetic-reaching", "seed": seed}
+    )
     manifest.save(os.path.join(out_dir, "splits.json"))
     phases = [r.meta["phase"] for r in records]
-    return {"out": out_dir, "scenes": num_scenes, "samples": len(records),
-            "phases": {p: phases.count(p) for p in PHASE_WORDS}, "splits": manifest.summary()}
+    return {
+        "out": out_dir,
+        "scenes": num_scenes,
+        "samples": len(records),
+        "phases": {p: phases.count(p) for p in PHASE_WORDS},
+        "splits": manifest.summary(),
+    }
 
 
 def write_synthetic(cfg: JobConfig, out_dir: str) -> dict:
     d = cfg.data
-    return write_dataset(out_dir, d.num_scenes, seed=cfg.trainer.seed, split_sizes=split_sizes(d, cfg.rounds),
-                         split_seed=d.split_seed,
-                         cfg=ReachingConfig(d.samples_per_scene, d.image_size, cfg.task.num_points))
+    return write_dataset(
+        out_dir,
+        d.num_scenes,
+        seed=cfg.trainer.seed,
+        split_sizes=split_sizes(d, cfg.rounds),
+        split_seed=d.split_seed,
+        cfg=ReachingConfig(d.samples_per_scene, d.image_size, cfg.task.num_points),
+    )
 
 
 # ---- prompts ------------------------------------------------------------------------------
 
-_num = format_number   # no "-0.00"
+_num = format_number  # no "-0.00"
 
 
 def prompt_text(sample: Sample) -> str:
     """Instruction, current end-effector position, recent motion and the answer format. The point
     count is the record's (a task setting, not privileged: the values are never read)."""
     n, ee = len(sample.future), sample.meta["end_effector"]
-    lines = [f"Pick up the {sample.meta['target_colour']} block.",
-             f"End effector at x={_num(ee[0])}, y={_num(ee[1])}, z={_num(ee[2])} m (x forward, y left, z up).",
-             "Its motion relative to now (m):"]
+    lines = [
+        f"Pick up the {sample.meta['target_colour']} block.",
+        f"End effector at x={_num(ee[0])}, y={_num(ee[1])}, z={_num(ee[2])} m (x forward, y left, z up).",
+        "Its motion relative to now (m):",
+    ]
     lines += [f"t={s['t']:.2f}s: x={_num(s['x'])}, y={_num(s['y'])}, z={_num(s['z'])}" for s in sample.history]
-    lines.append(f"Reason briefly, then give the next {n} end-effector waypoints relative to now "
-                 f"(m, {DT} s apart) as <answer>(x1, y1, z1), ..., (x{n}, y{n}, z{n})</answer>.")
+    lines.append(
+        f"Reason briefly, then give the next {n} end-effector waypoints relative to now "
+        f"(m, {DT} s apart) as <answer>(x1, y1, z1), ..., (x{n}, y{n}, z{n})</answer>."
+    )
     return "\n".join(lines)
 
 
@@ -207,8 +245,10 @@ def teacher_context(sample: Sample, student: list[dict] | None = None) -> list[d
 def reasoning_text(sample: Sample) -> str:
     """One sentence from the sample: the named block's place and height, and the current phase."""
     x, y, height = sample.meta["target"]
-    return (f"The {sample.meta['target_colour']} block is at x {_num(x)}, y {_num(y)}, "
-            f"{round(height * 100)} cm tall; {PHASE_WORDS[sample.meta['phase']]}.")
+    return (
+        f"The {sample.meta['target_colour']} block is at x {_num(x)}, y {_num(y)}, "
+        f"{round(height * 100)} cm tall; {PHASE_WORDS[sample.meta['phase']]}."
+    )
 
 
 def sft_target(sample: Sample) -> str:
@@ -225,6 +265,7 @@ def text_corpus(records: Iterable[Sample], include_privileged: bool = False) -> 
 
 # ---- the task -----------------------------------------------------------------------------
 
+
 def default_horizons(num_points: int) -> dict[str, int]:
     """L2@0.5s, L2@1s and L2@<last>: the 2nd, 4th and last waypoint (8 points: 0.5 s, 1 s, 2 s)."""
     return {f"{(k + 1) * DT:g}s": k for k in sorted({1, 3, num_points - 1}) if k < num_points}
@@ -232,19 +273,25 @@ def default_horizons(num_points: int) -> dict[str, int]:
 
 def reaching_task(settings: TaskConfig) -> Task:
     if settings.dim != 3 or settings.num_points < 2:
-        raise ValueError(f"task: reaching answers >= 2 (x, y, z) waypoints; got task.num_points="
-                         f"{settings.num_points}, task.dim={settings.dim}")
+        raise ValueError(
+            f"task: reaching answers >= 2 (x, y, z) waypoints; got task.num_points="
+            f"{settings.num_points}, task.dim={settings.dim}"
+        )
     return Task(
         settings=replace(settings, horizons=dict(settings.horizons or default_horizons(settings.num_points))),
         schema=ReachingConfig(num_points=settings.num_points).schema,
-        write_synthetic=write_synthetic, student_context=student_context, teacher_context=teacher_context,
-        sft_target=sft_target, text_corpus=text_corpus,
+        write_synthetic=write_synthetic,
+        student_context=student_context,
+        teacher_context=teacher_context,
+        sft_target=sft_target,
+        text_corpus=text_corpus,
         frame_text="Errors are Euclidean distances in metres between a predicted end-effector waypoint and the "
-                   "true one, relative to the current end-effector position (x forward, y left, z up); "
-                   f"waypoints are {DT} s apart.",
+        "true one, relative to the current end-effector position (x forward, y left, z up); "
+        f"waypoints are {DT} s apart.",
         reward_text=f"Reward is reaching_3d, 1 / (1 + mean squared waypoint distance / ({REACH_TOLERANCE:g} m)^2); "
-                    "an invalid answer earns 0.",
-        agent="end effector")
+        "an invalid answer earns 0.",
+        agent="end effector",
+    )
 
 
 TASKS.register("reaching", reaching_task)

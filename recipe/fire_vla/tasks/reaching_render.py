@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 from PIL import Image, ImageDraw
 
-TABLE_X = (0.15, 0.75)   # m, forward range shown in the top view
+TABLE_X = (0.15, 0.75)  # m, forward range shown in the top view
 TABLE_Y = (-0.35, 0.35)  # m, lateral range shown in both views
-Z_RANGE = (0.0, 0.40)    # m, height range shown in the front view
+Z_RANGE = (0.0, 0.40)  # m, height range shown in the front view
 
 FLOOR = (60, 60, 70)
 TABLE = (170, 130, 90)
@@ -32,11 +32,11 @@ COLOURS = {"red": (210, 40, 40), "green": (40, 170, 60), "blue": (40, 90, 220), 
 
 @dataclass(frozen=True)
 class Block:
-    colour: str       # a key of COLOURS
-    x: float          # centre on the table, m
+    colour: str  # a key of COLOURS
+    x: float  # centre on the table, m
     y: float
-    size: float       # side of the square footprint, m
-    height: float     # m
+    size: float  # side of the square footprint, m
+    height: float  # m
 
 
 def _col(y: float, width: int) -> float:
@@ -62,8 +62,11 @@ def render_table_view(blocks: list[Block], end_effector, size: int = 112) -> Ima
     draw.rectangle([0, 0, size - 1, top_h - 1], fill=TABLE)
     for b in blocks:
         half = b.size / 2
-        draw.rectangle([_col(b.y + half, size), row_top(b.x + half), _col(b.y - half, size), row_top(b.x - half)],
-                       fill=COLOURS[b.colour], outline=EDGE)
+        draw.rectangle(
+            [_col(b.y + half, size), row_top(b.x + half), _col(b.y - half, size), row_top(b.x - half)],
+            fill=COLOURS[b.colour],
+            outline=EDGE,
+        )
     ex, ey, ez = (float(v) for v in end_effector)
     r = max(2.0, 0.02 * px_per_m)
     c, w = _col(ey, size), row_top(ex)
@@ -73,8 +76,11 @@ def render_table_view(blocks: list[Block], end_effector, size: int = 112) -> Ima
     draw.line([0, row_front(0.0), size - 1, row_front(0.0)], fill=EDGE, width=max(1, size // 56))
     for b in sorted(blocks, key=lambda b: -b.x):
         half = b.size / 2
-        draw.rectangle([_col(b.y + half, size), row_front(b.height), _col(b.y - half, size), row_front(0.0)],
-                       fill=COLOURS[b.colour], outline=EDGE)
+        draw.rectangle(
+            [_col(b.y + half, size), row_front(b.height), _col(b.y - half, size), row_front(0.0)],
+            fill=COLOURS[b.colour],
+            outline=EDGE,
+        )
     h = row_front(ez)
     draw.ellipse([c - r, h - r, c + r, h + r], fill=END_EFFECTOR)
     return img

@@ -43,8 +43,13 @@ from .dist import init_process_group, resolve_device, shard_model
 # Update metrics that are shares of a global total (summed over micro-batches and ranks), and
 # token means with the count that weights them.
 SUMMED = ("psd_loss", "psd_tokens", "response_tokens")
-TOKEN_MEANS = {"clip_fraction": "response_tokens", "approx_kl": "response_tokens", "ratio_mean": "response_tokens",
-               "ref_kl": "response_tokens", "psd_capped_fraction": "psd_tokens"}
+TOKEN_MEANS = {
+    "clip_fraction": "response_tokens",
+    "approx_kl": "response_tokens",
+    "ratio_mean": "response_tokens",
+    "ref_kl": "response_tokens",
+    "psd_capped_fraction": "psd_tokens",
+}
 
 
 def _micro_batch_totals(sums: dict, n_micro: int) -> dict:
@@ -85,25 +90,37 @@ def enable_checkpointing(model) -> None:
 
 
 class ActorWorker:
-    def __init__(self, cfg: JobConfig, rank: int, world_size: int, rendezvous: str, model_path: str,
-                 total_steps: int, threads: int = 1):
+    def __init__(
+        self,
+        cfg: JobConfig,
+        rank: int,
+        world_size: int,
+        rendezvous: str,
+        model_path: str,
+        total_steps: int,
+        threads: int = 1,
+    ):
         """``threads``: torch CPU threads of this process (the group divides the cores among its roles)."""
         # FSDP2 warns on every forward that the root returns a view (the logits_to_keep slice);
         # nothing here modifies model outputs in place, so the warning carries no information.
         warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
-        self.backend = rollout_backend(cfg.rollout, world_size)   # checked before any heavy set-up
+        self.backend = rollout_backend(cfg.rollout, world_size)  # checked before any heavy set-up
         self.model_path, self.vllm, self.vllm_stale = model_path, None, True
         self.device = resolve_device(cfg.trainer.device)
         torch.set_num_threads(max(1, threads))
         init_process_group(rank, world_size, rendezvous, self.device)
         bf16 = self.device == "cuda"
         model, self.processor = load_model_and_processor(
-            model_path, dtype=torch.float32, device=self.device,
-            max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels)
+            model_path,
+            dtype=torch.float32,
+            device=self.device,
+            max_pixels=cfg.model.max_pixels,
+            min_pixels=cfg.model.min_pixels,
+        )
         model.config.use_cache = True
         self.checkpointing = cfg.trainer.gradient_checkpointing
-        if self.checkpointing:   # before FSDP2 wraps the blocks it recomputes
+        if self.checkpointing:  # before FSDP2 wraps the blocks it recomputes
             enable_checkpointing(model)
         # One CPU rank has nothing to shard, and FSDP2's hooks cost ~0.3 s per demo update (every
         # decode step runs them): it trains the plain module. GPUs keep FSDP2 for bf16 mixed precision.
@@ -117,10 +134,12 @@ class ActorWorker:
                 self.model(input_ids=one, attention_mask=one, use_cache=False)
         self._reshard()
         optim = cfg.optim
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=optim.lr, betas=tuple(optim.betas),
-                                           weight_decay=optim.weight_decay)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=optim.lr, betas=tuple(optim.betas), weight_decay=optim.weight_decay
+        )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lr_lambda(total_steps, optim.warmup_ratio, optim.schedule))
+            self.optimizer, lr_lambda(total_steps, optim.warmup_ratio, optim.schedule)
+        )
         alg = cfg.algorithm
         self.loss_terms = [LOSS_TERMS.get(name)(FireSettings.of(alg)) for name in alg.loss_terms]
 
@@ -131,8 +150,13 @@ class ActorWorker:
 
     # ---- rollout ---------------------------------------------------------------------------
 
-    def generate(self, messages: Sequence[Sequence[dict]], sampling: Sampling, chunk: int,
-                 forbidden: Sequence[Sequence[str]] | None = None) -> list:
+    def generate(
+        self,
+        messages: Sequence[Sequence[dict]],
+        sampling: Sampling,
+        chunk: int,
+        forbidden: Sequence[Sequence[str]] | None = None,
+    ) -> list:
         """Responses for this rank's prompts, ``chunk`` at a time (same count on every rank);
         ``forbidden``: per prompt, what the leak guard refuses besides the markers."""
         if self.backend == "vllm":
@@ -141,9 +165,14 @@ class ActorWorker:
         out = []
         for start in range(0, len(messages), chunk):
             seeded = Sampling(**{**sampling.__dict__, "seed": derive_seed(sampling.seed, rank=self.rank, offset=start)})
-            out += generate(self.model, self.processor, messages[start:start + chunk], seeded,
-                            synced_gpus=self.world_size > 1,
-                            forbidden=None if forbidden is None else forbidden[start:start + chunk])
+            out += generate(
+                self.model,
+                self.processor,
+                messages[start : start + chunk],
+                seeded,
+                synced_gpus=self.world_size > 1,
+                forbidden=None if forbidden is None else forbidden[start : start + chunk],
+            )
         self._reshard()
         return out
 
@@ -154,11 +183,15 @@ class ActorWorker:
         if self.vllm is None:
             cfg, roll = self.cfg, self.cfg.rollout
             self.vllm = VLLMRollout(
-                self.model_path, gpu_memory_utilization=roll.gpu_memory_utilization,
+                self.model_path,
+                gpu_memory_utilization=roll.gpu_memory_utilization,
                 max_model_len=cfg.data.max_prompt_tokens + roll.max_response_tokens,
-                seed=cfg.trainer.seed, max_pixels=cfg.model.max_pixels,
-                min_pixels=cfg.model.min_pixels, dtype="bfloat16" if self.device == "cuda" else "float32",
-                enforce_eager=roll.enforce_eager)
+                seed=cfg.trainer.seed,
+                max_pixels=cfg.model.max_pixels,
+                min_pixels=cfg.model.min_pixels,
+                dtype="bfloat16" if self.device == "cuda" else "float32",
+                enforce_eager=roll.enforce_eager,
+            )
         if self.vllm_stale:
             self.vllm.sync_weights(checkpoint.full_model_state_dict(self.model).items())
             self.vllm_stale = False
@@ -181,26 +214,42 @@ class ActorWorker:
             batch = teacher_forced_batch(self.processor, messages, responses, forbidden=forbidden)
             logits, ids, mask = response_logits(self.model, batch), batch["response_ids"], batch["response_mask"]
             ids, mask = ids.to(logits.device), mask.to(logits.device)
-        else:   # a group's responses share one prompt forward (shared_prompt); gradients as for full sequences
-            logits, ids, mask = grouped_response_logits(self.model, self.processor, messages, responses,
-                                                        forbidden=forbidden)   # [b, R, V]
+        else:  # a group's responses share one prompt forward (shared_prompt); gradients as for full sequences
+            logits, ids, mask = grouped_response_logits(
+                self.model, self.processor, messages, responses, forbidden=forbidden
+            )  # [b, R, V]
         width = logits.shape[1]
         # the rollout's distribution: tempered softmax without the (suppressed) vision tokens
         logp = token_logprobs(logits, ids, temperature, banned_ids=vision_token_ids(self.processor.tokenizer))
         adv = torch.tensor([it["advantage"] for it in items], dtype=torch.float32, device=logits.device)
         # One optimizer step per rollout batch: the sampling policy IS the current policy, so
         # old log-probs are the current ones detached (ratio 1, exactly as a recompute gives).
-        loss, metrics = grpo_policy_loss(logp, logp.detach(), adv, mask, clip_ratio=alg.clip_ratio,
-                                         kl_coef=alg.kl_coef, normalizer=totals["response_tokens"])
-        metrics["grpo_loss"] = float(loss.detach())   # summed over micro-batches: the update's GRPO term
+        loss, metrics = grpo_policy_loss(
+            logp,
+            logp.detach(),
+            adv,
+            mask,
+            clip_ratio=alg.clip_ratio,
+            kl_coef=alg.kl_coef,
+            normalizer=totals["response_tokens"],
+        )
+        metrics["grpo_loss"] = float(loss.detach())  # summed over micro-batches: the update's GRPO term
         if self.loss_terms:
             batch = PSDBatch.of_responses(
-                [it["answer_mask"] for it in items], [it["routed"] for it in items],
-                [it["group_id"] for it in items], totals["psd_tokens"], width=width,
-                teacher=[(it["teacher_ids"], it["teacher_logprobs"]) if it["teacher_ids"] is not None else None
-                         for it in items], top_k=alg.top_k, device=logits.device)
+                [it["answer_mask"] for it in items],
+                [it["routed"] for it in items],
+                [it["group_id"] for it in items],
+                totals["psd_tokens"],
+                width=width,
+                teacher=[
+                    (it["teacher_ids"], it["teacher_logprobs"]) if it["teacher_ids"] is not None else None
+                    for it in items
+                ],
+                top_k=alg.top_k,
+                device=logits.device,
+            )
             for term in self.loss_terms:
-                loss, term_metrics = term(loss, logits[batch.mask].float(), batch)   # temperature-1 logits
+                loss, term_metrics = term(loss, logits[batch.mask].float(), batch)  # temperature-1 logits
                 metrics.update(term_metrics)
         # FSDP averages gradients over ranks; the normalisers are global, so undo the mean.
         return loss * self.world_size, metrics
@@ -216,10 +265,11 @@ class ActorWorker:
         where, lr = f"{self.cfg.algorithm.name} update {self.scheduler.last_epoch}", self.scheduler.get_last_lr()[0]
         hint = f"the learning rate was {lr:g} (optim.lr={self.cfg.optim.lr:g})"
         for lo in range(0, len(items), micro_batch_size):
-            loss, metrics = self._micro_loss(items[lo:lo + micro_batch_size], totals)
+            loss, metrics = self._micro_loss(items[lo : lo + micro_batch_size], totals)
             # the first non-finite term of the loss (its parts in the order they were added), then the sum
-            checkpoint.check_finite(where, {**{k: v for k, v in metrics.items() if k.endswith("_loss")},
-                                            "loss": loss.detach()}, hint)
+            checkpoint.check_finite(
+                where, {**{k: v for k, v in metrics.items() if k.endswith("_loss")}, "loss": loss.detach()}, hint
+            )
             loss.backward()
             for key, value in metrics.items():
                 weight = float(metrics[TOKEN_MEANS[key]]) if key in TOKEN_MEANS else 1.0
@@ -234,17 +284,32 @@ class ActorWorker:
         self.optimizer.zero_grad(set_to_none=True)
         n_micro = max(1, math.ceil(len(items) / micro_batch_size))
         out = _micro_batch_totals(sums, n_micro)
-        out.update(grad_norm=grad_norm, lr=lr,
-                   actor_fwd_bwd_s=fwd_bwd, actor_optimizer_s=time.perf_counter() - start - fwd_bwd,
-                   update_s=time.perf_counter() - start)
+        out.update(
+            grad_norm=grad_norm,
+            lr=lr,
+            actor_fwd_bwd_s=fwd_bwd,
+            actor_optimizer_s=time.perf_counter() - start - fwd_bwd,
+            update_s=time.perf_counter() - start,
+        )
         return out
 
     # ---- checkpoints -----------------------------------------------------------------------
 
     def save(self, root: str, step: int, extra: dict, keep: int, writer: str = "") -> str:
-        return str(checkpoint.save_training_state(root, step, self.model, self.optimizer, self.scheduler,
-                                                  extra, rank=self.rank, world_size=self.world_size, keep=keep,
-                                                  writer=writer))
+        return str(
+            checkpoint.save_training_state(
+                root,
+                step,
+                self.model,
+                self.optimizer,
+                self.scheduler,
+                extra,
+                rank=self.rank,
+                world_size=self.world_size,
+                keep=keep,
+                writer=writer,
+            )
+        )
 
     def load(self, path: str) -> dict:
         self.vllm_stale = True

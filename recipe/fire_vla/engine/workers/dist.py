@@ -35,7 +35,7 @@ def init_process_group(rank: int, world_size: int, rendezvous: str, device: str)
     os.environ.setdefault("NCCL_SOCKET_IFNAME", "lo")
     backend = "nccl" if device == "cuda" else "gloo"
     if device == "cuda":
-        torch.cuda.set_device(0)   # Ray gives each actor its own visible GPU
+        torch.cuda.set_device(0)  # Ray gives each actor its own visible GPU
     store = dist.FileStore(rendezvous, world_size)
     dist.init_process_group(backend, store=store, rank=rank, world_size=world_size)
 
@@ -92,8 +92,10 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
     if ray.is_initialized():
         have = ray.cluster_resources().get("CPU", 0)
         if have < num_cpus:
-            raise RuntimeError(f"the running Ray cluster has {have:g} CPUs but this job needs {num_cpus} "
-                               "actor slots; call ray.shutdown() first or start Ray with more CPUs")
+            raise RuntimeError(
+                f"the running Ray cluster has {have:g} CPUs but this job needs {num_cpus} "
+                "actor slots; call ray.shutdown() first or start Ray with more CPUs"
+            )
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     # Workers import the recipe from the same checkout as the driver, installed or not.
@@ -107,22 +109,34 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
     # the private cluster is what this job asked for (trainer.ray_address joins one)
     ignored = os.environ.pop("RAY_ADDRESS", None)
     if ignored:
-        print(f"RAY_ADDRESS={ignored} ignored: this job starts its own private Ray cluster "
-              "(trainer.ray_address=... joins a running one)", flush=True)
-    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")   # Ray's socket paths must stay short
+        print(
+            f"RAY_ADDRESS={ignored} ignored: this job starts its own private Ray cluster "
+            "(trainer.ray_address=... joins a running one)",
+            flush=True,
+        )
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay short
     _PRIVATE_TEMP_DIRS.append(temp)
-    ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, _temp_dir=temp,
-             object_store_memory=object_store_mb * 1024 * 1024, log_to_driver=True, runtime_env=runtime_env)
+    ray.init(
+        num_cpus=num_cpus,
+        num_gpus=num_gpus,
+        include_dashboard=False,
+        _temp_dir=temp,
+        object_store_memory=object_store_mb * 1024 * 1024,
+        log_to_driver=True,
+        runtime_env=runtime_env,
+    )
     from ...signals import install_stop_handlers
 
-    install_stop_handlers()   # Ray's core worker took SIGTERM over (its handler aborts the driver)
+    install_stop_handlers()  # Ray's core worker took SIGTERM over (its handler aborts the driver)
     node_ip = ray.util.get_node_ip_address()
     if node_ip != "127.0.0.1":
         import warnings
 
-        warnings.warn(f"Ray was imported before the recipe set {LOCAL_ONLY_ENV}=0, so its servers listen on "
-                      f"all interfaces of {node_ip}; its token authentication still refuses other clients",
-                      stacklevel=2)
+        warnings.warn(
+            f"Ray was imported before the recipe set {LOCAL_ONLY_ENV}=0, so its servers listen on "
+            f"all interfaces of {node_ip}; its token authentication still refuses other clients",
+            stacklevel=2,
+        )
     return True
 
 
@@ -156,7 +170,7 @@ def _processes_using(path: str) -> list[int]:
                 with open(f"/proc/{entry}/cmdline", "rb") as f:
                     if path.encode() in f.read():
                         found.append(int(entry))
-            except OSError:   # gone meanwhile
+            except OSError:  # gone meanwhile
                 pass
     return found
 
@@ -173,15 +187,18 @@ def place_roles(world_size: int, with_teacher: bool, gpu: bool, timeout_s: float
     from ray.util.placement_group import placement_group, remove_placement_group
     from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
-    bundles = [{"CPU": 2 if (with_teacher and rank == 0) else 1, **({"GPU": 1} if gpu else {})}
-               for rank in range(world_size)]
+    bundles = [
+        {"CPU": 2 if (with_teacher and rank == 0) else 1, **({"GPU": 1} if gpu else {})} for rank in range(world_size)
+    ]
     group = placement_group(bundles, strategy="PACK")
     ready, _ = ray.wait([group.ready()], timeout=timeout_s)
     if not ready:
         remove_placement_group(group)
         need = f"{world_size} GPU(s)" if gpu else f"{sum(b['CPU'] for b in bundles)} CPUs"
-        raise RuntimeError(f"trainer.world_size={world_size}{' + teacher' if with_teacher else ''} needs {need}; "
-                           f"the Ray cluster has {ray.cluster_resources()}")
+        raise RuntimeError(
+            f"trainer.world_size={world_size}{' + teacher' if with_teacher else ''} needs {need}; "
+            f"the Ray cluster has {ray.cluster_resources()}"
+        )
 
     def options(bundle: int, gpus: float) -> dict:
         strategy = PlacementGroupSchedulingStrategy(group, placement_group_bundle_index=bundle)

@@ -19,10 +19,10 @@ def _split(items: Sequence, parts: int) -> list[list]:
     if len(items) % parts:
         raise ValueError(f"{len(items)} items cannot be split evenly over {parts} actor ranks")
     size = len(items) // parts
-    return [list(items[i * size:(i + 1) * size]) for i in range(parts)]
+    return [list(items[i * size : (i + 1) * size]) for i in range(parts)]
 
 
-SLOWEST = ("actor_fwd_bwd_s", "actor_optimizer_s", "update_s")   # ranks run in parallel
+SLOWEST = ("actor_fwd_bwd_s", "actor_optimizer_s", "update_s")  # ranks run in parallel
 
 
 def merge_rank_metrics(results: Sequence[dict]) -> dict:
@@ -51,35 +51,41 @@ class WorkerGroup:
 
     def __init__(self, cfg: JobConfig, model_path: str, total_steps: int, teacher_path: str | None):
         self.world_size = cfg.trainer.world_size
-        self.backend = rollout_backend(cfg.rollout, self.world_size)   # fail here, not inside a Ray actor
-        self.last_times: dict[str, float] = {}   # worker-side seconds of this update's stages
+        self.backend = rollout_backend(cfg.rollout, self.world_size)  # fail here, not inside a Ray actor
+        self.last_times: dict[str, float] = {}  # worker-side seconds of this update's stages
         self.timeout_s = cfg.trainer.worker_timeout_s
         # one checkpoint staging name per job launch, shared by its ranks (checkpoint.save_training_state)
         self.writer = f"{os.getpid()}-{secrets.token_hex(4)}"
         gpu = resolve_device(cfg.trainer.device) == "cuda"
-        if gpu:   # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
+        if gpu:  # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
             check_job_memory(cfg, model_path, bool(teacher_path))
         n_roles = self.world_size + (1 if teacher_path else 0)
         # torch threads: the ranks run together and share the cores; the teacher runs alone, between
         # rollout and update, so it takes them all (a static split left half the machine idle).
         cores = os.cpu_count() or 1
         threads, teacher_threads = max(1, cores // self.world_size), cores
-        self.owns_ray = init_ray(num_cpus=max(n_roles, os.cpu_count() or 1),
-                                 object_store_mb=cfg.trainer.object_store_mb,
-                                 address=cfg.trainer.ray_address)
+        self.owns_ray = init_ray(
+            num_cpus=max(n_roles, os.cpu_count() or 1),
+            object_store_mb=cfg.trainer.object_store_mb,
+            address=cfg.trainer.ray_address,
+        )
         import ray  # after init_ray: the first import decides whether Ray stays on loopback
 
         self.actors, self.teacher, self.placement = [], None, None
         self.rendezvous = rendezvous_file()
-        try:   # a failed or interrupted start still stops what it started
+        try:  # a failed or interrupted start still stops what it started
             self.placement, actor_opts, teacher_opts = place_roles(self.world_size, bool(teacher_path), gpu)
             actor_cls = ray.remote(ActorWorker)
-            self.actors = [actor_cls.options(**opts).remote(cfg, rank, self.world_size, self.rendezvous,
-                                                            model_path, total_steps, threads=threads)
-                           for rank, opts in enumerate(actor_opts)]
-            if teacher_path:   # on rank 0's GPU (place_roles)
-                self.teacher = ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path,
-                                                                                       threads=teacher_threads)
+            self.actors = [
+                actor_cls.options(**opts).remote(
+                    cfg, rank, self.world_size, self.rendezvous, model_path, total_steps, threads=threads
+                )
+                for rank, opts in enumerate(actor_opts)
+            ]
+            if teacher_path:  # on rank 0's GPU (place_roles)
+                self.teacher = (
+                    ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path, threads=teacher_threads)
+                )
             self._answers([a.ping.remote() for a in self.actors], "start-up (loading the model)")
         except BaseException:
             self.shutdown()
@@ -88,8 +94,9 @@ class WorkerGroup:
     def generate(self, messages: Sequence, sampling: Sampling, chunk: int, forbidden: Sequence | None = None) -> list:
         shards = _split(messages, self.world_size)
         banned = _split(forbidden, self.world_size) if forbidden is not None else [None] * self.world_size
-        parts = self._answers([a.generate_timed.remote(s, sampling, chunk, f)
-                               for a, s, f in zip(self.actors, shards, banned)], "rollout")
+        parts = self._answers(
+            [a.generate_timed.remote(s, sampling, chunk, f) for a, s, f in zip(self.actors, shards, banned)], "rollout"
+        )
         self.last_times["worker_generate_s"] = max(seconds for _, seconds in parts)
         return [r for part, _ in parts for r in part]
 
@@ -98,33 +105,53 @@ class WorkerGroup:
             raise RuntimeError(f"{call} called without a teacher (algorithm=grpo)")
         return self.teacher
 
-    def teacher_topk(self, teacher_messages, responses, answer_masks, micro_batch_size: int,
-                     privileged: bool = True) -> list:
-        (out, seconds), = self._answers([self._teacher("teacher_topk").topk_timed.remote(
-            teacher_messages, responses, answer_masks, micro_batch_size, privileged)], "teacher", ["teacher"])
+    def teacher_topk(
+        self, teacher_messages, responses, answer_masks, micro_batch_size: int, privileged: bool = True
+    ) -> list:
+        ((out, seconds),) = self._answers(
+            [
+                self._teacher("teacher_topk").topk_timed.remote(
+                    teacher_messages, responses, answer_masks, micro_batch_size, privileged
+                )
+            ],
+            "teacher",
+            ["teacher"],
+        )
         self.last_times["worker_teacher_s"] = seconds
         return out
 
     def teacher_answer_nll(self, messages, targets, answer_masks, micro_batch_size: int, privileged: bool) -> list:
-        return self._answers([self._teacher("teacher_answer_nll").answer_nll.remote(
-            messages, targets, answer_masks, micro_batch_size, privileged)], "teacher answer NLL", ["teacher"])[0]
+        return self._answers(
+            [
+                self._teacher("teacher_answer_nll").answer_nll.remote(
+                    messages, targets, answer_masks, micro_batch_size, privileged
+                )
+            ],
+            "teacher answer NLL",
+            ["teacher"],
+        )[0]
 
     def teacher_generate(self, teacher_messages: Sequence, sampling: Sampling, privileged: bool = True) -> list:
-        return self._answers([self._teacher("teacher_generate").generate.remote(teacher_messages, sampling, privileged)],
-                             "teacher probe", ["teacher"])[0]
+        return self._answers(
+            [self._teacher("teacher_generate").generate.remote(teacher_messages, sampling, privileged)],
+            "teacher probe",
+            ["teacher"],
+        )[0]
 
     def update(self, items: Sequence[dict], totals: dict, micro_batch_size: int) -> dict:
         shards = _split(items, self.world_size)
-        results = self._answers([a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)],
-                                "update")
+        results = self._answers(
+            [a.update.remote(s, totals, micro_batch_size) for a, s in zip(self.actors, shards)], "update"
+        )
         merged = merge_rank_metrics(results)
         merged.update(self.last_times)
         self.last_times = {}
         return merged
 
     def save(self, root: str, step: int, extra: dict, keep: int) -> str:
-        return self._answers([a.save.remote(root, step, extra, keep, self.writer) for a in self.actors],
-                             "checkpoint save")[0]
+        return self._answers(
+            [a.save.remote(root, step, extra, keep, self.writer) for a in self.actors], "checkpoint save"
+        )[0]
 
     def load(self, path: str) -> dict:
         return self._answers([a.load.remote(path) for a in self.actors], "checkpoint load")[0]
@@ -147,12 +174,14 @@ class WorkerGroup:
             ready, late = ray.wait(late, num_returns=1, timeout=max(0.0, deadline - time.monotonic()))
             if not ready:
                 break
-            ray.get(ready)   # a failed or dead worker raises here, at once, not at the deadline
+            ray.get(ready)  # a failed or dead worker raises here, at once, not at the deadline
         if late:
             who = ", ".join(names[refs.index(ref)] for ref in late)
-            raise WorkerTimeoutError(f"{stage}: {who} did not answer within trainer.worker_timeout_s="
-                                     f"{self.timeout_s:g} s (stopped, hung, or slower than the limit allows); "
-                                     "the job stops; the same command resumes from the last checkpoint")
+            raise WorkerTimeoutError(
+                f"{stage}: {who} did not answer within trainer.worker_timeout_s="
+                f"{self.timeout_s:g} s (stopped, hung, or slower than the limit allows); "
+                "the job stops; the same command resumes from the last checkpoint"
+            )
         return ray.get(refs)
 
     def shutdown(self) -> None:
@@ -163,10 +192,10 @@ class WorkerGroup:
         from ...signals import deferred_stop
 
         with deferred_stop():
-            if self.backend == "vllm":   # the engine's own shutdown, before its process goes
+            if self.backend == "vllm":  # the engine's own shutdown, before its process goes
                 try:
                     ray.get([a.close.remote() for a in self.actors], timeout=60)
-                except Exception:   # a dead or stuck rank: ray.kill below ends it all the same
+                except Exception:  # a dead or stuck rank: ray.kill below ends it all the same
                     pass
             for handle in self.actors + ([self.teacher] if self.teacher else []):
                 ray.kill(handle)

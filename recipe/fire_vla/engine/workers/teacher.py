@@ -26,8 +26,12 @@ class TeacherWorker:
         torch.set_num_threads(max(1, threads))
         dtype = torch.bfloat16 if self.device == "cuda" else torch.float32
         self.model, self.processor = load_model_and_processor(
-            model_path, dtype=dtype, device=self.device,
-            max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels)
+            model_path,
+            dtype=dtype,
+            device=self.device,
+            max_pixels=cfg.model.max_pixels,
+            min_pixels=cfg.model.min_pixels,
+        )
         self.model.eval().requires_grad_(False)
         self.top_k = cfg.algorithm.top_k
         self.model_path = model_path
@@ -38,17 +42,23 @@ class TeacherWorker:
         c^T; otherwise they are student contexts c^S and pass the leak guard."""
         for lo in range(0, len(responses), micro_batch_size):
             hi = lo + micro_batch_size
-            logits, _, _ = grouped_response_logits(self.model, self.processor, messages[lo:hi],
-                                                   responses[lo:hi], privileged=privileged)   # [b, R, V]
+            logits, _, _ = grouped_response_logits(
+                self.model, self.processor, messages[lo:hi], responses[lo:hi], privileged=privileged
+            )  # [b, R, V]
             for row, mask in enumerate(answer_masks[lo:hi]):
                 mask = torch.as_tensor(mask, dtype=torch.bool)
-                yield logits[row, :len(mask)][mask.to(logits.device)].float()
+                yield logits[row, : len(mask)][mask.to(logits.device)].float()
             del logits
 
     @torch.no_grad()
-    def topk(self, teacher_messages: Sequence[Sequence[dict]], responses: Sequence[Sequence[int]],
-             answer_masks: Sequence[torch.Tensor], micro_batch_size: int,
-             privileged: bool = True) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def topk(
+        self,
+        teacher_messages: Sequence[Sequence[dict]],
+        responses: Sequence[Sequence[int]],
+        answer_masks: Sequence[torch.Tensor],
+        micro_batch_size: int,
+        privileged: bool = True,
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per response: ``(ids [n_i, k], logprobs [n_i, k])`` at its answer-mask positions."""
         out = []
         for rows in self._answer_rows(teacher_messages, responses, answer_masks, micro_batch_size, privileged):
@@ -57,8 +67,14 @@ class TeacherWorker:
         return out
 
     @torch.no_grad()
-    def answer_nll(self, messages: Sequence[Sequence[dict]], targets: Sequence[Sequence[int]],
-                   answer_masks: Sequence[torch.Tensor], micro_batch_size: int, privileged: bool) -> list[float]:
+    def answer_nll(
+        self,
+        messages: Sequence[Sequence[dict]],
+        targets: Sequence[Sequence[int]],
+        answer_masks: Sequence[torch.Tensor],
+        micro_batch_size: int,
+        privileged: bool,
+    ) -> list[float]:
         """Per target: the mean negative log-likelihood (nats/token) of its answer tokens, teacher-forced
         after ``messages`` (c^T with ``privileged``, else c^S): how well these weights know the answer."""
         out = []
