@@ -63,9 +63,9 @@ def main() -> None:
     args, overrides = parser.parse_known_args()
     from bench_vs_trl import bench_config, grpo_job, prepare_start  # the same work as make bench-trl
 
-    from recipe.fire_vla.engine import shared_prompt as SP
-    from recipe.fire_vla.engine.model import chat_inputs, load_model_and_processor
-    from recipe.fire_vla.engine.sequences import (
+    from recipe.fire_vla.engine.models.model import chat_inputs, load_model_and_processor
+    from recipe.fire_vla.engine.sampling import shared_prompt as SP
+    from recipe.fire_vla.engine.sampling.sequences import (
         Sampling,
         _model_inputs,
         generate,
@@ -73,7 +73,7 @@ def main() -> None:
         token_logprobs,
         vision_token_ids,
     )
-    from recipe.fire_vla.engine.trainer import update_order
+    from recipe.fire_vla.engine.training.trainer import update_order
 
     args.updates = 6
     cfg = bench_config(args, overrides, "grpo")

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from recipe.fire_vla.config import as_config, compose_config  # noqa: E402
-from recipe.fire_vla.engine.trainer import Trainer  # noqa: E402
+from recipe.fire_vla.engine.training.trainer import Trainer  # noqa: E402
 from recipe.fire_vla.layout import RunLayout  # noqa: E402
 from recipe.fire_vla.pipeline import rl_job, run_sft_stage  # noqa: E402
 from recipe.fire_vla.tasks import make_task  # noqa: E402

@@ -43,7 +43,7 @@ ARMS = ("hf", "vllm")
 
 
 def batches(cfg, job, count: int) -> list[list]:
-    from recipe.fire_vla.engine.trainer import update_order
+    from recipe.fire_vla.engine.training.trainer import update_order
 
     P, G = cfg.trainer.prompts_per_update, cfg.algorithm.group_size
     order = update_order(len(job.samples), P, count, job.shuffle_seed)
@@ -54,8 +54,8 @@ def run_arm(arm: str, args, overrides) -> dict:
     import torch
     from bench_vs_trl import bench_config, grpo_job
 
-    from recipe.fire_vla.engine.model import load_model_and_processor
-    from recipe.fire_vla.engine.sequences import Sampling, generate
+    from recipe.fire_vla.engine.models.model import load_model_and_processor
+    from recipe.fire_vla.engine.sampling.sequences import Sampling, generate
 
     cfg = bench_config(args, overrides, "grpo")
     job = grpo_job(cfg)
@@ -65,7 +65,7 @@ def run_arm(arm: str, args, overrides) -> dict:
     )
     torch.set_num_threads(args.threads)
     if arm == "vllm":
-        from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
+        from recipe.fire_vla.engine.sampling.rollout_vllm import VLLMRollout
 
         engine = VLLMRollout(
             job.init_path,

@@ -91,7 +91,7 @@ def grpo_job(cfg):
 
 
 def run_recipe(arm: str, args, overrides, out_dir: Path) -> dict:
-    from recipe.fire_vla.engine.trainer import Trainer
+    from recipe.fire_vla.engine.training.trainer import Trainer
 
     cfg = bench_config(args, overrides, "grpo" if arm == "grpo" else "fire")
     job = grpo_job(bench_config(args, overrides, "grpo"))
@@ -119,7 +119,7 @@ def trl_dataset(job, cfg):
     from datasets import Dataset
     from PIL import Image
 
-    from recipe.fire_vla.engine.trainer import update_order
+    from recipe.fire_vla.engine.training.trainer import update_order
 
     P = cfg.trainer.prompts_per_update
     order = update_order(len(job.samples), P, cfg.trainer.updates, job.shuffle_seed).reshape(-1)
@@ -153,7 +153,7 @@ def check_same_inputs(trainer, processor, row: dict, messages: list) -> None:
     import numpy as np
     from trl.data_utils import prepare_multimodal_messages
 
-    from recipe.fire_vla.engine.model import chat_inputs
+    from recipe.fire_vla.engine.models.model import chat_inputs
 
     ids, _, fields = trainer._tokenize_prompts([prepare_multimodal_messages(row["prompt"], images=row["images"])])
     ref = chat_inputs(processor, [messages])
@@ -173,8 +173,8 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     from trl import GRPOConfig, GRPOTrainer
 
     from fire_plugin.reward import REWARDS
-    from recipe.fire_vla.engine.model import load_model_and_processor
-    from recipe.fire_vla.engine.sequences import vision_token_ids
+    from recipe.fire_vla.engine.models.model import load_model_and_processor
+    from recipe.fire_vla.engine.sampling.sequences import vision_token_ids
 
     cfg = bench_config(args, overrides, "grpo")
     job = grpo_job(cfg)

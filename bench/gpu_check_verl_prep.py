@@ -31,8 +31,8 @@ from recipe.fire_vla.data import synthetic, to_verl  # noqa: E402
 from recipe.fire_vla.data.prompts import student_context, text_corpus  # noqa: E402
 from recipe.fire_vla.data.records import load_records  # noqa: E402
 from recipe.fire_vla.data.splits import SplitManifest, round_prompts  # noqa: E402
-from recipe.fire_vla.engine.model import chat_inputs  # noqa: E402
-from recipe.fire_vla.engine.tiny_model import build_tiny_model  # noqa: E402
+from recipe.fire_vla.engine.models.model import chat_inputs  # noqa: E402
+from recipe.fire_vla.engine.models.tiny_model import build_tiny_model  # noqa: E402
 
 ANSWER = format_answer([[1.0, 0.0]] * 6)
 PIXELS = {"max_pixels": 112 * 112, "min_pixels": 56 * 56}

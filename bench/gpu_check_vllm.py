@@ -38,9 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fire_plugin.privileged import student_messages  # noqa: E402
 from fire_plugin.trajectory import format_answer  # noqa: E402
-from recipe.fire_vla.engine.model import load_model_and_processor  # noqa: E402
-from recipe.fire_vla.engine.sequences import Sampling, generate, vision_token_ids  # noqa: E402
-from recipe.fire_vla.engine.tiny_model import build_tiny_model  # noqa: E402
+from recipe.fire_vla.engine.models.model import load_model_and_processor  # noqa: E402
+from recipe.fire_vla.engine.models.tiny_model import build_tiny_model  # noqa: E402
+from recipe.fire_vla.engine.sampling.sequences import Sampling, generate, vision_token_ids  # noqa: E402
 
 FAILED: list[str] = []
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}
@@ -107,7 +107,7 @@ def ieee_fp32() -> None:
 
 
 def part_engine(root: Path, tokens: int) -> None:
-    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
+    from recipe.fire_vla.engine.sampling.rollout_vllm import VLLMRollout
 
     ieee_fp32()  # the engine runs in this process (VLLM_ENABLE_V1_MULTIPROCESSING=0)
     path = build(root)
@@ -167,14 +167,14 @@ BF16_MEAN_GAP, BF16_MAX_GAP = 0.05, 0.5
 def part_graphs(root: Path, tokens: int) -> None:
     from vllm import SamplingParams
 
-    from recipe.fire_vla.engine.model import generation_eos_ids
-    from recipe.fire_vla.engine.rollout_vllm import (
+    from recipe.fire_vla.engine.models.model import generation_eos_ids
+    from recipe.fire_vla.engine.sampling.rollout_vllm import (
         VLLMRollout,
         sampled_logprobs,
         to_sampling_params_kwargs,
         to_vllm_requests,
     )
-    from recipe.fire_vla.engine.sequences import grouped_response_logits, token_logprobs
+    from recipe.fire_vla.engine.sampling.sequences import grouped_response_logits, token_logprobs
 
     path = build(root)
     model, processor = load_model_and_processor(path, dtype=torch.bfloat16, device="cuda")
@@ -226,7 +226,7 @@ def part_graphs(root: Path, tokens: int) -> None:
 
 def part_actor(root: Path, tokens: int) -> None:
     from recipe.fire_vla.config import as_config, compose_config
-    from recipe.fire_vla.engine.sft import target_ids
+    from recipe.fire_vla.engine.training.sft import target_ids
     from recipe.fire_vla.engine.workers.actor import ActorWorker
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
 

@@ -86,7 +86,7 @@ def run_view(run_dir, *overrides):
 
 
 def build_tiny(out_dir, samples) -> str:
-    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+    from recipe.fire_vla.engine.models.tiny_model import build_tiny_model
 
     return str(
         build_tiny_model(out_dir, corpus(samples), seed=0, vocab_size=512, max_pixels=56 * 56, min_pixels=28 * 28)

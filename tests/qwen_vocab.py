@@ -159,8 +159,8 @@ def build_qwen_vocab_model(
     """Write the directory (see the module docstring) to ``out_dir`` and return it."""
     from transformers import Qwen2_5_VLForConditionalGeneration
 
-    from recipe.fire_vla.engine.model import ImageOnlyQwen2_5_VLProcessor
-    from recipe.fire_vla.engine.tiny_model import build_image_processor, tiny_config
+    from recipe.fire_vla.engine.models.model import ImageOnlyQwen2_5_VLProcessor
+    from recipe.fire_vla.engine.models.tiny_model import build_image_processor, tiny_config
 
     out = Path(out_dir)
     tokenizer = build_tokenizer()

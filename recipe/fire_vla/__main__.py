@@ -43,7 +43,7 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 
 
 def train(c: JobConfig) -> dict:
-    from .engine.trainer import Trainer, num_updates
+    from .engine.training.trainer import Trainer, num_updates
     from .files import job_lock
     from .layout import RunLayout
     from .pipeline import prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
@@ -101,7 +101,7 @@ TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"  # 1: a user error's traceback too, not onl
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from .engine.checkpoint import CheckpointWriteError, NonFiniteError
+    from .engine.checkpoints.checkpoint import CheckpointWriteError, NonFiniteError
     from .engine.workers.group import WorkerTimeoutError
     from .files import JobLockedError
     from .signals import install_stop_handlers

@@ -48,7 +48,7 @@ def choices(default: list, allowed: tuple):
     return field(default_factory=lambda: list(default), metadata={"choices": allowed, "each": True})
 
 
-#: ``trainer.logger``'s trackers, verl's names for them (engine/tracking.py).
+#: ``trainer.logger``'s trackers, verl's names for them (engine/training/tracking.py).
 TRACKERS = ("console", "tensorboard", "wandb", "mlflow")
 
 
@@ -181,7 +181,7 @@ class TrainerConfig:
     micro_batch_size: int = knob(4, 1)  # responses per forward/backward
     # recompute each block's activations in the backward pass (transformers' gradient checkpointing,
     # non-reentrant) instead of keeping them: same loss and gradients, about a third more update
-    # compute, a fraction of the activation memory (engine/memory.py; docs/vllm.md, GPU memory)
+    # compute, a fraction of the activation memory (engine/models/memory.py; docs/vllm.md, GPU memory)
     gradient_checkpointing: bool = False
     world_size: int = knob(1, 1)  # actor ranks (FSDP2)
     save_every: int = knob(25, 0)  # 0 = only at the end

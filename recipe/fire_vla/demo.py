@@ -36,8 +36,8 @@ def answer_budget_problem(cfg) -> str | None:
     import warnings
 
     from .config import as_config
-    from .engine.model import load_tokenizer
-    from .engine.sequences import response_budget
+    from .engine.models.model import load_tokenizer
+    from .engine.sampling.sequences import response_budget
     from .pipeline import prepare_base_model, prepare_data
     from .tasks import make_task
 

@@ -7,8 +7,8 @@ from pathlib import Path
 from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
-from .engine.schedule import derive_seed
-from .engine.trainer import Job
+from .engine.training.schedule import derive_seed
+from .engine.training.trainer import Job
 from .files import job_lock, read_json
 from .layout import RunLayout
 from .tasks import Task
@@ -49,7 +49,7 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: d
         return m.path
     if m.name != "tiny":
         raise ValueError(f"model.path: required for model.name={m.name} (a local HF directory)")
-    from .engine.tiny_model import build_tiny_model
+    from .engine.models.tiny_model import build_tiny_model
 
     with job_lock(layout.base_model, "base-model writer", wait=True):
         if not (layout.base_model / "config.json").exists():
@@ -72,7 +72,7 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: d
 
 def run_sft_stage(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = None) -> dict:
     """The SFT stage on ``data`` (:func:`prepare_data`'s pair; prepared here when not given)."""
-    from .engine.sft import run_sft
+    from .engine.training.sft import run_sft
 
     records, manifest = data or prepare_data(cfg, layout, task)
     base = prepare_base_model(cfg, layout, task, records)

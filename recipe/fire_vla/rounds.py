@@ -15,7 +15,7 @@ import json
 import sys
 
 from .config import compose_config
-from .engine import weights
+from .engine.checkpoints import weights
 from .files import atomic_write_json, read_json
 from .layout import RunLayout
 from .signals import controller_main, run_child

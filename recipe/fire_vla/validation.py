@@ -15,7 +15,7 @@ from dataclasses import fields, is_dataclass
 from fire_plugin.settings import FireSettings, check_range
 
 from .config import FireVLAConfig, round_index
-from .engine.tracking import check_trackers
+from .engine.training.tracking import check_trackers
 
 
 def schema_fields(section=FireVLAConfig, prefix: str = ""):

@@ -52,8 +52,8 @@ def test_converter_writes_train_and_val_that_verls_dataset_reads(converted):
     from recipe.fire_vla.data.prompts import student_context
     from recipe.fire_vla.data.records import load_records
     from recipe.fire_vla.data.splits import SplitManifest, round_prompts
-    from recipe.fire_vla.engine.model import CHAT_TEMPLATE, ImageOnlyQwen2_5_VLProcessor
-    from recipe.fire_vla.engine.tiny_model import build_image_processor, build_tokenizer
+    from recipe.fire_vla.engine.models.model import CHAT_TEMPLATE, ImageOnlyQwen2_5_VLProcessor
+    from recipe.fire_vla.engine.models.tiny_model import build_image_processor, build_tokenizer
 
     tmp, counts = converted
     records = {s.sample_id: s for s in load_records(str(tmp / "data/records.jsonl"))}
@@ -122,7 +122,7 @@ def test_verls_own_loaders_read_a_project_model_dir_as_vision_language(converted
     from verl.utils import hf_processor, hf_tokenizer
     from verl.utils.dataset.rl_dataset import RLHFDataset
 
-    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+    from recipe.fire_vla.engine.models.tiny_model import build_tiny_model
 
     tmp, _ = converted
     path = build_tiny_model(tmp / "model", ["speed 4.20 m/s. Plan six waypoints."] * 4, vocab_size=400)

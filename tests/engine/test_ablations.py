@@ -16,10 +16,10 @@ from fire_plugin.settings import FireSettings
 from fire_plugin.trajectory import format_answer
 from recipe.fire_vla.config import as_config, compose_config
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
-from recipe.fire_vla.engine.probe import matched_controls, psd_movement
-from recipe.fire_vla.engine.sequences import Response
-from recipe.fire_vla.engine.tiny_model import build_tokenizer
-from recipe.fire_vla.engine.trainer import Job, Trainer
+from recipe.fire_vla.engine.models.tiny_model import build_tokenizer
+from recipe.fire_vla.engine.sampling.sequences import Response
+from recipe.fire_vla.engine.training.probe import matched_controls, psd_movement
+from recipe.fire_vla.engine.training.trainer import Job, Trainer
 from recipe.fire_vla.evaluation.mechanism import movement_table, teacher_nll_table
 from recipe.fire_vla.tasks import make_task
 from recipe.fire_vla.validation import validate_config

@@ -11,8 +11,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from recipe.fire_vla.engine import checkpoint as ckpt
-from recipe.fire_vla.engine import weights
+from recipe.fire_vla.engine.checkpoints import checkpoint as ckpt
+from recipe.fire_vla.engine.checkpoints import weights
 
 # --------------------------------------------------------------------------- plain-module round trips
 
@@ -170,7 +170,7 @@ def test_resume_skips_a_broken_newest_checkpoint_with_a_warning(tmp_path, caplog
     newest = tmp_path / "step_000002"
     breaks, problem = DAMAGE[damage]
     breaks(newest)
-    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoint"):
+    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.checkpoint"):
         path = ckpt.resolve_resume(tmp_path, "auto")
     assert path == tmp_path / "step_000001"
     assert re.search(f"skipping checkpoint {re.escape(str(newest))}: .*{problem}", caplog.text), caplog.text
@@ -189,9 +189,13 @@ def test_resume_with_every_checkpoint_broken_starts_over_with_warnings(tmp_path,
     for step in (1, 2):
         ckpt.save_training_state(tmp_path, step, model, opt, sched, keep=None)
         (tmp_path / f"step_{step:06d}" / "dcp" / ".metadata").unlink()
-    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoint"):
+    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.checkpoint"):
         assert ckpt.resolve_resume(tmp_path, "auto") is None
-    assert [r.getMessage().split(":")[0] for r in caplog.records if r.name == "recipe.fire_vla.engine.checkpoint"] == [
+    assert [
+        r.getMessage().split(":")[0]
+        for r in caplog.records
+        if r.name == "recipe.fire_vla.engine.checkpoints.checkpoint"
+    ] == [
         f"skipping checkpoint {tmp_path / 'step_000002'}",
         f"skipping checkpoint {tmp_path / 'step_000001'}",
     ]

@@ -1,4 +1,4 @@
-"""The fused decode step (engine/decode_step.py): the logits the HF model's own decode step gives,
+"""The fused decode step (engine/sampling/decode_step.py): the logits the HF model's own decode step gives,
 on the tiny Qwen2.5-VL with image prompts and left padding, before and after rows leave; and the
 models it does not compute exactly (sharded weights, another family) get no fused step."""
 
@@ -10,11 +10,11 @@ from engine_utils import build_tiny, fake_samples
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
-from recipe.fire_vla.engine import model as M
-from recipe.fire_vla.engine import shared_prompt as SP
-from recipe.fire_vla.engine.decode_step import FusedDecoder
-from recipe.fire_vla.engine.prefix_attention import DecodeState, decode_step
-from recipe.fire_vla.engine.sequences import _model_inputs
+from recipe.fire_vla.engine.models import model as M
+from recipe.fire_vla.engine.sampling import shared_prompt as SP
+from recipe.fire_vla.engine.sampling.decode_step import FusedDecoder
+from recipe.fire_vla.engine.sampling.prefix_attention import DecodeState, decode_step
+from recipe.fire_vla.engine.sampling.sequences import _model_inputs
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ import torch
 from engine_utils import build_messages, build_teacher_messages, build_tiny, fake_samples, fake_task, small_cfg, target
 
 from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
-from recipe.fire_vla.engine import checkpoint, weights
-from recipe.fire_vla.engine.checkpoint import full_model_state_dict
-from recipe.fire_vla.engine.sequences import Response
-from recipe.fire_vla.engine.sft import target_ids
-from recipe.fire_vla.engine.trainer import Job, MetricsLog, Trainer, num_updates, update_order
+from recipe.fire_vla.engine.checkpoints import checkpoint, weights
+from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict
+from recipe.fire_vla.engine.sampling.sequences import Response
+from recipe.fire_vla.engine.training.sft import target_ids
+from recipe.fire_vla.engine.training.trainer import Job, MetricsLog, Trainer, num_updates, update_order
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup
@@ -95,7 +95,7 @@ def tiny(tmp_path_factory):
 
 def _items(processor, samples, teacher, routed: bool):
     """Hand-built update items: the SFT targets as 'responses' (so answer spans exist)."""
-    from recipe.fire_vla.engine.model import response_offsets
+    from recipe.fire_vla.engine.models.model import response_offsets
 
     tok = processor.tokenizer
     items, msgs, resp, masks = [], [], [], []
@@ -144,7 +144,7 @@ def test_actor_update_with_psd_in_process(tiny, tmp_path):
     # teacher stays frozen
     assert all(not p.requires_grad for p in teacher.model.parameters())
     # rollout with the actor's own (sharded) weights
-    from recipe.fire_vla.engine.sequences import Sampling
+    from recipe.fire_vla.engine.sampling.sequences import Sampling
 
     out = actor.generate([build_messages(s) for s in samples[:2]], Sampling(max_new_tokens=6, seed=1), chunk=2)
     assert len(out) == 2 and all(1 <= len(r.token_ids) <= 6 for r in out)
@@ -254,7 +254,7 @@ def test_restart_without_checkpoint_and_an_untrusted_done_json(tiny, tmp_path, c
     with pytest.raises(KeyboardInterrupt):
         KilledAtUpdate2(cfg, _job(samples, path, out, teacher=False)).run()
     assert checkpoint.latest_checkpoint(out / "checkpoints") is None
-    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.trainer"):
+    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.training.trainer"):
         done = Trainer(cfg, _job(samples, path, out, teacher=False)).run()
     assert "restarting from update 0" in caplog.text and str(out / "metrics.jsonl") in caplog.text
     updates = [json.loads(line)["update"] for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -382,7 +382,7 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path
 
 def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
     """A NaN term stops the update with one line naming the update and the term; no weight moves."""
-    from recipe.fire_vla.engine.checkpoint import NonFiniteError
+    from recipe.fire_vla.engine.checkpoints.checkpoint import NonFiniteError
 
     samples, path = tiny
     actor = ActorWorker(small_cfg(tmp_path, ["trainer.device=cpu"]), 0, 1, rendezvous_file(), path, total_steps=3)
@@ -401,8 +401,8 @@ def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
 
 
 def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkeypatch):
-    from recipe.fire_vla.engine import sft
-    from recipe.fire_vla.engine.checkpoint import NonFiniteError
+    from recipe.fire_vla.engine.checkpoints.checkpoint import NonFiniteError
+    from recipe.fire_vla.engine.training import sft
 
     samples, path = tiny
     cfg = small_cfg(tmp_path, ["sft.max_steps=3", "sft.batch_size=2", "sft.eval_samples=0"])

@@ -1,4 +1,4 @@
-"""The GPU memory plan (engine/memory.py) against hand-computed bytes, for Qwen2.5-VL-3B on 80 GiB."""
+"""The GPU memory plan (engine/models/memory.py) against hand-computed bytes, for Qwen2.5-VL-3B on 80 GiB."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import pytest
 import torch
 from engine_utils import build_tiny, fake_samples, small_cfg
 
-from recipe.fire_vla.engine import memory
-from recipe.fire_vla.engine.memory import (
+from recipe.fire_vla.engine.models import memory
+from recipe.fire_vla.engine.models.memory import (
     GIB,
     ModelShape,
     activation_bytes,
@@ -17,7 +17,7 @@ from recipe.fire_vla.engine.memory import (
     layer_activation_bytes,
     rank0_plan,
 )
-from recipe.fire_vla.engine.model import load_model_and_processor
+from recipe.fire_vla.engine.models.model import load_model_and_processor
 
 QWEN_3B = 3_750_000_000  # Qwen2.5-VL-3B: ~3.75e9 parameters with its vision tower
 GPU = 80 * GIB

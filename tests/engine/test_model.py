@@ -12,8 +12,8 @@ from PIL import Image
 
 from fire_plugin.privileged import PrivilegedLeakError, assert_no_leak, student_messages, teacher_messages
 from fire_plugin.trajectory import answer_span, answer_token_mask
-from recipe.fire_vla.engine import model as M
-from recipe.fire_vla.engine import tiny_model as T
+from recipe.fire_vla.engine.models import model as M
+from recipe.fire_vla.engine.models import tiny_model as T
 
 FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]]
 

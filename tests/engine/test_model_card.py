@@ -13,8 +13,8 @@ import yaml
 from engine_utils import build_tiny, config, fake_samples
 
 from recipe.fire_vla import files
-from recipe.fire_vla.engine import checkpoint
-from recipe.fire_vla.engine.model_card import rl_card, sft_card
+from recipe.fire_vla.engine.checkpoints import checkpoint
+from recipe.fire_vla.engine.models.model_card import rl_card, sft_card
 
 ROWS = [
     {
@@ -109,7 +109,7 @@ def test_grpo_and_sft_cards(tmp_path):
 def test_the_card_is_written_with_the_weights_and_the_dir_still_loads(tmp_path, monkeypatch):
     from transformers import AutoConfig, AutoModelForImageTextToText
 
-    from recipe.fire_vla.engine.model import check_model_dir, load_model_and_processor
+    from recipe.fire_vla.engine.models.model import check_model_dir, load_model_and_processor
 
     base = build_tiny(tmp_path / "base", fake_samples(4))
     front, body, _ = parts((tmp_path / "base" / "README.md").read_text())

@@ -1,4 +1,4 @@
-"""Shared-prefix decode attention (engine/prefix_attention.py): one copy of each prompt's keys and
+"""Shared-prefix decode attention (engine/sampling/prefix_attention.py): one copy of each prompt's keys and
 values for its G rows gives what SDPA gives over every row's own full copy, before and after
 finished rows leave; and the model forward outside a decode step is SDPA's own."""
 
@@ -7,7 +7,13 @@ from types import SimpleNamespace
 import torch
 import torch.nn.functional as F
 
-from recipe.fire_vla.engine.prefix_attention import _ACTIVE, DecodeState, _written_out, attention, attention_with_lse
+from recipe.fire_vla.engine.sampling.prefix_attention import (
+    _ACTIVE,
+    DecodeState,
+    _written_out,
+    attention,
+    attention_with_lse,
+)
 
 
 def _reference(q, prompt_k, prompt_v, mask, own_k, own_v, index, scaling):

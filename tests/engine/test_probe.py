@@ -13,7 +13,7 @@ import pytest
 
 from fire_plugin.hooks import REWARD_HOOKS
 from fire_plugin.trajectory import format_answer
-from recipe.fire_vla.engine import probe as P
+from recipe.fire_vla.engine.training import probe as P
 from recipe.fire_vla.evaluation.mechanism import teacher_probe_table
 from recipe.fire_vla.tasks import make_task
 

@@ -20,9 +20,9 @@ from fire_plugin.privileged import PrivilegedLeakError, assert_no_leak, forbidde
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer, format_waypoints
 from recipe.fire_vla.data.prompts import sft_target, student_context, teacher_context
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes
-from recipe.fire_vla.engine import model as M
-from recipe.fire_vla.engine.checkpoint import full_model_state_dict
-from recipe.fire_vla.engine.sequences import (
+from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict
+from recipe.fire_vla.engine.models import model as M
+from recipe.fire_vla.engine.sampling.sequences import (
     Sampling,
     generate,
     response_budget,
@@ -31,7 +31,7 @@ from recipe.fire_vla.engine.sequences import (
     token_logprobs,
     vision_token_ids,
 )
-from recipe.fire_vla.engine.sft import target_ids
+from recipe.fire_vla.engine.training.sft import target_ids
 from recipe.fire_vla.tasks import make_task
 
 PIXELS = {"max_pixels": 56 * 56, "min_pixels": 28 * 28}  # a 56 x 56 image -> 4 image tokens
@@ -169,8 +169,8 @@ def test_checkpoint_generation_config_never_shapes_the_samples(qwen_vocab_dir, l
 
 
 def test_sft_steps_on_the_real_vocabulary(qwen_vocab_dir, samples, tmp_path):
-    from recipe.fire_vla.engine.sft import run_sft
-    from recipe.fire_vla.engine.weights import dir_weights_hash
+    from recipe.fire_vla.engine.checkpoints.weights import dir_weights_hash
+    from recipe.fire_vla.engine.training.sft import run_sft
 
     cfg = config(
         [
@@ -202,7 +202,7 @@ class InProcessWorkers:
         self.actor, self.teacher, self.responses = actor, teacher, responses
 
     def generate(self, messages, sampling, chunk, forbidden=None):
-        from recipe.fire_vla.engine.sequences import Response
+        from recipe.fire_vla.engine.sampling.sequences import Response
 
         self.sampled = self.actor.generate(messages[:2], Sampling(max_new_tokens=4, seed=1), 2, forbidden[:2])
         tok = self.actor.processor.tokenizer
@@ -224,7 +224,7 @@ class InProcessWorkers:
 
 
 def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
-    from recipe.fire_vla.engine.trainer import Job, Trainer
+    from recipe.fire_vla.engine.training.trainer import Job, Trainer
     from recipe.fire_vla.engine.workers.actor import ActorWorker
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
     from recipe.fire_vla.engine.workers.teacher import TeacherWorker
@@ -278,7 +278,7 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
         assert len(workers.sampled) == 2 and all(1 <= len(r.token_ids) <= 4 for r in workers.sampled)
         # the mechanism numbers: the real teacher's NLL of the routed prompt's true answer, with c^T and c^S,
         # equal to a plain teacher-forced forward over the whole sequence
-        from recipe.fire_vla.engine.sequences import answer_mask_of, response_logits, teacher_forced_batch
+        from recipe.fire_vla.engine.sampling.sequences import answer_mask_of, response_logits, teacher_forced_batch
 
         tok, task = teacher.processor.tokenizer, make_task()
         target = target_ids(tok, sft_target(prompts[1]))

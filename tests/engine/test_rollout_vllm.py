@@ -17,9 +17,9 @@ from engine_utils import build_messages, build_tiny, fake_samples, small_cfg
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
-from recipe.fire_vla.engine import rollout_vllm
-from recipe.fire_vla.engine.model import chat_inputs, generation_eos_ids, load_processor
-from recipe.fire_vla.engine.rollout_vllm import (
+from recipe.fire_vla.engine.models.model import chat_inputs, generation_eos_ids, load_processor
+from recipe.fire_vla.engine.sampling import rollout_vllm
+from recipe.fire_vla.engine.sampling.rollout_vllm import (
     from_vllm_outputs,
     per_request_kwargs,
     require_vllm,
@@ -27,7 +27,7 @@ from recipe.fire_vla.engine.rollout_vllm import (
     to_sampling_params_kwargs,
     to_vllm_requests,
 )
-from recipe.fire_vla.engine.sequences import Sampling, vision_token_ids
+from recipe.fire_vla.engine.sampling.sequences import Sampling, vision_token_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
 from recipe.fire_vla.validation import validate_config
 

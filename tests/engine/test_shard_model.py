@@ -7,8 +7,8 @@ import pytest
 import torch
 from engine_utils import build_messages, build_tiny, fake_samples
 
-from recipe.fire_vla.engine.decode_step import FusedDecoder
-from recipe.fire_vla.engine.model import chat_inputs, load_model_and_processor
+from recipe.fire_vla.engine.models.model import chat_inputs, load_model_and_processor
+from recipe.fire_vla.engine.sampling.decode_step import FusedDecoder
 from recipe.fire_vla.engine.workers.dist import init_process_group, rendezvous_file, shard_model
 
 

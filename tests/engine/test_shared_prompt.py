@@ -1,4 +1,4 @@
-"""One prompt forward per group (engine/shared_prompt.py): the same logits, gradients and samples
+"""One prompt forward per group (engine/sampling/shared_prompt.py): the same logits, gradients and samples
 as full sequences, on the tiny Qwen2.5-VL with images, left padding and ragged responses."""
 
 import pytest
@@ -8,9 +8,9 @@ from PIL import Image
 from transformers.generation.logits_process import TopPLogitsWarper
 
 from fire_plugin.privileged import PrivilegedLeakError, student_messages, teacher_messages
-from recipe.fire_vla.engine import model as M
-from recipe.fire_vla.engine import sequences as S
-from recipe.fire_vla.engine.shared_prompt import distinct_prompts, merged_forbidden, pick_tokens
+from recipe.fire_vla.engine.models import model as M
+from recipe.fire_vla.engine.sampling import sequences as S
+from recipe.fire_vla.engine.sampling.shared_prompt import distinct_prompts, merged_forbidden, pick_tokens
 
 FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]]
 

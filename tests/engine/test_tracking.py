@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from recipe.fire_vla.config import JobConfig, _flat
-from recipe.fire_vla.engine.tracking import MetricsLog, TrackerRun, scalars
+from recipe.fire_vla.engine.training.tracking import MetricsLog, TrackerRun, scalars
 from recipe.fire_vla.files import read_jsonl
 
 REQUIRED = os.environ.get("FIRE_VLA_REQUIRE_TRACKERS") == "1"

@@ -1,4 +1,4 @@
-"""Weight identity (engine/weights.py): hashes computed by hand, and done.json trusted only when
+"""Weight identity (engine/checkpoints/weights.py): hashes computed by hand, and done.json trusted only when
 the weights on disk still hash to what it stores."""
 
 import hashlib
@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from recipe.fire_vla.engine import weights
+from recipe.fire_vla.engine.checkpoints import weights
 from recipe.fire_vla.files import atomic_write_json
 
 
@@ -64,6 +64,6 @@ def test_done_json_is_trusted_only_when_the_weights_hash_matches(tmp_path, caplo
         (model_dir / "config.json").write_text("{}")
         breaks()
         caplog.clear()
-        with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.weights"):
+        with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.weights"):
             assert weights.trusted_summary(done, model_dir, "final_weights_sha256") is None, case
         assert f"not trusting {done}" in caplog.text, case

@@ -13,7 +13,7 @@ from recipe.fire_vla.data import prompts
 from recipe.fire_vla.data.records import write_records
 from recipe.fire_vla.data.splits import SplitManifest
 from recipe.fire_vla.data.synthetic import SyntheticConfig, generate_scenes, scene_samples
-from recipe.fire_vla.engine.tiny_model import build_tiny_model
+from recipe.fire_vla.engine.models.tiny_model import build_tiny_model
 from recipe.fire_vla.evaluation import calibrate as C
 from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.evaluation import records as R

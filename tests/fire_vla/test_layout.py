@@ -93,7 +93,7 @@ def test_plugin_outside_integrations_imports_no_framework():
 
 
 #: Test folders that follow an environment, not a package: each has its own make target.
-SUITES = {"vllm_cpu": "recipe/fire_vla/engine/rollout_vllm.py on the real vLLM engine (make test-vllm)"}
+SUITES = {"vllm_cpu": "recipe/fire_vla/engine/sampling/rollout_vllm.py on the real vLLM engine (make test-vllm)"}
 
 
 def _code_packages() -> dict[str, Path]:

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from recipe.fire_vla.data.splits import SplitManifest, round_prompts
-from recipe.fire_vla.engine import checkpoint, weights
+from recipe.fire_vla.engine.checkpoints import checkpoint, weights
 
 ROOT = Path(__file__).resolve().parents[2]
 

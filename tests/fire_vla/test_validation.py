@@ -81,7 +81,7 @@ def test_every_choice_knob_refuses_an_unknown_value(key):
 
 
 def test_a_tracker_whose_library_is_missing_is_refused_at_start(monkeypatch):
-    from recipe.fire_vla.engine import tracking
+    from recipe.fire_vla.engine.training import tracking
 
     monkeypatch.setitem(tracking.MODULES, "mlflow", "fire_vla_no_such_module")
     with pytest.raises(

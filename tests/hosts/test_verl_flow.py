@@ -81,7 +81,7 @@ def _memorising_model(path: Path, train: list):
     from gpu_check_verl_prep import ANSWER, PIXELS, memorise
 
     from recipe.fire_vla.data.prompts import text_corpus
-    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+    from recipe.fire_vla.engine.models.tiny_model import build_tiny_model
 
     _, model, processor = build_tiny_model(
         path, list(text_corpus(train)) + [ANSWER] * 4, vocab_size=400, return_objects=True, **PIXELS
@@ -168,7 +168,7 @@ def verl_step(tmp_path_factory):
     from verl.workers.engine_workers import ActorRolloutRefWorker
     from verl_cpu import HFServer, InProcessHandle, InProcessWorkerGroup, NoWeightSync, use_cpu_platform
 
-    from recipe.fire_vla.engine.model import generation_eos_ids
+    from recipe.fire_vla.engine.models.model import generation_eos_ids
     from recipe.fire_vla.hosts.verl import FireAgentLoopWorker, FireTrainer
 
     threads = torch.get_num_threads()

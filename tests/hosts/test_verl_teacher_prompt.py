@@ -14,7 +14,7 @@ pytest.importorskip("verl", reason="verl is not installed (pip install -e '.[ver
 def test_teacher_prompt_ids_equal_the_recipes(qwen_vocab_dir, text):
     import fire_plugin.integrations.verl as fv
     from fire_plugin.privileged import student_messages, teacher_messages
-    from recipe.fire_vla.engine.model import chat_inputs, load_processor
+    from recipe.fire_vla.engine.models.model import chat_inputs, load_processor
     from recipe.fire_vla.hosts.verl import teacher_prompt_ids
 
     processor = load_processor(qwen_vocab_dir)

@@ -19,7 +19,7 @@ GT = [[0.0, 0.0]] * 6
 def test_fire_agent_loop_worker_scores_the_privileged_context():
     pytest.importorskip("transfer_queue", reason="verl's v1 agent loop needs TransferQueue")
     from fire_plugin.privileged import PrivilegedLeakError
-    from recipe.fire_vla.engine.tiny_model import build_tokenizer
+    from recipe.fire_vla.engine.models.tiny_model import build_tokenizer
     from recipe.fire_vla.hosts.verl import FireAgentLoopWorker
 
     tok = build_tokenizer(["Drive. <priv>(0.00, 0.00)</priv> <answer>(1.00, 0.00)</answer>"], vocab_size=300)
@@ -71,7 +71,7 @@ def test_fire_agent_loop_worker_scores_the_privileged_context():
 
 def test_answer_masks_and_normaliser_for_the_actor_update():
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.engine.tiny_model import build_tokenizer
+    from recipe.fire_vla.engine.models.tiny_model import build_tokenizer
     from recipe.fire_vla.hosts.verl import answer_masks
 
     tok = build_tokenizer(["ok <answer>(1.00, 2.00)</answer>"], vocab_size=300)

@@ -68,7 +68,7 @@ def _verl_scores(path, name, texts, gt, data_source):
     """Each text scored by verl's naive reward manager with the custom reward ``path``/``name``."""
     from verl.trainer.ppo.reward import load_reward_manager
 
-    from recipe.fire_vla.engine.tiny_model import build_tokenizer
+    from recipe.fire_vla.engine.models.tiny_model import build_tokenizer
 
     tok = build_tokenizer(list(texts), vocab_size=300)
     cfg = OmegaConf.create(

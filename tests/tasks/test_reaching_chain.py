@@ -126,7 +126,7 @@ def test_teacher_probe_answers_a_sample_of_the_rounds_routed_prompts(run):
 
 def test_every_model_dir_the_run_wrote_has_its_card(run):
     """A model card (README.md) in every model dir, saying what trained it, from which start, on
-    what data, with the job's metrics at its end (engine/model_card.py)."""
+    what data, with the job's metrics at its end (engine/models/model_card.py)."""
     dirs = sorted(p.parent for p in run.rglob("model.safetensors"))
     assert dirs == [run / "base_model", run / "fire" / "round1" / "model", run / "sft" / "model"]
     base, fire, sft = ((d / "README.md").read_text() for d in dirs)

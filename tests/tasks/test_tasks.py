@@ -19,9 +19,9 @@ from fire_plugin.trajectory import parse_waypoints
 from recipe.fire_vla.config import as_config, compose_config
 from recipe.fire_vla.data import prompts
 from recipe.fire_vla.data.records import DRIVING_SCHEMA, RecordError, load_records
-from recipe.fire_vla.engine.sequences import Response
-from recipe.fire_vla.engine.tiny_model import build_tokenizer
-from recipe.fire_vla.engine.trainer import Job, Trainer
+from recipe.fire_vla.engine.models.tiny_model import build_tokenizer
+from recipe.fire_vla.engine.sampling.sequences import Response
+from recipe.fire_vla.engine.training.trainer import Job, Trainer
 from recipe.fire_vla.evaluation import evaluate as E
 from recipe.fire_vla.tasks import make_task
 from recipe.fire_vla.tasks import reaching as RCH

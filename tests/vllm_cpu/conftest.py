@@ -19,7 +19,7 @@ os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "1")
 os.environ.setdefault("VLLM_NO_USAGE_STATS", "1")
 
 try:
-    from recipe.fire_vla.engine.rollout_vllm import require_vllm
+    from recipe.fire_vla.engine.sampling.rollout_vllm import require_vllm
 
     require_vllm()
     MISSING = None
@@ -48,7 +48,7 @@ def tiny(tmp_path_factory):
 @pytest.fixture(scope="session")
 def engine(tiny):
     """One real vLLM engine on the tiny model: fp32, eager, the budget build_tiny gives it."""
-    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
+    from recipe.fire_vla.engine.sampling.rollout_vllm import VLLMRollout
 
     return VLLMRollout(
         tiny[1], dtype="float32", enforce_eager=True, max_model_len=1024, seed=0, max_pixels=56 * 56, min_pixels=28 * 28

@@ -9,8 +9,8 @@ import pytest
 import torch
 from engine_utils import build_messages, small_cfg, target
 
-from recipe.fire_vla.engine.sequences import Sampling, generate
-from recipe.fire_vla.engine.sft import target_ids
+from recipe.fire_vla.engine.sampling.sequences import Sampling, generate
+from recipe.fire_vla.engine.training.sft import target_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 

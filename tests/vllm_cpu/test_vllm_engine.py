@@ -17,15 +17,15 @@ from PIL import Image
 
 from fire_plugin.privileged import PrivilegedLeakError, forbidden_content, student_messages
 from fire_plugin.trajectory import format_waypoints
-from recipe.fire_vla.engine.checkpoint import full_model_state_dict, save_merged_hf
-from recipe.fire_vla.engine.model import generation_eos_ids, load_model_and_processor, load_processor
-from recipe.fire_vla.engine.rollout_vllm import (
+from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict, save_merged_hf
+from recipe.fire_vla.engine.models.model import generation_eos_ids, load_model_and_processor, load_processor
+from recipe.fire_vla.engine.sampling.rollout_vllm import (
     resized_like_hf,
     sampled_logprobs,
     to_sampling_params_kwargs,
     to_vllm_requests,
 )
-from recipe.fire_vla.engine.sequences import (
+from recipe.fire_vla.engine.sampling.sequences import (
     Sampling,
     generate,
     grouped_response_logits,
@@ -182,8 +182,8 @@ def test_a_tied_model_follows_a_pushed_embedding(tiny, tmp_path_factory):
     the embedding changes vLLM's greedy tokens as it changes HF's."""
     from engine_utils import corpus
 
-    from recipe.fire_vla.engine.rollout_vllm import VLLMRollout
-    from recipe.fire_vla.engine.tiny_model import build_tiny_model
+    from recipe.fire_vla.engine.models.tiny_model import build_tiny_model
+    from recipe.fire_vla.engine.sampling.rollout_vllm import VLLMRollout
 
     path = str(
         build_tiny_model(
@@ -211,7 +211,7 @@ def test_a_tied_model_follows_a_pushed_embedding(tiny, tmp_path_factory):
     before = ids(generate(model, processor, messages, GREEDY))
     assert ids(engine.generate(processor, messages, GREEDY)) == before
     # a token no prompt holds gets 3x the greedy token's row: its logit h . e is then 3x the top one
-    from recipe.fire_vla.engine.model import chat_inputs
+    from recipe.fire_vla.engine.models.model import chat_inputs
 
     seen = set(chat_inputs(processor, messages)["input_ids"].flatten().tolist())
     top = before[0][0]

@@ -16,7 +16,7 @@ from matplotlib.ticker import MaxNLocator
 from ..files import atomic_savefig, read_jsonl
 from ..layout import RunLayout
 
-#: The per-update keys the figures draw (written by engine/trainer.py's MetricsLog).
+#: The per-update keys the figures draw (written by engine/training/trainer.py's MetricsLog).
 KEYS = (
     "reward_mean",
     "valid_fraction",

@@ -2,7 +2,7 @@
 
 For every sample, in the given order, one low-temperature response (n=1, temperature 0.2) and
 G stochastic responses (G=4, temperature 0.8) are generated in-process with the rollout's own
-sampler (``engine.sequences.generate``: the G copies share one prompt forward).
+sampler (``engine.sampling.sequences.generate``: the G copies share one prompt forward).
 Sampling seeds depend only on ``(seed, batch index, mode)`` (:func:`derive_seed`), so every
 checkpoint evaluated with the same settings and ordered samples sees the same seeds.
 
@@ -42,7 +42,7 @@ from fire_plugin.reward import REWARDS
 from fire_plugin.trajectory import parse_waypoints
 
 from ..config import JobConfig
-from ..engine import schedule
+from ..engine.training import schedule
 from ..files import atomic_write_json, atomic_write_text, job_lock
 from .records import read_jsonl, sidecar
 from .view import RunView
@@ -60,7 +60,7 @@ def derive_seed(seed: int, batch_index: int, mode: str) -> int:
     """The generation seed of one batch: a function of ``(seed, batch index, mode)`` only."""
     if mode not in MODES:
         raise ValueError(f"derive_seed: mode must be one of {MODES}, got {mode!r}")
-    # the training rule (engine.schedule.derive_seed): the batch is the step, the mode a parallel stream
+    # the training rule (engine.training.schedule.derive_seed): the batch is the step, the mode a parallel stream
     return schedule.derive_seed(int(seed), step=int(batch_index), rank=MODES.index(mode))
 
 
@@ -165,8 +165,8 @@ def evaluate_checkpoint(
     import torch
     import transformers
 
-    from ..engine.model import load_model_and_processor
-    from ..engine.sequences import Sampling, generation_settings, response_budget
+    from ..engine.models.model import load_model_and_processor
+    from ..engine.sampling.sequences import Sampling, generation_settings, response_budget
 
     roll, batch_size = view.config.rollout, view.config.eval.batch_size
     if not samples:
@@ -224,7 +224,7 @@ def _batch_lines(view: RunView, model, processor, samples: Sequence, b: int, sam
     """The JSON lines of batch ``b``: one single-sample and G group responses per sample, scored."""
     from fire_plugin.privileged import forbidden_content
 
-    from ..engine.sequences import Sampling, generate
+    from ..engine.sampling.sequences import Sampling, generate
 
     size, G, seed = view.config.eval.batch_size, view.config.rollout.eval_group_size, view.config.eval.seed
     batch = samples[b * size : (b + 1) * size]

@@ -1,12 +1,12 @@
 """The mechanism table: the privileged teacher's reward vs the student's on the prompts PSD was
 applied to, one row per FIRE-VLA round, from each round's ``teacher_probe.json``
-(:mod:`recipe.fire_vla.engine.probe`)."""
+(:mod:`recipe.fire_vla.engine.training.probe`)."""
 
 from __future__ import annotations
 
 import json
 
-from ..engine.probe import FILE
+from ..engine.training.probe import FILE
 from ..files import read_jsonl
 from .curves import fire_rounds
 from .tables import Table, f4
@@ -165,8 +165,8 @@ def teacher_nll_table(run_dir) -> Table | None:
 def movement_table(run_dir) -> Table | None:
     """``tab:psd_movement``: per round, the routed prompts' student reward at the round's start and end
     (fresh G samples, fixed seeds) beside matched never-routed prompts, with the scene-clustered
-    bootstrap interval of the difference in change (``psd_movement.json``, engine/probe.py)."""
-    from ..engine.probe import MOVEMENT_FILE
+    bootstrap interval of the difference in change (``psd_movement.json``, engine/training/probe.py)."""
+    from ..engine.training.probe import MOVEMENT_FILE
 
     rows, values = [], []
     for r, p in fire_rounds(run_dir, MOVEMENT_FILE):

@@ -67,7 +67,7 @@ PRIVILEGED_ROOM = 128
 
 def answer_masks(tokenizer, responses: Sequence[Sequence[int]]) -> list[torch.Tensor]:
     """Bool ``[R_i]`` per response: tokens inside the answer span (paper App. B rules)."""
-    from ..engine.model import response_offsets  # lazy: .model imports transformers
+    from ..engine.models.model import response_offsets  # lazy: .model imports transformers
 
     masks = []
     for ids in responses:
@@ -366,7 +366,7 @@ def ground_truth_of(sample: dict) -> Any:
 
 def teacher_prompt_ids(tokenizer, prompt_ids: Sequence[int], sample: dict, settings: FireSettings) -> list[int]:
     """Student prompt + ``<priv>`` future (Eq. 5) as token ids, after the student-side leak guard."""
-    from ..engine.model import privileged_token_ids
+    from ..engine.models.model import privileged_token_ids
 
     prompt_ids = [int(t) for t in prompt_ids]
     raw_prompt = sample.get("raw_prompt")

@@ -26,10 +26,9 @@ from fire_plugin.psd import PSDBatch
 from fire_plugin.settings import FireSettings
 
 from ...config import JobConfig, RolloutConfig
-from .. import checkpoint
-from ..model import load_model_and_processor
-from ..schedule import derive_seed, lr_lambda
-from ..sequences import (
+from ..checkpoints import checkpoint
+from ..models.model import load_model_and_processor
+from ..sampling.sequences import (
     Sampling,
     generate,
     grouped_response_logits,
@@ -38,6 +37,7 @@ from ..sequences import (
     token_logprobs,
     vision_token_ids,
 )
+from ..training.schedule import derive_seed, lr_lambda
 from .dist import init_process_group, resolve_device, shard_model
 
 # Update metrics that are shares of a global total (summed over micro-batches and ranks), and
@@ -72,7 +72,7 @@ def rollout_backend(rollout: RolloutConfig, world_size: int) -> str:
     """The rollout backend (its value and ``world_size`` are checked at the entry, validation.py);
     for vLLM, that it is installed, before any model is loaded."""
     if rollout.backend == "vllm":
-        from ..rollout_vllm import require_vllm
+        from ..sampling.rollout_vllm import require_vllm
 
         require_vllm()
     return rollout.backend
@@ -178,7 +178,7 @@ class ActorWorker:
 
     def _generate_vllm(self, messages, sampling: Sampling, forbidden=None) -> list:
         """vLLM takes the whole batch at once (``chunk`` does not apply)."""
-        from ..rollout_vllm import VLLMRollout
+        from ..sampling.rollout_vllm import VLLMRollout
 
         if self.vllm is None:
             cfg, roll = self.cfg, self.cfg.rollout

@@ -8,8 +8,8 @@ import shutil
 from collections.abc import Sequence
 
 from ...config import JobConfig
-from ..memory import check_job_memory
-from ..sequences import Sampling
+from ..models.memory import check_job_memory
+from ..sampling.sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
 from .dist import init_ray, place_roles, rendezvous_file, resolve_device, shutdown_ray
 from .teacher import TeacherWorker
@@ -157,7 +157,7 @@ class WorkerGroup:
         return self._answers([a.load.remote(path) for a in self.actors], "checkpoint load")[0]
 
     def save_merged(self, out_dir: str, card: str | None = None) -> str:
-        """The merged HF directory, with ``card`` as its README.md (engine/model_card.py)."""
+        """The merged HF directory, with ``card`` as its README.md (engine/models/model_card.py)."""
         return self._answers([a.save_merged.remote(out_dir, card) for a in self.actors], "merged model save")[0]
 
     def _answers(self, refs: list, stage: str, names: Sequence[str] | None = None) -> list:

@@ -15,8 +15,8 @@ import torch
 from fire_plugin.psd import teacher_topk
 
 from ...config import JobConfig
-from ..model import load_model_and_processor
-from ..sequences import Sampling, generate, grouped_response_logits
+from ..models.model import load_model_and_processor
+from ..sampling.sequences import Sampling, generate, grouped_response_logits
 from .dist import resolve_device
 
 

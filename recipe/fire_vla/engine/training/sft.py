@@ -19,14 +19,14 @@ from tqdm import tqdm
 from fire_plugin.privileged import forbidden_content
 from fire_plugin.reward import REWARDS, compute_score
 
-from ..config import JobConfig, save_config
-from ..files import atomic_write_json
-from ..tasks import Task
-from . import checkpoint, weights
-from .model import load_model_and_processor
-from .model_card import sft_card
+from ...config import JobConfig, save_config
+from ...files import atomic_write_json
+from ...tasks import Task
+from ..checkpoints import checkpoint, weights
+from ..models.model import load_model_and_processor
+from ..models.model_card import sft_card
+from ..sampling.sequences import Sampling, generate, response_budget, response_logits, teacher_forced_batch
 from .schedule import derive_seed, lr_lambda
-from .sequences import Sampling, generate, response_budget, response_logits, teacher_forced_batch
 from .tracking import MetricsLog
 
 #: SFT's warm-up share before its cosine decay (the RL schedule's code, lr_lambda).

@@ -13,7 +13,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from ..config import JobConfig
+from ...config import JobConfig
 
 #: The per-step numbers a card shows at the job's first and last step (those the job logged).
 SHOWN = ("reward_mean", "valid_fraction", "mean_l2", "routed_groups", "psd_loss", "loss", "grad_norm", "lr")
@@ -73,7 +73,7 @@ def _load(path: Path) -> list[str]:
         "from transformers import AutoModelForImageTextToText, AutoProcessor",
         f'model = AutoModelForImageTextToText.from_pretrained("{path_hint}", local_files_only=True)',
         f'processor = AutoProcessor.from_pretrained("{path_hint}", local_files_only=True)   # needs torchvision',
-        "# without torchvision: recipe.fire_vla.engine.model.load_model_and_processor(path)",
+        "# without torchvision: recipe.fire_vla.engine.models.model.load_model_and_processor(path)",
         "```",
         "",
         f"vLLM: `vllm serve {path_hint}`; verl: `actor_rollout_ref.model.path={path_hint}`; this recipe: "
@@ -201,7 +201,7 @@ def base_card(path: Path, seed: int, sizes: dict) -> str:
             "# Tiny random Qwen2.5-VL",
             "",
             f"Built offline by the FIRE-VLA recipe (fire-vla {_version()}, "
-            "`recipe.fire_vla.engine.tiny_model`): random weights (seed "
+            "`recipe.fire_vla.engine.models.tiny_model`): random weights (seed "
             f"{seed}) and a byte-level BPE tokenizer trained on the task's prompt and target texts. "
             "Not trained: the start of the recipe's CPU runs (`model=tiny`), for testing the machinery.",
             "",

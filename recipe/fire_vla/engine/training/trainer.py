@@ -24,13 +24,13 @@ from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.settings import FireSettings
 
-from ..config import JobConfig, TrainerConfig, check_resume, save_config
-from ..files import atomic_write_json, read_json
-from ..tasks import Task
-from . import checkpoint, weights
-from .model_card import rl_card
+from ...config import JobConfig, TrainerConfig, check_resume, save_config
+from ...files import atomic_write_json, read_json
+from ...tasks import Task
+from ..checkpoints import checkpoint, weights
+from ..models.model_card import rl_card
+from ..sampling.sequences import Sampling, answer_mask_of, group_prompts, response_budget
 from .schedule import derive_seed
-from .sequences import Sampling, answer_mask_of, group_prompts, response_budget
 from .tracking import MetricsLog
 
 # what each resume changed of the settings a resume may change (config.check_resume), in order
@@ -229,7 +229,7 @@ class Trainer:
     @property
     def tokenizer(self):
         if getattr(self, "_tokenizer", None) is None:
-            from .model import load_tokenizer
+            from ..models.model import load_tokenizer
 
             self._tokenizer = load_tokenizer(self.job.init_path)
         return self._tokenizer
@@ -237,7 +237,7 @@ class Trainer:
     def check_response_budget(self) -> dict:
         """Warn when ``rollout.max_response_tokens`` cannot hold this job's answers (see
         ``sequences.response_budget``), measured with the start checkpoint's tokenizer."""
-        from .model import load_tokenizer
+        from ..models.model import load_tokenizer
 
         targets = [self.job.task.sft_target(s) for s in self.job.samples]
         return response_budget(
@@ -346,7 +346,7 @@ class Trainer:
     # ---- the loop --------------------------------------------------------------------------
 
     def run(self) -> dict:
-        from .workers.group import WorkerGroup
+        from ..workers.group import WorkerGroup
 
         out = self.job.out_dir
         out.mkdir(parents=True, exist_ok=True)
@@ -359,7 +359,7 @@ class Trainer:
                 flush=True,
             )
             return finished
-        from .model import check_model_dir
+        from ..models.model import check_model_dir
 
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
             check_model_dir(path)  # here, in seconds, not inside a worker after minutes of building

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import read_jsonl
-from .sequences import Sampling, group_prompts
+from ...files import read_jsonl
+from ..sampling.sequences import Sampling, group_prompts
 
 FILE = "teacher_probe.json"
 

@@ -28,7 +28,7 @@ from transformers import (
 
 from fire_plugin.privileged import PRIV_MARKERS, PrivilegedLeakError, assert_no_leak
 
-from ..files import atomic_write_json, open_rgb, read_json
+from ...files import atomic_write_json, open_rgb, read_json
 
 # Qwen2.5-VL's special tokens, in its order. The vision ones must be single tokens: the
 # processor expands <|image_pad|> and the model finds image positions by its id.

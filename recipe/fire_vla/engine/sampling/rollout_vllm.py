@@ -41,8 +41,8 @@ import torch
 
 from fire_plugin.privileged import assert_no_leak
 
-from .model import _images_of, assert_student_inputs, generation_eos_ids, response_offsets
-from .schedule import derive_seed
+from ..models.model import _images_of, assert_student_inputs, generation_eos_ids, response_offsets
+from ..training.schedule import derive_seed
 from .sequences import Response, Sampling, vision_token_ids
 
 # The range this module was written against: its API read in the 0.26.0 and 0.31.0 sources, run in

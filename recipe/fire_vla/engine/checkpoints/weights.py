@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from ..files import read_json
+from ...files import read_json
 
 log = logging.getLogger(__name__)
 

@@ -47,7 +47,7 @@ from torch.distributed.checkpoint.state_dict import (
     set_state_dict,
 )
 
-from ..files import (
+from ...files import (
     atomic_dir,
     atomic_write_bytes,
     atomic_write_json,
@@ -56,7 +56,7 @@ from ..files import (
     publish_dir,
     read_json,
 )
-from .model import save_processor
+from ..models.model import save_processor
 
 log = logging.getLogger(__name__)
 
@@ -427,7 +427,7 @@ def save_merged_hf(
     card: str | None = None,
 ) -> Path | None:
     """Write a loadable HF directory (config, generation config, safetensors, processor files, and
-    the model card `card` as README.md: engine/model_card.py).
+    the model card `card` as README.md: engine/models/model_card.py).
 
     Collective for FSDP2 models (the full state dict is gathered); rank 0 writes `out_dir`
     atomically, the card inside the same staging dir. `config_source`: a `PretrainedConfig` or an

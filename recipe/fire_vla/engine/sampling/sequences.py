@@ -16,7 +16,7 @@ import torch
 from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 
-from .model import chat_inputs, generation_eos_ids, response_offsets
+from ..models.model import chat_inputs, generation_eos_ids, response_offsets
 from .shared_prompt import continuation_logits, distinct_prompts, merged_forbidden, sample
 
 
