@@ -229,6 +229,7 @@ def part_actor(root: Path, tokens: int) -> None:
     from recipe.fire_vla.engine.training.sft import target_ids
     from recipe.fire_vla.engine.workers.actor import ActorWorker
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
+    from recipe.fire_vla.engine.workers.roles import ActorRole
 
     path = build(root)
     cfg = as_config(
@@ -250,7 +251,7 @@ def part_actor(root: Path, tokens: int) -> None:
         )
     )
     with timed("actor_init"):
-        actor = ActorWorker(cfg, 0, 1, rendezvous_file(), path, total_steps=2, threads=4)
+        actor = ActorWorker(ActorRole.of(cfg), 0, 1, rendezvous_file(), path, total_steps=2, threads=4)
     messages, greedy = prompts(), Sampling(temperature=0.0, max_new_tokens=tokens)
     with timed("actor_first_rollout (vLLM init + sync + generate)"):
         before = actor.generate(messages, greedy, chunk=2)

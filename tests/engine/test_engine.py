@@ -17,6 +17,7 @@ from recipe.fire_vla.engine.training.trainer import Job, MetricsLog, Trainer, nu
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup
+from recipe.fire_vla.engine.workers.roles import ActorRole, TeacherRole
 from recipe.fire_vla.engine.workers.teacher import TeacherWorker
 
 
@@ -130,8 +131,8 @@ def _items(processor, samples, teacher, routed: bool):
 def test_actor_update_with_psd_in_process(tiny, tmp_path):
     samples, path = tiny
     cfg = small_cfg(tmp_path, ["trainer.device=cpu"])
-    actor = ActorWorker(cfg, 0, 1, rendezvous_file(), path, total_steps=3)
-    teacher = TeacherWorker(cfg, path)
+    actor = ActorWorker(ActorRole.of(cfg), 0, 1, rendezvous_file(), path, total_steps=3)
+    teacher = TeacherWorker(TeacherRole.of(cfg), path)
     before = {k: v.clone() for k, v in full_model_state_dict(actor.model).items()}
     items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
     metrics = actor.update(items, totals, micro_batch_size=2)
@@ -352,11 +353,11 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path
     """trainer.gradient_checkpointing recomputes the decoder blocks in the backward pass and changes
     neither the loss nor any gradient (the full-sequence forward it takes against the shared-prompt one)."""
     samples, path = tiny
-    teacher = TeacherWorker(small_cfg(tmp_path / "teacher", ["trainer.device=cpu"]), path)
+    teacher = TeacherWorker(TeacherRole.of(small_cfg(tmp_path / "teacher", ["trainer.device=cpu"])), path)
     results = {}
     for on in (False, True):
         cfg = small_cfg(tmp_path / str(on), ["trainer.device=cpu", f"trainer.gradient_checkpointing={str(on).lower()}"])
-        actor = ActorWorker(cfg, 0, 1, rendezvous_file(), path, total_steps=3)
+        actor = ActorWorker(ActorRole.of(cfg), 0, 1, rendezvous_file(), path, total_steps=3)
         items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
         mlp, phase, calls = actor.model.model.language_model.layers[0].mlp, ["forward"], []
         forward = mlp.forward
@@ -385,8 +386,10 @@ def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
     from recipe.fire_vla.engine.checkpoints.checkpoint import NonFiniteError
 
     samples, path = tiny
-    actor = ActorWorker(small_cfg(tmp_path, ["trainer.device=cpu"]), 0, 1, rendezvous_file(), path, total_steps=3)
-    teacher = TeacherWorker(small_cfg(tmp_path / "t", ["trainer.device=cpu"]), path)
+    actor = ActorWorker(
+        ActorRole.of(small_cfg(tmp_path, ["trainer.device=cpu"])), 0, 1, rendezvous_file(), path, total_steps=3
+    )
+    teacher = TeacherWorker(TeacherRole.of(small_cfg(tmp_path / "t", ["trainer.device=cpu"])), path)
     items, totals = _items(actor.processor, samples[:4], teacher, routed=True)
     before = {k: v.clone() for k, v in full_model_state_dict(actor.model).items()}
     items[1]["advantage"] = float("nan")

@@ -227,6 +227,7 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
     from recipe.fire_vla.engine.training.trainer import Job, Trainer
     from recipe.fire_vla.engine.workers.actor import ActorWorker
     from recipe.fire_vla.engine.workers.dist import rendezvous_file
+    from recipe.fire_vla.engine.workers.roles import ActorRole, TeacherRole
     from recipe.fire_vla.engine.workers.teacher import TeacherWorker
 
     cfg = config(
@@ -242,9 +243,9 @@ def test_one_fire_update_with_a_routed_group(qwen_vocab_dir, samples, tmp_path):
             "model.min_pixels=784",
         ]
     )
-    actor = ActorWorker(cfg, 0, 1, rendezvous_file(), qwen_vocab_dir, total_steps=1)
+    actor = ActorWorker(ActorRole.of(cfg), 0, 1, rendezvous_file(), qwen_vocab_dir, total_steps=1)
     try:
-        teacher = TeacherWorker(cfg, qwen_vocab_dir)
+        teacher = TeacherWorker(TeacherRole.of(cfg), qwen_vocab_dir)
         prompts = samples[:2]
         off = dataclasses.replace(prompts[1], future=prompts[1].future + 1.0)  # every waypoint 1 m off in x and y
         responses = [sft_target(prompts[0])] * 2 + [sft_target(off)] * 2

@@ -29,6 +29,7 @@ from recipe.fire_vla.engine.sampling.rollout_vllm import (
 )
 from recipe.fire_vla.engine.sampling.sequences import Sampling, vision_token_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
+from recipe.fire_vla.engine.workers.roles import ActorRole
 from recipe.fire_vla.validation import validate_config
 
 # The tiny tokenizer puts Qwen's special tokens first, in Qwen's order (model.QWEN_SPECIAL_TOKENS):
@@ -278,4 +279,4 @@ def test_actor_backend_errors_come_before_any_model_loading(tmp_path, monkeypatc
         validate_config(_actor_cfg(tmp_path, backend="sglang"))
     monkeypatch.setitem(sys.modules, "vllm", None)
     with pytest.raises(ImportError, match="pip install"):
-        ActorWorker(_actor_cfg(tmp_path), 0, 1, "", str(tmp_path / "none"), total_steps=1)
+        ActorWorker(ActorRole.of(_actor_cfg(tmp_path)), 0, 1, "", str(tmp_path / "none"), total_steps=1)

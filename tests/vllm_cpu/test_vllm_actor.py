@@ -13,6 +13,7 @@ from recipe.fire_vla.engine.sampling.sequences import Sampling, generate
 from recipe.fire_vla.engine.training.sft import target_ids
 from recipe.fire_vla.engine.workers.actor import ActorWorker
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
+from recipe.fire_vla.engine.workers.roles import ActorRole
 
 GREEDY = Sampling(temperature=0.0, max_new_tokens=16, seed=0)
 
@@ -21,7 +22,7 @@ GREEDY = Sampling(temperature=0.0, max_new_tokens=16, seed=0)
 def actor(tiny, tmp_path):
     # a large step, so that one update moves the greedy tokens
     cfg = small_cfg(tmp_path, ["trainer.device=cpu", "rollout.backend=vllm", "optim.lr=0.05", "optim.warmup_ratio=0"])
-    worker = ActorWorker(cfg, 0, 1, rendezvous_file(), tiny[1], total_steps=2)
+    worker = ActorWorker(ActorRole.of(cfg), 0, 1, rendezvous_file(), tiny[1], total_steps=2)
     yield worker
     worker.close()  # the engine's shutdown and the process group, so later engines start clean
 

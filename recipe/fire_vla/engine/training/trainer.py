@@ -348,9 +348,8 @@ class Trainer:
     def run(self) -> dict:
         from ..workers.group import WorkerGroup
 
-        out = self.job.out_dir
+        out, final = self.job.out_dir, self.job.out_dir / "model"
         out.mkdir(parents=True, exist_ok=True)
-        final = out / "model"
         finished = weights.trusted_summary(out / "done.json", final, "final_weights_sha256")
         if finished is not None:
             print(
@@ -359,6 +358,41 @@ class Trainer:
                 flush=True,
             )
             return finished
+        resume = self._checked_start(out)
+        factory = self.workers_factory or WorkerGroup
+        workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
+        log, disk = MetricsLog.of_job(self.cfg, out, self.job.name), {}
+        try:  # whatever fails below, the workers (and the Ray cluster they started) are shut down
+            start, totals = self._resume_point(workers, log, resume)
+            start_rewards = self.round_start_rewards(workers, start)
+            self._train(workers, log, start, totals, disk)
+            probe = self.teacher_probe(workers, log.path)
+            movement = self.psd_movement(workers, log.path, start_rewards)
+            job = self.job
+            card = rl_card(
+                self.cfg,
+                final,
+                job.name,
+                job.init_path,
+                job.teacher_path,
+                len(job.samples),
+                self.updates,
+                log.rows(),
+                totals,
+            )
+            workers.save_merged(str(final), card)
+            disk["model_bytes"] = weights.dir_bytes(final)
+        finally:
+            log.close()
+            workers.shutdown()
+        summary = self._summary(final, totals, disk, probe, movement)
+        atomic_write_json(out / "done.json", summary)
+        return summary
+
+    def _checked_start(self, out: Path) -> Path | None:
+        """Before any worker: the start and teacher directories are models, a resume continues the run
+        it resumes (same settings, the watch-only changes recorded), and the job's config is saved.
+        Returns the checkpoint to resume from, or None."""
         from ..models.model import check_model_dir
 
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
@@ -375,9 +409,10 @@ class Trainer:
                 )
         save_config(self.cfg, out)  # only for a job that runs: a finished job keeps the config it ran with
         self.check_response_budget()
-        factory = self.workers_factory or WorkerGroup
-        workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
-        log = MetricsLog.of_job(self.cfg, out, self.job.name)
+        return resume
+
+    def _resume_point(self, workers, log: MetricsLog, resume: Path | None) -> tuple[int, dict]:
+        """``(first update, running totals)``: the checkpoint's, or 0 with the log emptied."""
         start, totals = 0, {"routed_groups": 0, "routed_responses": 0}
         if resume is not None:
             extra = workers.load(str(resume))
@@ -388,77 +423,62 @@ class Trainer:
             why = (
                 "trainer.resume=never"
                 if self.cfg.trainer.resume == "never"
-                else f"no intact checkpoint under {out / 'checkpoints'}"
+                else f"no intact checkpoint under {self.job.out_dir / 'checkpoints'}"
             )
             logger.warning("%s: %s: restarting from update 0 (%s emptied)", self.job.name, why, log.path)
         log.truncate_after(start - 1)
-        start_rewards = self.round_start_rewards(workers, start)
-        save_every = self.cfg.trainer.save_every
-        disk = {}
-        try:
-            bar = tqdm(
-                range(start, self.updates),
-                initial=start,
-                total=self.updates,
-                desc=self.job.name,
-                dynamic_ncols=True,
-                disable=not log.console,
+        return start, totals
+
+    def _train(self, workers, log: MetricsLog, start: int, totals: dict, disk: dict) -> None:
+        """Updates ``start`` .. the last, each logged; the training state saved every
+        ``trainer.save_every`` updates and after the last (``totals`` and ``disk`` updated in place)."""
+        save_every, keep = self.cfg.trainer.save_every, self.cfg.trainer.keep_checkpoints
+        bar = tqdm(
+            range(start, self.updates),
+            initial=start,
+            total=self.updates,
+            desc=self.job.name,
+            dynamic_ncols=True,
+            disable=not log.console,
+        )
+        for step in bar:
+            metrics = self.step(workers, step)
+            totals["routed_groups"] += metrics["routed_groups"]
+            totals["routed_responses"] += metrics["routed_responses"]
+            log.write(step, metrics)
+            bar.set_postfix(
+                reward=f"{metrics['reward_mean']:.3f}",
+                valid=f"{metrics['valid_fraction']:.2f}",
+                routed=metrics["routed_groups"],
             )
-            for step in bar:
-                metrics = self.step(workers, step)
-                totals["routed_groups"] += metrics["routed_groups"]
-                totals["routed_responses"] += metrics["routed_responses"]
-                log.write(step, metrics)
-                bar.set_postfix(
-                    reward=f"{metrics['reward_mean']:.3f}",
-                    valid=f"{metrics['valid_fraction']:.2f}",
-                    routed=metrics["routed_groups"],
+            done = step + 1
+            if done == self.updates or (save_every and done % save_every == 0):
+                saved = workers.save(
+                    str(self.job.out_dir / "checkpoints"), done, {"update": done, "totals": totals}, keep
                 )
-                done = step + 1
-                if done == self.updates or (save_every and done % save_every == 0):
-                    keep = self.cfg.trainer.keep_checkpoints
-                    saved = workers.save(str(out / "checkpoints"), done, {"update": done, "totals": totals}, keep)
-                    disk["checkpoint_bytes"] = weights.dir_bytes(saved)
-                    print(
-                        f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
-                        f"(the newest {keep} kept: trainer.keep_checkpoints)",
-                        flush=True,
-                    )
-            probe = self.teacher_probe(workers, log.path)
-            movement = self.psd_movement(workers, log.path, start_rewards)
-            card = rl_card(
-                self.cfg,
-                final,
-                self.job.name,
-                self.job.init_path,
-                self.job.teacher_path,
-                len(self.job.samples),
-                self.updates,
-                log.rows(),
-                totals,
-            )
-            workers.save_merged(str(final), card)
-            disk["model_bytes"] = weights.dir_bytes(final)
-        finally:
-            log.close()
-            workers.shutdown()
-        summary = {
-            "job": self.job.name,
+                disk["checkpoint_bytes"] = weights.dir_bytes(saved)
+                print(
+                    f"{self.job.name}: training state {saved}: {disk['checkpoint_bytes'] / 1e9:.2f} GB "
+                    f"(the newest {keep} kept: trainer.keep_checkpoints)",
+                    flush=True,
+                )
+
+    def _summary(self, final: Path, totals: dict, disk: dict, probe, movement) -> dict:
+        """``done.json``: what ran, on which weights, in which prompt order, and what it measured."""
+        job = self.job
+        return {
+            "job": job.name,
             "reward": self.cfg.task.reward,
             "updates": self.updates,
-            "prompts": len(self.job.samples),
+            "prompts": len(job.samples),
             "rollouts": self.updates * self.P * self.G,
             **totals,
-            "init_weights_sha256": weights.dir_weights_hash(self.job.init_path),
-            "teacher_weights_sha256": weights.dir_weights_hash(self.job.teacher_path)
-            if self.job.teacher_path
-            else None,
+            "init_weights_sha256": weights.dir_weights_hash(job.init_path),
+            "teacher_weights_sha256": weights.dir_weights_hash(job.teacher_path) if job.teacher_path else None,
             "final_weights_sha256": weights.dir_weights_hash(final),
-            "prompt_ids_in_order": [[self.job.samples[i].sample_id for i in row] for row in self.order],
+            "prompt_ids_in_order": [[job.samples[i].sample_id for i in row] for row in self.order],
             **disk,
             **({"teacher_probe": probe} if probe else {}),
             **({"psd_movement": {k: v for k, v in movement.items() if k != "per_pair"}} if movement else {}),
-            **self.job.provenance,
+            **job.provenance,
         }
-        atomic_write_json(out / "done.json", summary)
-        return summary

@@ -25,7 +25,7 @@ from fire_plugin.losses import grpo_policy_loss
 from fire_plugin.psd import PSDBatch
 from fire_plugin.settings import FireSettings
 
-from ...config import JobConfig, RolloutConfig
+from ...config import RolloutConfig
 from ..checkpoints import checkpoint
 from ..models.model import load_model_and_processor
 from ..sampling.sequences import (
@@ -39,6 +39,7 @@ from ..sampling.sequences import (
 )
 from ..training.schedule import derive_seed, lr_lambda
 from .dist import init_process_group, resolve_device, shard_model
+from .roles import ActorRole
 
 # Update metrics that are shares of a global total (summed over micro-batches and ranks), and
 # token means with the count that weights them.
@@ -92,7 +93,7 @@ def enable_checkpointing(model) -> None:
 class ActorWorker:
     def __init__(
         self,
-        cfg: JobConfig,
+        role: ActorRole,
         rank: int,
         world_size: int,
         rendezvous: str,
@@ -104,10 +105,10 @@ class ActorWorker:
         # FSDP2 warns on every forward that the root returns a view (the logits_to_keep slice);
         # nothing here modifies model outputs in place, so the warning carries no information.
         warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
-        self.cfg, self.rank, self.world_size = cfg, rank, world_size
-        self.backend = rollout_backend(cfg.rollout, world_size)  # checked before any heavy set-up
+        self.role, self.rank, self.world_size = role, rank, world_size
+        self.backend = rollout_backend(role.rollout, world_size)  # checked before any heavy set-up
         self.model_path, self.vllm, self.vllm_stale = model_path, None, True
-        self.device = resolve_device(cfg.trainer.device)
+        self.device = resolve_device(role.device)
         torch.set_num_threads(max(1, threads))
         init_process_group(rank, world_size, rendezvous, self.device)
         bf16 = self.device == "cuda"
@@ -115,11 +116,11 @@ class ActorWorker:
             model_path,
             dtype=torch.float32,
             device=self.device,
-            max_pixels=cfg.model.max_pixels,
-            min_pixels=cfg.model.min_pixels,
+            max_pixels=role.model.max_pixels,
+            min_pixels=role.model.min_pixels,
         )
         model.config.use_cache = True
-        self.checkpointing = cfg.trainer.gradient_checkpointing
+        self.checkpointing = role.gradient_checkpointing
         if self.checkpointing:  # before FSDP2 wraps the blocks it recomputes
             enable_checkpointing(model)
         # One CPU rank has nothing to shard, and FSDP2's hooks cost ~0.3 s per demo update (every
@@ -133,14 +134,14 @@ class ActorWorker:
                 one = torch.ones((1, 1), dtype=torch.long, device=self.device)
                 self.model(input_ids=one, attention_mask=one, use_cache=False)
         self._reshard()
-        optim = cfg.optim
+        optim = role.optim
         self.optimizer = torch.optim.AdamW(
             self.model.parameters(), lr=optim.lr, betas=tuple(optim.betas), weight_decay=optim.weight_decay
         )
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(total_steps, optim.warmup_ratio, optim.schedule)
         )
-        alg = cfg.algorithm
+        alg = role.algorithm
         self.loss_terms = [LOSS_TERMS.get(name)(FireSettings.of(alg)) for name in alg.loss_terms]
 
     def _reshard(self) -> None:
@@ -181,14 +182,14 @@ class ActorWorker:
         from ..sampling.rollout_vllm import VLLMRollout
 
         if self.vllm is None:
-            cfg, roll = self.cfg, self.cfg.rollout
+            role, roll = self.role, self.role.rollout
             self.vllm = VLLMRollout(
                 self.model_path,
                 gpu_memory_utilization=roll.gpu_memory_utilization,
-                max_model_len=cfg.data.max_prompt_tokens + roll.max_response_tokens,
-                seed=cfg.trainer.seed,
-                max_pixels=cfg.model.max_pixels,
-                min_pixels=cfg.model.min_pixels,
+                max_model_len=role.max_prompt_tokens + roll.max_response_tokens,
+                seed=role.seed,
+                max_pixels=role.model.max_pixels,
+                min_pixels=role.model.min_pixels,
                 dtype="bfloat16" if self.device == "cuda" else "float32",
                 enforce_eager=roll.enforce_eager,
             )
@@ -205,7 +206,7 @@ class ActorWorker:
     # ---- update ----------------------------------------------------------------------------
 
     def _micro_loss(self, items: Sequence[dict], totals: dict) -> tuple[torch.Tensor, dict]:
-        alg, temperature = self.cfg.algorithm, self.cfg.rollout.temperature
+        alg, temperature = self.role.algorithm, self.role.rollout.temperature
         messages, responses = [it["messages"] for it in items], [it["response_ids"] for it in items]
         forbidden = [it.get("forbidden", ()) for it in items]
         if self.checkpointing:
@@ -262,8 +263,8 @@ class ActorWorker:
         self.model.train()
         start = time.perf_counter()
         sums: dict[str, float] = {}
-        where, lr = f"{self.cfg.algorithm.name} update {self.scheduler.last_epoch}", self.scheduler.get_last_lr()[0]
-        hint = f"the learning rate was {lr:g} (optim.lr={self.cfg.optim.lr:g})"
+        where, lr = f"{self.role.algorithm.name} update {self.scheduler.last_epoch}", self.scheduler.get_last_lr()[0]
+        hint = f"the learning rate was {lr:g} (optim.lr={self.role.optim.lr:g})"
         for lo in range(0, len(items), micro_batch_size):
             loss, metrics = self._micro_loss(items[lo : lo + micro_batch_size], totals)
             # the first non-finite term of the loss (its parts in the order they were added), then the sum
@@ -275,7 +276,7 @@ class ActorWorker:
                 weight = float(metrics[TOKEN_MEANS[key]]) if key in TOKEN_MEANS else 1.0
                 sums[key] = sums.get(key, 0.0) + float(value) * weight
         fwd_bwd = time.perf_counter() - start
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.role.optim.grad_clip)
         grad_norm = float(grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm)
         checkpoint.check_finite(where, {"grad_norm": grad_norm}, hint)
         self.optimizer.step()

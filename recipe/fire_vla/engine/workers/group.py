@@ -12,6 +12,7 @@ from ..models.memory import check_job_memory
 from ..sampling.sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
 from .dist import init_ray, place_roles, rendezvous_file, resolve_device, shutdown_ray
+from .roles import ActorRole, TeacherRole
 from .teacher import TeacherWorker
 
 
@@ -78,13 +79,15 @@ class WorkerGroup:
             actor_cls = ray.remote(ActorWorker)
             self.actors = [
                 actor_cls.options(**opts).remote(
-                    cfg, rank, self.world_size, self.rendezvous, model_path, total_steps, threads=threads
+                    ActorRole.of(cfg), rank, self.world_size, self.rendezvous, model_path, total_steps, threads=threads
                 )
                 for rank, opts in enumerate(actor_opts)
             ]
             if teacher_path:  # on rank 0's GPU (place_roles)
                 self.teacher = (
-                    ray.remote(TeacherWorker).options(**teacher_opts).remote(cfg, teacher_path, threads=teacher_threads)
+                    ray.remote(TeacherWorker)
+                    .options(**teacher_opts)
+                    .remote(TeacherRole.of(cfg), teacher_path, threads=teacher_threads)
                 )
             self._answers([a.ping.remote() for a in self.actors], "start-up (loading the model)")
         except BaseException:

@@ -14,26 +14,26 @@ import torch
 
 from fire_plugin.psd import teacher_topk
 
-from ...config import JobConfig
 from ..models.model import load_model_and_processor
 from ..sampling.sequences import Sampling, generate, grouped_response_logits
 from .dist import resolve_device
+from .roles import TeacherRole
 
 
 class TeacherWorker:
-    def __init__(self, cfg: JobConfig, model_path: str, threads: int = 1):
-        self.device = resolve_device(cfg.trainer.device)
+    def __init__(self, role: TeacherRole, model_path: str, threads: int = 1):
+        self.device = resolve_device(role.device)
         torch.set_num_threads(max(1, threads))
         dtype = torch.bfloat16 if self.device == "cuda" else torch.float32
         self.model, self.processor = load_model_and_processor(
             model_path,
             dtype=dtype,
             device=self.device,
-            max_pixels=cfg.model.max_pixels,
-            min_pixels=cfg.model.min_pixels,
+            max_pixels=role.model.max_pixels,
+            min_pixels=role.model.min_pixels,
         )
         self.model.eval().requires_grad_(False)
-        self.top_k = cfg.algorithm.top_k
+        self.top_k = role.top_k
         self.model_path = model_path
 
     def _answer_rows(self, messages, responses, answer_masks, micro_batch_size: int, privileged: bool):
