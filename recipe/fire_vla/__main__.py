@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import hydra
@@ -43,24 +42,10 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 
 
 def train(c: JobConfig) -> dict:
-    from .engine.training.trainer import Trainer, num_updates
-    from .files import job_lock
-    from .layout import RunLayout
-    from .pipeline import prepare_data, rl_job, rl_prompt_ids, run_sft_stage, starts_from_missing_sft
-    from .tasks import make_task
+    """A training command: the whole stage is :func:`pipeline.train_stage` (entered once)."""
+    from .pipeline import train_stage
 
-    layout, task = RunLayout(c.run_dir), make_task(c.task)  # the task and the data: built once per launch
-    with job_lock(layout.job(c), f"{c.stage} job"):  # one job per job dir, taken before anything is written
-        data = prepare_data(c, layout, task)
-        if c.stage == "sft":
-            return run_sft_stage(c, layout, task, data)  # each stage writes its config.json when it starts training
-        num_updates(c.trainer, len(rl_prompt_ids(c, data[1])))  # an update count the data cannot fill: refused now
-        if starts_from_missing_sft(c, layout):
-            # `+round=1` on an empty run dir: the SFT stage runs first, as its own stage with its own config
-            print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
-            with job_lock(layout.sft, "sft job"):
-                run_sft_stage(replace(c, stage="sft"), layout, task, data)
-        return Trainer(c, rl_job(c, layout, task, data)).run()
+    return train_stage(c)
 
 
 def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:

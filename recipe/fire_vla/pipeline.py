@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from .config import JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
 from .engine.training.schedule import derive_seed
-from .engine.training.trainer import Job
+from .engine.training.trainer import Job, Trainer, num_updates
 from .files import job_lock, read_json
 from .layout import RunLayout
-from .tasks import Task
+from .tasks import Task, make_task
 
 
 def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
@@ -177,3 +178,21 @@ def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = N
         shuffle_seed=derive_seed(cfg.trainer.seed, offset=k),
         provenance={"algorithm": "fire", "round": k, "task": task.name, "teacher_path": teacher},
     )
+
+
+def train_stage(c: JobConfig) -> dict:
+    """``stage=sft``, ``algorithm=grpo`` or ``+round=k``: the task and the data built once per launch,
+    under the job's lock (one job per job dir, taken before anything is written). An update count
+    the data cannot fill is refused before anything trains; an RL job on an empty run dir runs the
+    SFT stage first, as its own stage with its own config and lock."""
+    layout, task = RunLayout(c.run_dir), make_task(c.task)
+    with job_lock(layout.job(c), f"{c.stage} job"):
+        data = prepare_data(c, layout, task)
+        if c.stage == "sft":
+            return run_sft_stage(c, layout, task, data)  # each stage writes its config.json when it starts training
+        num_updates(c.trainer, len(rl_prompt_ids(c, data[1])))
+        if starts_from_missing_sft(c, layout):
+            print(f"no SFT checkpoint at {layout.merged(layout.sft)}: running the SFT stage first", flush=True)
+            with job_lock(layout.sft, "sft job"):
+                run_sft_stage(replace(c, stage="sft"), layout, task, data)
+        return Trainer(c, rl_job(c, layout, task, data)).run()
