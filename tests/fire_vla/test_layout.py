@@ -97,11 +97,12 @@ SUITES = {"vllm_cpu": "recipe/fire_vla/engine/sampling/rollout_vllm.py on the re
 
 
 def _code_packages() -> dict[str, Path]:
-    """Folder name -> folder, for every folder of ``fire_plugin`` and ``recipe/fire_vla`` that holds code."""
+    """Folder name -> folder, for every folder of ``fire_plugin`` and ``recipe/fire_vla`` that holds code,
+    itself or in its subfolders (engine/: its role folders sampling/, training/, ...)."""
     found: dict[str, list[Path]] = {}
     for root in (ROOT / "fire_plugin", ROOT / "recipe" / "fire_vla"):
         for folder in [root, *sorted(p for p in root.rglob("*") if p.is_dir())]:
-            if folder.name != "__pycache__" and any(folder.glob("*.py")):
+            if folder.name != "__pycache__" and any(folder.rglob("*.py")):
                 found.setdefault(folder.name, []).append(folder)
     twice = {name: paths for name, paths in found.items() if len(paths) > 1}
     assert not twice, f"package names must be unique for tests/<name> to say which one: {twice}"
