@@ -310,7 +310,8 @@ def test_a_leak_in_the_teacher_input_stops_the_step(verl_step, tmp_path):
     refills = []
     trainer.replay_buffer.refill_fn = refills.append
     try:
-        with pytest.raises(PrivilegedLeakError, match=r"privileged teacher input failed for 2 prompt group.*<priv>"):
+        # the step stops at the first sync that sees a failed group: one or both of the two, by timing
+        with pytest.raises(PrivilegedLeakError, match=r"privileged teacher input failed for [12] prompt group.*<priv>"):
             trainer.step({}, {})
         assert refills == []
     finally:
