@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.fire-vla-installed
 
-.PHONY: setup test lint test-trackers engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-vllm clean
+.PHONY: setup test lint test-trackers engines test-verl test-vllm test-latest lock lock-engines demo bench-trl bench-sft bench-vllm clean
 
 # Installs go through uv, a pinned installer from PyPI that downloads and unpacks in parallel: the
 # same pinned versions as pip's, `make setup` on a fresh machine 39 s instead of 82 s (2026-12-18).
@@ -112,6 +112,11 @@ $(TRL_STAMP): pyproject.toml constraints.txt
 
 bench-trl: $(TRL_STAMP)
 	$(TRL_VENV)/bin/python bench/bench_vs_trl.py $(ARGS)
+
+# bench/bench_sft.py (the recipe's SFT stage vs TRL SFTTrainer, same work), in the same venv.
+# Options: make bench-sft ARGS="--repeats 2 sft.epochs=2".
+bench-sft: $(TRL_STAMP)
+	$(TRL_VENV)/bin/python bench/bench_sft.py $(ARGS)
 
 # The newest versions pyproject.toml allows, in a venv of their own, built from scratch each time:
 # a red run here is the next breaking upstream release, before it reaches main's pins. torch stays

@@ -17,6 +17,7 @@ from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 
 from ..models.model import chat_inputs, generation_eos_ids, response_offsets
+from ..models.tail_queries import last_layer_tail
 from .shared_prompt import continuation_logits, distinct_prompts, merged_forbidden, sample
 
 
@@ -220,11 +221,13 @@ def teacher_forced_batch(
 
 def response_logits(model, batch: dict) -> torch.Tensor:
     """Logits ``[B, R, V]`` that predict each response token (only those columns are
-    materialised, via ``logits_to_keep``, so a 150k vocabulary over a 3k prompt never is)."""
+    materialised, via ``logits_to_keep``, so a 150k vocabulary over a 3k prompt never is; and the
+    last layer computes only those columns, :func:`last_layer_tail`)."""
     width = batch["response_ids"].shape[1]
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in _model_inputs(batch).items()}
-    logits = model(**inputs, logits_to_keep=width + 1, use_cache=False).logits
+    with last_layer_tail(model, width + 1):
+        logits = model(**inputs, logits_to_keep=width + 1, use_cache=False).logits
     return logits[:, :-1, :]
 
 

@@ -38,12 +38,9 @@ def target_ids(tokenizer, text: str) -> list[int]:
     return tokenizer.encode(text, add_special_tokens=False) + [tokenizer.convert_tokens_to_ids("<|im_end|>")]
 
 
-def sft_loss(
-    model, processor, messages: Sequence, targets: Sequence[list[int]], forbidden: Sequence[Sequence[str]] | None = None
-) -> torch.Tensor:
-    """Token-mean cross-entropy on the target tokens only (prompt tokens are context; the
-    leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught)."""
-    batch = teacher_forced_batch(processor, messages, targets, forbidden=forbidden)
+def sft_loss(model, batch: dict) -> torch.Tensor:
+    """Token-mean cross-entropy on the target tokens only of a :func:`teacher_forced_batch`
+    (prompt tokens are context)."""
     logits = response_logits(model, batch).float()
     ids, mask = batch["response_ids"], batch["response_mask"].float()
     nll = torch.nn.functional.cross_entropy(logits.transpose(1, 2), ids, reduction="none")
@@ -112,15 +109,18 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
     log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
     start, order = time.perf_counter(), np.array([], dtype=int)
+    last = start
     model.train()
     try:
         for step in tqdm(range(total), desc="sft", dynamic_ncols=True, disable=not log.console):
             if len(order) < bs:
                 order = np.concatenate([order, rng.permutation(len(train))])
             idx, order = order[:bs], order[bs:]
-            loss = sft_loss(
-                model, processor, [messages[i] for i in idx], [targets[i] for i in idx], [forbidden[i] for i in idx]
+            # the leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught
+            batch = teacher_forced_batch(
+                processor, [messages[i] for i in idx], [targets[i] for i in idx], forbidden=[forbidden[i] for i in idx]
             )
+            loss = sft_loss(model, batch)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
             checkpoint.check_finite(
@@ -131,7 +131,18 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
-            log.write(step, {"loss": loss.item(), "grad_norm": grad_norm, "lr": scheduler.get_last_lr()[0]})
+            now = time.perf_counter()
+            log.write(
+                step,
+                {
+                    "loss": loss.item(),
+                    "grad_norm": grad_norm,
+                    "lr": scheduler.get_last_lr()[0],
+                    "tokens": int(batch["attention_mask"].sum()),  # prompt + target, padding excluded
+                    "time_s": now - last,  # since the last step ended: data, forward, backward, update
+                },
+            )
+            last = now
     finally:
         log.close()
     n_eval = min(len(held_out), sft.eval_samples)
