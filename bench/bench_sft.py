@@ -11,7 +11,8 @@ The work, the same for both arms: the demo's base model (``preset=demo``: tiny r
 h192/4 layers, built by the project's pipeline under ``--run-dir`` on first use, with the synthetic
 data) trained on the demo's SFT split (336 samples: front image + ego history, the task's student
 prompt, its SFT target ending in ``<|im_end|>``), ``sft.epochs`` epochs of shuffled batches of
-``sft.batch_size``, AdamW at ``sft.lr`` with the recipe's optim weight decay, grad-norm clip
+``sft.batch_size`` (the recipe's seeded batches, which TRL reads in that order: the same samples
+at every step), AdamW at ``sft.lr`` with the recipe's optim weight decay, grad-norm clip
 ``optim.grad_clip``, the recipe's schedule (5% linear warm-up, cosine; the same LambdaLR object
 given to both), fp32, CPU, loss on the target tokens only (token mean over the batch). Then each
 arm's model answers the 32 held-out calibration prompts at T=0.8 (the recipe's own
@@ -169,7 +170,7 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     from fire_plugin.reward import REWARDS
     from recipe.fire_vla.engine.models.model import load_model_and_processor
     from recipe.fire_vla.engine.training.schedule import lr_lambda
-    from recipe.fire_vla.engine.training.sft import SFT_WARMUP_RATIO, format_validity
+    from recipe.fire_vla.engine.training.sft import SFT_WARMUP_RATIO, format_validity, sft_batches
 
     cfg = bench_config(args, overrides)
     task, base, train, held_out = sft_work(cfg)
@@ -182,7 +183,9 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     total = sft.max_steps or sft.epochs * steps_per_epoch
     optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
-    dataset = trl_dataset(task, processor, train)
+    # the recipe's batches, in its order: TRL reads them one after the other (a sequential sampler)
+    order = sft_batches(len(train), sft.batch_size, total, cfg.trainer.seed).reshape(-1)
+    dataset = trl_dataset(task, processor, [train[i] for i in order])
 
     class StepClock(TrainerCallback):
         def on_train_begin(self, *a, **k):
@@ -211,8 +214,13 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
         logging_steps=1,
         dataloader_num_workers=0,
     )
+
+    class InOrder(SFTTrainer):
+        def _get_train_sampler(self, train_dataset=None):
+            return torch.utils.data.SequentialSampler(train_dataset or self.train_dataset)
+
     clock = StepClock()
-    trainer = SFTTrainer(
+    trainer = InOrder(
         model=model,
         args=config,
         train_dataset=dataset,
@@ -220,7 +228,7 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
         optimizers=(optimizer, scheduler),
         callbacks=[clock],
     )
-    check_same_inputs(trainer.data_collator, processor, task, dataset, train)
+    check_same_inputs(trainer.data_collator, processor, task, dataset, [train[i] for i in order])
     # tokens per step: TRL's own count (the batch's attention mask), read from its log
     trainer.train()
     logs = [r for r in trainer.state.log_history if "loss" in r and "num_tokens" in r]

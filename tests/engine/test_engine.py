@@ -12,7 +12,7 @@ from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
 from recipe.fire_vla.engine.checkpoints import checkpoint, weights
 from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict
 from recipe.fire_vla.engine.sampling.sequences import Response
-from recipe.fire_vla.engine.training.sft import target_ids
+from recipe.fire_vla.engine.training.sft import sft_batches, target_ids
 from recipe.fire_vla.engine.training.trainer import Job, MetricsLog, Trainer, num_updates, update_order
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
@@ -401,6 +401,18 @@ def test_a_non_finite_update_stops_before_it_is_applied(tiny, tmp_path):
         actor.update(items, totals, micro_batch_size=2)
     after = full_model_state_dict(actor.model)
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_sft_batches_are_seeded_epochs_of_permutations():
+    import numpy as np
+
+    batches = sft_batches(10, 4, 7, seed=3)  # 28 draws: two epochs and 8 of a third
+    assert batches.shape == (7, 4) and np.array_equal(batches, sft_batches(10, 4, 7, seed=3))
+    flat = batches.reshape(-1)
+    assert all(sorted(flat[lo : lo + 10]) == list(range(10)) for lo in (0, 10))
+    assert len(set(flat[20:].tolist())) == 8 and not np.array_equal(batches, sft_batches(10, 4, 7, seed=4))
+    # a batch larger than the samples is full, from the next epochs
+    assert sft_batches(3, 8, 2, seed=0).shape == (2, 8)
 
 
 def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkeypatch):

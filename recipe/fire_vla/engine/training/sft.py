@@ -33,6 +33,16 @@ from .tracking import MetricsLog
 SFT_WARMUP_RATIO = 0.05
 
 
+def sft_batches(num_samples: int, batch_size: int, steps: int, seed: int) -> np.ndarray:
+    """``[steps, batch_size]`` sample indices: epochs of seeded permutations, each batch drawn
+    from what is left of the current epoch, topped up from the next one when it runs short (a batch
+    larger than the samples holds some twice)."""
+    rng = np.random.default_rng(seed)
+    epochs = math.ceil(steps * batch_size / num_samples)
+    order = np.concatenate([rng.permutation(num_samples) for _ in range(epochs)])
+    return order[: steps * batch_size].reshape(steps, batch_size)
+
+
 def target_ids(tokenizer, text: str) -> list[int]:
     """Assistant-turn token ids of an SFT target, ending with ``<|im_end|>`` (the EOS)."""
     return tokenizer.encode(text, add_special_tokens=False) + [tokenizer.convert_tokens_to_ids("<|im_end|>")]
@@ -105,17 +115,13 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     total = sft.max_steps or sft.epochs * steps_per_epoch
     optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
-    rng = np.random.default_rng(seed)
     log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
     log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
-    start, order = time.perf_counter(), np.array([], dtype=int)
-    last = start
+    start = last = time.perf_counter()
     model.train()
     try:
-        for step in tqdm(range(total), desc="sft", dynamic_ncols=True, disable=not log.console):
-            if len(order) < bs:
-                order = np.concatenate([order, rng.permutation(len(train))])
-            idx, order = order[:bs], order[bs:]
+        batches = sft_batches(len(train), bs, total, seed)
+        for step, idx in enumerate(tqdm(batches, desc="sft", dynamic_ncols=True, disable=not log.console)):
             # the leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught
             batch = teacher_forced_batch(
                 processor, [messages[i] for i in idx], [targets[i] for i in idx], forbidden=[forbidden[i] for i in idx]
