@@ -14,7 +14,7 @@ prompt, its SFT target ending in ``<|im_end|>``), ``sft.epochs`` epochs of shuff
 ``sft.batch_size`` (the recipe's seeded batches, which TRL reads in that order: the same samples
 at every step), AdamW at ``sft.lr`` with the recipe's optim weight decay, grad-norm clip
 ``optim.grad_clip``, the recipe's schedule (5% linear warm-up, cosine; the same LambdaLR object
-given to both), fp32, CPU, loss on the target tokens only (token mean over the batch). Then each
+given to both; AdamW fused, as the recipe and HF's default ``optim``), fp32, CPU, loss on the target tokens only (token mean over the batch). Then each
 arm's model answers the 32 held-out calibration prompts at T=0.8 (the recipe's own
 ``format_validity``, the same seed): held-out format validity.
 
@@ -181,7 +181,7 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
     )
     steps_per_epoch = math.ceil(len(train) / sft.batch_size)
     total = sft.max_steps or sft.epochs * steps_per_epoch
-    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
     # the recipe's batches, in its order: TRL reads them one after the other (a sequential sampler)
     order = sft_batches(len(train), sft.batch_size, total, cfg.trainer.seed).reshape(-1)

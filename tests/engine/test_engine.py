@@ -415,6 +415,24 @@ def test_sft_batches_are_seeded_epochs_of_permutations():
     assert sft_batches(3, 8, 2, seed=0).shape == (2, 8)
 
 
+def test_sft_takes_the_same_steps_with_its_prompts_encoded_once_or_per_step(tiny, tmp_path, monkeypatch):
+    from recipe.fire_vla.engine.training import sft
+
+    samples, path = tiny
+    cfg = small_cfg(tmp_path, ["sft.max_steps=3", "sft.batch_size=2", "sft.eval_samples=0"])
+    built = []
+    real = sft.prompt_cache
+    monkeypatch.setattr(sft, "prompt_cache", lambda *a: built.append(real(*a)) or built[-1])
+    losses = {}
+    for budget in (2**30, 0):  # 0: nothing fits, every step encodes its batch
+        monkeypatch.setattr(sft, "PROMPT_CACHE_BYTES", budget)
+        out = tmp_path / f"sft-{budget}"
+        sft.run_sft(cfg, fake_task(), path, out, samples[:4], samples[4:])
+        losses[budget] = [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(built[0]) == 4 and built[1] is None
+    assert losses[0] == pytest.approx(losses[2**30], rel=1e-6) and len(losses[0]) == 3
+
+
 def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkeypatch):
     from recipe.fire_vla.engine.checkpoints.checkpoint import NonFiniteError
     from recipe.fire_vla.engine.training import sft

@@ -110,3 +110,19 @@ def test_top_p_keeps_hfs_nucleus():
         assert (kept.sum(1) == 1).any() or draws.unique().numel() > 1
     banned = torch.tensor([int(logits[0].argmax())])
     assert int(pick_tokens(logits[:1], 0.0, 1.0, banned, g)) == int(logits[0].topk(2).indices[1])
+
+
+def test_prompts_encoded_once_collate_to_the_batch_chat_inputs_gives(loaded):
+    """SFT's prompt cache: each prompt encoded on its own (under the leak guard), then left-padded
+    together, is chat_inputs' batch of them: ids, masks, token types, pixels and grids."""
+    _, processor = loaded
+    messages, _ = _groups()
+    messages = messages[2:5]  # short, long, long: padding on the first
+    forbidden = [("7.99",)] * 3
+    batch = S._model_inputs(M.chat_inputs(processor, messages, forbidden=forbidden))
+    collated = S.collate_prompts(S.encode_prompts(processor, messages, forbidden), processor.tokenizer.pad_token_id)
+    assert collated.keys() == batch.keys() and bool((batch["attention_mask"] == 0).any())
+    for key in batch:
+        assert torch.equal(collated[key], batch[key]), key
+    with pytest.raises(PrivilegedLeakError):
+        S.encode_prompts(processor, [teacher_messages(messages[0], FUTURE)], [()])

@@ -62,18 +62,15 @@ def test_the_tail_forward_gives_the_full_forwards_logits_and_gradients(loaded, p
     assert expected["model.language_model.layers.0.mlp.up_proj.weight"].abs().sum() > 0
 
 
-def test_the_wrapper_is_gone_after_the_block_and_passes_a_real_cache_through(loaded):
+def test_the_wrapper_is_gone_after_the_block(loaded):
     model, processor = loaded
     layer = model.model.language_model.layers[-1]
     with last_layer_tail(model, 3):
         assert "forward" in vars(layer)
-        batch = _batch(processor, padded=True)
-        with torch.no_grad():  # generation's prefill: a real cache, every column's output
-            out = model(**S._model_inputs(batch), use_cache=True)
     assert "forward" not in vars(layer)
-    with torch.no_grad():
-        plain = model(**S._model_inputs(batch), use_cache=True)
-    torch.testing.assert_close(out.logits, plain.logits)
+    with pytest.raises(RuntimeError, match="boom"), last_layer_tail(model, 3):
+        raise RuntimeError("boom")
+    assert "forward" not in vars(layer)
 
 
 def test_response_logits_runs_through_the_tail_forward(loaded, monkeypatch):

@@ -15,9 +15,11 @@ The model runs unchanged: the last layer's ``forward`` is wrapped for the durati
 (the module, its parameters and their names stay as they are), its own code computes the kept
 columns, and the earlier columns' keys and values reach its attention through the cache argument
 it already takes (:class:`_PromptKeys`), projected and rotated by the layer's own modules and its
-model's own ``apply_rotary_pos_emb``. A layer called with a real cache (generation), a model on an
-attention other than SDPA, ``keep`` >= the columns, or gradient checkpointing (its backward
-recomputes the layer after the block has ended, with the class's forward) runs as before.
+model's own ``apply_rotary_pos_emb``; a real cache (the keys and values of a prefix run before,
+:mod:`.common_prefix`) gets the earlier columns' appended first. A model on an attention other
+than SDPA, ``keep`` >= the columns, or gradient checkpointing (its backward recomputes the layer
+after the block has ended, with the class's forward) runs as before. Only for forwards that read
+the last ``keep`` columns' logits: never around generation.
 """
 
 from __future__ import annotations
@@ -56,13 +58,13 @@ def _earlier_keys(layer, hidden: torch.Tensor, cos: torch.Tensor, sin: torch.Ten
     return _PromptKeys(keys, values)
 
 
-def _tail_mask(mask, start: int, width: int, device) -> torch.Tensor:
-    """The kept rows of the layer's boolean attention mask ``[B, 1, L, L]``; when SDPA was left to
-    its own causal mask (``None``: no padding), that causal mask's kept rows, written out."""
+def _tail_mask(mask, start: int, width: int, past: int, device) -> torch.Tensor:
+    """The kept rows of the layer's boolean attention mask ``[B, 1, L, past + L]``; when SDPA was
+    left to its own causal mask (``None``: no padding), that causal mask's kept rows, written out."""
     if mask is not None:
         return mask[:, :, start:, :]
-    cols = torch.arange(width, device=device)
-    return (cols[None, :] <= torch.arange(start, width, device=device)[:, None])[None, None]
+    cols = torch.arange(past + width, device=device)
+    return (cols[None, :] <= torch.arange(past + start, past + width, device=device)[:, None])[None, None]
 
 
 @contextmanager
@@ -81,21 +83,21 @@ def last_layer_tail(model, keep: int):
         width = hidden_states.shape[1]
         start = width - keep
         sdpa = text.config._attn_implementation == "sdpa"
-        if (
-            cache is not None
-            or not sdpa
-            or start <= 0
-            or (attention_mask is not None and attention_mask.dtype != torch.bool)
-        ):
+        if not sdpa or start <= 0 or (attention_mask is not None and attention_mask.dtype != torch.bool):
             return wrapped(
                 hidden_states, attention_mask=attention_mask, position_ids=position_ids, cache=cache, **kwargs
             )
         cos, sin = kwargs.pop("position_embeddings")
         head = hidden_states[:, :start]
         earlier = _earlier_keys(layer, head, cos[:, :start], sin[:, :start])
+        past = 0
+        if cache is not None:  # it holds the columns before these (a shared prefix): append, in order
+            past = cache.get_seq_length(layer.self_attn.layer_idx)
+            cache.update(earlier.keys, earlier.values, layer.self_attn.layer_idx)
+            earlier = cache
         out = wrapped(
             hidden_states[:, start:],
-            attention_mask=_tail_mask(attention_mask, start, width, hidden_states.device),
+            attention_mask=_tail_mask(attention_mask, start, width, past, hidden_states.device),
             position_ids=position_ids[..., start:] if position_ids is not None else None,
             cache=earlier,
             position_embeddings=(cos[:, start:], sin[:, start:]),

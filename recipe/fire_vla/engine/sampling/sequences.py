@@ -16,6 +16,7 @@ import torch
 from fire_plugin.privileged import assert_no_leak, forbidden_content
 from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 
+from ..models.common_prefix import MIN_PREFIX, common_prefix_length, prefix_shared_logits
 from ..models.model import chat_inputs, generation_eos_ids, response_offsets
 from ..models.tail_queries import last_layer_tail
 from .shared_prompt import continuation_logits, distinct_prompts, merged_forbidden, sample
@@ -206,7 +207,15 @@ def teacher_forced_batch(
     if len(messages) != len(responses):
         raise ValueError(f"teacher_forced_batch: {len(messages)} prompts but {len(responses)} responses")
     batch = _model_inputs(chat_inputs(processor, messages, forbidden=forbidden, privileged=privileged))
-    resp, mask = pad_responses(responses, processor.tokenizer.pad_token_id if pad_id is None else pad_id)
+    return with_responses(batch, responses, processor.tokenizer.pad_token_id if pad_id is None else pad_id)
+
+
+def with_responses(batch: dict, responses: Sequence[Sequence[int]], pad_id: int) -> dict:
+    """A left-padded prompt batch (``chat_inputs``' model inputs) with ``responses`` appended:
+    :func:`teacher_forced_batch`'s result."""
+    if len(responses) != batch["input_ids"].shape[0]:
+        raise ValueError(f"with_responses: {batch['input_ids'].shape[0]} prompts but {len(responses)} responses")
+    resp, mask = pad_responses(responses, pad_id)
     out = dict(batch)
     out["input_ids"] = torch.cat([batch["input_ids"], resp], dim=1)
     out["attention_mask"] = torch.cat([batch["attention_mask"], mask], dim=1)
@@ -219,15 +228,46 @@ def teacher_forced_batch(
     return out
 
 
+def encode_prompts(processor, messages: Sequence[Sequence[dict]], forbidden: Sequence[Sequence[str]]) -> list[dict]:
+    """Each student prompt's model inputs on its own (``chat_inputs`` of one, the leak guard
+    included): for a loop that reads the same prompts every epoch, encoded once."""
+    return [_model_inputs(chat_inputs(processor, [m], forbidden=[f])) for m, f in zip(messages, forbidden)]
+
+
+def collate_prompts(encoded: Sequence[dict], pad_id: int) -> dict:
+    """Encoded prompts (:func:`encode_prompts`) as one left-padded batch: what ``chat_inputs``
+    gives for them together (pixels and grids in row order)."""
+    width = max(e["input_ids"].shape[1] for e in encoded)
+
+    def left_padded(key: str, fill: int) -> torch.Tensor:
+        rows = [e[key] for e in encoded]
+        return torch.cat([torch.nn.functional.pad(r, (width - r.shape[1], 0), value=fill) for r in rows])
+
+    out = {"input_ids": left_padded("input_ids", pad_id), "attention_mask": left_padded("attention_mask", 0)}
+    if "mm_token_type_ids" in encoded[0]:
+        out["mm_token_type_ids"] = left_padded("mm_token_type_ids", 0)
+    for key in ("pixel_values", "image_grid_thw"):
+        if key in encoded[0]:
+            out[key] = torch.cat([e[key] for e in encoded])
+    return out
+
+
 def response_logits(model, batch: dict) -> torch.Tensor:
     """Logits ``[B, R, V]`` that predict each response token (only those columns are
-    materialised, via ``logits_to_keep``, so a 150k vocabulary over a 3k prompt never is; and the
-    last layer computes only those columns, :func:`last_layer_tail`)."""
+    materialised, via ``logits_to_keep``, so a 150k vocabulary over a 3k prompt never is; the
+    last layer computes only those columns, :func:`last_layer_tail`; the rows' common text prefix
+    runs once, :func:`prefix_shared_logits`)."""
     width = batch["response_ids"].shape[1]
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in _model_inputs(batch).items()}
-    with last_layer_tail(model, width + 1):
-        logits = model(**inputs, logits_to_keep=width + 1, use_cache=False).logits
+    keep = width + 1
+    prefix = common_prefix_length(inputs["input_ids"], inputs["attention_mask"], inputs.get("mm_token_type_ids"), keep)
+    with last_layer_tail(model, keep):
+        # (gradient checkpointing turns the cache the shared prefix needs off)
+        if prefix >= MIN_PREFIX and hasattr(model.model, "get_rope_index") and not model.is_gradient_checkpointing:
+            logits = prefix_shared_logits(model, inputs, keep, prefix)
+        else:
+            logits = model(**inputs, logits_to_keep=keep, use_cache=False).logits
     return logits[:, :-1, :]
 
 

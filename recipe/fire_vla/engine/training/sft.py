@@ -25,12 +25,33 @@ from ...tasks import Task
 from ..checkpoints import checkpoint, weights
 from ..models.model import load_model_and_processor
 from ..models.model_card import sft_card
-from ..sampling.sequences import Sampling, generate, response_budget, response_logits, teacher_forced_batch
+from ..sampling.sequences import (
+    Sampling,
+    collate_prompts,
+    encode_prompts,
+    generate,
+    response_budget,
+    response_logits,
+    teacher_forced_batch,
+    with_responses,
+)
 from .schedule import derive_seed, lr_lambda
 from .tracking import MetricsLog
 
 #: SFT's warm-up share before its cosine decay (the RL schedule's code, lr_lambda).
 SFT_WARMUP_RATIO = 0.05
+#: SFT encodes its prompts once (tokens and pixels, held in memory) when they fit in this many
+#: bytes, and per step otherwise: the processor and the leak guard took 0.02 s of a 0.43 s demo step.
+PROMPT_CACHE_BYTES = 2**30
+
+
+def prompt_cache(processor, messages: Sequence, forbidden: Sequence) -> list[dict] | None:
+    """:func:`encode_prompts` of every SFT prompt, or None when they would not fit in
+    ``PROMPT_CACHE_BYTES`` (judged from the first prompt's encoding)."""
+    first = encode_prompts(processor, messages[:1], forbidden[:1])[0]
+    if sum(t.numel() * t.element_size() for t in first.values()) * len(messages) > PROMPT_CACHE_BYTES:
+        return None
+    return [first, *encode_prompts(processor, messages[1:], forbidden[1:])]
 
 
 def sft_batches(num_samples: int, batch_size: int, steps: int, seed: int) -> np.ndarray:
@@ -110,10 +131,12 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     texts = [task.sft_target(s) for s in train]
     targets = [target_ids(tok, t) for t in texts]
     response_budget(tok, [s.future for s in train], cfg.rollout.max_response_tokens, "sft", texts)
+    encoded, pad = prompt_cache(processor, messages, forbidden), tok.pad_token_id
     bs = sft.batch_size
     steps_per_epoch = math.ceil(len(train) / bs)
     total = sft.max_steps or sft.epochs * steps_per_epoch
-    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay)
+    # fused: one kernel for the whole update (2 ms instead of 7 ms a demo step on CPU)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
     log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
     log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
@@ -123,9 +146,15 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
         batches = sft_batches(len(train), bs, total, seed)
         for step, idx in enumerate(tqdm(batches, desc="sft", dynamic_ncols=True, disable=not log.console)):
             # the leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught
-            batch = teacher_forced_batch(
-                processor, [messages[i] for i in idx], [targets[i] for i in idx], forbidden=[forbidden[i] for i in idx]
-            )
+            if encoded is not None:  # checked by the guard when they were encoded
+                batch = with_responses(collate_prompts([encoded[i] for i in idx], pad), [targets[i] for i in idx], pad)
+            else:
+                batch = teacher_forced_batch(
+                    processor,
+                    [messages[i] for i in idx],
+                    [targets[i] for i in idx],
+                    forbidden=[forbidden[i] for i in idx],
+                )
             loss = sft_loss(model, batch)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
