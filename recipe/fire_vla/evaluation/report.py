@@ -254,6 +254,158 @@ def _front_images(view: RunView) -> dict:
     }
 
 
+def _report_tables(data: RT.ReportData, n_boot: int, seed: int, fallback_text: str) -> list:
+    """The report's tables in their tables.json order: nominal, stochastic, full, clustered, tail,
+    dist, winsor, correlations, recovery, validity."""
+    nominal, stochastic, full = RT.nominal_and_stochastic(data)
+    clustered, winsor = RT.clustered(data, n_boot, seed)
+    tail, dist = RT.robustness(data)
+    return [
+        nominal,
+        stochastic,
+        full,
+        clustered,
+        tail,
+        dist,
+        winsor,
+        RT.correlations(data),
+        RT.recovery(data),
+        RT.validity(data, fallback_text),
+    ]
+
+
+def _draw_figures(data: RT.ReportData, selections: list, images: dict, figures: Path) -> tuple[Path, Path, bool]:
+    """The candidate-error figure and the qualitative BEV panel under ``figures``; returns
+    ``(dist_png, bev_png, has_bev)``."""
+    dist_png, bev_png = figures / "candidate_errors.png", figures / "qualitative_bev.png"
+    error_distribution_figure(data, dist_png)
+    has_bev = bev_figure(data, selections, images, bev_png)
+    if not has_bev and bev_png.exists():
+        bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
+    return dist_png, bev_png, has_bev
+
+
+def _sampling_text(settings: dict) -> str:
+    s0 = next((s for s in settings.values() if s), None)
+    return (
+        "Sampling: single n=1 at temperature {single[temperature]}, G={group[n]} at temperature "
+        "{group[temperature]}, top_p {group[top_p]}, at most {group[max_new_tokens]} new tokens, "
+        "seed {seed}, batch size {batch_size}; identical for every method.".format(**s0)
+        if s0
+        else "Sampling settings: no config sidecars found next to the records."
+    )
+
+
+def _intro_blocks(data, names, paths: dict, settings: dict, fallback_text: str, n_boot: int, seed: int, task) -> list:
+    """The title, the inputs and sampling, and the metric conventions."""
+    return [
+        ("h", "FIRE-VLA evaluation report", 1),
+        (
+            "p",
+            f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
+            f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. "
+            + _sampling_text(settings),
+        ),
+        ("ul", [f"{n}: {p}" for n, p in paths.items()]),
+        ("h", "Metric conventions", 2),
+        ("ul", conventions(data, fallback_text, n_boot, seed, task)),
+    ]
+
+
+def _detector_and_validity_blocks(data, det_info: dict, detector_source: str, fallback_text: str, validity) -> list:
+    """The frozen detector's thresholds and provenance, then the validity table."""
+    return [
+        ("h", "Frozen persistent-failure detector", 2),
+        ("p", _detector_text(data.detector, det_info, detector_source)),
+        ("h", "Validity and fallback", 2),
+        ("p", f"Invalid answers are kept and counted; their L2 uses {fallback_text}."),
+        ("table", validity),
+    ]
+
+
+def _results_blocks(tables: list, curves: list, probe, mechanism: list, dist_png) -> list:
+    """The planning, paired, tail and correlation tables, the training curves, the teacher probe and
+    mechanism tables, and the error-distribution figure."""
+    nominal, stochastic, full, clustered, tail, dist, winsor, correlations, recovery, _validity = tables
+    return [
+        ("h", "Planning results", 2),
+        ("table", nominal),
+        ("table", stochastic),
+        ("table", full),
+        ("h", "Paired comparisons", 2),
+        ("table", clustered),
+        ("table", winsor),
+        ("h", "Severe tail", 2),
+        ("table", tail),
+        ("table", dist),
+        ("h", "Reward/L2 correlation and recovery", 2),
+        ("table", correlations),
+        ("table", recovery),
+        ("h", "Training curves", 2),
+        *(
+            [("img", png, caption) for png, caption in curves]
+            or [("p", "No training metrics (metrics.jsonl) under the run dir.")]
+        ),
+        ("h", "Where PSD applies: does the teacher know better?", 2),
+        ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
+        *[("table", t) for t in mechanism],
+        ("h", "Figures", 2),
+        ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
+    ]
+
+
+def _qualitative_blocks(selections: list, criteria: QualitativeCriteria, has_bev: bool, bev_png) -> list:
+    """The qualitative panel's selection rule, its selections and, when rendered, the panel."""
+    blocks = [
+        ("h", "Qualitative panel", 2),
+        (
+            "p",
+            "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
+            f"records; common filter: every candidate of every method valid and at most {criteria.cap:g} m; "
+            "distinct scenes; all G candidates shown, no candidate selection. The paper's manual roadway "
+            "audit is not automated.",
+        ),
+        (
+            "ul",
+            [
+                f"({s.key}) {s.title} [{s.criterion}]: "
+                + (
+                    f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
+                    if s.index is not None
+                    else "no eligible sample (no panel)"
+                )
+                for s in selections
+            ],
+        ),
+    ]
+    if has_bev:
+        blocks.append(
+            (
+                "img",
+                bev_png,
+                "Input image and top-down view, x forward up, y left (ground truth "
+                "black, all G candidates coloured), one shared extent per row.",
+            )
+        )
+    return blocks
+
+
+def _tables_payload(
+    tables: list, probe, mechanism: list, selections: list, data, det_info: dict, paths: dict, n_boot, seed, series
+) -> dict:
+    """tables.json: every table (formatted and raw), the qualitative selections, the detector, the inputs."""
+    d = data.detector
+    return {
+        "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else []) + mechanism},
+        "qualitative": [s.to_dict() for s in selections],
+        "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
+        "inputs": {n: str(p) for n, p in paths.items()},
+        "n_boot": n_boot,
+        "seed": seed,
+        "training_curves": series,
+    }
+
+
 def write_report(
     view: RunView,
     *,
@@ -288,109 +440,20 @@ def write_report(
     figures.mkdir(parents=True, exist_ok=True)
 
     fallback_text = _fallback_text(settings, task.agent)
-    nominal, stochastic, full = RT.nominal_and_stochastic(data)
-    clustered, winsor = RT.clustered(data, n_boot, seed)
-    tail, dist = RT.robustness(data)
-    tables = [
-        nominal,
-        stochastic,
-        full,
-        clustered,
-        tail,
-        dist,
-        winsor,
-        RT.correlations(data),
-        RT.recovery(data),
-        RT.validity(data, fallback_text),
-    ]
+    tables = _report_tables(data, n_boot, seed, fallback_text)
     selections = select_qualitative(data, criteria)
-    dist_png, bev_png = figures / "candidate_errors.png", figures / "qualitative_bev.png"
-    error_distribution_figure(data, dist_png)
-    has_bev = bev_figure(data, selections, images, bev_png)
-    if not has_bev and bev_png.exists():
-        bev_png.unlink()  # a stale panel from an earlier run must not pass for this one
+    dist_png, bev_png, has_bev = _draw_figures(data, selections, images, figures)
     series = training_series(layout.root)
     curves = curve_figures(series, figures)
     probe = teacher_probe_table(layout.root)
     mechanism = [t for t in (teacher_nll_table(layout.root), movement_table(layout.root)) if t]
 
-    d = data.detector
-    s0 = next((s for s in settings.values() if s), None)
-    sampling = (
-        "Sampling: single n=1 at temperature {single[temperature]}, G={group[n]} at temperature "
-        "{group[temperature]}, top_p {group[top_p]}, at most {group[max_new_tokens]} new tokens, "
-        "seed {seed}, batch size {batch_size}; identical for every method.".format(**s0)
-        if s0
-        else "Sampling settings: no config sidecars found next to the records."
-    )
     blocks = [
-        ("h", "FIRE-VLA evaluation report", 1),
-        (
-            "p",
-            f"{data.size} samples from {len(set(data.scenes))} scenes, the same ordered samples for "
-            f"every method. Reference: {names[0]}; baseline: {names[1]}; method: {names[2]}. " + sampling,
-        ),
-        ("ul", [f"{n}: {p}" for n, p in paths.items()]),
-        ("h", "Metric conventions", 2),
-        ("ul", conventions(data, fallback_text, n_boot, seed, task)),
-        ("h", "Frozen persistent-failure detector", 2),
-        ("p", _detector_text(data.detector, det_info, detector_source)),
-        ("h", "Validity and fallback", 2),
-        ("p", f"Invalid answers are kept and counted; their L2 uses {fallback_text}."),
-        ("table", tables[-1]),
-        ("h", "Planning results", 2),
-        ("table", nominal),
-        ("table", stochastic),
-        ("table", full),
-        ("h", "Paired comparisons", 2),
-        ("table", clustered),
-        ("table", winsor),
-        ("h", "Severe tail", 2),
-        ("table", tail),
-        ("table", dist),
-        ("h", "Reward/L2 correlation and recovery", 2),
-        ("table", tables[7]),
-        ("table", tables[8]),
-        ("h", "Training curves", 2),
-        *(
-            [("img", png, caption) for png, caption in curves]
-            or [("p", "No training metrics (metrics.jsonl) under the run dir.")]
-        ),
-        ("h", "Where PSD applies: does the teacher know better?", 2),
-        ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
-        *[("table", t) for t in mechanism],
-        ("h", "Figures", 2),
-        ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
-        ("h", "Qualitative panel", 2),
-        (
-            "p",
-            "Categories fixed before rendering, each by a numeric criterion and ranking on the paired "
-            f"records; common filter: every candidate of every method valid and at most {criteria.cap:g} m; "
-            "distinct scenes; all G candidates shown, no candidate selection. The paper's manual roadway "
-            "audit is not automated.",
-        ),
-        (
-            "ul",
-            [
-                f"({s.key}) {s.title} [{s.criterion}]: "
-                + (
-                    f"sample {s.sample_id} (scene {s.scene_id}), score {s.score:.4f}, {s.eligible} eligible"
-                    if s.index is not None
-                    else "no eligible sample (no panel)"
-                )
-                for s in selections
-            ],
-        ),
+        *_intro_blocks(data, names, paths, settings, fallback_text, n_boot, seed, task),
+        *_detector_and_validity_blocks(data, det_info, detector_source, fallback_text, tables[-1]),
+        *_results_blocks(tables, curves, probe, mechanism, dist_png),
+        *_qualitative_blocks(selections, criteria, has_bev, bev_png),
     ]
-    if has_bev:
-        blocks.append(
-            (
-                "img",
-                bev_png,
-                "Input image and top-down view, x forward up, y left (ground truth "
-                "black, all G candidates coloured), one shared extent per row.",
-            )
-        )
     md, page = render(blocks)
     result = {
         "markdown": out / "report.md",
@@ -402,15 +465,7 @@ def write_report(
     atomic_write_text(result["html"], page)
     atomic_write_json(
         result["tables"],
-        {
-            "tables": {t.label: t.to_dict() for t in tables + ([probe] if probe else []) + mechanism},
-            "qualitative": [s.to_dict() for s in selections],
-            "detector": {**d.to_dict(), **{k: v for k, v in det_info.items() if k != "calibration_scenes"}},
-            "inputs": {n: str(p) for n, p in paths.items()},
-            "n_boot": n_boot,
-            "seed": seed,
-            "training_curves": series,
-        },
+        _tables_payload(tables, probe, mechanism, selections, data, det_info, paths, n_boot, seed, series),
     )
     return result
 
