@@ -134,6 +134,64 @@ def _round_robin(by_scene: dict, scenes: Sequence[str], count: int, rng: np.rand
     return picked
 
 
+def _index_records(records: Iterable[Any]) -> tuple[dict[str, list[str]], list[str], dict[str, str]]:
+    """``(sample ids by scene, sample ids in record order, scene id by sample id)``; a repeated sample id
+    is an error."""
+    by_scene: dict[str, list[str]] = {}
+    order: list[str] = []
+    sample_scene: dict[str, str] = {}
+    for record in records:
+        sample_id, scene_id = _ids(record)
+        if sample_id in sample_scene:
+            raise SplitError(f"make_splits: duplicate sample id {sample_id!r}")
+        sample_scene[sample_id] = scene_id
+        by_scene.setdefault(scene_id, []).append(sample_id)
+        order.append(sample_id)
+    return by_scene, order, sample_scene
+
+
+def _evaluation_scenes(
+    eval_scenes: int | Sequence[str], all_scenes: list[str], by_scene: dict, seed: int, source_report: dict | None
+) -> tuple[list[str], dict | None]:
+    """``(evaluation scenes, source_report)``: ``eval_scenes`` scenes drawn from all of them, or the given
+    scene ids that the records hold (``source_report`` then counts the ones they do not)."""
+    if isinstance(eval_scenes, int):
+        return _pick_scenes(all_scenes, eval_scenes, np.random.default_rng([seed, 0]), "evaluation"), source_report
+    evaluation = sorted(set(eval_scenes) & set(by_scene))
+    missing = sorted(set(eval_scenes) - set(by_scene))
+    if missing and not evaluation:
+        raise SplitError(f"make_splits: none of the evaluation scenes are in the records (e.g. {missing[:3]})")
+    # e.g. v1.0-mini holds 2 of the 150 official val scenes: keep the ones present, say so.
+    return evaluation, {**(source_report or {}), "eval_scenes_not_in_records": len(missing)}
+
+
+def _training_pool(
+    all_scenes: list[str], by_scene: dict, evaluation: list[str], train_scenes: Sequence[str] | None
+) -> list[str]:
+    """The scenes the calibration, SFT and RL splits draw from: ``train_scenes`` that the records hold
+    (none may be an evaluation scene), by default every scene outside ``evaluation``."""
+    held = set(evaluation)
+    if train_scenes is None:
+        return [s for s in all_scenes if s not in held]
+    overlap = sorted(set(train_scenes) & held)
+    if overlap:
+        raise SplitError(f"make_splits: train scenes overlap evaluation scenes: {overlap[:5]}")
+    return sorted(set(train_scenes) & set(by_scene))
+
+
+def _in_order(scenes: Sequence[str], order: list[str], sample_scene: dict[str, str]) -> list[str]:
+    """The samples of ``scenes``, in record order."""
+    wanted = set(scenes)
+    return [sid for sid in order if sample_scene[sid] in wanted]
+
+
+def _draw_rl_prompts(rl_pool: list[str], rl_prompts: int, seed: int) -> list[str]:
+    if rl_prompts > len(rl_pool):
+        raise SplitError(f"make_splits: {rl_prompts} RL prompts requested, the RL pool has {len(rl_pool)} samples")
+    # App. B: the frozen prompt set, sampled without replacement with the split seed (42).
+    return np.random.default_rng(seed).choice(np.asarray(rl_pool, dtype=object), rl_prompts, replace=False).tolist()
+
+
 def make_splits(
     records: Iterable[Any],
     *,
@@ -153,37 +211,13 @@ def make_splits(
     ``eval_scenes``: a count drawn from all scenes, or explicit
     scene ids (nuScenes: the official val list). ``train_scenes``: restrict the non-evaluation
     splits to these scenes (nuScenes: the official train list); default: every other scene."""
-    by_scene: dict[str, list[str]] = {}
-    order: list[str] = []
-    sample_scene: dict[str, str] = {}
-    for record in records:
-        sample_id, scene_id = _ids(record)
-        if sample_id in sample_scene:
-            raise SplitError(f"make_splits: duplicate sample id {sample_id!r}")
-        sample_scene[sample_id] = scene_id
-        by_scene.setdefault(scene_id, []).append(sample_id)
-        order.append(sample_id)
+    by_scene, order, sample_scene = _index_records(records)
     all_scenes = sorted(by_scene)
     if rl_prompts % num_rounds:
         raise SplitError(f"make_splits: {rl_prompts} RL prompts do not split into {num_rounds} equal rounds")
 
-    if isinstance(eval_scenes, int):
-        evaluation = _pick_scenes(all_scenes, eval_scenes, np.random.default_rng([seed, 0]), "evaluation")
-    else:
-        evaluation = sorted(set(eval_scenes) & set(by_scene))
-        missing = sorted(set(eval_scenes) - set(by_scene))
-        if missing and not evaluation:
-            raise SplitError(f"make_splits: none of the evaluation scenes are in the records (e.g. {missing[:3]})")
-        # e.g. v1.0-mini holds 2 of the 150 official val scenes: keep the ones present, say so.
-        source_report = {**(source_report or {}), "eval_scenes_not_in_records": len(missing)}
-    held = set(evaluation)
-    if train_scenes is None:
-        pool = [s for s in all_scenes if s not in held]
-    else:
-        overlap = sorted(set(train_scenes) & held)
-        if overlap:
-            raise SplitError(f"make_splits: train scenes overlap evaluation scenes: {overlap[:5]}")
-        pool = sorted(set(train_scenes) & set(by_scene))
+    evaluation, source_report = _evaluation_scenes(eval_scenes, all_scenes, by_scene, seed, source_report)
+    pool = _training_pool(all_scenes, by_scene, evaluation, train_scenes)
 
     calibration = _pick_scenes(pool, calib_scenes, np.random.default_rng([seed, 1]), "calibration")
     calib_ids = _round_robin(by_scene, calibration, calib_samples, np.random.default_rng([seed, 2]))
@@ -191,21 +225,14 @@ def make_splits(
     rl_only = _pick_scenes(rest, rl_scenes, np.random.default_rng([seed, 3]), "RL") if rl_scenes else []
     sft = [s for s in rest if s not in set(rl_only)]
 
-    def in_order(scenes: Sequence[str]) -> list[str]:
-        wanted = set(scenes)
-        return [sid for sid in order if sample_scene[sid] in wanted]
-
-    sft_ids = in_order(sft)
-    rl_pool = in_order(rl_only) if rl_scenes else sft_ids
-    if rl_prompts > len(rl_pool):
-        raise SplitError(f"make_splits: {rl_prompts} RL prompts requested, the RL pool has {len(rl_pool)} samples")
-    # App. B: the frozen prompt set, sampled without replacement with the split seed (42).
-    rl_ids = np.random.default_rng(seed).choice(np.asarray(rl_pool, dtype=object), rl_prompts, replace=False).tolist()
+    sft_ids = _in_order(sft, order, sample_scene)
+    rl_pool = _in_order(rl_only, order, sample_scene) if rl_scenes else sft_ids
+    rl_ids = _draw_rl_prompts(rl_pool, rl_prompts, seed)
     splits = {
         "sft_train": {"scenes": sft, "samples": sft_ids},
         "rl_prompts": {"scenes": sorted({sample_scene[s] for s in rl_ids}), "samples": rl_ids},
         "calibration": {"scenes": calibration, "samples": calib_ids},
-        "evaluation": {"scenes": evaluation, "samples": in_order(evaluation)},
+        "evaluation": {"scenes": evaluation, "samples": _in_order(evaluation, order, sample_scene)},
     }
     used = {sid for split in splits.values() for sid in split["samples"]}
     sizes = {
