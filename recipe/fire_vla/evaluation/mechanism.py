@@ -78,49 +78,35 @@ def _round_metrics(run_dir) -> list[tuple[int, list[dict]]]:
     return [(r, read_jsonl(p, null_as_nan=True)) for r, p in fire_rounds(run_dir, "metrics.jsonl")]
 
 
-def teacher_nll_table(run_dir) -> Table | None:
-    """``tab:teacher_nll``: per round, the teacher's teacher-forced NLL of the true answer on every
-    routed prompt under c^T and under c^S (logged per update by the trainer), the share of routed
-    prompts where the privileged context at least halves it, and the share of routed answer tokens
-    whose capped JSD sat at the cap (no gradient there). ``None`` when no round logged them."""
-    rows, values = [], []
-    for r, lines in _round_metrics(run_dir):
-        priv = [x for row in lines for x in row.get("routed_nll_privileged", [])]
-        plain = [x for row in lines for x in row.get("routed_nll_student", [])]
-        if not priv:
-            continue
-        tokens = sum(row.get("psd_tokens", 0) for row in lines)
-        capped = (
-            sum(row.get("psd_capped_fraction", 0.0) * row.get("psd_tokens", 0) for row in lines) / tokens
-            if tokens
-            else float("nan")
-        )
-        halved = sum(p <= 0.5 * q for p, q in zip(priv, plain)) / len(priv)
-        better = sum(p < q for p, q in zip(priv, plain)) / len(priv)
-        v = {
-            "round": r,
-            "routed_prompts": len(priv),
-            "nll_privileged": sum(priv) / len(priv),
-            "nll_student": sum(plain) / len(plain),
-            "halved_fraction": halved,
-            "better_fraction": better,
-            "capped_fraction": capped,
-            "psd_tokens": tokens,
-        }
-        values.append(v)
-        rows.append(
-            [
-                f"round {r}",
-                str(len(priv)),
-                f4(v["nll_privileged"]),
-                f4(v["nll_student"]),
-                f"{better:.2f}",
-                f"{halved:.2f}",
-                f"{capped:.2f}",
-            ]
-        )
-    if not rows:
+def _teacher_nll_values(r, lines: list) -> dict | None:
+    """Round ``r``'s ``tab:teacher_nll`` values from its metrics lines; ``None`` when it logged no
+    routed NLL."""
+    priv = [x for row in lines for x in row.get("routed_nll_privileged", [])]
+    plain = [x for row in lines for x in row.get("routed_nll_student", [])]
+    if not priv:
         return None
+    tokens = sum(row.get("psd_tokens", 0) for row in lines)
+    capped = (
+        sum(row.get("psd_capped_fraction", 0.0) * row.get("psd_tokens", 0) for row in lines) / tokens
+        if tokens
+        else float("nan")
+    )
+    halved = sum(p <= 0.5 * q for p, q in zip(priv, plain)) / len(priv)
+    better = sum(p < q for p, q in zip(priv, plain)) / len(priv)
+    return {
+        "round": r,
+        "routed_prompts": len(priv),
+        "nll_privileged": sum(priv) / len(priv),
+        "nll_student": sum(plain) / len(plain),
+        "halved_fraction": halved,
+        "better_fraction": better,
+        "capped_fraction": capped,
+        "psd_tokens": tokens,
+    }
+
+
+def _teacher_nll_verdict(values: list[dict]) -> str:
+    """The rounds where the privileged context does not make the teacher know better, or that it does in all."""
     worse = [v["round"] for v in values if v["better_fraction"] < 0.5]
     weak = [v["round"] for v in values if v["halved_fraction"] < 0.8 and v["round"] not in worse]
     notes = []
@@ -135,10 +121,37 @@ def teacher_nll_table(run_dir) -> Table | None:
             f"In round(s) {', '.join(map(str, weak))} the privileged context halves the teacher's NLL on fewer "
             "than 80% of routed prompts: there the teacher knows little more than the student."
         )
-    verdict = " ".join(notes) or (
+    return " ".join(notes) or (
         "In every round the privileged context at least halves the teacher's NLL of the true "
         "answer on at least 80% of routed prompts: the teacher knows better where PSD applies it."
     )
+
+
+def teacher_nll_table(run_dir) -> Table | None:
+    """``tab:teacher_nll``: per round, the teacher's teacher-forced NLL of the true answer on every
+    routed prompt under c^T and under c^S (logged per update by the trainer), the share of routed
+    prompts where the privileged context at least halves it, and the share of routed answer tokens
+    whose capped JSD sat at the cap (no gradient there). ``None`` when no round logged them."""
+    rows, values = [], []
+    for r, lines in _round_metrics(run_dir):
+        v = _teacher_nll_values(r, lines)
+        if v is None:
+            continue
+        values.append(v)
+        rows.append(
+            [
+                f"round {r}",
+                str(v["routed_prompts"]),
+                f4(v["nll_privileged"]),
+                f4(v["nll_student"]),
+                f"{v['better_fraction']:.2f}",
+                f"{v['halved_fraction']:.2f}",
+                f"{v['capped_fraction']:.2f}",
+            ]
+        )
+    if not rows:
+        return None
+    verdict = _teacher_nll_verdict(values)
     return Table(
         "tab:teacher_nll",
         "Teacher-forced NLL of the true answer on routed prompts (nats/token)",
