@@ -144,6 +144,38 @@ def rate_rows(threshold: float) -> tuple[str, ...]:
     return (f"Any >{threshold:g}m rate", "Current persistent rate", "Reference recovery rate")
 
 
+def _clustered_row(name: str, res, threshold: float) -> tuple[list[str], dict]:
+    """One bootstrap result as a table row (rates in percentage points) and its raw values."""
+    is_rate = name in rate_rows(threshold)
+    if is_rate:
+        cells = [
+            f"{pp(res.delta)} pp",
+            f"[{pp(res.ci_low)}, {pp(res.ci_high)}] pp",
+            f"{pp(res.baseline_value, False)}%",
+            f"{pp(res.method_value, False)}%",
+        ]
+    else:
+        cells = [
+            f"{res.delta:+.4f}" if math.isfinite(res.delta) else "n/a",
+            f"[{f4(res.ci_low)}, {f4(res.ci_high)}]",
+            f4(res.baseline_value),
+            f4(res.method_value),
+        ]
+    row = [name, cells[0], cells[1], res.interpretation, cells[2], cells[3]]
+    value = {
+        "metric": name,
+        "delta": res.delta,
+        "ci_low": res.ci_low,
+        "ci_high": res.ci_high,
+        "interpretation": res.interpretation,
+        "baseline": res.baseline_value,
+        "method": res.method_value,
+        "rate": is_rate,
+        "n_nan": res.n_nan,
+    }
+    return row, value
+
+
 def clustered(data: ReportData, n_boot: int, seed: int, caps=None) -> tuple[Table, Table]:
     """tab:clustered (method - baseline, scene-clustered paired bootstrap) and App. E winsorized."""
     ref, base, meth = data.names
@@ -179,33 +211,7 @@ def clustered(data: ReportData, n_boot: int, seed: int, caps=None) -> tuple[Tabl
         [],
     )
     for name, res in results.items():
-        is_rate = name in rate_rows(data.threshold)
-        if is_rate:
-            cells = [
-                f"{pp(res.delta)} pp",
-                f"[{pp(res.ci_low)}, {pp(res.ci_high)}] pp",
-                f"{pp(res.baseline_value, False)}%",
-                f"{pp(res.method_value, False)}%",
-            ]
-        else:
-            cells = [
-                f"{res.delta:+.4f}" if math.isfinite(res.delta) else "n/a",
-                f"[{f4(res.ci_low)}, {f4(res.ci_high)}]",
-                f4(res.baseline_value),
-                f4(res.method_value),
-            ]
-        row = [name, cells[0], cells[1], res.interpretation, cells[2], cells[3]]
-        value = {
-            "metric": name,
-            "delta": res.delta,
-            "ci_low": res.ci_low,
-            "ci_high": res.ci_high,
-            "interpretation": res.interpretation,
-            "baseline": res.baseline_value,
-            "method": res.method_value,
-            "rate": is_rate,
-            "n_nan": res.n_nan,
-        }
+        row, value = _clustered_row(name, res, data.threshold)
         if name.startswith("Winsorized"):
             row[0] = name.split("@")[1]
             winsor.rows.append(row)
