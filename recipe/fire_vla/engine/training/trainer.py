@@ -110,20 +110,10 @@ class Trainer:
         chunk = roll.batch_size or len(messages)  # 0: each rank generates its whole share in one call
         return messages, forbidden, workers.generate(messages, sampling, chunk, forbidden=forbidden)
 
-    def step(self, workers, step: int) -> dict:
-        t0 = time.perf_counter()
-        samples = [self.job.samples[i] for i in self.order[step]]
-        messages, forbidden, responses = self._rollout(workers, samples, step)
-        t_gen = time.perf_counter()
-        gts = [s.future.tolist() for s in samples for _ in range(self.G)]
-        reward = self.reward_hook([r.text for r in responses], gts)
-        rewards, valid = reward.scores.view(self.P, self.G), reward.valid.view(self.P, self.G)
-        # route=random draws its groups from a seed of this update's own (a resume draws the same)
-        adv = self.adv_hook(rewards, valid, seed=derive_seed(self.cfg.trainer.seed, step=step, offset=ROUTE_SEED))
-        t_rew = time.perf_counter()
-        answer_masks = [r.answer_mask for r in responses]
-        routed_resp = adv.routed.repeat_interleave(self.G)
-        routed_groups = adv.routed.nonzero().flatten().tolist()
+    def _teacher_rows(self, workers, samples, messages, responses, answer_masks, routed_resp, routed_groups):
+        """``(teacher top-k by response index, mechanism metrics)``: the frozen teacher's top-k on every
+        routed response with an answer span, and this update's routed-answer NLL; both empty when no
+        group is routed or no loss term needs the teacher."""
         teacher_out, mechanism = {}, {}
         if self.uses_teacher and routed_groups:
             idx = [i for i in range(len(responses)) if routed_resp[i] and answer_masks[i].any()]
@@ -139,7 +129,10 @@ class Trainer:
             t_mech = time.perf_counter()
             mechanism = self.routed_answer_nll(workers, [samples[g] for g in routed_groups])
             mechanism["time_mechanism_s"] = time.perf_counter() - t_mech
-        t_teach = time.perf_counter()
+        return teacher_out, mechanism
+
+    def _update_items(self, messages, forbidden, responses, answer_masks, routed_resp, adv, teacher_out) -> list:
+        """The actor update's items, one per response, with the teacher's rows on routed ones."""
         k = self.cfg.algorithm.top_k
         no_tokens = (torch.zeros((0, k), dtype=torch.long), torch.zeros((0, k)))
         items = []
@@ -160,6 +153,27 @@ class Trainer:
                     "teacher_logprobs": top[1],
                 }
             )
+        return items
+
+    def step(self, workers, step: int) -> dict:
+        t0 = time.perf_counter()
+        samples = [self.job.samples[i] for i in self.order[step]]
+        messages, forbidden, responses = self._rollout(workers, samples, step)
+        t_gen = time.perf_counter()
+        gts = [s.future.tolist() for s in samples for _ in range(self.G)]
+        reward = self.reward_hook([r.text for r in responses], gts)
+        rewards, valid = reward.scores.view(self.P, self.G), reward.valid.view(self.P, self.G)
+        # route=random draws its groups from a seed of this update's own (a resume draws the same)
+        adv = self.adv_hook(rewards, valid, seed=derive_seed(self.cfg.trainer.seed, step=step, offset=ROUTE_SEED))
+        t_rew = time.perf_counter()
+        answer_masks = [r.answer_mask for r in responses]
+        routed_resp = adv.routed.repeat_interleave(self.G)
+        routed_groups = adv.routed.nonzero().flatten().tolist()
+        teacher_out, mechanism = self._teacher_rows(
+            workers, samples, messages, responses, answer_masks, routed_resp, routed_groups
+        )
+        t_teach = time.perf_counter()
+        items = self._update_items(messages, forbidden, responses, answer_masks, routed_resp, adv, teacher_out)
         totals = {
             "response_tokens": sum(len(r.token_ids) for r in responses),
             "psd_tokens": routed_answer_tokens([it["answer_mask"] for it in items], [it["routed"] for it in items]),
