@@ -27,6 +27,40 @@ def _masked_sum(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, values, torch.zeros_like(values)).sum()
 
 
+def _checked_grpo_inputs(
+    logprobs: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    response_mask: torch.Tensor,
+    clip_ratio: float,
+    clip_ratio_high: float | None,
+    kl_coef: float,
+    ref_logprobs: torch.Tensor | None,
+) -> tuple[torch.Tensor, float, float]:
+    """:func:`grpo_policy_loss`'s argument checks; returns ``(advantages as [B, 1] or [B, T], low, high)``
+    with the clip bounds as floats."""
+    if logprobs.ndim != 2:
+        raise ValueError(f"logprobs: expected shape [B, T], got {tuple(logprobs.shape)}")
+    _check_same_shape(logprobs, old_logprobs=old_logprobs, response_mask=response_mask)
+    if advantages.ndim == 1 and advantages.shape[0] == logprobs.shape[0]:
+        advantages = advantages[:, None]
+    elif tuple(advantages.shape) != tuple(logprobs.shape):
+        raise ValueError(
+            f"advantages: expected shape [B] or [B, T] = {tuple(logprobs.shape)}, got {tuple(advantages.shape)}"
+        )
+    low = float(clip_ratio)
+    high = low if clip_ratio_high is None else float(clip_ratio_high)
+    if not (0.0 <= low < 1.0 and high >= 0.0):
+        raise ValueError(f"clip ratios: expected 0 <= clip_ratio < 1 and clip_ratio_high >= 0, got {low}, {high}")
+    if kl_coef < 0:
+        raise ValueError(f"kl_coef: expected >= 0, got {kl_coef}")
+    if kl_coef > 0 and ref_logprobs is None:
+        raise ValueError("ref_logprobs: required when kl_coef > 0")
+    if ref_logprobs is not None:
+        _check_same_shape(logprobs, ref_logprobs=ref_logprobs)
+    return advantages, low, high
+
+
 def grpo_policy_loss(
     logprobs: torch.Tensor,
     old_logprobs: torch.Tensor,
@@ -49,25 +83,9 @@ def grpo_policy_loss(
     (share of tokens where the clipped term is the active one), ``approx_kl`` (k3 estimate of
     KL(old || new)), ``ratio_mean``, ``response_tokens``, and ``ref_kl`` when a reference is given.
     """
-    if logprobs.ndim != 2:
-        raise ValueError(f"logprobs: expected shape [B, T], got {tuple(logprobs.shape)}")
-    _check_same_shape(logprobs, old_logprobs=old_logprobs, response_mask=response_mask)
-    if advantages.ndim == 1 and advantages.shape[0] == logprobs.shape[0]:
-        advantages = advantages[:, None]
-    elif tuple(advantages.shape) != tuple(logprobs.shape):
-        raise ValueError(
-            f"advantages: expected shape [B] or [B, T] = {tuple(logprobs.shape)}, got {tuple(advantages.shape)}"
-        )
-    low = float(clip_ratio)
-    high = low if clip_ratio_high is None else float(clip_ratio_high)
-    if not (0.0 <= low < 1.0 and high >= 0.0):
-        raise ValueError(f"clip ratios: expected 0 <= clip_ratio < 1 and clip_ratio_high >= 0, got {low}, {high}")
-    if kl_coef < 0:
-        raise ValueError(f"kl_coef: expected >= 0, got {kl_coef}")
-    if kl_coef > 0 and ref_logprobs is None:
-        raise ValueError("ref_logprobs: required when kl_coef > 0")
-    if ref_logprobs is not None:
-        _check_same_shape(logprobs, ref_logprobs=ref_logprobs)
+    advantages, low, high = _checked_grpo_inputs(
+        logprobs, old_logprobs, advantages, response_mask, clip_ratio, clip_ratio_high, kl_coef, ref_logprobs
+    )
 
     mask = response_mask.bool()
     advantages = advantages.detach().to(logprobs.dtype)
