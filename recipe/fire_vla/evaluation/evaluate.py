@@ -144,6 +144,54 @@ def eval_settings(view: RunView, model_path, samples: Sequence, pixels=None, con
     }
 
 
+def _eval_sampling(roll, settings: dict, tokenizer) -> dict:
+    """``{mode: Sampling}`` of the run's ``rollout.eval_*``; each mode's full generation settings go
+    into ``settings[mode]``."""
+    from ..engine.sampling.sequences import Sampling, generation_settings
+
+    # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
+    sampling = {
+        mode: Sampling(t, roll.top_p, roll.max_response_tokens)
+        for mode, t in (("single", roll.eval_single_temperature), ("group", roll.eval_group_temperature))
+    }
+    for mode, n in (("single", 1), ("group", roll.eval_group_size)):
+        settings[mode] = {"n": n, **generation_settings(sampling[mode], tokenizer)}
+    return sampling
+
+
+def _generate_batches(
+    view: RunView, model, processor, samples: Sequence, sampling: dict, partial: Path, n_done: int, out: Path, progress
+) -> None:
+    """Generate and score the batches after the ``n_done`` resumed samples, appending each batch's
+    lines to ``partial`` (fsynced, so that an interruption loses at most the batch in flight)."""
+    import torch
+
+    batch_size = view.config.eval.batch_size
+    n_batches = -(-len(samples) // batch_size)
+    batches = range(n_batches if n_done == len(samples) else n_done // batch_size, n_batches)
+    with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
+        for b in tqdm(batches, desc=f"eval {out.parent.name}/{out.stem}", disable=not progress, dynamic_ncols=True):
+            lines = _batch_lines(view, model, processor, samples, b, sampling)
+            fh.write("".join(line + "\n" for line in lines))
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _finish(out: Path, partial: Path, config_path: Path, started: float, resumed: int, dev) -> dict:
+    """Move the complete ``partial`` to ``out`` and write its summary sidecar; returns the summary."""
+    os.replace(partial, out)
+    summary = summarize(read_jsonl(out))
+    summary.update(
+        seconds=round(time.perf_counter() - started, 3),
+        resumed_samples=resumed,
+        jsonl=str(out),
+        config=str(config_path),
+        device=str(dev),
+    )
+    atomic_write_json(sidecar(out, "summary"), summary)
+    return summary
+
+
 def evaluate_checkpoint(
     view: RunView,
     model_path,
@@ -166,7 +214,7 @@ def evaluate_checkpoint(
     import transformers
 
     from ..engine.models.model import load_model_and_processor
-    from ..engine.sampling.sequences import Sampling, generation_settings, response_budget
+    from ..engine.sampling.sequences import response_budget
 
     roll, batch_size = view.config.rollout, view.config.eval.batch_size
     if not samples:
@@ -181,13 +229,7 @@ def evaluate_checkpoint(
             model_path, device=dev, max_pixels=settings["max_pixels"], min_pixels=settings["min_pixels"]
         )
         model.eval()
-        # What generate() uses, all of it (the checkpoint's generation_config.json is never applied).
-        sampling = {
-            mode: Sampling(t, roll.top_p, roll.max_response_tokens)
-            for mode, t in (("single", roll.eval_single_temperature), ("group", roll.eval_group_temperature))
-        }
-        for mode, n in (("single", 1), ("group", roll.eval_group_size)):
-            settings[mode] = {"n": n, **generation_settings(sampling[mode], processor.tokenizer)}
+        sampling = _eval_sampling(roll, settings, processor.tokenizer)
         response_budget(
             processor.tokenizer, [s.future for s in samples], roll.max_response_tokens, f"evaluation {out.name}"
         )
@@ -199,25 +241,8 @@ def evaluate_checkpoint(
             {"settings": settings, "versions": {"torch": torch.__version__, "transformers": transformers.__version__}},
         )
         atomic_write_text(partial, "".join(line + "\n" for line in done))
-        n_batches = -(-len(samples) // batch_size)
-        batches = range(n_batches if len(done) == len(samples) else len(done) // batch_size, n_batches)
-        with torch.no_grad(), open(partial, "a", encoding="utf-8") as fh:
-            for b in tqdm(batches, desc=f"eval {out.parent.name}/{out.stem}", disable=not progress, dynamic_ncols=True):
-                lines = _batch_lines(view, model, processor, samples, b, sampling)
-                fh.write("".join(line + "\n" for line in lines))
-                fh.flush()
-                os.fsync(fh.fileno())
-        os.replace(partial, out)
-        summary = summarize(read_jsonl(out))
-        summary.update(
-            seconds=round(time.perf_counter() - started, 3),
-            resumed_samples=len(done),
-            jsonl=str(out),
-            config=str(config_path),
-            device=str(dev),
-        )
-        atomic_write_json(sidecar(out, "summary"), summary)
-        return summary
+        _generate_batches(view, model, processor, samples, sampling, partial, len(done), out, progress)
+        return _finish(out, partial, config_path, started, len(done), dev)
 
 
 def _batch_lines(view: RunView, model, processor, samples: Sequence, b: int, sampling: dict) -> list[str]:
