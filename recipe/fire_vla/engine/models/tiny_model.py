@@ -77,6 +77,26 @@ def build_tokenizer(corpus: Iterable[str], vocab_size: int = 1536) -> PreTrained
     return tokenizer
 
 
+def _check_tiny_heads(hidden: int, heads: int, kv_heads: int, vision_hidden: int, vision_heads: int) -> None:
+    if hidden % heads or heads % kv_heads or (hidden // heads) % 8:
+        raise ValueError(
+            f"tiny_config: need hidden % heads == 0, heads % kv_heads == 0 and head_dim % 8 == 0; "
+            f"got hidden={hidden}, heads={heads}, kv_heads={kv_heads}"
+        )
+    if vision_hidden % vision_heads or (vision_hidden // vision_heads) % 4:
+        raise ValueError(
+            f"tiny_config: vision_hidden={vision_hidden} must split into vision_heads={vision_heads} "
+            "heads with a head size divisible by 4"
+        )
+
+
+def _mrope_section(half: int) -> list[int]:
+    # Split the rotary half-dim over (time, height, width) as Qwen2.5-VL does ([16, 24, 24] of 64):
+    # a quarter for time, the rest halved. The sections must sum to head_dim / 2.
+    t_part = half // 4
+    return [t_part, (half - t_part) // 2, half - t_part - (half - t_part) // 2]
+
+
 def tiny_config(
     tokenizer,
     hidden: int = 128,
@@ -95,21 +115,8 @@ def tiny_config(
 
     ``vocab_size`` (default: the tokenizer's size) may pad the embedding rows past the tokenizer,
     as real Qwen2.5-VL checkpoints do (151,936 rows for 151,665 tokens)."""
-    if hidden % heads or heads % kv_heads or (hidden // heads) % 8:
-        raise ValueError(
-            f"tiny_config: need hidden % heads == 0, heads % kv_heads == 0 and head_dim % 8 == 0; "
-            f"got hidden={hidden}, heads={heads}, kv_heads={kv_heads}"
-        )
-    if vision_hidden % vision_heads or (vision_hidden // vision_heads) % 4:
-        raise ValueError(
-            f"tiny_config: vision_hidden={vision_hidden} must split into vision_heads={vision_heads} "
-            "heads with a head size divisible by 4"
-        )
-    half = hidden // heads // 2
-    # Split the rotary half-dim over (time, height, width) as Qwen2.5-VL does ([16, 24, 24] of 64):
-    # a quarter for time, the rest halved. The sections must sum to head_dim / 2.
-    t_part = half // 4
-    mrope_section = [t_part, (half - t_part) // 2, half - t_part - (half - t_part) // 2]
+    _check_tiny_heads(hidden, heads, kv_heads, vision_hidden, vision_heads)
+    mrope_section = _mrope_section(hidden // heads // 2)
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIAL_TOKENS}
     if vocab_size is not None and vocab_size < len(tokenizer):
         raise ValueError(f"tiny_config: vocab_size={vocab_size} is smaller than the tokenizer ({len(tokenizer)})")
