@@ -178,6 +178,37 @@ def _motion(poses: list[tuple], times: list[float], k: int) -> dict:
     return out
 
 
+def _key_frame_poses(t: _Tables, data: list[dict]) -> tuple[list[tuple], list[float]]:
+    """``([(R, p)] ego poses, timestamps in s)`` of the key-frame ``sample_data`` rows ``data``."""
+    pose_rows = [t.follow("sample_data", d, "ego_pose_token", "ego_pose") for d in data]
+    rt = [
+        (
+            quaternion_to_rotation(t.numbers("ego_pose", p, "rotation", 4)),
+            t.numbers("ego_pose", p, "translation", 3),
+        )
+        for p in pose_rows
+    ]
+    times = [t.numbers("sample_data", d, "timestamp") / 1e6 for d in data]
+    return rt, times
+
+
+def _history_and_future(
+    rt: list[tuple], times: list[float], i: int, history_steps: int
+) -> tuple[list[dict], np.ndarray]:
+    """Key frame ``i``'s past states (up to ``history_steps`` back, with motion) and its
+    ``NUM_WAYPOINTS`` future positions, both in its ego frame."""
+    rot0, pos0 = rt[i]
+    past = range(max(0, i - history_steps), i + 1)
+    xy = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in past]))
+    history = [
+        {"t": round(times[k] - times[i], 6), "x": float(x), "y": float(y), **_motion(rt, times, k)}
+        for k, (x, y) in zip(past, xy)
+    ]
+    history[-1].update(x=0.0, y=0.0)
+    future = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in range(i + 1, i + 1 + NUM_WAYPOINTS)]))
+    return history, future
+
+
 def load_nuscenes(
     dataroot: str, version: str = "v1.0-trainval", channel: str = "CAM_FRONT", history_steps: int = 3
 ) -> tuple[list[DrivingSample], dict]:
@@ -203,15 +234,7 @@ def load_nuscenes(
         with_camera = [s for s in chain if s["token"] in frames]
         report["dropped_no_camera"] += len(chain) - len(with_camera)
         data = [frames[s["token"]] for s in with_camera]
-        pose_rows = [t.follow("sample_data", d, "ego_pose_token", "ego_pose") for d in data]
-        rt = [
-            (
-                quaternion_to_rotation(t.numbers("ego_pose", p, "rotation", 4)),
-                t.numbers("ego_pose", p, "translation", 3),
-            )
-            for p in pose_rows
-        ]
-        times = [t.numbers("sample_data", d, "timestamp") / 1e6 for d in data]
+        rt, times = _key_frame_poses(t, data)
         for i, (sample, frame) in enumerate(zip(with_camera, data)):
             if i + NUM_WAYPOINTS >= len(data):
                 report["dropped_short_future"] += 1
@@ -220,15 +243,7 @@ def load_nuscenes(
             if not os.path.isfile(image):
                 report["dropped_missing_image"] += 1
                 continue
-            rot0, pos0 = rt[i]
-            past = range(max(0, i - history_steps), i + 1)
-            xy = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in past]))
-            history = [
-                {"t": round(times[k] - times[i], 6), "x": float(x), "y": float(y), **_motion(rt, times, k)}
-                for k, (x, y) in zip(past, xy)
-            ]
-            history[-1].update(x=0.0, y=0.0)
-            future = to_ego_frame(rot0, pos0, np.stack([rt[k][1] for k in range(i + 1, i + 1 + NUM_WAYPOINTS)]))
+            history, future = _history_and_future(rt, times, i, history_steps)
             meta = {
                 "source": "nuscenes",
                 "version": version,
