@@ -98,6 +98,30 @@ def reward_function_problem(path, name) -> str | None:
     return None
 
 
+def _teacher_model_problems(get) -> list[str]:
+    """The problems of each ``distillation.teacher_models`` entry (``get``: the config's key lookup)."""
+    problems = []
+    for name in get("distillation.teacher_models", {}) or {}:
+        key = f"distillation.teacher_models.{name}"
+        if get(f"{key}.model_path") != get("actor_rollout_ref.model.path"):
+            # the frozen teacher is the round's initial checkpoint (Eq. 9)
+            problems.append(
+                f"{key}.model_path={get(f'{key}.model_path')!r} "
+                f"(need actor_rollout_ref.model.path={get('actor_rollout_ref.model.path')!r})"
+            )
+        student, teacher_length = get("actor_rollout_ref.rollout.prompt_length"), get(f"{key}.inference.prompt_length")
+        if (
+            not isinstance(student, int)
+            or not isinstance(teacher_length, int)
+            or teacher_length < student + PRIVILEGED_ROOM
+        ):
+            problems.append(
+                f"{key}.inference.prompt_length={teacher_length!r} (need >= actor_rollout_ref.rollout."
+                f"prompt_length + {PRIVILEGED_ROOM} = {student!r} + {PRIVILEGED_ROOM}: room for <priv>...</priv>)"
+            )
+    return problems
+
+
 def check_fire_config(config) -> None:
     """One ValueError listing every setting FIRE-VLA needs in a verl config."""
 
@@ -125,24 +149,7 @@ def check_fire_config(config) -> None:
     topk = get("distillation.distillation_loss.topk")
     if not isinstance(topk, int) or isinstance(topk, bool) or topk < 1:
         problems.append(f"distillation.distillation_loss.topk={topk!r} (need a positive integer; the paper uses 16)")
-    for name in get("distillation.teacher_models", {}) or {}:
-        key = f"distillation.teacher_models.{name}"
-        if get(f"{key}.model_path") != get("actor_rollout_ref.model.path"):
-            # the frozen teacher is the round's initial checkpoint (Eq. 9)
-            problems.append(
-                f"{key}.model_path={get(f'{key}.model_path')!r} "
-                f"(need actor_rollout_ref.model.path={get('actor_rollout_ref.model.path')!r})"
-            )
-        student, teacher_length = get("actor_rollout_ref.rollout.prompt_length"), get(f"{key}.inference.prompt_length")
-        if (
-            not isinstance(student, int)
-            or not isinstance(teacher_length, int)
-            or teacher_length < student + PRIVILEGED_ROOM
-        ):
-            problems.append(
-                f"{key}.inference.prompt_length={teacher_length!r} (need >= actor_rollout_ref.rollout."
-                f"prompt_length + {PRIVILEGED_ROOM} = {student!r} + {PRIVILEGED_ROOM}: room for <priv>...</priv>)"
-            )
+    problems += _teacher_model_problems(get)
     if get("actor_rollout_ref.actor.strategy") not in ("fsdp", "fsdp2"):
         # Megatron hands the logits processor vocab-sharded logits; Eq. 6 needs the full softmax
         problems.append(
