@@ -171,6 +171,32 @@ def _everyone_finished(finished: torch.Tensor, synced: bool) -> bool:
     return int(left) == 0
 
 
+def _prefill_rows(model, inputs: dict, index: torch.Tensor, max_new_tokens: int):
+    """The distinct prompts' one forward, as ``(decode state, first logits [B, V], next text
+    position [B, 1], mrope)`` with one row per row of ``index``."""
+    from .prefix_attention import DecodeState
+
+    positions, next_position, mrope = prompt_positions(model, inputs)
+    out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
+    index = index.to(inputs["input_ids"].device)
+    state = DecodeState.start(_output_cache(out), inputs["attention_mask"], index, max_new_tokens)
+    return state, out.logits[:, -1].index_select(0, index), next_position.index_select(0, index), mrope
+
+
+def _until_eos(tokens: torch.Tensor, steps: int, rows: int, max_new_tokens: int, eos_ids: Sequence[int]) -> list:
+    """Each row of ``tokens``' first ``steps`` columns, up to and including its first EOS."""
+    eos_set = set(int(e) for e in eos_ids)
+    responses = []
+    for row in tokens[:, :steps].tolist() if max_new_tokens else [[] for _ in range(rows)]:
+        ids = []
+        for t in row:
+            ids.append(t)
+            if t in eos_set:
+                break
+        responses.append(ids)
+    return responses
+
+
 @torch.no_grad()
 def sample(
     model,
@@ -193,17 +219,12 @@ def sample(
     (demo answers end between ~90 and 128 tokens); each row still draws from its own softmax,
     though which random numbers it gets depends on the rows beside it."""
     from .decode_step import FusedDecoder
-    from .prefix_attention import DecodeState, decode_step
+    from .prefix_attention import decode_step
 
     fused = FusedDecoder.of(model)
     step_fn = fused.step if fused is not None else partial(decode_step, model)
     device = inputs["input_ids"].device
-    positions, next_position, mrope = prompt_positions(model, inputs)
-    out = model(**inputs, position_ids=positions, use_cache=True, logits_to_keep=1)
-    index = index.to(device)
-    state = DecodeState.start(_output_cache(out), inputs["attention_mask"], index, max_new_tokens)
-    logits, next_position = out.logits[:, -1].index_select(0, index), next_position.index_select(0, index)
-    del out
+    state, logits, next_position, mrope = _prefill_rows(model, inputs, index, max_new_tokens)
     generator = torch.Generator(device=device).manual_seed(int(seed))
     banned = torch.tensor(list(banned_ids), dtype=torch.long, device=device) if banned_ids else None
     eos = torch.tensor(list(eos_ids), dtype=torch.long, device=device)
@@ -230,13 +251,4 @@ def sample(
         step_positions = next_position.unsqueeze(0).expand(3, -1, -1) if mrope else next_position
         logits = step_fn(state, token[:, None], step_positions)
         next_position = next_position + 1
-    eos_set = set(int(e) for e in eos_ids)
-    responses = []
-    for row in tokens[:, :steps].tolist() if max_new_tokens else [[] for _ in range(rows)]:
-        ids = []
-        for t in row:
-            ids.append(t)
-            if t in eos_set:
-                break
-        responses.append(ids)
-    return responses
+    return _until_eos(tokens, steps, rows, max_new_tokens, eos_ids)
