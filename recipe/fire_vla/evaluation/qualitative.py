@@ -155,6 +155,61 @@ def _extent(points: np.ndarray, pad: float = 0.12) -> tuple[float, float, float]
     return float(centre[0]), float(centre[1]), half
 
 
+def _draw_front(ax, sel: Selection, images: dict) -> None:
+    """The sample's front image (or a note that it is unavailable), titled with its category."""
+    path = images.get(sel.sample_id)
+    if path is not None:
+        with Image.open(path) as im:
+            ax.imshow(np.asarray(im.convert("RGB")))
+    else:
+        ax.text(0.5, 0.5, "front image unavailable", ha="center", va="center")
+    ax.set_axis_off()
+    ax.set_title(f"({sel.key}) {sel.title}\n{sel.sample_id} [{sel.scene_id}]", fontsize=8)
+
+
+def _draw_bev(ax, name: str, rec, st: dict, i: int, gt: np.ndarray, extent: tuple) -> None:
+    """Method ``name``'s top-down view of sample ``i``: ground truth, every valid candidate, the ego;
+    ``extent`` ``(cx, cy, half)`` is the row's shared square."""
+    cx, cy, half = extent
+    # ground truth under the candidates: on a straight road they run along the same line
+    ax.plot(
+        np.r_[0.0, gt[:, 1]],
+        np.r_[0.0, gt[:, 0]],
+        "k-o",
+        lw=2.2,
+        ms=3,
+        alpha=0.6,
+        label="ground truth",
+        zorder=2,
+    )
+    for g in range(rec.pred.shape[1]):
+        if rec.valid[i, g]:
+            p = rec.pred[i, g][:, :2]
+            ax.plot(
+                np.r_[0.0, p[:, 1]],
+                np.r_[0.0, p[:, 0]],
+                "-",
+                marker="o",
+                lw=1.2,
+                ms=3,
+                color=COLORS[g % len(COLORS)],
+                label=f"candidate {g + 1}",
+                zorder=3,
+            )
+    ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)
+    flags = ", persistent" if st["persistent"][i] else ""
+    invalid = int((~rec.valid[i]).sum())
+    flags += f", {invalid} invalid" if invalid else ""
+    ax.set_title(f"{name}\nmean {st['mean'][i]:.2f} m, std {st['std'][i]:.2f} m{flags}", fontsize=8)
+    ax.set_xlim(cy + half, cy - half)  # y left: larger y drawn further left
+    ax.set_ylim(cx - half, cx + half)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("y (m, left +)", fontsize=7)
+    ax.set_ylabel("x (m, forward)", fontsize=7)
+
+
 def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_png) -> bool:
     """Rows = selected categories: front view + one BEV axes per method (ground truth and all G
     candidates), one square extent shared by the row. BEV: x forward (up), y left (drawn to the
@@ -168,56 +223,12 @@ def bev_figure(data: ReportData, selections: list[Selection], images: dict, out_
     axes = fig.subplots(len(rows), n_cols, squeeze=False)
     for row, sel in zip(axes, rows):
         i = sel.index
-        path = images.get(sel.sample_id)
-        if path is not None:
-            with Image.open(path) as im:
-                row[0].imshow(np.asarray(im.convert("RGB")))
-        else:
-            row[0].text(0.5, 0.5, "front image unavailable", ha="center", va="center")
-        row[0].set_axis_off()
-        row[0].set_title(f"({sel.key}) {sel.title}\n{sel.sample_id} [{sel.scene_id}]", fontsize=8)
+        _draw_front(row[0], sel, images)
         gt = data.gt[i][:, :2]  # top-down: x, y of any-dimensional waypoints
         pts = [np.zeros((1, 2)), gt] + [data.records[n].pred[i][..., :2].reshape(-1, 2) for n in data.names]
         cx, cy, half = _extent(np.concatenate(pts))
         for ax, name in zip(row[1:], data.names):
-            rec, st = data.records[name], stats[name]
-            # ground truth under the candidates: on a straight road they run along the same line
-            ax.plot(
-                np.r_[0.0, gt[:, 1]],
-                np.r_[0.0, gt[:, 0]],
-                "k-o",
-                lw=2.2,
-                ms=3,
-                alpha=0.6,
-                label="ground truth",
-                zorder=2,
-            )
-            for g in range(rec.pred.shape[1]):
-                if rec.valid[i, g]:
-                    p = rec.pred[i, g][:, :2]
-                    ax.plot(
-                        np.r_[0.0, p[:, 1]],
-                        np.r_[0.0, p[:, 0]],
-                        "-",
-                        marker="o",
-                        lw=1.2,
-                        ms=3,
-                        color=COLORS[g % len(COLORS)],
-                        label=f"candidate {g + 1}",
-                        zorder=3,
-                    )
-            ax.plot([0.0], [0.0], "k^", ms=7, zorder=4)
-            flags = ", persistent" if st["persistent"][i] else ""
-            invalid = int((~rec.valid[i]).sum())
-            flags += f", {invalid} invalid" if invalid else ""
-            ax.set_title(f"{name}\nmean {st['mean'][i]:.2f} m, std {st['std'][i]:.2f} m{flags}", fontsize=8)
-            ax.set_xlim(cy + half, cy - half)  # y left: larger y drawn further left
-            ax.set_ylim(cx - half, cx + half)
-            ax.set_aspect("equal")
-            ax.grid(alpha=0.3)
-            ax.tick_params(labelsize=7)
-            ax.set_xlabel("y (m, left +)", fontsize=7)
-            ax.set_ylabel("x (m, forward)", fontsize=7)
+            _draw_bev(ax, name, data.records[name], stats[name], i, gt, (cx, cy, half))
     axes[0][1].legend(fontsize=6, loc="best")
     fig.tight_layout()
     atomic_savefig(fig, out_png, dpi=110)
