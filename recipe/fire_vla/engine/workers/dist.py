@@ -74,6 +74,41 @@ def shard_model(model, device: str, bf16: bool):
 LOCAL_ONLY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
+def _worker_runtime_env() -> dict:
+    """The Ray workers' environment: loopback process groups, and the driver's checkout on the path."""
+    # Workers import the recipe from the same checkout as the driver, installed or not.
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    pythonpath = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
+    return {"env_vars": {"GLOO_SOCKET_IFNAME": "lo", "NCCL_SOCKET_IFNAME": "lo", "PYTHONPATH": pythonpath}}
+
+
+def _start_private_cluster(ray, num_cpus: int, num_gpus: int | None, object_store_mb: int, runtime_env: dict) -> None:
+    """Start this job's own single-node Ray (no dashboard, a short private temp dir)."""
+    # RAY_ADDRESS (common on clusters) would make ray.init join that cluster, or refuse num_cpus:
+    # the private cluster is what this job asked for (trainer.ray_address joins one)
+    ignored = os.environ.pop("RAY_ADDRESS", None)
+    if ignored:
+        print(
+            f"RAY_ADDRESS={ignored} ignored: this job starts its own private Ray cluster "
+            "(trainer.ray_address=... joins a running one)",
+            flush=True,
+        )
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay short
+    _PRIVATE_TEMP_DIRS.append(temp)
+    ray.init(
+        num_cpus=num_cpus,
+        num_gpus=num_gpus,
+        include_dashboard=False,
+        _temp_dir=temp,
+        object_store_memory=object_store_mb * 1024 * 1024,
+        log_to_driver=True,
+        runtime_env=runtime_env,
+    )
+    from ...signals import install_stop_handlers
+
+    install_stop_handlers()  # Ray's core worker took SIGTERM over (its handler aborts the driver)
+
+
 def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = None, address: str = "") -> bool:
     """Ray for a job: a private single-node cluster (``address`` empty), else join ``address``.
 
@@ -98,36 +133,11 @@ def init_ray(num_cpus: int, object_store_mb: int = 256, num_gpus: int | None = N
             )
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    # Workers import the recipe from the same checkout as the driver, installed or not.
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
-    pythonpath = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
-    runtime_env = {"env_vars": {"GLOO_SOCKET_IFNAME": "lo", "NCCL_SOCKET_IFNAME": "lo", "PYTHONPATH": pythonpath}}
+    runtime_env = _worker_runtime_env()
     if address:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
         return True
-    # RAY_ADDRESS (common on clusters) would make ray.init join that cluster, or refuse num_cpus:
-    # the private cluster is what this job asked for (trainer.ray_address joins one)
-    ignored = os.environ.pop("RAY_ADDRESS", None)
-    if ignored:
-        print(
-            f"RAY_ADDRESS={ignored} ignored: this job starts its own private Ray cluster "
-            "(trainer.ray_address=... joins a running one)",
-            flush=True,
-        )
-    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay short
-    _PRIVATE_TEMP_DIRS.append(temp)
-    ray.init(
-        num_cpus=num_cpus,
-        num_gpus=num_gpus,
-        include_dashboard=False,
-        _temp_dir=temp,
-        object_store_memory=object_store_mb * 1024 * 1024,
-        log_to_driver=True,
-        runtime_env=runtime_env,
-    )
-    from ...signals import install_stop_handlers
-
-    install_stop_handlers()  # Ray's core worker took SIGTERM over (its handler aborts the driver)
+    _start_private_cluster(ray, num_cpus, num_gpus, object_store_mb, runtime_env)
     node_ip = ray.util.get_node_ip_address()
     if node_ip != "127.0.0.1":
         import warnings
