@@ -230,6 +230,24 @@ def _prune(root: Path, step: int, keep: int | None) -> None:
         fsync_dir(root)
 
 
+def _check_save_args(step, keep) -> None:
+    if not isinstance(step, int) or step < 0:
+        raise ValueError(f"save_training_state: step must be an int >= 0, got {step!r}")
+    if keep is not None and keep < 1:
+        raise ValueError(f"save_training_state: keep must be >= 1 or None, got {keep!r}")
+
+
+def _write_and_publish(staging: Path, final: Path, scheduler: Any, extra_text: str, step: int, world_size: int) -> None:
+    """Rank 0's part of a save: the scheduler, ``extra`` and the meta file, then ``staging`` published as ``final``."""
+    buffer = io.BytesIO()
+    torch.save(scheduler.state_dict() if scheduler is not None else None, buffer)
+    atomic_write_bytes(staging / "scheduler.pt", buffer.getvalue())
+    atomic_write_text(staging / "extra.json", extra_text + "\n")
+    meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
+    atomic_write_json(staging / META_FILE, meta)
+    publish_dir(staging, final)
+
+
 def save_training_state(
     root: str | os.PathLike,
     step: int,
@@ -251,10 +269,7 @@ def save_training_state(
     directory `step_N.tmp-<writer>` its own. A failed write (a full disk, say) removes the staging
     directory, leaves the older checkpoints as they are and raises :class:`CheckpointWriteError`.
     """
-    if not isinstance(step, int) or step < 0:
-        raise ValueError(f"save_training_state: step must be an int >= 0, got {step!r}")
-    if keep is not None and keep < 1:
-        raise ValueError(f"save_training_state: keep must be >= 1 or None, got {keep!r}")
+    _check_save_args(step, keep)
     rank, world_size = _rank_and_world(rank, world_size)
     root = Path(root)
     final = step_dir(root, step)
@@ -278,13 +293,7 @@ def save_training_state(
         _barrier()
 
         if rank == 0:
-            buffer = io.BytesIO()
-            torch.save(scheduler.state_dict() if scheduler is not None else None, buffer)
-            atomic_write_bytes(staging / "scheduler.pt", buffer.getvalue())
-            atomic_write_text(staging / "extra.json", extra_text + "\n")
-            meta = {"format": CHECKPOINT_FORMAT, "step": step, "world_size": world_size, "time": time.time()}
-            atomic_write_json(staging / META_FILE, meta)
-            publish_dir(staging, final)
+            _write_and_publish(staging, final, scheduler, extra_text, step, world_size)
     except (Exception, CheckpointException) as err:  # torch's CheckpointException is a BaseException
         raise _write_error(final, staging, err) from err
     if rank == 0:
