@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import torch
 
+from .tail_queries import cache_argument
+
 #: Below this many shared tokens the second model call costs more than it saves.
 MIN_PREFIX = 8
 
@@ -61,13 +63,14 @@ def prefix_shared_logits(model, inputs: dict, keep: int, prefix: int) -> torch.T
     positions, _ = model.model.get_rope_index(
         ids, mm_token_type_ids=types, image_grid_thw=inputs.get("image_grid_thw"), attention_mask=mask
     )
+    name = cache_argument(model)  # `cache`, or `past_key_values` before transformers 5.2x
     head = model.model(
         input_ids=ids[:1, :prefix],
         attention_mask=mask[:1, :prefix],
         position_ids=positions[:, :1, :prefix],
         use_cache=True,
     )
-    cache = head.cache
+    cache = head.cache if name == "cache" else head.past_key_values
     cache.batch_repeat_interleave(ids.shape[0])
     out = model(
         input_ids=ids[:, prefix:],
@@ -76,8 +79,8 @@ def prefix_shared_logits(model, inputs: dict, keep: int, prefix: int) -> torch.T
         mm_token_type_ids=types[:, prefix:],
         pixel_values=inputs.get("pixel_values"),
         image_grid_thw=inputs.get("image_grid_thw"),
-        cache=cache,
         use_cache=True,
         logits_to_keep=keep,
+        **{name: cache},
     )
     return out.logits

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,74 @@ def format_validity(
     return {"valid_fraction": float(np.mean(valid)), "reward_mean": float(np.mean(scores)), "n": len(valid)}
 
 
+@dataclass
+class _SFTData:
+    """The SFT split as the loop reads it: student prompts, what the leak guard refuses in each,
+    target ids, and the prompts encoded once (:func:`prompt_cache`; None: encoded per step)."""
+
+    processor: object
+    messages: list
+    forbidden: list
+    targets: list
+    encoded: list | None
+
+    @classmethod
+    def of(cls, cfg: JobConfig, task: Task, processor, train: Sequence) -> _SFTData:
+        tok = processor.tokenizer
+        messages = [task.student_context(s) for s in train]
+        forbidden = [forbidden_content(s.future) for s in train]
+        texts = [task.sft_target(s) for s in train]
+        response_budget(tok, [s.future for s in train], cfg.rollout.max_response_tokens, "sft", texts)
+        targets = [target_ids(tok, t) for t in texts]
+        return cls(processor, messages, forbidden, targets, prompt_cache(processor, messages, forbidden))
+
+    def batch(self, idx) -> dict:
+        """The teacher-forced batch of samples ``idx``; the leak guard refuses prompts holding
+        their ``forbidden`` (e.g. the answer being taught): here, or when they were encoded."""
+        pad, targets = self.processor.tokenizer.pad_token_id, [self.targets[i] for i in idx]
+        if self.encoded is not None:
+            return with_responses(collate_prompts([self.encoded[i] for i in idx], pad), targets, pad)
+        return teacher_forced_batch(
+            self.processor, [self.messages[i] for i in idx], targets, forbidden=[self.forbidden[i] for i in idx]
+        )
+
+
+def _train(cfg: JobConfig, model, data: _SFTData, out_dir: Path, total: int) -> tuple[float, list]:
+    """``total`` SFT steps; returns the last loss and the metrics rows."""
+    sft = cfg.sft
+    # fused: one kernel for the whole update (2 ms instead of 7 ms a demo step on CPU)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay, fused=True)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
+    log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
+    log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
+    last = time.perf_counter()
+    model.train()
+    try:
+        batches = sft_batches(len(data.targets), sft.batch_size, total, cfg.trainer.seed)
+        for step, idx in enumerate(tqdm(batches, desc="sft", dynamic_ncols=True, disable=not log.console)):
+            batch = data.batch(idx)
+            loss = sft_loss(model, batch)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
+            checkpoint.check_finite(
+                f"sft step {step}",
+                {"loss": loss.detach(), "grad_norm": grad_norm},
+                f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})",
+            )
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            now = time.perf_counter()
+            row = {"loss": loss.item(), "grad_norm": grad_norm, "lr": scheduler.get_last_lr()[0]}
+            row["tokens"] = int(batch["attention_mask"].sum())  # prompt + target, padding excluded
+            row["time_s"] = now - last  # since the last step ended: data, forward, backward, update
+            log.write(step, row)
+            last = now
+    finally:
+        log.close()
+    return loss.item(), log.rows()
+
+
 def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Sequence, held_out: Sequence) -> dict:
     """Train on ``train`` samples' targets (``task.sft_target``), check validity on ``held_out``
     with the task's reward, save ``out_dir/model``."""
@@ -125,61 +194,10 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     model, processor = load_model_and_processor(
         init_path, dtype=torch.float32, max_pixels=cfg.model.max_pixels, min_pixels=cfg.model.min_pixels
     )
-    tok = processor.tokenizer
-    messages = [task.student_context(s) for s in train]
-    forbidden = [forbidden_content(s.future) for s in train]
-    texts = [task.sft_target(s) for s in train]
-    targets = [target_ids(tok, t) for t in texts]
-    response_budget(tok, [s.future for s in train], cfg.rollout.max_response_tokens, "sft", texts)
-    encoded, pad = prompt_cache(processor, messages, forbidden), tok.pad_token_id
-    bs = sft.batch_size
-    steps_per_epoch = math.ceil(len(train) / bs)
-    total = sft.max_steps or sft.epochs * steps_per_epoch
-    # fused: one kernel for the whole update (2 ms instead of 7 ms a demo step on CPU)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=sft.lr, weight_decay=cfg.optim.weight_decay, fused=True)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(total, SFT_WARMUP_RATIO, "cosine"))
-    log = MetricsLog.of_job(cfg, out_dir, "sft", step_key="step")
-    log.truncate_after(-1)  # SFT keeps no training state: a rerun starts over, and so does its log
-    start = last = time.perf_counter()
-    model.train()
-    try:
-        batches = sft_batches(len(train), bs, total, seed)
-        for step, idx in enumerate(tqdm(batches, desc="sft", dynamic_ncols=True, disable=not log.console)):
-            # the leak guard refuses prompts holding ``forbidden``, e.g. the answer being taught
-            if encoded is not None:  # checked by the guard when they were encoded
-                batch = with_responses(collate_prompts([encoded[i] for i in idx], pad), [targets[i] for i in idx], pad)
-            else:
-                batch = teacher_forced_batch(
-                    processor,
-                    [messages[i] for i in idx],
-                    [targets[i] for i in idx],
-                    forbidden=[forbidden[i] for i in idx],
-                )
-            loss = sft_loss(model, batch)
-            loss.backward()
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
-            checkpoint.check_finite(
-                f"sft step {step}",
-                {"loss": loss.detach(), "grad_norm": grad_norm},
-                f"the learning rate was {scheduler.get_last_lr()[0]:g} (sft.lr={sft.lr:g})",
-            )
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            now = time.perf_counter()
-            log.write(
-                step,
-                {
-                    "loss": loss.item(),
-                    "grad_norm": grad_norm,
-                    "lr": scheduler.get_last_lr()[0],
-                    "tokens": int(batch["attention_mask"].sum()),  # prompt + target, padding excluded
-                    "time_s": now - last,  # since the last step ended: data, forward, backward, update
-                },
-            )
-            last = now
-    finally:
-        log.close()
+    data = _SFTData.of(cfg, task, processor, train)
+    total = sft.max_steps or sft.epochs * math.ceil(len(train) / sft.batch_size)
+    start = time.perf_counter()
+    final_loss, rows = _train(cfg, model, data, out_dir, total)
     n_eval = min(len(held_out), sft.eval_samples)
     check = format_validity(
         model,
@@ -191,14 +209,14 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
         seed=seed,
         score_fn=REWARDS.get(task.reward),
     )
-    card = sft_card(cfg, out_dir / "model", init_path, len(train), total, log.rows(), check)
+    card = sft_card(cfg, out_dir / "model", init_path, len(train), total, rows, check)
     checkpoint.save_merged_hf(model, out_dir / "model", processor=processor, card=card)
     model_bytes = weights.dir_bytes(out_dir / "model")
     print(f"sft: merged model {out_dir / 'model'}: {model_bytes / 1e9:.2f} GB", flush=True)
     summary = {
         "steps": total,
         "train_samples": len(train),
-        "final_loss": loss.item(),
+        "final_loss": final_loss,
         "seconds": time.perf_counter() - start,
         "held_out_t0.8": check,
         "model_bytes": model_bytes,
