@@ -228,7 +228,7 @@ def test_an_sft_job_logs_to_every_tracker(tmp_path, homes):
     )
     job = run / "sft"
     want = expected(job, "step")
-    assert sorted(want) == [0, 1, 2] and set(want[0]) == {"loss", "grad_norm", "lr"}
+    assert sorted(want) == [0, 1, 2] and set(want[0]) == {"loss", "grad_norm", "lr", "tokens", "time_s"}
     assert tensorboard_values(job).keys() == want.keys()
     records = wandb_records(the_wandb_run(job))
     assert wandb_values(records) == want
