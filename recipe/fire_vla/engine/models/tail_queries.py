@@ -32,6 +32,8 @@ from contextlib import contextmanager
 
 import torch
 
+from .causal_chunks import NAME as CHUNKED
+
 
 class _PromptKeys:
     """The cache the last layer's attention updates: the earlier columns' keys and values, to
@@ -113,7 +115,7 @@ def last_layer_tail(model, keep: int):
     def forward(hidden_states, *args, **kwargs):
         width, mask = hidden_states.shape[1], kwargs.get("attention_mask")
         start = width - keep
-        sdpa = text.config._attn_implementation == "sdpa"
+        sdpa = text.config._attn_implementation in ("sdpa", CHUNKED)  # SDPA, or SDPA in query chunks
         if args or not sdpa or start <= 0 or (mask is not None and mask.dtype != torch.bool):
             return wrapped(hidden_states, *args, **kwargs)
         cos, sin = kwargs["position_embeddings"]
