@@ -19,6 +19,7 @@ from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 from ..models.causal_chunks import query_chunked_attention
 from ..models.common_prefix import MIN_PREFIX, common_prefix_length, prefix_shared_logits
 from ..models.model import chat_inputs, generation_eos_ids, response_offsets
+from ..models.patch_embed import patch_embed_as_matmul
 from ..models.tail_queries import last_layer_tail
 from .shared_prompt import continuation_logits, distinct_prompts, merged_forbidden, sample
 
@@ -148,7 +149,7 @@ def grouped_response_logits(
     batch = {k: v.to(device) for k, v in _model_inputs(inputs).items()}
     ids, mask = pad_responses(responses, processor.tokenizer.pad_token_id)
     ids, mask = ids.to(device), mask.to(device)
-    with query_chunked_attention(model):
+    with query_chunked_attention(model), patch_embed_as_matmul(model):
         return continuation_logits(model, batch, index, ids, mask), ids, mask
 
 
@@ -259,13 +260,13 @@ def response_logits(model, batch: dict) -> torch.Tensor:
     materialised, via ``logits_to_keep``, so a 150k vocabulary over a 3k prompt never is; the
     last layer computes only those columns, :func:`last_layer_tail`; the rows' common text prefix
     runs once, :func:`prefix_shared_logits`; causal attention skips the keys no query sees,
-    :func:`query_chunked_attention`)."""
+    :func:`query_chunked_attention`; the patch embedding is a matmul, :func:`patch_embed_as_matmul`)."""
     width = batch["response_ids"].shape[1]
     device = next(model.parameters()).device
     inputs = {k: v.to(device) for k, v in _model_inputs(batch).items()}
     keep = width + 1
     prefix = common_prefix_length(inputs["input_ids"], inputs["attention_mask"], inputs.get("mm_token_type_ids"), keep)
-    with query_chunked_attention(model), last_layer_tail(model, keep):
+    with query_chunked_attention(model), patch_embed_as_matmul(model), last_layer_tail(model, keep):
         # (gradient checkpointing turns the cache the shared prefix needs off)
         if prefix >= MIN_PREFIX and hasattr(model.model, "get_rope_index") and not model.is_gradient_checkpointing:
             logits = prefix_shared_logits(model, inputs, keep, prefix)
