@@ -141,9 +141,10 @@ def test_the_switch_is_undone_after_the_block_and_skipped_under_checkpointing(lo
     with pytest.raises(RuntimeError, match="boom"), C.query_chunked_attention(model):
         raise RuntimeError("boom")
     assert config._attn_implementation == "sdpa"
-    model.gradient_checkpointing_enable()
+    new = hasattr(model, "activation_checkpointing_enable")  # transformers 5.27; 5.10 has the old names
+    (model.activation_checkpointing_enable if new else model.gradient_checkpointing_enable)()
     try:
         with C.query_chunked_attention(model):
             assert config._attn_implementation == "sdpa"
     finally:
-        model.gradient_checkpointing_disable()
+        (model.activation_checkpointing_disable if new else model.gradient_checkpointing_disable)()

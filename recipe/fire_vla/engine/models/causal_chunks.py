@@ -29,6 +29,8 @@ from transformers import AttentionInterface
 from transformers.integrations.sdpa_attention import repeat_kv, sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
+from .model import is_checkpointing
+
 NAME = "fire_causal_chunks_sdpa"
 #: The fewest query rows a chunk has: below ~100 rows a chunk's kernel call costs more than the
 #: keys it skips (2, 3 and 4 chunks of the demo's 335 rows: 5%, 7% and 6% off a step).
@@ -97,7 +99,7 @@ def query_chunked_attention(model):
     Other attentions, and gradient checkpointing (its backward recomputes the layers after the
     block has ended, and must see the same calls), run as before."""
     config = model.config.get_text_config()
-    if config._attn_implementation != "sdpa" or getattr(model, "is_gradient_checkpointing", False):
+    if config._attn_implementation != "sdpa" or is_checkpointing(model):
         yield
         return
     config._attn_implementation = NAME

@@ -169,6 +169,14 @@ def load_model_and_processor(
     return model, load_processor(path, max_pixels=max_pixels, min_pixels=min_pixels)
 
 
+def is_checkpointing(model) -> bool:
+    """Whether a block of ``model`` recomputes its activations in backward: transformers 5.27's
+    ``is_activation_checkpointing``, or ``is_gradient_checkpointing`` before it (the engines venv's
+    5.10; 5.27 still has it, with a FutureWarning on every read)."""
+    new = hasattr(type(model), "is_activation_checkpointing")
+    return bool(getattr(model, "is_activation_checkpointing" if new else "is_gradient_checkpointing", False))
+
+
 def _local_dir(path) -> str:
     if not os.path.isfile(os.path.join(os.fspath(path), "config.json")):
         raise ValueError(f"not a local Hugging Face model directory (no config.json): {path}")

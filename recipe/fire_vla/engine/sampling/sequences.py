@@ -18,7 +18,7 @@ from fire_plugin.trajectory import answer_span, answer_token_mask, format_answer
 
 from ..models.causal_chunks import query_chunked_attention
 from ..models.common_prefix import MIN_PREFIX, common_prefix_length, prefix_shared_logits
-from ..models.model import chat_inputs, generation_eos_ids, response_offsets
+from ..models.model import chat_inputs, generation_eos_ids, is_checkpointing, response_offsets
 from ..models.patch_embed import patch_embed_as_matmul
 from ..models.tail_queries import last_layer_tail
 from .shared_prompt import continuation_logits, distinct_prompts, merged_forbidden, sample
@@ -268,7 +268,7 @@ def response_logits(model, batch: dict) -> torch.Tensor:
     prefix = common_prefix_length(inputs["input_ids"], inputs["attention_mask"], inputs.get("mm_token_type_ids"), keep)
     with query_chunked_attention(model), patch_embed_as_matmul(model), last_layer_tail(model, keep):
         # (gradient checkpointing turns the cache the shared prefix needs off)
-        if prefix >= MIN_PREFIX and hasattr(model.model, "get_rope_index") and not model.is_gradient_checkpointing:
+        if prefix >= MIN_PREFIX and hasattr(model.model, "get_rope_index") and not is_checkpointing(model):
             logits = prefix_shared_logits(model, inputs, keep, prefix)
         else:
             logits = model(**inputs, logits_to_keep=keep, use_cache=False).logits
