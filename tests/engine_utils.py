@@ -107,3 +107,25 @@ def small_cfg(run_dir, extra=()):
             *extra,
         ]
     )
+
+
+def load_tiny_vl(out_dir, n_samples: int = 8):
+    """``(model, processor)``: the tiny Qwen2.5-VL built for ``n_samples`` fake samples in ``out_dir``,
+    loaded for 28x28-56x56 images (what the forward-equivalence tests feed it)."""
+    from recipe.fire_vla.engine.models import model as M
+
+    path = build_tiny(Path(out_dir) / "m", fake_samples(n_samples))
+    return M.load_model_and_processor(path, max_pixels=56 * 56, min_pixels=28 * 28)
+
+
+def grads_of(model) -> dict:
+    """Each parameter's gradient (cloned), then the gradients zeroed for the next backward."""
+    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+    model.zero_grad()
+    return grads
+
+
+def assert_same_grads(got: dict, expected: dict, rel: float = 1e-5) -> None:
+    """Float rounding only: every gradient within ``rel`` of its own largest entry."""
+    for name in expected:
+        assert (got[name] - expected[name]).abs().max() <= rel * expected[name].abs().max(), name

@@ -6,13 +6,12 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from engine_utils import build_tiny, fake_samples
+from engine_utils import assert_same_grads, grads_of, load_tiny_vl
 from PIL import Image
 from transformers.integrations.sdpa_attention import sdpa_attention_forward
 
 from fire_plugin.privileged import student_messages
 from recipe.fire_vla.engine.models import causal_chunks as C
-from recipe.fire_vla.engine.models import model as M
 from recipe.fire_vla.engine.sampling import sequences as S
 
 
@@ -85,10 +84,7 @@ def test_short_or_non_causal_attention_is_sdpas_own(monkeypatch):
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    samples = fake_samples(8)
-    model, processor = M.load_model_and_processor(
-        build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples), max_pixels=56 * 56, min_pixels=28 * 28
-    )
+    model, processor = load_tiny_vl(tmp_path_factory.mktemp("tiny"))
     return model.train(), processor
 
 
@@ -106,9 +102,7 @@ def _batch(processor):
 def _logits_and_grads(model, batch):
     logits = S.response_logits(model, batch)
     (logits.square() * torch.linspace(0.5, 2.0, logits.shape[-1])).sum().backward()
-    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
-    model.zero_grad()
-    return logits.detach(), grads
+    return logits.detach(), grads_of(model)
 
 
 def test_the_training_forward_in_chunks_gives_the_plain_forwards_logits_and_gradients(loaded, monkeypatch):
@@ -126,9 +120,7 @@ def test_the_training_forward_in_chunks_gives_the_plain_forwards_logits_and_grad
     chunked, got = _logits_and_grads(model, batch)
     assert len(calls) > 2 * len(model.model.language_model.layers)  # the chunks ran, in every layer
     torch.testing.assert_close(chunked, full, rtol=1e-5, atol=1e-5)
-    for name in expected:  # float rounding only: relative to each gradient's scale
-        scale = expected[name].abs().max()
-        assert (got[name] - expected[name]).abs().max() <= 1e-5 * scale, name
+    assert_same_grads(got, expected)
     assert model.config.get_text_config()._attn_implementation == "sdpa"
 
 

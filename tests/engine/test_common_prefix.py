@@ -4,21 +4,17 @@ on the tiny Qwen2.5-VL with images, left-padded prompts and ragged responses."""
 
 import pytest
 import torch
-from engine_utils import build_tiny, fake_samples
+from engine_utils import assert_same_grads, grads_of, load_tiny_vl
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
 from recipe.fire_vla.engine.models import common_prefix as CP
-from recipe.fire_vla.engine.models import model as M
 from recipe.fire_vla.engine.sampling import sequences as S
 
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    samples = fake_samples(8)
-    model, processor = M.load_model_and_processor(
-        build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples), max_pixels=56 * 56, min_pixels=28 * 28
-    )
+    model, processor = load_tiny_vl(tmp_path_factory.mktemp("tiny"))
     return model.train(), processor
 
 
@@ -57,9 +53,7 @@ def _logits_and_grads(model, batch, shared: bool, monkeypatch):
     logits = S.response_logits(model, batch)
     monkeypatch.undo()
     (S.token_logprobs(logits, batch["response_ids"]) * batch["response_mask"]).sum().backward()
-    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
-    model.zero_grad()
-    return logits.detach(), grads
+    return logits.detach(), grads_of(model)
 
 
 def test_response_logits_with_the_prefix_run_once_equal_the_full_forwards(loaded, monkeypatch):
@@ -76,8 +70,7 @@ def test_response_logits_with_the_prefix_run_once_equal_the_full_forwards(loaded
     assert calls == [prefix]
     full, expected = _logits_and_grads(model, batch, shared=False, monkeypatch=monkeypatch)
     torch.testing.assert_close(shared, full, rtol=1e-5, atol=1e-5)
-    for name in expected:  # float rounding only: relative to each gradient's scale
-        assert (got[name] - expected[name]).abs().max() <= 1e-5 * expected[name].abs().max(), name
+    assert_same_grads(got, expected)
     assert expected["model.language_model.embed_tokens.weight"].abs().sum() > 0
 
 

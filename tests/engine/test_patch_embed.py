@@ -4,7 +4,7 @@ product per patch."""
 
 import pytest
 import torch
-from engine_utils import build_tiny, fake_samples
+from engine_utils import load_tiny_vl
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
@@ -15,9 +15,7 @@ from recipe.fire_vla.engine.sampling import sequences as S
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    m, _ = M.load_model_and_processor(
-        build_tiny(tmp_path_factory.mktemp("tiny") / "m", fake_samples(2)), max_pixels=56 * 56, min_pixels=28 * 28
-    )
+    m, _ = load_tiny_vl(tmp_path_factory.mktemp("tiny"), n_samples=2)
     return m.train()
 
 

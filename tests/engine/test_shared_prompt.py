@@ -3,7 +3,7 @@ as full sequences, on the tiny Qwen2.5-VL with images, left padding and ragged r
 
 import pytest
 import torch
-from engine_utils import build_tiny, fake_samples
+from engine_utils import load_tiny_vl
 from PIL import Image
 from transformers.generation.logits_process import TopPLogitsWarper
 
@@ -17,10 +17,7 @@ FUTURE = [[1.0, 0.0], [2.0, 0.1], [3.0, 0.2], [4.0, 0.3], [5.0, 0.4], [6.0, 0.5]
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    samples = fake_samples(8)
-    model, processor = M.load_model_and_processor(
-        build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples), max_pixels=56 * 56, min_pixels=28 * 28
-    )
+    model, processor = load_tiny_vl(tmp_path_factory.mktemp("tiny"))
     return model.eval(), processor
 
 

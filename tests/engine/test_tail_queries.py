@@ -4,21 +4,17 @@ plain forward wherever it does not apply."""
 
 import pytest
 import torch
-from engine_utils import build_tiny, fake_samples
+from engine_utils import assert_same_grads, grads_of, load_tiny_vl
 from PIL import Image
 
 from fire_plugin.privileged import student_messages
-from recipe.fire_vla.engine.models import model as M
 from recipe.fire_vla.engine.models.tail_queries import last_layer_tail
 from recipe.fire_vla.engine.sampling import sequences as S
 
 
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
-    samples = fake_samples(8)
-    model, processor = M.load_model_and_processor(
-        build_tiny(tmp_path_factory.mktemp("tiny") / "m", samples), max_pixels=56 * 56, min_pixels=28 * 28
-    )
+    model, processor = load_tiny_vl(tmp_path_factory.mktemp("tiny"))
     return model.train(), processor
 
 
@@ -43,9 +39,7 @@ def _logits_and_grads(model, batch, tail: bool):
     else:
         logits = model(**inputs, logits_to_keep=width + 1, use_cache=False).logits
     (logits.square() * torch.linspace(0.5, 2.0, logits.shape[-1])).sum().backward()
-    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
-    model.zero_grad()
-    return logits.detach(), grads
+    return logits.detach(), grads_of(model)
 
 
 @pytest.mark.parametrize("padded", [True, False], ids=["left-padded, ragged", "no padding"])
@@ -56,9 +50,7 @@ def test_the_tail_forward_gives_the_full_forwards_logits_and_gradients(loaded, p
     full, expected = _logits_and_grads(model, batch, tail=False)
     tail, got = _logits_and_grads(model, batch, tail=True)
     torch.testing.assert_close(tail, full, rtol=1e-5, atol=1e-5)
-    for name in expected:  # float rounding only: relative to each gradient's scale
-        scale = expected[name].abs().max()
-        assert (got[name] - expected[name]).abs().max() <= 1e-5 * scale, name
+    assert_same_grads(got, expected)
     assert expected["model.language_model.layers.0.mlp.up_proj.weight"].abs().sum() > 0
 
 
