@@ -79,7 +79,8 @@ def test_short_or_non_causal_attention_is_sdpas_own(monkeypatch):
     monkeypatch.setattr(C, "CHUNK", 4)
     assert C.attention(bidirectional, q, k, v, mask)[0] == "sdpa"
     assert C.attention(causal, q, k, v, mask[..., :-1])[0] == "sdpa"  # a mask that is not over the keys
-    assert calls == [causal, bidirectional, causal]
+    assert C.attention(causal, q, k, v, mask[:, :, -1:])[0] == "sdpa"  # one mask row for every query
+    assert calls == [causal, bidirectional, causal, causal]
 
 
 @pytest.fixture(scope="module")

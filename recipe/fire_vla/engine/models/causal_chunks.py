@@ -16,7 +16,7 @@ FlashAttention's causal kernels that skip the triangle run on GPUs only.
 The model runs unchanged: its text attention is routed here by name (transformers'
 ``AttentionInterface``, as :mod:`..sampling.prefix_attention` does for decode steps) inside
 :func:`query_chunked_attention` only; attention with fewer than two chunks' rows, non-causal
-modules, soft-capping, or masks that are not ``[B, 1|H, L, keys]`` go to SDPA's own function.
+modules, soft-capping, or masks that are not ``[B, 1|H, rows, keys]`` go to SDPA's own function.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def attention(module, query, key, value, attention_mask, dropout=0.0, scaling=No
         or not getattr(module, "is_causal", True)
         or kwargs.get("softcap") is not None
         or kwargs.get("position_bias") is not None
-        or (attention_mask is not None and (attention_mask.dim() != 4 or attention_mask.shape[-1] != keys))
+        or (attention_mask is not None and (attention_mask.dim() != 4 or attention_mask.shape[-2:] != (rows, keys)))
     )
     if plain:
         return sdpa_attention_forward(
