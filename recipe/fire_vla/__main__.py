@@ -86,8 +86,7 @@ TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"  # 1: a user error's traceback too, not onl
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from .engine.checkpoints.checkpoint import CheckpointWriteError, NonFiniteError
-    from .engine.workers.group import WorkerTimeoutError
+    from .errors import CheckpointWriteError, NonFiniteError, WorkerTimeoutError
     from .files import JobLockedError
     from .signals import install_stop_handlers
     from .validation import exit_on_invalid

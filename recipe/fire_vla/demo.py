@@ -4,18 +4,22 @@ FIRE-VLA rounds -> evaluation (single-sample and G=4) -> frozen detector -> repo
 ``python -m recipe.fire_vla.demo [key=value ...]`` passes the Hydra overrides to every training
 job (e.g. ``preset=paper model=qwen2_5_vl_3b model.path=...``). Every stage is its own process,
 as at scale, and is skipped when its output is complete, so a re-run resumes where it stopped.
+The training stages run one after another; the evaluations and the calibration, independent of
+each other once training is done, run side by side on a CPU (:func:`stage_width`).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from .config import compose_config
 from .evaluation.records import sidecar
 from .layout import RunLayout
-from .signals import controller_main, run_child
+from .signals import Child, controller_main, run_child, run_children
 from .validation import exit_on_invalid
 
 
@@ -60,6 +64,42 @@ def answer_budget_problem(cfg) -> str | None:
     )
 
 
+CALIBRATE = "calibrate the frozen detector on SFT G=4 records"
+
+
+def evaluation_stages(layout: RunLayout, overrides: list[str]) -> list[Child]:
+    """The evaluations still to run (those without a summary) and the detector's calibration, which
+    needs the SFT calibration records; each writes its output to a log beside its records."""
+    py = [sys.executable, "-m", "recipe.fire_vla"]
+    stages = []
+    for name, split in [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]:
+        records = layout.eval_records(name, split)
+        if not sidecar(records, "summary").exists():
+            cmd = [*py, "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides]
+            stages.append(Child(f"evaluate {name} on {split}", cmd, records.with_suffix(".log")))
+    if not layout.detector.exists():
+        cmd = [*py, "stage=calibrate", *overrides]
+        stages.insert(
+            1, Child(CALIBRATE, cmd, layout.detector.with_suffix(".log"), after="evaluate sft on calibration")
+        )
+    return stages
+
+
+def stage_width(cfg, stages: int) -> tuple[int, int | None]:
+    """How many of ``stages`` independent stages run at once, and the torch threads each gets. On CPU
+    they share the cores, one thread each here: an evaluation is a decode, bound by PyTorch's
+    per-op cost more than by arithmetic, so two one-thread evaluations side by side took 30 s where
+    one after the other at two threads took 45 s (2026-12-23, 2 cores, the same records). On a GPU
+    one at a time, each with the whole device (and the threads it would have alone: None)."""
+    from .engine.workers.dist import resolve_device
+
+    cores = os.cpu_count() or 1
+    if resolve_device(cfg.trainer.device) == "cuda" or stages < 2:
+        return 1, None
+    width = min(stages, cores)
+    return width, max(1, cores // width)
+
+
 def run_demo(overrides: list[str]) -> Path:
     cfg = compose_config(overrides)
     exit_on_invalid(cfg)
@@ -70,17 +110,19 @@ def run_demo(overrides: list[str]) -> Path:
     _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
     _stage("standard GRPO baseline", ["recipe.fire_vla", "algorithm=grpo", *overrides])
     _stage(f"FIRE-VLA, {cfg.rounds} self-evolution rounds", ["recipe.fire_vla.rounds", *overrides])
-    evals = [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]
-    for name, split in evals:
-        if not sidecar(layout.eval_records(name, split), "summary").exists():
-            _stage(
-                f"evaluate {name} on {split}",
-                ["recipe.fire_vla", "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides],
-            )
-        if split == "calibration" and not layout.detector.exists():
-            _stage(
-                "calibrate the frozen detector on SFT G=4 records", ["recipe.fire_vla", "stage=calibrate", *overrides]
-            )
+    stages = evaluation_stages(layout, overrides)
+    width, threads = stage_width(cfg, len(stages))
+    if width == 1:  # one at a time: each writes to this terminal, as the training stages do
+        stages = [replace(s, log=None) for s in stages]
+    status = run_children(stages, width, threads)
+    failed = [s for s in stages if status.get(s.title, 1)]
+    if failed:
+        why = "; ".join(
+            f"{s.title}: "
+            + (f"status {status[s.title]}, output in {s.log or 'the lines above'}" if s.title in status else "not run")
+            for s in failed
+        )
+        raise SystemExit(f"=== evaluation: {len(failed)} of {len(stages)} stages did not finish ({why})")
     _stage("report", ["recipe.fire_vla", "stage=report", *overrides])
     report = layout.report / "report.md"
     print(f"\nreport: {report} (and report.html)")

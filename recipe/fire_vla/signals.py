@@ -11,10 +11,14 @@ with :func:`run_child`: a signal they get goes on to the stage, which gets time 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 #: Seconds a stage gets to stop after a signal before it is killed (a job's clean-up: Ray shutdown).
 STOP_GRACE_S = 120
@@ -70,6 +74,21 @@ def deferred_stop() -> Iterator[None]:
             raise Stopped(pending)
 
 
+def _stop(children: Sequence[subprocess.Popen], signum: int) -> None:
+    """Send ``signum`` on to the children still running, give them :data:`STOP_GRACE_S` together,
+    then kill what is left."""
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signum)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for child in children:
+        try:
+            child.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
 def run_child(cmd: list[str]) -> int:
     """Run one stage as a child process and return its exit status. A :class:`Stopped` (or Ctrl-C)
     received meanwhile is sent on to the child (a terminal's Ctrl-C reaches it too; the child ignores
@@ -78,14 +97,65 @@ def run_child(cmd: list[str]) -> int:
     try:
         return child.wait()
     except KeyboardInterrupt as err:
-        signum = getattr(err, "signum", signal.SIGINT)
-        if child.poll() is None:
-            child.send_signal(signum)
-        try:
-            child.wait(timeout=STOP_GRACE_S)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
+        _stop([child], getattr(err, "signum", signal.SIGINT))
+        raise
+
+
+@dataclass(frozen=True)
+class Child:
+    """One stage for :func:`run_children`: its title, command line, the file its output goes to (None:
+    this terminal), and the title of the stage it needs finished first (None: it can start at once)."""
+
+    title: str
+    cmd: list[str]
+    log: Path | None = None
+    after: str | None = None
+
+
+def _start(child: Child, env: dict) -> subprocess.Popen:
+    if child.log is None:
+        print(f"\n=== {child.title}: python {' '.join(child.cmd[1:])}", flush=True)
+        return subprocess.Popen(child.cmd, env=env)
+    child.log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"=== {child.title}: started, output in {child.log}", flush=True)
+    with open(child.log, "w") as out:  # the child holds its own copy of the handle
+        return subprocess.Popen(child.cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+
+
+def run_children(children: Sequence[Child], width: int, threads: int | None = None) -> dict[str, int]:
+    """Run independent stages side by side: at most ``width`` at once, in list order, each once the
+    stage it comes ``after`` exited 0 (one not in ``children`` counts as done); returns the exit
+    status of every stage that ran, by title.
+
+    Each child gets ``threads`` torch threads (``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``; None: as
+    this process has them), so that the stages share the cores instead of each taking them all, and writes its output to its own
+    ``log`` (interleaved progress bars would be unreadable; one stage at a time may write here). A stage whose prerequisite failed is
+    not started; the others still run to the end, so a re-run skips what they finished. A stop is
+    sent on to every running child, as :func:`run_child` does."""
+    env = dict(os.environ)
+    if threads is not None:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    titles = {c.title for c in children}
+    waiting, running, status = list(children), {}, {}
+    try:
+        while True:
+            for child in [c for c in waiting if c.after not in titles or c.after in status]:
+                if child.after in status and status[child.after] != 0:
+                    waiting.remove(child)  # its input is missing: not run
+                elif len(running) < width:
+                    waiting.remove(child)
+                    running[child.title] = (_start(child, env), time.perf_counter())
+            if not running:  # all done (or only stages that wait on one that never ran)
+                return status
+            time.sleep(0.1)  # a poll, not os.wait(): that would reap children behind Popen's back
+            for title, (proc, start) in list(running.items()):
+                if proc.poll() is not None:
+                    del running[title]
+                    status[title] = proc.returncode
+                    how = "done" if proc.returncode == 0 else f"exited with status {proc.returncode}"
+                    print(f"=== {title}: {how} in {time.perf_counter() - start:.0f} s", flush=True)
+    except KeyboardInterrupt as err:
+        _stop([proc for proc, _ in running.values()], getattr(err, "signum", signal.SIGINT))
         raise
 
 

@@ -47,6 +47,7 @@ from torch.distributed.checkpoint.state_dict import (
     set_state_dict,
 )
 
+from ...errors import CheckpointWriteError, NonFiniteError
 from ...files import (
     atomic_dir,
     atomic_write_bytes,
@@ -300,15 +301,6 @@ def save_training_state(
         _prune(root, step, keep)
     _barrier()  # nobody returns before the checkpoint is published
     return final
-
-
-class CheckpointWriteError(OSError):
-    """A checkpoint could not be written; its staging directory is gone, older checkpoints are intact."""
-
-
-class NonFiniteError(ArithmeticError):
-    """A training step met a non-finite loss term or gradient and stopped before applying it: no
-    weight changed and nothing was saved from it (the last checkpoint holds the run so far)."""
 
 
 def check_finite(where: str, terms: dict, hint: str) -> None:

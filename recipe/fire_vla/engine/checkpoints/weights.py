@@ -11,10 +11,12 @@ import logging
 import os
 from collections.abc import Mapping
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from ...files import read_json
+
+if TYPE_CHECKING:  # torch loads where tensors are hashed: the round controller only reads done.json
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +37,8 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 def tensors_hash(tensors: Mapping[str, torch.Tensor]) -> str:
     """sha256 over (name, dtype, shape, raw bytes) of each tensor, names sorted: independent of file
     layout, sharding into files and metadata."""
+    import torch
+
     digest = hashlib.sha256()
     for name in sorted(tensors):
         tensor = tensors[name].detach().cpu().contiguous()

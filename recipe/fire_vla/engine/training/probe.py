@@ -13,11 +13,14 @@ ids and their group means), so a resumed round probes exactly what an uninterrup
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ...files import read_jsonl
-from ..sampling.sequences import Sampling, group_prompts
+
+if TYPE_CHECKING:
+    from ..sampling.sequences import Sampling
 
 FILE = "teacher_probe.json"
 
@@ -43,6 +46,8 @@ def teacher_probe(
     """Greedy answers of the teacher on ``n`` routed prompts of the round, from the context it trains
     with (c^T; c^S under ``algorithm.teacher_context=student``), vs the student's group mean reward
     there; the returned dict is what ``teacher_probe.json`` holds."""
+    from ..sampling.sequences import Sampling  # here: the report reads this module's file names only
+
     routed = routed_prompts(metrics_path)
     ids = probe_sample(routed, n, seed)
     context = "privileged context c^T" if privileged else "student context c^S"
@@ -88,6 +93,8 @@ MOVEMENT_FILE = "psd_movement.json"
 def prompt_rewards(workers, job, reward_hook, group_size: int, sampling: Sampling, world_size: int = 1) -> dict:
     """``{sample_id: mean reward of group_size fresh samples}`` of the current student on the job's
     prompts (the first ``n`` whose ``n x group_size`` responses split evenly over the actor ranks)."""
+    from ..sampling.sequences import group_prompts
+
     n = len(job.samples)
     while n and (n * group_size) % world_size:
         n -= 1

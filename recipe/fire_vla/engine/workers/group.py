@@ -8,6 +8,7 @@ import shutil
 from collections.abc import Sequence
 
 from ...config import JobConfig
+from ...errors import WorkerTimeoutError
 from ..models.memory import check_job_memory
 from ..sampling.sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
@@ -41,10 +42,6 @@ def merge_rank_metrics(results: Sequence[dict]) -> dict:
         if key in merged:
             merged[key] = max(r[key] for r in results)
     return merged
-
-
-class WorkerTimeoutError(RuntimeError):
-    """A worker did not answer within ``trainer.worker_timeout_s``."""
 
 
 class WorkerGroup:
