@@ -65,6 +65,22 @@ def test_the_wrapper_is_gone_after_the_block(loaded):
     assert "forward" not in vars(layer)
 
 
+def test_under_gradient_checkpointing_the_last_layer_runs_whole(loaded):
+    """Its backward recomputes the layer after the block has ended: the wrapper must not be there
+    for some of the calls only."""
+    model, _ = loaded
+    layer = model.model.language_model.layers[-1]
+    new = hasattr(model, "activation_checkpointing_enable")  # transformers 5.27; 5.10 has the old names
+    (model.activation_checkpointing_enable if new else model.gradient_checkpointing_enable)()
+    try:
+        with last_layer_tail(model, 3):
+            assert "forward" not in vars(layer)
+    finally:
+        (model.activation_checkpointing_disable if new else model.gradient_checkpointing_disable)()
+    with last_layer_tail(model, 3):
+        assert "forward" in vars(layer)
+
+
 def test_response_logits_runs_through_the_tail_forward(loaded, monkeypatch):
     model, processor = loaded
     batch = _batch(processor, padded=True)

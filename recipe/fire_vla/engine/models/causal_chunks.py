@@ -8,7 +8,8 @@ least :data:`CHUNK` rows, each against the keys up to its own last row only: wit
 work is 2/3 of the square. Every query still attends to exactly the keys it attended to (its mask
 row, cut where it is all zeros), so outputs and gradients are SDPA's up to float rounding
 (``tests/engine/test_causal_chunks.py``). On the demo's SFT step (8 rows, 335 queries over 371 keys
-after the shared prefix, 4 layers, 2 CPUs) forward plus backward went from 0.414 s to 0.384 s.
+after the shared prefix, 4 layers, 2 CPUs) forward plus backward went from 0.398 s to 0.377 s
+(alternated in one process, docs/results.md).
 The key/value heads are read by their query heads in place (SDPA's ``enable_gqa`` on CPU) rather
 than repeated per chunk. Why not a library: transformers hands SDPA one mask per layer, and
 FlashAttention's causal kernels that skip the triangle run on GPUs only.
@@ -29,7 +30,7 @@ from transformers import AttentionInterface
 from transformers.integrations.sdpa_attention import repeat_kv, sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
-from .model import is_checkpointing
+from .model import is_checkpointing, routed_attention
 
 NAME = "fire_causal_chunks_sdpa"
 #: The fewest query rows a chunk has: below ~100 rows a chunk's kernel call costs more than the
@@ -98,12 +99,8 @@ def query_chunked_attention(model):
     """Inside the block, the model's SDPA text attention runs in causal query chunks (:func:`attention`).
     Other attentions, and gradient checkpointing (its backward recomputes the layers after the
     block has ended, and must see the same calls), run as before."""
-    config = model.config.get_text_config()
-    if config._attn_implementation != "sdpa" or is_checkpointing(model):
+    if model.config.get_text_config()._attn_implementation != "sdpa" or is_checkpointing(model):
         yield
         return
-    config._attn_implementation = NAME
-    try:
+    with routed_attention(model, NAME):
         yield
-    finally:
-        config._attn_implementation = "sdpa"

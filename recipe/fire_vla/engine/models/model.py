@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -175,6 +176,19 @@ def is_checkpointing(model) -> bool:
     5.10; 5.27 still has it, with a FutureWarning on every read)."""
     new = hasattr(type(model), "is_activation_checkpointing")
     return bool(getattr(model, "is_activation_checkpointing" if new else "is_gradient_checkpointing", False))
+
+
+@contextmanager
+def routed_attention(model, name: str) -> Iterator[None]:
+    """Inside the block the text attention of ``model`` runs transformers' ``AttentionInterface``
+    entry ``name`` (the text config's ``_attn_implementation``, read at every forward); restored
+    after it, also on an exception, so it is never saved with the model."""
+    config = model.config.get_text_config()
+    before, config._attn_implementation = config._attn_implementation, name
+    try:
+        yield
+    finally:
+        config._attn_implementation = before
 
 
 def _local_dir(path) -> str:

@@ -33,6 +33,7 @@ from contextlib import contextmanager
 import torch
 
 from .causal_chunks import NAME as CHUNKED
+from .model import is_checkpointing
 
 
 class _PromptKeys:
@@ -107,7 +108,7 @@ def last_layer_tail(model, keep: int):
     read at those columns only. Its output at the earlier columns is its input, passed through."""
     text = _text_model(model)
     layer = text.layers[-1]
-    if getattr(layer, "gradient_checkpointing", False) and layer.training:
+    if is_checkpointing(model) and layer.training:
         yield
         return
     wrapped, name = layer.forward, cache_argument(layer)

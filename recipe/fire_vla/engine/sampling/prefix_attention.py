@@ -27,6 +27,8 @@ from transformers import AttentionInterface
 from transformers.integrations.sdpa_attention import sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
+from ..models.model import routed_attention
+
 NAME = "fire_shared_prefix_sdpa"
 _ACTIVE: ContextVar[DecodeState | None] = ContextVar("fire_decode_state", default=None)
 
@@ -148,16 +150,15 @@ AttentionMaskInterface.register(NAME, sdpa_mask)
 @contextmanager
 def decoding(model, state: DecodeState):
     """Route the model's text attention through ``state`` (decode steps) inside the block."""
-    config = model.config.get_text_config()
-    before = config._attn_implementation
-    if before != "sdpa":
-        raise ValueError(f"shared-prefix decoding extends SDPA attention; the model runs {before!r}")
-    config._attn_implementation, token = NAME, _ACTIVE.set(state)
-    try:
-        yield state
-    finally:
-        config._attn_implementation = before
-        _ACTIVE.reset(token)
+    running = model.config.get_text_config()._attn_implementation
+    if running != "sdpa":
+        raise ValueError(f"shared-prefix decoding extends SDPA attention; the model runs {running!r}")
+    with routed_attention(model, NAME):
+        token = _ACTIVE.set(state)
+        try:
+            yield state
+        finally:
+            _ACTIVE.reset(token)
 
 
 def decode_step(model, state: DecodeState, ids: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
