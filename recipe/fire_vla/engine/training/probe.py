@@ -12,12 +12,15 @@ ids and their group means), so a resumed round probes exactly what an uninterrup
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ...files import read_jsonl
+from ...config import JobConfig
+from ...files import atomic_write_json, read_json, read_jsonl
 
 if TYPE_CHECKING:
     from ..sampling.sequences import Sampling
@@ -165,3 +168,120 @@ def psd_movement(start: dict, end: dict, routed: list[str], scene_of: dict, n_bo
             for r, c, a, b in zip(routed, controls, moved, control)
         ],
     }
+
+
+# ---- the round's measurements, around its training ----------------------------------------------
+
+#: derive_seed offset of the round-start and round-end student samples (:func:`prompt_rewards`)
+MOVEMENT_SEED = 60_013
+
+
+@dataclass(frozen=True)
+class RoundProbes:
+    """A FIRE round's measurements around its training, on when the job has a teacher and
+    ``trainer.teacher_probe_prompts`` > 0: the student's rewards on the round's prompts at its start
+    (:meth:`start`), the teacher probe (:meth:`teacher`) and the same rewards again at its end with
+    the routed prompts' change beside matched never-routed ones (:meth:`movement`). Each is
+    printed and saved in the job dir."""
+
+    cfg: JobConfig
+    job: Any  # trainer.Job
+    reward_hook: Any
+    group_size: int
+    privileged: bool  # the teacher reads c^T (the paper), else c^S (algorithm.teacher_context=student)
+
+    @property
+    def on(self) -> bool:
+        return bool(self.cfg.algorithm.loss_terms) and bool(self.cfg.trainer.teacher_probe_prompts)
+
+    def sampling(self) -> Sampling:
+        """The rollout's own sampling with one fixed seed, the same at the round's start and end."""
+        from ..sampling.sequences import Sampling
+        from .schedule import derive_seed
+
+        roll = self.cfg.rollout
+        return Sampling(
+            temperature=roll.temperature,
+            top_p=roll.top_p,
+            max_new_tokens=roll.max_response_tokens,
+            seed=derive_seed(self.job.shuffle_seed, offset=MOVEMENT_SEED),
+        )
+
+    def _rewards(self, workers) -> dict:
+        return prompt_rewards(
+            workers, self.job, self.reward_hook, self.group_size, self.sampling(), self.cfg.trainer.world_size
+        )
+
+    def start(self, workers, start: int) -> dict | None:
+        """The student's mean reward over G fresh samples on every round prompt before the first
+        update, saved, so that a resumed round compares with them. None when off, or lost (resumed
+        past update 0 without the file)."""
+        if not self.on:
+            return None
+        path = self.job.out_dir / START_FILE
+        if start:
+            return read_json(path) if path.exists() else None
+        t0 = time.perf_counter()
+        rewards = self._rewards(workers)
+        atomic_write_json(path, rewards)
+        print(
+            f"{self.job.name}: round-start rewards of {len(rewards)} prompts x {self.group_size} samples in "
+            f"{time.perf_counter() - t0:.1f} s ({path.name})",
+            flush=True,
+        )
+        return rewards
+
+    def teacher(self, workers, metrics_path: Path) -> dict | None:
+        """The frozen teacher's greedy answers on a seeded sample of the round's routed prompts vs the
+        student's reward there (:func:`teacher_probe`)."""
+        if not self.on:
+            return None
+        probe = teacher_probe(
+            workers,
+            self.job,
+            self.reward_hook,
+            metrics_path,
+            self.cfg.trainer.teacher_probe_prompts,
+            self.job.shuffle_seed,
+            self.cfg.rollout.max_response_tokens,
+            privileged=self.privileged,
+        )
+        atomic_write_json(self.job.out_dir / FILE, probe)
+        if probe["prompts"]:
+            print(
+                f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
+                f"prompts: teacher (greedy, privileged) reward {probe['teacher_reward']:.3f} "
+                f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
+                flush=True,
+            )
+        return probe
+
+    def movement(self, workers, metrics_path: Path, start_rewards: dict | None) -> dict | None:
+        """At the round's end: the start's measurement again, and the routed prompts' change beside
+        matched never-routed ones (:func:`psd_movement`)."""
+        if not self.on:
+            return None
+        if start_rewards is None:
+            movement = {"pairs": 0, "why": "the round resumed past update 0 without its round-start rewards"}
+        else:
+            t0 = time.perf_counter()
+            end = self._rewards(workers)
+            movement = psd_movement(
+                start_rewards,
+                end,
+                list(routed_prompts(metrics_path)),
+                {s.sample_id: s.scene_id for s in self.job.samples},
+                n_boot=self.cfg.eval.n_boot,
+                seed=self.cfg.eval.seed,
+            )
+            movement["end_seconds"] = time.perf_counter() - t0
+        atomic_write_json(self.job.out_dir / MOVEMENT_FILE, movement)
+        if movement["pairs"]:
+            print(
+                f"{self.job.name}: reward change over the round, {movement['pairs']} routed prompts "
+                f"{movement['routed_end'] - movement['routed_start']:+.4f} vs matched never-routed "
+                f"{movement['control_end'] - movement['control_start']:+.4f}: difference {movement['difference']:+.4f} "
+                f"[{movement['ci_low']:+.4f}, {movement['ci_high']:+.4f}] ({movement['interpretation']})",
+                flush=True,
+            )
+        return movement

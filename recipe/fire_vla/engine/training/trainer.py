@@ -30,6 +30,7 @@ from ...tasks import Task
 from ..checkpoints import checkpoint, weights
 from ..models.model_card import rl_card
 from ..sampling.sequences import Sampling, answer_mask_of, group_prompts, response_budget
+from .probe import RoundProbes
 from .schedule import derive_seed
 from .tracking import MetricsLog
 
@@ -40,8 +41,6 @@ logger = logging.getLogger(__name__)
 
 #: derive_seed offset of an update's random route draw (algorithm.route=random), apart from its rollout seeds
 ROUTE_SEED = 50_021
-#: derive_seed offset of the round-start and round-end student samples (probe.prompt_rewards)
-MOVEMENT_SEED = 60_013
 
 
 @dataclass(kw_only=True)
@@ -95,6 +94,7 @@ class Trainer:
         if self.uses_teacher and job.teacher_path is None:
             raise ValueError(f"{job.name}: algorithm.loss_terms={alg.loss_terms} needs a teacher checkpoint")
         self.workers_factory = workers_factory
+        self.probes = RoundProbes(cfg, job, self.reward_hook, self.G, self.privileged_teacher)
 
     # ---- one update ------------------------------------------------------------------------
 
@@ -262,101 +262,6 @@ class Trainer:
             targets,
         )
 
-    def teacher_probe(self, workers, metrics_path: Path) -> dict | None:
-        """FIRE rounds: the frozen teacher's greedy privileged answers on a seeded sample of the
-        round's routed prompts vs the student's reward there (probe.py); logged and saved."""
-        n = self.cfg.trainer.teacher_probe_prompts
-        if not (self.uses_teacher and n):
-            return None
-        from .probe import FILE, teacher_probe
-
-        probe = teacher_probe(
-            workers,
-            self.job,
-            self.reward_hook,
-            metrics_path,
-            n,
-            self.job.shuffle_seed,
-            self.cfg.rollout.max_response_tokens,
-            privileged=self.privileged_teacher,
-        )
-        atomic_write_json(self.job.out_dir / FILE, probe)
-        if probe["prompts"]:
-            print(
-                f"{self.job.name}: teacher probe on {probe['prompts']} of {probe['routed_prompts']} routed "
-                f"prompts: teacher (greedy, privileged) reward {probe['teacher_reward']:.3f} "
-                f"(valid {probe['teacher_valid']:.2f}), student mean reward {probe['student_reward']:.3f}",
-                flush=True,
-            )
-        return probe
-
-    def movement_sampling(self) -> Sampling:
-        """The rollout's own sampling with one fixed seed, the same at the round's start and end."""
-        roll = self.cfg.rollout
-        return Sampling(
-            temperature=roll.temperature,
-            top_p=roll.top_p,
-            max_new_tokens=roll.max_response_tokens,
-            seed=derive_seed(self.job.shuffle_seed, offset=MOVEMENT_SEED),
-        )
-
-    def round_start_rewards(self, workers, start: int) -> dict | None:
-        """FIRE rounds with the probe on (``trainer.teacher_probe_prompts`` > 0): the student's mean reward
-        over G fresh samples on every round prompt before the first update, saved, so that a resumed
-        round compares with them. None when off, or lost (resumed past update 0 without the file)."""
-        from .probe import START_FILE, prompt_rewards
-
-        if not (self.uses_teacher and self.cfg.trainer.teacher_probe_prompts):
-            return None
-        path = self.job.out_dir / START_FILE
-        if start == 0:
-            t0 = time.perf_counter()
-            rewards = prompt_rewards(
-                workers, self.job, self.reward_hook, self.G, self.movement_sampling(), self.cfg.trainer.world_size
-            )
-            atomic_write_json(path, rewards)
-            print(
-                f"{self.job.name}: round-start rewards of {len(rewards)} prompts x {self.G} samples in "
-                f"{time.perf_counter() - t0:.1f} s ({path.name})",
-                flush=True,
-            )
-            return rewards
-        return read_json(path) if path.exists() else None
-
-    def psd_movement(self, workers, metrics_path: Path, start_rewards: dict | None) -> dict | None:
-        """At the round's end: the same measurement again, and the routed prompts' change beside matched
-        never-routed ones (probe.psd_movement); logged and saved."""
-        from .probe import MOVEMENT_FILE, prompt_rewards, psd_movement, routed_prompts
-
-        if not (self.uses_teacher and self.cfg.trainer.teacher_probe_prompts):
-            return None
-        if start_rewards is None:
-            movement = {"pairs": 0, "why": "the round resumed past update 0 without its round-start rewards"}
-        else:
-            t0 = time.perf_counter()
-            end = prompt_rewards(
-                workers, self.job, self.reward_hook, self.G, self.movement_sampling(), self.cfg.trainer.world_size
-            )
-            movement = psd_movement(
-                start_rewards,
-                end,
-                list(routed_prompts(metrics_path)),
-                {s.sample_id: s.scene_id for s in self.job.samples},
-                n_boot=self.cfg.eval.n_boot,
-                seed=self.cfg.eval.seed,
-            )
-            movement["end_seconds"] = time.perf_counter() - t0
-        atomic_write_json(self.job.out_dir / MOVEMENT_FILE, movement)
-        if movement["pairs"]:
-            print(
-                f"{self.job.name}: reward change over the round, {movement['pairs']} routed prompts "
-                f"{movement['routed_end'] - movement['routed_start']:+.4f} vs matched never-routed "
-                f"{movement['control_end'] - movement['control_start']:+.4f}: difference {movement['difference']:+.4f} "
-                f"[{movement['ci_low']:+.4f}, {movement['ci_high']:+.4f}] ({movement['interpretation']})",
-                flush=True,
-            )
-        return movement
-
     # ---- the loop --------------------------------------------------------------------------
 
     def run(self) -> dict:
@@ -378,10 +283,10 @@ class Trainer:
         log, disk = MetricsLog.of_job(self.cfg, out, self.job.name), {}
         try:  # whatever fails below, the workers (and the Ray cluster they started) are shut down
             start, totals = self._resume_point(workers, log, resume)
-            start_rewards = self.round_start_rewards(workers, start)
+            start_rewards = self.probes.start(workers, start)
             self._train(workers, log, start, totals, disk)
-            probe = self.teacher_probe(workers, log.path)
-            movement = self.psd_movement(workers, log.path, start_rewards)
+            probe = self.probes.teacher(workers, log.path)
+            movement = self.probes.movement(workers, log.path, start_rewards)
             job = self.job
             card = rl_card(
                 self.cfg,
