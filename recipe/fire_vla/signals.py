@@ -128,10 +128,11 @@ def run_children(children: Sequence[Child], width: int, threads: int | None = No
     status of every stage that ran, by title.
 
     Each child gets ``threads`` torch threads (``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``; None: as
-    this process has them), so that the stages share the cores instead of each taking them all, and writes its output to its own
-    ``log`` (interleaved progress bars would be unreadable; one stage at a time may write here). A stage whose prerequisite failed is
-    not started; the others still run to the end, so a re-run skips what they finished. A stop is
-    sent on to every running child, as :func:`run_child` does."""
+    this process has them), so that the stages share the cores instead of each taking them all,
+    and writes its output to its own ``log`` (interleaved progress bars would be unreadable; one
+    stage at a time may write here). A stage whose prerequisite failed is not started; the others
+    still run to the end, so a re-run skips what they finished. A stop is sent on to every running
+    child, as :func:`run_child` does."""
     env = dict(os.environ)
     if threads is not None:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
