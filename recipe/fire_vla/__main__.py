@@ -42,10 +42,15 @@ def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
 
 
 def train(c: JobConfig) -> dict:
-    """A training command: the whole stage is :func:`pipeline.train_stage` (entered once)."""
-    from .pipeline import train_stage
+    """A training command: the whole stage is :func:`pipeline.train_stage` (entered once), inside
+    the job's Ray cluster, started before the engine's imports so that its workers import the
+    engine while this process does (``engine/workers/cluster.py``)."""
+    from .engine.workers.cluster import job_cluster
 
-    return train_stage(c)
+    with job_cluster(c):
+        from .pipeline import train_stage
+
+        return train_stage(c)
 
 
 def read_run(c: JobConfig, given: frozenset = frozenset()) -> dict:

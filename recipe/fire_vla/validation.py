@@ -154,15 +154,18 @@ def _check_world(cfg, cpus: int) -> None:
             f"trainer.world_size: {world} ranks cannot share the {responses} responses of an update "
             f"(trainer.prompts_per_update x algorithm.group_size) evenly"
         )
-    on_cpu = cfg.trainer.device == "cpu" or (cfg.trainer.device == "auto" and not _cuda_available())
-    if on_cpu and world > cpus:
+    if world > cpus and _on_cpu(cfg.trainer.device):
         raise ValueError(
             f"trainer.world_size: expected at most {cpus} ranks on this machine's {cpus} CPUs "
             f"(one core per rank), got {world}"
         )
 
 
-def _cuda_available() -> bool:
+def _on_cpu(device: str) -> bool:
+    """Whether ``trainer.device`` runs the job on CPUs. Asked only when the answer can refuse the
+    config: it imports torch, seconds that the entry spends after Ray starts (engine/workers/cluster.py)."""
+    if device != "auto":
+        return device == "cpu"
     import torch
 
-    return torch.cuda.is_available()
+    return not torch.cuda.is_available()

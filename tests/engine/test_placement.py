@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from recipe.fire_vla.engine.workers.dist import init_ray, place_roles
+from recipe.fire_vla.engine.workers.cluster import init_ray, place_roles
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # A job that starts the recipe's private cluster, prints its GCS address and waits for stdin to close.
 JOB = textwrap.dedent("""
     import sys
-    from recipe.fire_vla.engine.workers.dist import init_ray
+    from recipe.fire_vla.engine.workers.cluster import init_ray
     init_ray(num_cpus=1, object_store_mb=80)
     import ray
     print(ray.get_runtime_context().gcs_address, flush=True)
@@ -31,7 +31,7 @@ JOB = textwrap.dedent("""
 STRANGER = "import sys, ray; ray.init(address=sys.argv[1]); print('CONNECTED', flush=True)"
 JOINER = textwrap.dedent("""
     import sys
-    from recipe.fire_vla.engine.workers.dist import init_ray
+    from recipe.fire_vla.engine.workers.cluster import init_ray
     init_ray(num_cpus=1, address=sys.argv[1])
     import ray
     print('CONNECTED', ray.cluster_resources()['CPU'], flush=True)

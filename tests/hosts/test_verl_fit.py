@@ -57,7 +57,7 @@ CPU_OVERRIDES = [
     "+ray_kwargs.ray_init.include_dashboard=false",
 ]
 # Ray's node address is loopback only with its multi-node mode off (recipe/fire_vla/engine/workers/
-# dist.py, LOCAL_ONLY_ENV), and verl's vLLM servers listen on that address (vllm_async_server.py)
+# cluster.py, LOCAL_ONLY_ENV), and verl's vLLM servers listen on that address (vllm_async_server.py)
 LOOPBACK = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 # GPU-only lines of the GPU check's overrides (vLLM's CPU backend sizes its cache from
 # VLLM_CPU_KVCACHE_SPACE; the GPU check joins a Ray head it started, this run starts its own)

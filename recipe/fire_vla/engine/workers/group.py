@@ -12,7 +12,8 @@ from ...errors import WorkerTimeoutError
 from ..models.memory import check_job_memory
 from ..sampling.sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
-from .dist import init_ray, place_roles, rendezvous_file, resolve_device, shutdown_ray
+from .cluster import init_ray, place_roles, preloads, shutdown_ray
+from .dist import rendezvous_file, resolve_device
 from .roles import ActorRole, TeacherRole
 from .teacher import TeacherWorker
 
@@ -55,17 +56,20 @@ class WorkerGroup:
         # one checkpoint staging name per job launch, shared by its ranks (checkpoint.save_training_state)
         self.writer = f"{os.getpid()}-{secrets.token_hex(4)}"
         gpu = resolve_device(cfg.trainer.device) == "cuda"
-        if gpu:  # before Ray: a plan that cannot fit fails here, not as an OOM inside a worker
+        if gpu:  # before any actor: a plan that cannot fit fails here, not as an OOM inside a worker
             check_job_memory(cfg, model_path, bool(teacher_path))
         n_roles = self.world_size + (1 if teacher_path else 0)
         # torch threads: the ranks run together and share the cores; the teacher runs alone, between
         # rollout and update, so it takes them all (a static split left half the machine idle).
         cores = os.cpu_count() or 1
         threads, teacher_threads = max(1, cores // self.world_size), cores
+        # Ray is up already when the entry started it (cluster.job_cluster, whose owner shuts it
+        # down); started here, it prestarts one worker per role, as there.
         self.owns_ray = init_ray(
-            num_cpus=max(n_roles, os.cpu_count() or 1),
+            num_cpus=n_roles,
             object_store_mb=cfg.trainer.object_store_mb,
             address=cfg.trainer.ray_address,
+            preload=preloads(cfg.trainer.device),
         )
         import ray  # after init_ray: the first import decides whether Ray stays on loopback
 
