@@ -178,21 +178,24 @@ MOVEMENT_SEED = 60_013
 
 @dataclass(frozen=True)
 class RoundProbes:
-    """A FIRE round's measurements around its training, on when the job has a teacher and
-    ``trainer.teacher_probe_prompts`` > 0: the student's rewards on the round's prompts at its start
-    (:meth:`start`), the teacher probe (:meth:`teacher`) and the same rewards again at its end with
-    the routed prompts' change beside matched never-routed ones (:meth:`movement`). Each is
-    printed and saved in the job dir."""
+    """A FIRE round's measurements around its training, ``on`` when the job trains with its teacher
+    and ``trainer.teacher_probe_prompts`` > 0 (:meth:`of`): the student's rewards on the round's
+    prompts at its start (:meth:`start`), the teacher probe (:meth:`teacher`) and the same rewards
+    again at its end with the routed prompts' change beside matched never-routed ones
+    (:meth:`movement`). Each is printed and saved in the job dir."""
 
     cfg: JobConfig
     job: Any  # trainer.Job
     reward_hook: Any
     group_size: int
     privileged: bool  # the teacher reads c^T (the paper), else c^S (algorithm.teacher_context=student)
+    on: bool
 
-    @property
-    def on(self) -> bool:
-        return bool(self.cfg.algorithm.loss_terms) and bool(self.cfg.trainer.teacher_probe_prompts)
+    @classmethod
+    def of(cls, cfg: JobConfig, job, reward_hook, group_size: int, privileged: bool, uses_teacher: bool):
+        """The probes of a job whose trainer ``uses_teacher`` (its loss has PSD terms)."""
+        on = uses_teacher and bool(cfg.trainer.teacher_probe_prompts)
+        return cls(cfg, job, reward_hook, group_size, privileged, on)
 
     def sampling(self) -> Sampling:
         """The rollout's own sampling with one fixed seed, the same at the round's start and end."""

@@ -94,7 +94,7 @@ class Trainer:
         if self.uses_teacher and job.teacher_path is None:
             raise ValueError(f"{job.name}: algorithm.loss_terms={alg.loss_terms} needs a teacher checkpoint")
         self.workers_factory = workers_factory
-        self.probes = RoundProbes(cfg, job, self.reward_hook, self.G, self.privileged_teacher)
+        self.probes = RoundProbes.of(cfg, job, self.reward_hook, self.G, self.privileged_teacher, self.uses_teacher)
 
     # ---- one update ------------------------------------------------------------------------
 

@@ -23,6 +23,14 @@ from ...config import JobConfig
 #: what the job's Ray workers import when they start, before an actor is placed in them
 ENGINE_MODULES = ("recipe.fire_vla.engine.workers.actor", "recipe.fire_vla.engine.workers.teacher")
 
+#: How long Ray keeps an idle prestarted worker (its default: 1 s). Ray stops idle workers beyond
+#: the CPUs that no placement bundle holds, which are none once the job's bundles are placed: with
+#: its default it stopped the preloaded workers a second after the bundles were placed and started
+#: fresh processes for the actors (measured here: one bundle of 1 CPU on a 1-CPU cluster). A job
+#: places its actors seconds after Ray starts; a worker idle for longer is stopped, and its actor
+#: gets a fresh process, as without preloading.
+PRESTARTED_KEEP_MS = 120_000
+
 # Ray 2.x binds its GCS, raylet and worker gRPC servers to loopback only when the node address is
 # 127.0.0.1, and picks that address only when its multi-node mode is off: this variable, read once
 # when `ray` is first imported (ray/_private/ray_constants.py, ENABLE_RAY_CLUSTER). A passed
@@ -46,13 +54,9 @@ def _worker_env() -> dict[str, str]:
 def _start_private_cluster(
     ray, num_cpus: int, num_gpus: int | None, object_store_mb: int, preload: Sequence[str]
 ) -> None:
-    """Start this job's own single-node Ray (no dashboard, a short private temp dir). With
-    ``preload``, its workers import those modules as they start, and it holds twice ``num_cpus``
-    logical CPUs: Ray prestarts a worker per CPU (as many at once as the machine has cores) and
-    stops idle workers beyond the CPUs no placement bundle holds, so with only the bundles' CPUs
-    it would stop the prestarted workers when the job's bundles are placed and start fresh
-    processes for its actors (measured here, one bundle of 1 CPU: with 1 logical CPU the actor
-    got a fresh process, with 2 the prestarted one)."""
+    """Start this job's own single-node Ray (no dashboard, a short private temp dir). Ray prestarts
+    a worker per CPU (as many at once as the machine has cores); with ``preload``, each imports
+    those modules as it starts, and Ray keeps them while idle for :data:`PRESTARTED_KEEP_MS`."""
     # RAY_ADDRESS (common on clusters) would make ray.init join that cluster, or refuse num_cpus:
     # the private cluster is what this job asked for (trainer.ray_address joins one)
     ignored = os.environ.pop("RAY_ADDRESS", None)
@@ -70,13 +74,18 @@ def _start_private_cluster(
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay short
     _PRIVATE_TEMP_DIRS.append(temp)
     ray.init(
-        num_cpus=2 * num_cpus if preload else num_cpus,
+        num_cpus=num_cpus,
         num_gpus=num_gpus,
         include_dashboard=False,
         _temp_dir=temp,
         object_store_memory=object_store_mb * 1024 * 1024,
         log_to_driver=True,
-        _system_config={"preload_python_modules": list(preload)} if preload else None,
+        _system_config={
+            "preload_python_modules": list(preload),
+            "idle_worker_killing_time_threshold_ms": PRESTARTED_KEEP_MS,
+        }
+        if preload
+        else None,
     )
     from ...signals import install_stop_handlers
 
