@@ -14,7 +14,7 @@ run_dir: runs/default
 
 hydra:
   run:
-    dir: ${run_dir}/hydra/${now:%Y%m%d-%H%M%S}
+    dir: ${run_dir}/hydra/${now:%Y%m%d-%H%M%S-%f}
   job:
     chdir: false
   help:

@@ -4,8 +4,10 @@ FIRE-VLA rounds -> evaluation (single-sample and G=4) -> frozen detector -> repo
 ``python -m recipe.fire_vla.demo [key=value ...]`` passes the Hydra overrides to every training
 job (e.g. ``preset=paper model=qwen2_5_vl_3b model.path=...``). Every stage is its own process,
 as at scale, and is skipped when its output is complete, so a re-run resumes where it stopped.
-The training stages run one after another; the evaluations and the calibration, independent of
-each other once training is done, run side by side on a CPU (:func:`stage_width`).
+After the SFT stage the rest is a graph: the GRPO baseline and the FIRE-VLA rounds start from the
+SFT checkpoint, each evaluation waits only for the training stage of its checkpoint, the
+calibration for the SFT calibration records; on a CPU its independent stages run side by side
+(:func:`stage_width`), on a GPU one at a time.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from .config import compose_config
+from .engine.checkpoints import weights
 from .evaluation.records import sidecar
 from .layout import RunLayout
 from .signals import Child, controller_main, run_child, run_children
@@ -65,18 +68,42 @@ def answer_budget_problem(cfg) -> str | None:
 
 
 CALIBRATE = "calibrate the frozen detector on SFT G=4 records"
+#: the training stage each method's checkpoint comes from (the SFT stage runs before all of them)
+TRAINING = {"grpo": "standard GRPO baseline", "fire": "FIRE-VLA self-evolution rounds"}
+
+
+def training_stages(layout: RunLayout, rounds: int, overrides: list[str]) -> list[Child]:
+    """The training stages still to run after SFT: the GRPO baseline and the FIRE-VLA round
+    controller, each unless its output is complete (its ``done.json`` matches its merged model).
+    They are independent of each other: both start from the SFT checkpoint."""
+    py = [sys.executable, "-m"]
+    jobs = [
+        (TRAINING["grpo"], [layout.grpo], ["recipe.fire_vla", "algorithm=grpo"], layout.grpo / "job.log"),
+        (
+            TRAINING["fire"],
+            [layout.fire_round(k) for k in range(1, rounds + 1)],
+            ["recipe.fire_vla.rounds"],
+            layout.rounds_file.with_name("rounds.log"),
+        ),
+    ]
+    return [
+        Child(title, [*py, *args, *overrides], log)
+        for title, outs, args, log in jobs
+        if any(weights.trusted_summary(o / "done.json", layout.merged(o), "final_weights_sha256") is None for o in outs)
+    ]
 
 
 def evaluation_stages(layout: RunLayout, overrides: list[str]) -> list[Child]:
-    """The evaluations still to run (those without a summary) and the detector's calibration, which
-    needs the SFT calibration records; each writes its output to a log beside its records."""
+    """The evaluations still to run (those without a summary), each after the training stage of its
+    checkpoint, and the detector's calibration, which needs the SFT calibration records; each writes
+    its output to a log beside its records."""
     py = [sys.executable, "-m", "recipe.fire_vla"]
     stages = []
     for name, split in [("sft", "calibration")] + [(name, "evaluation") for name in ("sft", "grpo", "fire")]:
         records = layout.eval_records(name, split)
         if not sidecar(records, "summary").exists():
             cmd = [*py, "stage=eval", f"eval.name={name}", f"eval.split={split}", *overrides]
-            stages.append(Child(f"evaluate {name} on {split}", cmd, records.with_suffix(".log")))
+            stages.append(Child(f"evaluate {name} on {split}", cmd, records.with_suffix(".log"), TRAINING.get(name)))
     if not layout.detector.exists():
         cmd = [*py, "stage=calibrate", *overrides]
         stages.insert(
@@ -85,18 +112,20 @@ def evaluation_stages(layout: RunLayout, overrides: list[str]) -> list[Child]:
     return stages
 
 
-def stage_width(cfg, stages: int) -> tuple[int, int | None]:
-    """How many of ``stages`` independent stages run at once, and the torch threads each gets. On CPU
-    they share the cores, one thread each here: an evaluation is a decode, bound by PyTorch's
-    per-op cost more than by arithmetic, so two one-thread evaluations side by side took 30 s where
-    one after the other at two threads took 45 s (2026-12-23, 2 cores, the same records). On a GPU
-    one at a time, each with the whole device (and the threads it would have alone: None)."""
+def stage_width(cfg, ready: int) -> tuple[int, int | None]:
+    """How many stages run at once, when ``ready`` of them could start together, and the torch
+    threads each gets. On CPU they share the cores, one thread each here: a decode (an evaluation,
+    an RL job's rollouts) is bound by PyTorch's per-op cost more than by arithmetic, so two
+    one-thread evaluations side by side took 30 s where one after the other at two threads took
+    45 s (2026-12-23, 2 cores, the same records), and the GRPO baseline beside the FIRE-VLA rounds
+    126 s where one after the other took 149 s (2026-12-24). On a GPU one at a time, each with the
+    whole device (and the threads it would have alone: None)."""
     from .engine.workers.dist import resolve_device
 
     cores = os.cpu_count() or 1
-    if resolve_device(cfg.trainer.device) == "cuda" or stages < 2:
+    if resolve_device(cfg.trainer.device) == "cuda" or ready < 2:
         return 1, None
-    width = min(stages, cores)
+    width = min(ready, cores)
     return width, max(1, cores // width)
 
 
@@ -108,11 +137,10 @@ def run_demo(overrides: list[str]) -> Path:
         raise SystemExit(f"demo: {problem}")
     layout = RunLayout(cfg.run_dir)
     _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
-    _stage("standard GRPO baseline", ["recipe.fire_vla", "algorithm=grpo", *overrides])
-    _stage(f"FIRE-VLA, {cfg.rounds} self-evolution rounds", ["recipe.fire_vla.rounds", *overrides])
-    stages = evaluation_stages(layout, overrides)
-    width, threads = stage_width(cfg, len(stages))
-    if width == 1:  # one at a time: each writes to this terminal, as the training stages do
+    stages = training_stages(layout, cfg.rounds, overrides) + evaluation_stages(layout, overrides)
+    titles = {s.title for s in stages}
+    width, threads = stage_width(cfg, sum(s.after not in titles for s in stages))
+    if width == 1:  # one at a time: each writes to this terminal, as the SFT stage does
         stages = [replace(s, log=None) for s in stages]
     status = run_children(stages, width, threads)
     failed = [s for s in stages if status.get(s.title, 1)]
@@ -122,7 +150,7 @@ def run_demo(overrides: list[str]) -> Path:
             + (f"status {status[s.title]}, output in {s.log or 'the lines above'}" if s.title in status else "not run")
             for s in failed
         )
-        raise SystemExit(f"=== evaluation: {len(failed)} of {len(stages)} stages did not finish ({why})")
+        raise SystemExit(f"=== training and evaluation: {len(failed)} of {len(stages)} stages did not finish ({why})")
     _stage("report", ["recipe.fire_vla", "stage=report", *overrides])
     report = layout.report / "report.md"
     print(f"\nreport: {report} (and report.html)")

@@ -124,3 +124,19 @@ def test_workers_preload_the_engine_only_where_no_gpu_may_be_used(monkeypatch):
     assert cluster.preloads("auto") == cluster.ENGINE_MODULES
     monkeypatch.setattr(cluster.glob, "glob", lambda pattern: ["/dev/nvidia0"] if "nvidia" in pattern else [])
     assert cluster.preloads("auto") == ()
+
+
+@pytest.mark.parametrize(
+    ("given", "world_size", "expected"),
+    [(None, 1, (4, 4)), (None, 2, (2, 4)), ("1", 1, (1, 1)), ("1", 2, (1, 1)), ("0", 1, (4, 4)), ("x", 2, (2, 4))],
+)
+def test_the_roles_keep_to_the_threads_the_job_was_given(monkeypatch, given, world_size, expected):
+    """The demo gives each of its side-by-side stages OMP_NUM_THREADS; the actors and the teacher
+    the job places keep to that share of the cores (each sets torch's threads to it), not all of
+    them. A value that is not a positive count is not a share: every core."""
+    monkeypatch.setattr(cluster.os, "cpu_count", lambda: 4)
+    if given is None:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OMP_NUM_THREADS", given)
+    assert cluster.role_threads(world_size) == expected

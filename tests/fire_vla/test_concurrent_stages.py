@@ -132,11 +132,50 @@ def test_a_stop_goes_on_to_every_running_stage(tmp_path):
     assert (tmp_path / "a.stopped").exists() and (tmp_path / "b.stopped").exists()
 
 
-# ---- the demo's evaluation phase -----------------------------------------------------------------
+# ---- the demo's stages after SFT -----------------------------------------------------------------
+
+
+def _finish(job_dir: Path) -> None:
+    """A finished job: a merged model and a done.json whose hash matches it."""
+    import torch
+    from safetensors.torch import save_file
+
+    from recipe.fire_vla.engine.checkpoints import weights
+    from recipe.fire_vla.files import atomic_write_json
+
+    model = job_dir / "model"
+    model.mkdir(parents=True)
+    save_file({"w": torch.arange(4, dtype=torch.float32)}, str(model / "model.safetensors"))
+    (model / "config.json").write_text("{}")
+    atomic_write_json(job_dir / "done.json", {"final_weights_sha256": weights.dir_weights_hash(model)})
+
+
+def test_the_demo_trains_grpo_and_the_fire_rounds_from_sft_unless_they_finished(tmp_path):
+    from recipe.fire_vla.demo import TRAINING, training_stages
+    from recipe.fire_vla.layout import RunLayout
+
+    layout = RunLayout(tmp_path)
+    stages = training_stages(layout, 2, ["run_dir=R"])
+    assert [(s.title, s.cmd[1:], s.log, s.after) for s in stages] == [
+        (
+            TRAINING["grpo"],
+            ["-m", "recipe.fire_vla", "algorithm=grpo", "run_dir=R"],
+            tmp_path / "grpo" / "job.log",
+            None,
+        ),
+        (TRAINING["fire"], ["-m", "recipe.fire_vla.rounds", "run_dir=R"], tmp_path / "fire" / "rounds.log", None),
+    ]
+    _finish(layout.grpo)
+    _finish(layout.fire_round(1))
+    assert [s.title for s in training_stages(layout, 2, [])] == [TRAINING["fire"]]  # round 2 is left
+    _finish(layout.fire_round(2))
+    assert training_stages(layout, 2, []) == []
+    (layout.grpo / "model" / "model.safetensors").write_bytes(b"cut")  # a broken model is trained again
+    assert [s.title for s in training_stages(layout, 2, [])] == [TRAINING["grpo"]]
 
 
 def test_the_demo_evaluates_what_is_missing_and_calibrates_after_the_sft_calibration_records(tmp_path):
-    from recipe.fire_vla.demo import CALIBRATE, evaluation_stages
+    from recipe.fire_vla.demo import CALIBRATE, TRAINING, evaluation_stages
     from recipe.fire_vla.evaluation.records import sidecar
     from recipe.fire_vla.layout import RunLayout
 
@@ -150,6 +189,8 @@ def test_the_demo_evaluates_what_is_missing_and_calibrates_after_the_sft_calibra
         "evaluate fire on evaluation",
     ]
     assert stages[1].after == "evaluate sft on calibration" and stages[1].cmd[-2:] == ["stage=calibrate", "run_dir=R"]
+    # each evaluation waits only for the stage that trains its checkpoint (SFT ran before them all)
+    assert [s.after for s in stages[2:]] == [None, TRAINING["grpo"], TRAINING["fire"]]
     assert stages[0].cmd[1:] == [
         "-m",
         "recipe.fire_vla",
@@ -170,13 +211,13 @@ def test_the_demo_evaluates_what_is_missing_and_calibrates_after_the_sft_calibra
     assert CALIBRATE not in [s.title for s in evaluation_stages(layout, [])]
 
 
-@pytest.mark.parametrize(("cores", "stages", "expected"), [(2, 5, (2, 1)), (16, 5, (5, 3)), (2, 1, (1, None))])
-def test_on_a_cpu_the_stages_share_the_cores(monkeypatch, cores, stages, expected):
+@pytest.mark.parametrize(("cores", "ready", "expected"), [(2, 4, (2, 1)), (16, 4, (4, 4)), (2, 1, (1, None))])
+def test_on_a_cpu_the_stages_share_the_cores(monkeypatch, cores, ready, expected):
     from recipe.fire_vla.config import compose_config
     from recipe.fire_vla.demo import stage_width
 
     monkeypatch.setattr(os, "cpu_count", lambda: cores)
-    assert stage_width(compose_config(["trainer.device=cpu"]), stages) == expected
+    assert stage_width(compose_config(["trainer.device=cpu"]), ready) == expected
 
 
 def test_on_a_gpu_the_stages_run_one_at_a_time(monkeypatch):

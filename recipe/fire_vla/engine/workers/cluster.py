@@ -208,6 +208,17 @@ def place_roles(world_size: int, with_teacher: bool, gpu: bool, timeout_s: float
     return group, actors, (options(0, 0.5) if with_teacher else None)
 
 
+def role_threads(world_size: int) -> tuple[int, int]:
+    """The torch threads of each actor rank and of the teacher. The job has ``OMP_NUM_THREADS``
+    threads where it was given that (the demo runs independent stages side by side, each with its
+    share of the cores, and the actors it places keep to that share), else every core. The ranks
+    run together and share them; the teacher runs alone, between rollout and update, so it takes
+    them all (a static split left half the machine idle)."""
+    given = os.environ.get("OMP_NUM_THREADS", "")
+    threads = int(given) if given.isdigit() and int(given) > 0 else (os.cpu_count() or 1)
+    return max(1, threads // world_size), threads
+
+
 def job_roles(cfg: JobConfig) -> int:
     """The Ray actors an RL job places: its actor ranks, plus the frozen teacher of a FIRE-VLA
     round (``pipeline.rl_job`` gives every ``algorithm=fire`` job one)."""

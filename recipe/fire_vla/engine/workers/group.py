@@ -12,7 +12,7 @@ from ...errors import WorkerTimeoutError
 from ..models.memory import check_job_memory
 from ..sampling.sequences import Sampling
 from .actor import SUMMED, TOKEN_MEANS, ActorWorker, rollout_backend
-from .cluster import init_ray, place_roles, preloads, shutdown_ray
+from .cluster import init_ray, place_roles, preloads, role_threads, shutdown_ray
 from .dist import rendezvous_file, resolve_device
 from .roles import ActorRole, TeacherRole
 from .teacher import TeacherWorker
@@ -59,10 +59,7 @@ class WorkerGroup:
         if gpu:  # before any actor: a plan that cannot fit fails here, not as an OOM inside a worker
             check_job_memory(cfg, model_path, bool(teacher_path))
         n_roles = self.world_size + (1 if teacher_path else 0)
-        # torch threads: the ranks run together and share the cores; the teacher runs alone, between
-        # rollout and update, so it takes them all (a static split left half the machine idle).
-        cores = os.cpu_count() or 1
-        threads, teacher_threads = max(1, cores // self.world_size), cores
+        threads, teacher_threads = role_threads(self.world_size)
         # Ray is up already when the entry started it (cluster.job_cluster, whose owner shuts it
         # down); started here, it prestarts one worker per role, as there.
         self.owns_ray = init_ray(
