@@ -142,7 +142,12 @@ def run_demo(overrides: list[str]) -> Path:
     width, threads = stage_width(cfg, sum(s.after not in titles for s in stages))
     if width == 1:  # one at a time: each writes to this terminal, as the SFT stage does
         stages = [replace(s, log=None) for s in stages]
+    start = time.perf_counter()
     status = run_children(stages, width, threads)
+    print(
+        f"=== training and evaluation after SFT: {len(status)} stages in {time.perf_counter() - start:.0f} s",
+        flush=True,
+    )
     failed = [s for s in stages if status.get(s.title, 1)]
     if failed:
         why = "; ".join(

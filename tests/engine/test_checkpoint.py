@@ -12,7 +12,7 @@ import torch
 import torch.multiprocessing as mp
 
 from recipe.fire_vla.engine.checkpoints import checkpoint as ckpt
-from recipe.fire_vla.engine.checkpoints import weights
+from recipe.fire_vla.engine.checkpoints import resume, weights
 
 # --------------------------------------------------------------------------- plain-module round trips
 
@@ -58,7 +58,7 @@ def test_round_trip_plain_module(tmp_path):
     for _ in range(3):
         _train_step(model, opt, sched)
     path = ckpt.save_training_state(tmp_path, 3, model, opt, sched, extra={"update": 3, "sampler": 15})
-    assert path == tmp_path / "step_000003" and ckpt.is_complete(path)
+    assert path == tmp_path / "step_000003" and resume.is_complete(path)
     saved_params, saved_lr = _params(model), sched.get_last_lr()
     saved_moments = {k: {n: t.clone() for n, t in s.items()} for k, s in opt.state_dict()["state"].items()}
     _train_step(model, opt, sched)
@@ -90,8 +90,8 @@ def test_killed_run_resumes_from_last_complete_checkpoint(tmp_path):
     (tmp_path / "step_000006.tmp" / "dcp").mkdir(parents=True)
     (tmp_path / "step_000006" / "dcp").mkdir(parents=True)
     (tmp_path / "step_000004.old-123").mkdir()  # killed between the two renames of a replace
-    assert ckpt.latest_checkpoint(tmp_path) == tmp_path / "step_000004"
-    path = ckpt.resolve_resume(tmp_path, "auto")
+    assert resume.latest_checkpoint(tmp_path) == tmp_path / "step_000004"
+    path = resume.resolve_resume(tmp_path, "auto")
     assert path == tmp_path / "step_000004"
 
     model2, opt2, sched2 = _make(7)
@@ -103,28 +103,28 @@ def test_killed_run_resumes_from_last_complete_checkpoint(tmp_path):
     _train_step(model2, opt2, sched2)
     ckpt.save_training_state(tmp_path, 6, model2, opt2, sched2, extra={"update": 6}, keep=None)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000002", "step_000004", "step_000006"]
-    assert ckpt.latest_checkpoint(tmp_path) == tmp_path / "step_000006"
+    assert resume.latest_checkpoint(tmp_path) == tmp_path / "step_000006"
 
 
 def test_keep_prunes_oldest_and_abandoned_newer(tmp_path):
     model, opt, sched = _make(0)
     for step in (1, 2, 3):
         ckpt.save_training_state(tmp_path, step, model, opt, sched, keep=2)
-    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [2, 3]
+    assert [s for s, _ in resume.list_checkpoints(tmp_path)] == [2, 3]
     # A fresh run (resume='never') writing step 1 abandons the old run's later checkpoints.
     ckpt.save_training_state(tmp_path, 1, model, opt, sched, keep=2)
-    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [1]
+    assert [s for s, _ in resume.list_checkpoints(tmp_path)] == [1]
 
 
 def test_resolve_resume_and_bad_input(tmp_path):
-    assert ckpt.resolve_resume(tmp_path / "missing", "auto") is None
+    assert resume.resolve_resume(tmp_path / "missing", "auto") is None
     model, opt, sched = _make(0)
     ckpt.save_training_state(tmp_path, 2, model, opt, sched)
-    assert ckpt.resolve_resume(tmp_path, "never") is None
-    assert ckpt.resolve_resume(tmp_path, str(tmp_path / "step_000002")) == tmp_path / "step_000002"
+    assert resume.resolve_resume(tmp_path, "never") is None
+    assert resume.resolve_resume(tmp_path, str(tmp_path / "step_000002")) == tmp_path / "step_000002"
     (tmp_path / "step_000009").mkdir()
     with pytest.raises(ValueError, match="not a complete checkpoint"):
-        ckpt.resolve_resume(tmp_path, str(tmp_path / "step_000009"))
+        resume.resolve_resume(tmp_path, str(tmp_path / "step_000009"))
     with pytest.raises(ValueError, match="not a complete checkpoint"):
         ckpt.load_training_state(tmp_path / "step_000009", model, opt, sched)
     with pytest.raises(ValueError, match="extra is not JSON"):
@@ -133,7 +133,7 @@ def test_resolve_resume_and_bad_input(tmp_path):
         ckpt.save_training_state(tmp_path, -1, model, opt, sched)
     with pytest.raises(ValueError, match="disagree"):
         ckpt.save_training_state(tmp_path, 3, model, opt, sched, rank=1, world_size=2)
-    assert [s for s, _ in ckpt.list_checkpoints(tmp_path)] == [2]
+    assert [s for s, _ in resume.list_checkpoints(tmp_path)] == [2]
 
 
 def _truncate(path):
@@ -170,8 +170,8 @@ def test_resume_skips_a_broken_newest_checkpoint_with_a_warning(tmp_path, caplog
     newest = tmp_path / "step_000002"
     breaks, problem = DAMAGE[damage]
     breaks(newest)
-    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.checkpoint"):
-        path = ckpt.resolve_resume(tmp_path, "auto")
+    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.resume"):
+        path = resume.resolve_resume(tmp_path, "auto")
     assert path == tmp_path / "step_000001"
     assert re.search(f"skipping checkpoint {re.escape(str(newest))}: .*{problem}", caplog.text), caplog.text
     model2, opt2, sched2 = _make(5)
@@ -179,7 +179,7 @@ def test_resume_skips_a_broken_newest_checkpoint_with_a_warning(tmp_path, caplog
     _assert_same(_params(model2), at_step_1)
     # named explicitly, or loaded directly, the broken one is one clear error naming what is wrong
     with pytest.raises(ValueError, match=f"not a complete checkpoint.*{problem}"):
-        ckpt.resolve_resume(tmp_path, str(newest))
+        resume.resolve_resume(tmp_path, str(newest))
     with pytest.raises(ValueError, match=f"not a complete checkpoint.*{problem}"):
         ckpt.load_training_state(newest, model2, opt2, sched2)
 
@@ -189,12 +189,12 @@ def test_resume_with_every_checkpoint_broken_starts_over_with_warnings(tmp_path,
     for step in (1, 2):
         ckpt.save_training_state(tmp_path, step, model, opt, sched, keep=None)
         (tmp_path / f"step_{step:06d}" / "dcp" / ".metadata").unlink()
-    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.checkpoint"):
-        assert ckpt.resolve_resume(tmp_path, "auto") is None
+    with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.resume"):
+        assert resume.resolve_resume(tmp_path, "auto") is None
     assert [
         r.getMessage().split(":")[0]
         for r in caplog.records
-        if r.name == "recipe.fire_vla.engine.checkpoints.checkpoint"
+        if r.name == "recipe.fire_vla.engine.checkpoints.resume"
     ] == [
         f"skipping checkpoint {tmp_path / 'step_000002'}",
         f"skipping checkpoint {tmp_path / 'step_000001'}",
@@ -228,7 +228,7 @@ def test_a_full_disk_fails_the_save_naming_the_path_and_frees_the_staging_dir(tm
         ckpt.save_training_state(tmp_path, 2, model, opt, sched, extra={"update": 2}, writer="job-a")
     assert info.value.errno == errno.ENOSPC
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000001"]
-    assert ckpt.latest_checkpoint(tmp_path) == first and ckpt.checkpoint_problem(first) is None
+    assert resume.latest_checkpoint(tmp_path) == first and resume.checkpoint_problem(first) is None
 
 
 def test_a_full_small_filesystem_fails_the_save_with_one_clear_error(tmp_path):
@@ -246,8 +246,8 @@ def test_a_full_small_filesystem_fails_the_save_with_one_clear_error(tmp_path):
             for step in range(1, 10):
                 ckpt.save_training_state(disk, step, model, opt, None, keep=None, writer="w")
         assert not [p.name for p in disk.iterdir() if ".tmp" in p.name]  # the partial save is gone
-        complete = ckpt.list_checkpoints(disk)
-        assert complete and all(ckpt.checkpoint_problem(path) is None for _, path in complete)
+        complete = resume.list_checkpoints(disk)
+        assert complete and all(resume.checkpoint_problem(path) is None for _, path in complete)
     finally:
         subprocess.run(["umount", str(disk)], check=True)
 
@@ -374,7 +374,7 @@ def _dist_phase(rank, world_size, phase, tmp):
         else:
             model, opt, sched = _fsdp_mlp(55)
             _seed_all(7)
-            extra = ckpt.load_training_state(ckpt.latest_checkpoint(tmp / "run"), model, opt, sched)
+            extra = ckpt.load_training_state(resume.latest_checkpoint(tmp / "run"), model, opt, sched)
             assert extra == {"update": 2}
             loaded = _full_state(model, opt)
             _train_step(model, opt, sched)

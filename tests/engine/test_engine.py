@@ -9,7 +9,7 @@ import torch
 from engine_utils import build_messages, build_teacher_messages, build_tiny, fake_samples, fake_task, small_cfg, target
 
 from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
-from recipe.fire_vla.engine.checkpoints import checkpoint, weights
+from recipe.fire_vla.engine.checkpoints import resume, weights
 from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict
 from recipe.fire_vla.engine.sampling.sequences import Response
 from recipe.fire_vla.engine.training.sft import sft_batches, target_ids
@@ -151,7 +151,7 @@ def test_actor_update_with_psd_in_process(tiny, tmp_path):
     assert len(out) == 2 and all(1 <= len(r.token_ids) <= 6 for r in out)
     # checkpoint round trip of the sharded training state
     ckpt = actor.save(str(tmp_path / "ckpt"), 1, {"update": 1, "totals": {}}, keep=2)
-    assert checkpoint.is_complete(ckpt)
+    assert resume.is_complete(ckpt)
     assert actor.load(ckpt)["update"] == 1
 
 
@@ -204,7 +204,7 @@ def test_trainer_end_to_end_on_ray_and_resume_after_kill(tiny, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         KilledAtUpdate2(cfg, _job(samples, path, tmp_path / "run")).run()
-    assert checkpoint.latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_000002"
+    assert resume.latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_000002"
     # a resume that would change the experiment is refused before any worker starts, naming each key
     changed = small_cfg(
         tmp_path,
@@ -254,7 +254,7 @@ def test_restart_without_checkpoint_and_an_untrusted_done_json(tiny, tmp_path, c
     # killed before its first checkpoint: the rerun starts over, and metrics.jsonl holds one run's updates
     with pytest.raises(KeyboardInterrupt):
         KilledAtUpdate2(cfg, _job(samples, path, out, teacher=False)).run()
-    assert checkpoint.latest_checkpoint(out / "checkpoints") is None
+    assert resume.latest_checkpoint(out / "checkpoints") is None
     with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.training.trainer"):
         done = Trainer(cfg, _job(samples, path, out, teacher=False)).run()
     assert "restarting from update 0" in caplog.text and str(out / "metrics.jsonl") in caplog.text
@@ -346,7 +346,7 @@ def test_two_fsdp_ranks_match_the_global_normalisation(tiny, tmp_path):
         assert len(responses) == 4 and line["response_tokens"] == merged["response_tokens"] == tokens
         assert line["psd_tokens"] == merged["psd_tokens"]
     assert (tmp_path / "w2" / "model" / "config.json").exists()
-    assert checkpoint.latest_checkpoint(tmp_path / "w2" / "checkpoints").name == "step_000002"
+    assert resume.latest_checkpoint(tmp_path / "w2" / "checkpoints").name == "step_000002"
 
 
 def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny, tmp_path):

@@ -282,7 +282,9 @@ def test_broken_model_dirs_are_one_error_naming_the_file_before_any_model_is_bui
     def built(*args, **kwargs):
         raise AssertionError("the model was built before the directory was checked")
 
-    monkeypatch.setattr(M.Qwen2_5_VLForConditionalGeneration, "from_pretrained", built)
+    import transformers
+
+    monkeypatch.setattr(transformers.Qwen2_5_VLForConditionalGeneration, "from_pretrained", built)
 
     def copy(name):
         return shutil.copytree(tiny[0], tmp_path / name)

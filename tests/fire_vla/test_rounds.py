@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from recipe.fire_vla.data.splits import SplitManifest, round_prompts
-from recipe.fire_vla.engine.checkpoints import checkpoint, weights
+from recipe.fire_vla.engine.checkpoints import resume, weights
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -108,7 +108,7 @@ def test_round_start_has_fresh_optimizer_and_scheduler(chain):
         # one carried over from round 1 would be past warm-up (full lr)
         assert first["update"] == 0 and first["lr"] == pytest.approx(0.5e-3)
     # round 2's checkpoints are its own (no optimizer state carried from round 1's directory)
-    steps = [s for s, _ in checkpoint.list_checkpoints(run / "fire" / "round2" / "checkpoints")]
+    steps = [s for s, _ in resume.list_checkpoints(run / "fire" / "round2" / "checkpoints")]
     assert steps and max(steps) == 2
 
 
@@ -132,11 +132,11 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
     )
     ckpts = copy / "fire" / "round2" / "checkpoints"
     deadline = time.time() + 120
-    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
+    while time.time() < deadline and not resume.latest_checkpoint(ckpts):
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert checkpoint.latest_checkpoint(ckpts) is not None
+    assert resume.latest_checkpoint(ckpts) is not None
     assert not (copy / "fire" / "round2" / "done.json").exists()
     out = _run(["recipe.fire_vla.rounds", *overrides]).stdout
     assert "round 1: finished, skipped" in out
@@ -258,7 +258,7 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
     )
     ckpts = copy / "fire" / "round2" / "checkpoints"
     deadline = time.time() + 120
-    while time.time() < deadline and not checkpoint.latest_checkpoint(ckpts):
+    while time.time() < deadline and not resume.latest_checkpoint(ckpts):
         time.sleep(0.2)
     job = _descendants(controller.pid)
     assert job, "the round job was not running"
@@ -282,7 +282,7 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
         time.sleep(0.2)
     assert not alive(), f"left running: {[_cmdline(p) for p in alive()]}"
     assert not [d for d in ray_dirs if os.path.exists(d)] and rendezvous() <= before
-    assert checkpoint.latest_checkpoint(ckpts) is not None and not (copy / "fire" / "round2" / "done.json").exists()
+    assert resume.latest_checkpoint(ckpts) is not None and not (copy / "fire" / "round2" / "done.json").exists()
 
 
 def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path):

@@ -1,4 +1,5 @@
-"""Checkpoints: sharded training state, resume and the merged HF export (weight hashes: :mod:`.weights`).
+"""Checkpoints: sharded training state and the merged HF export (finding one to resume from:
+:mod:`.resume`; weight hashes: :mod:`.weights`).
 
 Files are written with :mod:`recipe.fire_vla.files` (atomic writes).
 
@@ -58,12 +59,18 @@ from ...files import (
     read_json,
 )
 from ..models.model import save_processor
+from .resume import (
+    CHECKPOINT_FORMAT,
+    META_FILE,
+    STEP_DIR,
+    checkpoint_problem,
+    is_complete,
+    list_checkpoints,
+    step_dir,
+)
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = 1
-META_FILE = "meta.json"
-_STEP_DIR = re.compile(r"^step_(\d+)$")
 _LEFTOVER_DIR = re.compile(r"^step_\d+\.(tmp(-[\w-]+)?|old-\d+)$")  # staging / moved-aside dirs of a killed save
 
 
@@ -130,88 +137,6 @@ def _rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]
     return actual
 
 
-def step_dir(root: str | os.PathLike, step: int) -> Path:
-    return Path(root) / f"step_{step:06d}"
-
-
-def is_complete(path: str | os.PathLike) -> bool:
-    """A checkpoint is complete exactly when its meta.json exists (written last)."""
-    return (Path(path) / META_FILE).is_file()
-
-
-def list_checkpoints(root: str | os.PathLike) -> list[tuple[int, Path]]:
-    """Complete checkpoints under `root` as (step, path), oldest first."""
-    return [(step, path) for step, path in _step_dirs(root) if is_complete(path)]
-
-
-def _step_dirs(root: str | os.PathLike) -> list[tuple[int, Path]]:
-    root = Path(root)
-    if not root.is_dir():
-        return []
-    return sorted(
-        (int(m.group(1)), child) for child in root.iterdir() if (m := _STEP_DIR.match(child.name)) and child.is_dir()
-    )
-
-
-def _shard_problem(dcp_dir: Path) -> str | None:
-    """What is wrong with a DCP directory: its .metadata, or a shard it names missing or short."""
-    metadata = dcp_dir / ".metadata"
-    if not metadata.is_file():
-        return f"{metadata} is missing"
-    try:
-        storage = dcp.FileSystemReader(dcp_dir).read_metadata().storage_data
-    except Exception as e:  # a cut pickle raises whatever unpickling hit (EOFError, UnpicklingError, ...)
-        return f"{metadata} cannot be read ({type(e).__name__}: {e})"
-    needed: dict[str, int] = {}
-    for info in storage.values():
-        needed[info.relative_path] = max(needed.get(info.relative_path, 0), info.offset + info.length)
-    for name, size in sorted(needed.items()):
-        shard = dcp_dir / name
-        try:
-            have = shard.stat().st_size
-        except OSError:
-            return f"{shard} is missing"
-        if have < size:
-            return f"{shard} is truncated ({have} of {size} bytes)"
-    return None
-
-
-def checkpoint_problem(path: str | os.PathLike) -> str | None:
-    """Why the checkpoint at `path` cannot be resumed from, or None when it is intact: meta.json
-    (written last) is there with this format, every JSON file parses, scheduler.pt loads, and the
-    DCP .metadata is there with every shard it names complete."""
-    path = Path(path)
-    if not (path / META_FILE).is_file():
-        return f"{path / META_FILE} is missing (a save that did not finish)"
-    try:
-        meta = read_json(path / META_FILE)
-        if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-            return (
-                f"{path / META_FILE}: format {meta.get('format') if isinstance(meta, dict) else meta!r}, "
-                f"expected {CHECKPOINT_FORMAT}"
-            )
-        for name in ["extra.json", *sorted(f"rng/{p.name}" for p in (path / "rng").glob("*.json"))]:
-            read_json(path / name)
-    except (OSError, ValueError) as e:
-        return str(e)
-    try:
-        torch.load(path / "scheduler.pt", weights_only=True)
-    except Exception as e:  # missing or cut: torch raises OSError, RuntimeError or an unpickling error
-        return f"{path / 'scheduler.pt'} cannot be read ({type(e).__name__}: {e})"
-    return _shard_problem(path / "dcp")
-
-
-def latest_checkpoint(root: str | os.PathLike) -> Path | None:
-    """Newest intact checkpoint under `root` (:func:`checkpoint_problem`), or None. Each newer one
-    that is not intact is skipped with a warning naming its path and what is wrong with it."""
-    for _step, path in reversed(_step_dirs(root)):
-        problem = checkpoint_problem(path)
-        if problem is None:
-            return path
-        log.warning("skipping checkpoint %s: %s", path, problem)
-    return None
-
-
 def _prune(root: Path, step: int, keep: int | None) -> None:
     """Rank 0, after publishing `step`: drop stale staging dirs, newer (abandoned) and surplus checkpoints.
 
@@ -219,7 +144,7 @@ def _prune(root: Path, step: int, keep: int | None) -> None:
     with resume='never' or from an older path); left in place, resume='auto' would pick it up later.
     """
     for child in root.iterdir():
-        if _LEFTOVER_DIR.match(child.name) or (_STEP_DIR.match(child.name) and not is_complete(child)):
+        if _LEFTOVER_DIR.match(child.name) or (STEP_DIR.match(child.name) and not is_complete(child)):
             shutil.rmtree(child, ignore_errors=True)
     complete = list_checkpoints(root)
     newer = [path for s, path in complete if s > step]
@@ -384,20 +309,6 @@ def load_training_state(
     if meta["world_size"] != world_size:
         log.warning("resuming %s saved with world size %s on world size %s", path, meta["world_size"], world_size)
     return read_json(path / "extra.json")
-
-
-def resolve_resume(root: str | os.PathLike, resume: str) -> Path | None:
-    """'auto' -> newest intact checkpoint under `root` (None if there is none; broken newer ones
-    are skipped with a warning); 'never' -> None; anything else is a checkpoint path, which must
-    be intact."""
-    if resume == "auto":
-        return latest_checkpoint(root)
-    if resume == "never":
-        return None
-    problem = checkpoint_problem(resume)
-    if problem is not None:
-        raise ValueError(f"resume={resume!r}: not a complete checkpoint: {problem}")
-    return Path(resume)
 
 
 # --------------------------------------------------------------------------- merged HF export

@@ -20,12 +20,7 @@ from typing import Any
 
 import torch
 from PIL import Image
-from transformers import (
-    AutoTokenizer,
-    Qwen2_5_VLForConditionalGeneration,
-    Qwen2_5_VLProcessor,
-    Qwen2VLImageProcessorPil,
-)
+from transformers import AutoTokenizer, Qwen2_5_VLProcessor, Qwen2VLImageProcessorPil
 
 from fire_plugin.privileged import PRIV_MARKERS, PrivilegedLeakError, assert_no_leak
 
@@ -163,6 +158,10 @@ def load_model_and_processor(
         name, dtype = dtype, getattr(torch, dtype, None)
         if not isinstance(dtype, torch.dtype):
             raise ValueError(f"load_model_and_processor: unknown dtype {name!r} for {path}")
+    # the modeling code here, not at the top: a job's driver reads prompts and tokens with this
+    # module and never builds a model (transformers' modeling imports take ~2 s)
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         path, local_files_only=True, dtype=dtype if dtype is not None else "auto"
     )

@@ -27,7 +27,8 @@ from fire_plugin.settings import FireSettings
 from ...config import JobConfig, TrainerConfig, check_resume, save_config
 from ...files import atomic_write_json, read_json
 from ...tasks import Task
-from ..checkpoints import checkpoint, weights
+from ..checkpoints import weights
+from ..checkpoints.resume import resolve_resume
 from ..models.model_card import rl_card
 from ..sampling.sequences import Sampling, answer_mask_of, group_prompts, response_budget
 from .probe import RoundProbes
@@ -316,7 +317,7 @@ class Trainer:
 
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
             check_model_dir(path)  # here, in seconds, not inside a worker after minutes of building
-        resume = checkpoint.resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
+        resume = resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
         if resume is not None:  # the run it resumes is the run it continues: same settings (config.check_resume)
             changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
             if changed:
