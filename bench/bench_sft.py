@@ -39,17 +39,15 @@ tokens/s ratio per alternated pair with the worse one (goal >= 1.5). Results als
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from arms import ROOT, alternate, arm_parser, chosen_arms, fresh_process, run_here, span, write_summary
+
 sys.path.insert(0, str(ROOT))
 
 ARMS = ("trl", "recipe")
@@ -260,14 +258,10 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
 
 
 def run_arm(arm: str, repeat: int, args, overrides) -> dict:
-    """One arm in a fresh process (no warm caches or threads carried between arms)."""
+    """One arm in a fresh process, its result checked for a full set of timed steps."""
     out = Path(args.run_dir) / "bench_sft" / f"{arm}-r{repeat}"
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--arm", arm, "--out", str(out), "--run-dir", args.run_dir]
-    print(f"\n=== repeat {repeat + 1}/{args.repeats}: {LABELS[arm]} ===", flush=True)
-    subprocess.run([*cmd, *overrides], check=True, cwd=ROOT)
-    result = json.loads((out / "result.json").read_text())
+    title = f"repeat {repeat + 1}/{args.repeats}: {LABELS[arm]}"
+    result = fresh_process(__file__, out, title, ["--arm", arm, "--run-dir", args.run_dir, *overrides])
     n = len(result["step_s"])
     if n <= SKIP or len(result["tokens"]) != n or len(result["loss"]) != n:
         raise RuntimeError(
@@ -291,12 +285,6 @@ def summarise(result: dict) -> dict:
     }
 
 
-def span(values, digits: int = 3) -> str:
-    lo, mid, hi = min(values), statistics.median(values), max(values)
-    f = f"{{:.{digits}f}}"
-    return f.format(mid) if len(values) == 1 else f"{f.format(mid)} [{f.format(lo)}-{f.format(hi)}]"
-
-
 def report(runs: dict, args, cfg, trl_version: str) -> dict:
     per_arm = {arm: [summarise(r) for r in results] for arm, results in runs.items()}
     s = cfg.sft
@@ -315,7 +303,7 @@ def report(runs: dict, args, cfg, trl_version: str) -> dict:
     for arm, rows in per_arm.items():
         label = f"{LABELS[arm]} {trl_version}" if arm == "trl" else LABELS[arm]
         print(
-            f"{label:<24}{span([r['s_per_step'] for r in rows]):>24}"
+            f"{label:<24}{span([r['s_per_step'] for r in rows], 3):>24}"
             f"{span([r['tokens_per_s'] for r in rows], 0):>26}"
             f"{statistics.median(r['tokens_per_step'] for r in rows):>10.0f}"
             f"{span([r['final_loss_epoch'] for r in rows], 4):>26}"
@@ -335,41 +323,16 @@ def report(runs: dict, args, cfg, trl_version: str) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=2, help="rounds of the alternated arms")
-    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated subset of {','.join(ARMS)}")
-    parser.add_argument("--run-dir", default="/tmp/fire_bench_sft")
-    parser.add_argument("--arm", choices=ARMS, help=argparse.SUPPRESS)  # internal: run one arm here
-    parser.add_argument("--out", help=argparse.SUPPRESS)
+    parser = arm_parser(__doc__.splitlines()[0], ARMS, "/tmp/fire_bench_sft")
     args, overrides = parser.parse_known_args()
-    if args.arm:
-        out = Path(args.out)
-        result = (run_trl if args.arm == "trl" else run_recipe)(args, overrides, out)
-        (out / "result.json").write_text(json.dumps(result))
+    if run_here(args, lambda arm, out: (run_trl if arm == "trl" else run_recipe)(args, overrides, out)):
         return
-    arms = [a for a in args.arms.split(",") if a]
-    unknown = sorted(set(arms) - set(ARMS))
-    if unknown or args.repeats < 1:
-        parser.error(f"--arms: unknown {unknown} (choose from {ARMS})" if unknown else "--repeats must be >= 1")
-    if "trl" in arms:
-        try:
-            import trl  # noqa: F401
-        except ImportError:
-            raise SystemExit(
-                "the TRL arm needs the bench extra: run `make bench-sft` (builds .venv-trl), or "
-                "pip install -c constraints.txt -e '.[bench]'"
-            ) from None
+    arms = chosen_arms(parser, args, ARMS, "bench-sft")
     cfg = bench_config(args, overrides)
     sft_work(cfg)  # data and base model, once, before the arms
-    runs: dict = {arm: [] for arm in arms}
-    for repeat in range(args.repeats):
-        for arm in arms:
-            runs[arm].append(run_arm(arm, repeat, args, overrides))
+    runs = alternate(arms, args.repeats, lambda arm, repeat: run_arm(arm, repeat, args, overrides))
     trl_version = runs["trl"][0].get("trl_version", "") if "trl" in runs else ""
-    summary = report(runs, args, cfg, trl_version)
-    path = Path(args.run_dir) / "bench_sft" / "summary.json"
-    path.write_text(json.dumps({"argv": sys.argv[1:], **summary}, indent=1))
-    print(f"-> {path}")
+    write_summary(Path(args.run_dir) / "bench_sft" / "summary.json", report(runs, args, cfg, trl_version))
 
 
 if __name__ == "__main__":

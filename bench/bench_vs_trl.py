@@ -45,17 +45,15 @@ on a machine nothing else is using.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from arms import ROOT, alternate, arm_parser, chosen_arms, fresh_process, run_here, span, write_summary
+
 sys.path.insert(0, str(ROOT))
 
 ARMS = ("trl", "grpo", "fire")
@@ -260,26 +258,10 @@ def run_trl(args, overrides, out_dir: Path) -> dict:
 
 
 def run_arm(arm: str, repeat: int, args, overrides) -> dict:
-    """One arm in a fresh process (no warm caches, Ray or threads carried between arms)."""
+    """One arm in a fresh process, its result checked for every timed update."""
     out = Path(args.run_dir) / "bench_vs_trl" / f"{arm}-r{repeat}"
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    cmd = [
-        sys.executable,
-        str(Path(__file__).resolve()),
-        "--arm",
-        arm,
-        "--out",
-        str(out),
-        "--updates",
-        str(args.updates),
-        "--run-dir",
-        args.run_dir,
-        *overrides,
-    ]
-    print(f"\n=== repeat {repeat + 1}/{args.repeats}: {LABELS[arm]} ===", flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
-    result = json.loads((out / "result.json").read_text())
+    argv = ["--arm", arm, "--updates", str(args.updates), "--run-dir", args.run_dir, *overrides]
+    result = fresh_process(__file__, out, f"repeat {repeat + 1}/{args.repeats}: {LABELS[arm]}", argv)
     if len(result["update_s"]) != args.updates or len(result["tokens"]) != args.updates:
         raise RuntimeError(
             f"{arm}: expected {args.updates} timed updates and token counts, got "
@@ -297,11 +279,6 @@ def summarise(result: dict) -> dict:
         "tokens_per_update": statistics.median(toks),
         "valid": statistics.fmean(result["valid"][1:]),
     }
-
-
-def span(values) -> str:
-    lo, mid, hi = min(values), statistics.median(values), max(values)
-    return f"{mid:.2f}" if len(values) == 1 else f"{mid:.2f} [{lo:.2f}-{hi:.2f}]"
 
 
 def prepare_start(cfg) -> str:
@@ -365,44 +342,23 @@ def report(runs: dict, args, cfg, trl_version: str, start: str) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = arm_parser(__doc__.splitlines()[0], ARMS, "/tmp/fire_bench_trl")
     parser.add_argument("--updates", type=int, default=6)
-    parser.add_argument("--repeats", type=int, default=2, help="rounds of the alternated arms")
-    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated subset of {','.join(ARMS)}")
-    parser.add_argument("--run-dir", default="/tmp/fire_bench_trl")
-    parser.add_argument("--arm", choices=ARMS, help=argparse.SUPPRESS)  # internal: run one arm here
-    parser.add_argument("--out", help=argparse.SUPPRESS)
     args, overrides = parser.parse_known_args()
     if args.updates < 2:
         parser.error("--updates must be >= 2 (the first update includes warm-up and is not timed)")
-    if args.arm:
-        out = Path(args.out)
-        result = run_trl(args, overrides, out) if args.arm == "trl" else run_recipe(args.arm, args, overrides, out)
-        (out / "result.json").write_text(json.dumps(result))
+
+    def run(arm: str, out: Path) -> dict:
+        return run_trl(args, overrides, out) if arm == "trl" else run_recipe(arm, args, overrides, out)
+
+    if run_here(args, run):
         return
-    arms = [a for a in args.arms.split(",") if a]
-    unknown = sorted(set(arms) - set(ARMS))
-    if unknown or args.repeats < 1:
-        parser.error(f"--arms: unknown {unknown} (choose from {ARMS})" if unknown else "--repeats must be >= 1")
-    if "trl" in arms:
-        try:
-            import trl  # noqa: F401
-        except ImportError:
-            raise SystemExit(
-                "the TRL arm needs the bench extra: run `make bench-trl` (builds .venv-trl), or "
-                "pip install -c constraints.txt -e '.[bench]'"
-            ) from None
+    arms = chosen_arms(parser, args, ARMS, "bench-trl")
     cfg = bench_config(args, overrides, "grpo")
     start = prepare_start(cfg)
-    runs: dict = {arm: [] for arm in arms}
-    for repeat in range(args.repeats):
-        for arm in arms:
-            runs[arm].append(run_arm(arm, repeat, args, overrides))
+    runs = alternate(arms, args.repeats, lambda arm, repeat: run_arm(arm, repeat, args, overrides))
     trl_version = runs["trl"][0].get("trl_version", "") if "trl" in runs else ""
-    summary = report(runs, args, cfg, trl_version, start)
-    path = Path(args.run_dir) / "bench_vs_trl" / "summary.json"
-    path.write_text(json.dumps({"argv": sys.argv[1:], **summary}, indent=1))
-    print(f"-> {path}")
+    write_summary(Path(args.run_dir) / "bench_vs_trl" / "summary.json", report(runs, args, cfg, trl_version, start))
 
 
 if __name__ == "__main__":

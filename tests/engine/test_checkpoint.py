@@ -192,9 +192,7 @@ def test_resume_with_every_checkpoint_broken_starts_over_with_warnings(tmp_path,
     with caplog.at_level("WARNING", logger="recipe.fire_vla.engine.checkpoints.resume"):
         assert resume.resolve_resume(tmp_path, "auto") is None
     assert [
-        r.getMessage().split(":")[0]
-        for r in caplog.records
-        if r.name == "recipe.fire_vla.engine.checkpoints.resume"
+        r.getMessage().split(":")[0] for r in caplog.records if r.name == "recipe.fire_vla.engine.checkpoints.resume"
     ] == [
         f"skipping checkpoint {tmp_path / 'step_000002'}",
         f"skipping checkpoint {tmp_path / 'step_000001'}",
