@@ -17,7 +17,7 @@ def test_example_config_composes_and_passes_the_fire_checks():
     from verl.utils.config import omega_conf_to_dataclass
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_fire_config
+    from recipe.fire_vla.hosts.verl_checks import check_fire_config
 
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
         cfg = compose(
@@ -43,7 +43,7 @@ def test_the_start_up_check_covers_the_docs_table():
     from hydra import compose, initialize_config_dir
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_fire_config
+    from recipe.fire_vla.hosts.verl_checks import check_fire_config
 
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
         cfg = compose(
@@ -80,7 +80,7 @@ def test_the_start_up_check_covers_the_docs_table():
 
 
 def _problems(cfg) -> str:
-    from recipe.fire_vla.hosts.verl import check_fire_config
+    from recipe.fire_vla.hosts.verl_checks import check_fire_config
 
     try:
         check_fire_config(cfg)
@@ -93,7 +93,7 @@ def test_a_missing_flash_attn_is_named_at_start():
     from hydra import compose, initialize_config_dir
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_attention
+    from recipe.fire_vla.hosts.verl_checks import check_attention
 
     base = ["data.train_files=t.parquet", "data.val_files=v.parquet", "actor_rollout_ref.model.path=/ckpt/round0"]
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
@@ -122,7 +122,7 @@ def test_a_dummy_rollout_start_is_refused_where_vllm_normalises_images_in_the_mo
     from hydra import compose, initialize_config_dir
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_rollout_weights
+    from recipe.fire_vla.hosts.verl_checks import check_rollout_weights
 
     base = ["data.train_files=t.parquet", "data.val_files=v.parquet", "actor_rollout_ref.model.path=/ckpt/round0"]
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
@@ -153,7 +153,7 @@ def test_gpu_count_is_checked_before_anything_starts():
     from hydra import compose, initialize_config_dir
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_gpu_count, required_gpus
+    from recipe.fire_vla.hosts.verl_checks import check_gpu_count, required_gpus
 
     with initialize_config_dir(config_dir=str(ROOT / "conf/verl"), version_base=None):
         cfg = compose(
@@ -189,7 +189,7 @@ def test_gpu_check_overrides_fit_verls_schema():
     from verl.utils.config import omega_conf_to_dataclass, validate_config
 
     pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
-    from recipe.fire_vla.hosts.verl import check_fire_config, check_gpu_count
+    from recipe.fire_vla.hosts.verl_checks import check_fire_config, check_gpu_count
 
     lines = (ROOT / "bench/gpu_check_verl.overrides").read_text().splitlines()
     overrides = [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
@@ -214,3 +214,16 @@ def test_gpu_check_overrides_fit_verls_schema():
 
 
 # ---- reward (Eq. 1) ------------------------------------------------------------------------
+
+
+def test_the_manager_class_the_checks_require_is_the_hosts_agent_loop_manager():
+    """verl_checks names the manager class as a string (it imports no verl host code); that string
+    must be the class verl will load."""
+    import importlib
+
+    pytest.importorskip("transfer_queue", reason="verl's v1 trainer needs TransferQueue")
+    from recipe.fire_vla.hosts import verl as host
+    from recipe.fire_vla.hosts.verl_checks import MANAGER_CLASS
+
+    module, name = MANAGER_CLASS.rsplit(".", 1)
+    assert getattr(importlib.import_module(module), name) is host.FireAgentLoopManager
