@@ -79,8 +79,8 @@ def config(overrides=()):
 def run_view(run_dir, *overrides):
     """The read stages' view of ``run_dir`` (``RunView``): its saved config with ``overrides`` on
     top, as ``python -m recipe.fire_vla stage=eval|calibrate|report`` builds it."""
-    from recipe.fire_vla.config import stage_config
     from recipe.fire_vla.evaluation.view import RunView
+    from recipe.fire_vla.saved_config import stage_config
 
     return RunView.of(stage_config([f"run_dir={run_dir}", *overrides])[0])
 

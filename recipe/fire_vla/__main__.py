@@ -7,7 +7,7 @@ Training (the config is the composed one):
 * ``algorithm=grpo``                 the standard GRPO baseline (run_dir/grpo)
 * ``+round=k`` (algorithm=fire)      FIRE-VLA round k (run_dir/fire/round{k})
 
-Reading a run (the config is the run's saved one with the command's keys on top, ``config.stage_config``):
+Reading a run (the config is the run's saved one with the command's keys on top, ``saved_config.stage_config``):
 
 * ``stage=eval eval.name=sft eval.split=calibration``   per-sample records of one checkpoint (run_dir/eval/)
 * ``stage=calibrate``                the frozen detector from the SFT calibration records
@@ -24,7 +24,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from .config import CONF_DIR, EVAL_STAGES, JobConfig, as_config, compose_config, register_configs, stage_config
+from .config import CONF_DIR, JobConfig, as_config, compose_config, register_configs
+from .saved_config import EVAL_STAGES, stage_config
 
 register_configs()
 
@@ -32,7 +33,7 @@ register_configs()
 def command_config(cfg: DictConfig, overrides) -> tuple[JobConfig, frozenset]:
     """The config a command runs with: the composed ``cfg`` for training; for ``stage=eval |
     calibrate | report`` the run's saved settings with ``overrides`` (the command line) on top, and
-    the keys that the run or the command set (:func:`config.stage_config`)."""
+    the keys that the run or the command set (:func:`saved_config.stage_config`)."""
     c = as_config(cfg)
     return stage_config(overrides) if c.stage in EVAL_STAGES else (c, frozenset())
 

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from recipe.fire_vla.config import JobConfig, _flat
+from recipe.fire_vla.config import JobConfig
 from recipe.fire_vla.engine.training.tracking import MetricsLog, TrackerRun, scalars
 from recipe.fire_vla.files import read_jsonl
+from recipe.fire_vla.saved_config import _flat
 
 REQUIRED = os.environ.get("FIRE_VLA_REQUIRE_TRACKERS") == "1"
 ALL = ["console", "tensorboard", "wandb", "mlflow"]

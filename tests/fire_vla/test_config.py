@@ -52,7 +52,8 @@ def test_recipe_fire_knobs_are_the_plugin_settings_under_the_same_names():
 
 
 def test_saved_run_config_reloads_through_the_schema(tmp_path):
-    from recipe.fire_vla.config import as_config, load_run_config, save_config
+    from recipe.fire_vla.config import as_config
+    from recipe.fire_vla.saved_config import load_run_config, save_config
 
     cfg = as_config(compose_config(["+round=2", "optim.lr=1e-6", "task=reaching"]))
     save_config(cfg, tmp_path / "fire" / "round1")
@@ -112,7 +113,8 @@ def test_read_stages_take_the_runs_settings_with_the_commands_keys_on_top(tmp_pa
     import subprocess
     import sys
 
-    from recipe.fire_vla.config import as_config, stage_config
+    from recipe.fire_vla.config import as_config
+    from recipe.fire_vla.saved_config import stage_config
 
     trained = as_config(
         compose_config(
@@ -156,7 +158,8 @@ def test_a_resume_compares_against_the_saved_config_less_removed_keys():
     """A config.json saved before a knob was removed (trainer.log_every) resumes like today's."""
     from dataclasses import asdict
 
-    from recipe.fire_vla.config import as_config, resume_differences
+    from recipe.fire_vla.config import as_config
+    from recipe.fire_vla.saved_config import resume_differences
 
     cfg = as_config({})
     saved = asdict(cfg)

@@ -187,7 +187,8 @@ def test_controller_passes_init_checkpoint_to_round_one_only():
 def test_run_config_falls_back_to_the_first_rl_job(tmp_path):
     from dataclasses import asdict
 
-    from recipe.fire_vla.config import as_config, compose_config, run_config
+    from recipe.fire_vla.config import as_config, compose_config
+    from recipe.fire_vla.saved_config import run_config
     from recipe.fire_vla.tasks import task_of_run
 
     assert run_config(tmp_path) == {} and task_of_run(tmp_path).name == "driving"

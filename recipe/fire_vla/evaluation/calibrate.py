@@ -116,7 +116,7 @@ def check_evaluation_against(detector_info: dict, scene_ids) -> None:
 def run_calibrate(cfg: JobConfig) -> dict:
     """``stage=calibrate``: freeze ``RUN/eval/detector.json`` from the SFT G=4 records on the
     calibration split (``RUN/eval/sft/calibration.jsonl``) with the run's ``algorithm.route_quantile``
-    and ``route_min_valid``; ``cfg`` comes from :func:`config.stage_config`."""
+    and ``route_min_valid``; ``cfg`` comes from :func:`saved_config.stage_config`."""
     view = RunView.of(cfg)
     result = calibrate_detector(
         view.layout.eval_records("sft", "calibration"),

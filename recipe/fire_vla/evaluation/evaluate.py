@@ -317,7 +317,7 @@ def summarize(rows: Sequence[dict]) -> dict:
 def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     """``stage=eval``: one checkpoint (``eval.model``, else the run layout's for ``eval.name``) on
     ``eval.split`` of the run's dataset, sampled with the run's ``rollout.eval_*`` settings.
-    ``cfg`` comes from :func:`config.stage_config`; ``given``: the keys the run or the command set."""
+    ``cfg`` comes from :func:`saved_config.stage_config`; ``given``: the keys the run or the command set."""
     from ..data.records import load_records
     from ..data.splits import SplitManifest
 

@@ -473,7 +473,7 @@ def write_report(
 def run_report(cfg: JobConfig) -> dict:
     """``stage=report``: the report of the run's three methods on ``eval.split`` (records from
     RUN/eval/{sft,grpo,fire}, labelled ``eval.names``), with the run's task and dataset images;
-    ``cfg`` comes from :func:`config.stage_config`."""
+    ``cfg`` comes from :func:`saved_config.stage_config`."""
     result = write_report(RunView.of(cfg))
     print(json.dumps({k: str(v) for k, v in result.items()}, indent=1))
     return result

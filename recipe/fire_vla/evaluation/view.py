@@ -13,7 +13,7 @@ from ..tasks import Task, make_task
 @dataclass(frozen=True)
 class RunView:
     """One run as the read stages see it (the read-side twin of the trainer's ``Job``): the config
-    (:func:`config.stage_config`: the run's saved settings with the command's keys on top), its
+    (:func:`saved_config.stage_config`: the run's saved settings with the command's keys on top), its
     layout and its task (built from ``config.task``: never a default the run did not name)."""
 
     config: JobConfig

@@ -18,8 +18,9 @@ from typing import Any
 
 from fire_plugin.registry import Registry
 
-from ..config import TaskConfig, run_config
+from ..config import TaskConfig
 from ..data.records import RecordSchema
+from ..saved_config import run_config
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,6 @@ def make_task(settings: TaskConfig | Mapping | None = None) -> Task:
 
 
 def task_of_run(run_dir) -> Task:
-    """The task a run was trained on (its resolved config, :func:`config.run_config`); a run dir
+    """The task a run was trained on (its resolved config, :func:`saved_config.run_config`); a run dir
     without one (records made by hand) is the default driving task."""
     return make_task(run_config(run_dir).get("task", {}))

@@ -20,8 +20,9 @@ from tqdm import tqdm
 from fire_plugin.privileged import forbidden_content
 from fire_plugin.reward import REWARDS, compute_score
 
-from ...config import JobConfig, save_config
+from ...config import JobConfig
 from ...files import atomic_write_json
+from ...saved_config import save_config
 from ...tasks import Task
 from ..checkpoints import checkpoint, weights
 from ..models.model import load_model_and_processor

@@ -28,8 +28,9 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ...config import JobConfig, _flat
+from ...config import JobConfig
 from ...files import atomic_write_text, job_lock, json_line, read_jsonl
+from ...saved_config import _flat
 
 #: tracker -> the module it needs (console needs none)
 MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}

@@ -24,8 +24,9 @@ from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.settings import FireSettings
 
-from ...config import JobConfig, TrainerConfig, check_resume, save_config
+from ...config import JobConfig, TrainerConfig
 from ...files import atomic_write_json, read_json
+from ...saved_config import check_resume, save_config
 from ...tasks import Task
 from ..checkpoints import weights
 from ..checkpoints.resume import resolve_resume
@@ -35,7 +36,7 @@ from .probe import RoundProbes
 from .schedule import derive_seed
 from .tracking import MetricsLog
 
-# what each resume changed of the settings a resume may change (config.check_resume), in order
+# what each resume changed of the settings a resume may change (saved_config.check_resume), in order
 RESUMES_FILE = "resumes.json"
 
 logger = logging.getLogger(__name__)
@@ -318,7 +319,7 @@ class Trainer:
         for path in dict.fromkeys(p for p in (self.job.init_path, self.job.teacher_path) if p):
             check_model_dir(path)  # here, in seconds, not inside a worker after minutes of building
         resume = resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
-        if resume is not None:  # the run it resumes is the run it continues: same settings (config.check_resume)
+        if resume is not None:  # the run it resumes is the run it continues: same settings (saved_config.check_resume)
             changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
             if changed:
                 earlier = read_json(out / RESUMES_FILE) if (out / RESUMES_FILE).exists() else []

@@ -1,0 +1,152 @@
+"""A job's saved config (``config.json``) and what reads it back: the resume check (a resumed job
+continues the run it resumes), a run's settings for the read stages, and the config of a
+``stage=eval | calibrate | report`` command built on them (the schema itself: :mod:`.config`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from .config import JobConfig, as_config, compose_config
+from .layout import RunLayout
+
+
+def save_config(cfg: JobConfig, out_dir: Path) -> None:
+    """``out_dir/config.json``: the job's resolved config, re-loadable by :func:`as_config`."""
+    from .files import atomic_write_json
+
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    atomic_write_json(Path(out_dir) / "config.json", asdict(cfg))
+
+
+#: Settings a resumed job may change: where it runs and how it is watched, saved and evaluated,
+#: none of which changes what it trains (the rest, seeds and learning rates included, must match).
+RESUMABLE_KEYS = (
+    "run_dir",
+    "stage",
+    "trainer.resume",
+    "trainer.worker_timeout_s",
+    "trainer.save_every",
+    "trainer.keep_checkpoints",
+    "trainer.object_store_mb",
+    "trainer.ray_address",
+    "trainer.logger",
+    "trainer.project_name",
+    "trainer.experiment_name",
+)
+RESUMABLE_SECTIONS = ("eval.", "study.")
+
+
+def resume_differences(saved: dict, cfg: JobConfig) -> tuple[dict, dict]:
+    """``(refused, recorded)``: the settings in which ``cfg`` differs from the ``saved`` config of
+    the job it resumes (``config.json``), each ``key: (saved, now)``. ``recorded`` holds those of
+    :data:`RESUMABLE_KEYS` / :data:`RESUMABLE_SECTIONS`; a key the saved config lacks (a knob added
+    since) counts as the schema's default, one it has that was removed since is dropped."""
+    before = _flat(asdict(as_config(current_keys(saved))))
+    now = _flat(asdict(cfg))
+    refused, recorded = {}, {}
+    for key in sorted(now):
+        if before.get(key) != now[key]:
+            resumable = key in RESUMABLE_KEYS or key.startswith(RESUMABLE_SECTIONS)
+            (recorded if resumable else refused)[key] = (before.get(key), now[key])
+    return refused, recorded
+
+
+def check_resume(config_path, cfg: JobConfig, where: str) -> dict:
+    """One ValueError naming every refused difference (:func:`resume_differences`) between the job
+    being resumed and ``config_path``; returns the recorded ones. Nothing to compare: ``{}``."""
+    path = Path(config_path)
+    if not path.exists():
+        return {}
+    refused, recorded = resume_differences(json.loads(path.read_text()), cfg)
+    if refused:
+        changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in refused.items())
+        raise ValueError(
+            f"{where}: these settings differ from the run it would resume ({path}): {changes}; "
+            "rerun with the run's settings, or with trainer.resume=never to start it over"
+        )
+    return recorded
+
+
+def run_config(run_dir) -> dict:
+    """The resolved config a run's jobs were launched with (``{}`` when none is there): the SFT
+    stage's, else the GRPO job's, else round 1's (a run started from ``init_checkpoint`` has no
+    SFT stage). Evaluation, calibration and the report read the task and dataset from it."""
+    for job in RunLayout(run_dir).config_jobs:
+        path = job / "config.json"
+        if path.exists():
+            return json.loads(path.read_text())
+    return {}
+
+
+#: Keys that runs saved before they were removed from the schema (dead knobs): dropped on re-load.
+REMOVED_KEYS = {"model": ("dtype",), "data": ("eval_samples",), "trainer": ("log_every",)}
+
+
+def current_keys(saved: dict) -> dict:
+    """A saved config less the keys of :data:`REMOVED_KEYS` and its ``stage`` (the command names its own)."""
+    saved = {k: v for k, v in saved.items() if k != "stage"}
+    for section, keys in REMOVED_KEYS.items():
+        if isinstance(saved.get(section), dict):
+            saved[section] = {k: v for k, v in saved[section].items() if k not in keys}
+    return saved
+
+
+def saved_run_config(run_dir) -> dict:
+    """:func:`run_config` through :func:`current_keys`."""
+    return current_keys(run_config(run_dir))
+
+
+def load_run_config(run_dir) -> JobConfig:
+    """:func:`run_config` through the schema: the run's settings, the schema's defaults where it
+    saved none (or no config at all)."""
+    return as_config(saved_run_config(run_dir))
+
+
+#: The stages that read a finished run instead of training one.
+EVAL_STAGES = ("eval", "calibrate", "report")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value and key != "horizons":  # horizons: one dict-valued knob
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _nested(flat: dict) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        *sections, leaf = key.split(".")
+        node = out
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[leaf] = value
+    return out
+
+
+def stage_config(overrides) -> tuple[JobConfig, frozenset]:
+    """The config of a ``stage=eval | calibrate | report`` command: the run's saved settings
+    (:func:`run_config` of ``run_dir``), then every key this command sets (named in an override,
+    or changed by a group such as ``preset=smoke``) on top, then the schema's defaults. Also
+    returns the dotted keys that the run or the command set (the rest are defaults)."""
+    overrides = list(overrides)
+    composed = _flat(OmegaConf.to_container(compose_config(overrides), resolve=True))
+    defaults = _flat(OmegaConf.to_container(compose_config([]), resolve=True))
+    named = {o.split("=", 1)[0].lstrip("+~") for o in overrides if "=" in o}
+    command = {
+        k: v
+        for k, v in composed.items()
+        if k in named or any(k.startswith(n + ".") for n in named) or v != defaults.get(k)
+    }
+    saved = _flat(saved_run_config(composed["run_dir"]))
+    # run_dir is where the command points, even if the run was trained under another path
+    merged = {**saved, **command, "run_dir": composed["run_dir"]}
+    return as_config(_nested(merged)), frozenset(saved) | frozenset(command)
