@@ -158,8 +158,8 @@ def load_model_and_processor(
         name, dtype = dtype, getattr(torch, dtype, None)
         if not isinstance(dtype, torch.dtype):
             raise ValueError(f"load_model_and_processor: unknown dtype {name!r} for {path}")
-    # the modeling code here, not at the top: a job's driver reads prompts and tokens with this
-    # module and never builds a model (transformers' modeling imports take ~2 s)
+    # the model class here, not at the top: a job's driver reads prompts and tokens with this
+    # module and never builds a model, so Qwen2.5-VL's modeling module is its workers' import only
     from transformers import Qwen2_5_VLForConditionalGeneration
 
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
