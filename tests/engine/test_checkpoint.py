@@ -427,3 +427,60 @@ def test_fsdp2_two_ranks_save_resume_and_merged_hf(tmp_path):
     # so the directory's hash is that of the full state dict without the tied copy
     untied = {k: v for k, v in reference["hf"].items() if k != "lm_head.weight"}
     assert weights.dir_weights_hash(tmp_path / "hf") == weights.tensors_hash(untied)
+
+
+class _Payload:
+    """Unpickled with the full unpickler, this runs ``touch MARKER`` (what a crafted file would do)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _craft_metadata(step_dir, marker):
+    import pickle
+
+    (step_dir / "dcp" / ".metadata").write_bytes(pickle.dumps(_Payload(marker)))
+
+
+def test_a_crafted_dcp_metadata_runs_nothing_and_is_one_error_naming_it(tmp_path):
+    root = tmp_path / "checkpoints"
+    model, opt, sched = _make(0)
+    _train_step(model, opt, sched)
+    ckpt.save_training_state(root, 1, model, opt, sched, keep=None)
+    ckpt.save_training_state(root, 2, model, opt, sched, keep=None)
+    newest = root / "step_000002"
+    marker = tmp_path / "ran"
+    _craft_metadata(newest, marker)
+    refused = rf"{re.escape(str(newest / 'dcp' / '.metadata'))}: names posix\.system.*refused without unpickling"
+    # named (trainer.resume=DIR), found by auto-resume (not skipped as a cut save), or loaded directly
+    with pytest.raises(ValueError, match=refused):
+        resume.resolve_resume(root, str(newest))
+    with pytest.raises(ValueError, match=refused):
+        resume.resolve_resume(root, "auto")
+    with pytest.raises(ValueError, match=refused):
+        ckpt.load_training_state(newest, *_make(1))
+    assert not marker.exists()
+    # the same file is what torch's own reader would have run
+    from torch.distributed.checkpoint import FileSystemReader
+
+    try:
+        FileSystemReader(newest / "dcp").read_metadata()
+    except Exception:
+        pass
+    assert marker.exists()
+
+
+def test_the_restricted_reader_loads_a_real_checkpoint_as_dcp_does(tmp_path):
+    from torch.distributed.checkpoint import FileSystemReader
+
+    from recipe.fire_vla.engine.checkpoints.dcp_metadata import SafeFileSystemReader
+
+    model, opt, sched = _make(0)
+    _train_step(model, opt, sched)
+    path = ckpt.save_training_state(tmp_path, 1, model, opt, sched)
+    ours, theirs = SafeFileSystemReader(path / "dcp").read_metadata(), FileSystemReader(path / "dcp").read_metadata()
+    assert ours.state_dict_metadata == theirs.state_dict_metadata
+    assert ours.storage_data == theirs.storage_data

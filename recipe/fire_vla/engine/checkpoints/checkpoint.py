@@ -59,6 +59,7 @@ from ...files import (
     read_json,
 )
 from ..models.model import save_processor
+from .dcp_metadata import SafeFileSystemReader
 from .resume import (
     CHECKPOINT_FORMAT,
     META_FILE,
@@ -293,7 +294,8 @@ def load_training_state(
     model_sd, optim_sd = get_state_dict(model, optimizer)
     state = {"model": model_sd, "optim": optim_sd}
     with _single_process_quiet():
-        dcp.load(state, checkpoint_id=path / "dcp", no_dist=not _distributed())
+        # DCP's own reader unpickles .metadata with the full unpickler: ours admits only metadata types
+        dcp.load(state, storage_reader=SafeFileSystemReader(path / "dcp"), no_dist=not _distributed())
     set_state_dict(model, optimizer, model_state_dict=state["model"], optim_state_dict=state["optim"])
 
     scheduler_state = torch.load(path / "scheduler.pt", weights_only=True)

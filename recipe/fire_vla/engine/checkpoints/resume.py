@@ -53,11 +53,13 @@ def _shard_problem(dcp_dir: Path) -> str | None:
     if not metadata.is_file():
         return f"{metadata} is missing"
     # here, not at the top: the job's driver imports this module and reads DCP metadata only when
-    # there is a checkpoint to resume from (torch.distributed.checkpoint costs ~0.8 s to import)
-    from torch.distributed.checkpoint import FileSystemReader
+    # there is a checkpoint to resume from (it imports torch.distributed.checkpoint)
+    from .dcp_metadata import UnsafeCheckpointError, load_metadata
 
     try:
-        storage = FileSystemReader(dcp_dir).read_metadata().storage_data
+        storage = load_metadata(metadata).storage_data
+    except UnsafeCheckpointError:
+        raise  # not a cut save: never skipped as one (latest_checkpoint), always one error
     except Exception as e:  # a cut pickle raises whatever unpickling hit (EOFError, UnpicklingError, ...)
         return f"{metadata} cannot be read ({type(e).__name__}: {e})"
     needed: dict[str, int] = {}
@@ -77,7 +79,8 @@ def _shard_problem(dcp_dir: Path) -> str | None:
 def checkpoint_problem(path: str | os.PathLike) -> str | None:
     """Why the checkpoint at `path` cannot be resumed from, or None when it is intact: meta.json
     (written last) is there with this format, every JSON file parses, scheduler.pt loads, and the
-    DCP .metadata is there with every shard it names complete."""
+    DCP .metadata is there with every shard it names complete. A file that names code a checkpoint
+    never holds raises :class:`.dcp_metadata.UnsafeCheckpointError` instead (nothing of it runs)."""
     path = Path(path)
     if not (path / META_FILE).is_file():
         return f"{path / META_FILE} is missing (a save that did not finish)"
