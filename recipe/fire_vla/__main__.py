@@ -6,6 +6,7 @@ Training (the config is the composed one):
 * ``stage=sft``                      the common initial checkpoint (run_dir/sft/model)
 * ``algorithm=grpo``                 the standard GRPO baseline (run_dir/grpo)
 * ``+round=k`` (algorithm=fire)      FIRE-VLA round k (run_dir/fire/round{k})
+* ``stage=pretrain``                 the tiny base that reads its context (run_dir/pretrain/model)
 
 Reading a run (the config is the run's saved one with the command's keys on top, ``saved_config.stage_config``):
 
@@ -39,7 +40,19 @@ def command_config(cfg: DictConfig, overrides) -> tuple[JobConfig, frozenset]:
 
 
 def run(c: JobConfig, given: frozenset = frozenset()) -> dict:
+    if c.stage == "pretrain":
+        return pretrain(c)
     return read_run(c, given) if c.stage in EVAL_STAGES else train(c)
+
+
+def pretrain(c: JobConfig) -> dict:
+    """``stage=pretrain``: one process, no Ray (engine/training/pretrain.py), into RUN/pretrain."""
+    from .engine.training.pretrain import run_pretrain
+    from .files import job_lock
+
+    out = Path(c.run_dir) / "pretrain"
+    with job_lock(out, "pretrain stage"):
+        return run_pretrain(c, out)
 
 
 def train(c: JobConfig) -> dict:

@@ -218,6 +218,29 @@ class SFTConfig:
 
 
 @dataclass
+class PretrainConfig:
+    """``stage=pretrain`` (engine/training/pretrain.py): the tiny base learns to copy from its context,
+    an induction phase then a reading phase, each ending when its held-out check passes (measured:
+    docs/results.md, "A base that reads"). The model's size is ``model.tiny_*``."""
+
+    induction_steps: int = knob(4000, 0)  # at most; ends when the second-copy loss <= induction_target
+    induction_batch: int = knob(64, 1)
+    induction_length: int = knob(64, 4)  # tokens per sequence
+    induction_tokens: int = knob(64, 2)  # the random tokens' vocabulary
+    induction_lr: float = knob(3e-3, 0.0, 1.0, open_low=True)
+    induction_target: float = knob(0.2, 0.0)  # held-out second-copy loss, nats/token
+    reading_steps: int = knob(2000, 0)  # at most; ends when the reading check passes
+    reading_batch: int = knob(32, 1)
+    reading_lr: float = knob(1e-3, 0.0, 1.0, open_low=True)
+    reading_target: float = knob(0.1, 0.0)  # the reading check: held-out answer NLL, nats/token
+    check_every: int = knob(50, 1)
+    check_samples: int = knob(64, 2)
+    save_every: int = knob(50, 1)
+    corpus_scenes: int = knob(40, 1)  # scenes per task of the tokenizer's and the reading phase's corpus
+    seed: int = knob(0, 0)  # the corpus (scenes seed, held-out seed + 1) and every step's data
+
+
+@dataclass
 class EvalConfig:
     """``stage=eval | calibrate | report`` (``recipe.fire_vla.evaluation``). These stages read the
     run's own settings (its ``config.json``: task, data, pixel limits, ``rollout.eval_*``) with the
@@ -250,7 +273,7 @@ class StudyConfig:
 @dataclass
 class FireVLAConfig:
     run_dir: str = "runs/default"
-    stage: str = choice("rl", "sft", "eval", "calibrate", "report")
+    stage: str = choice("rl", "sft", "eval", "calibrate", "report", "pretrain")
     task: TaskConfig = field(default_factory=TaskConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -259,6 +282,7 @@ class FireVLAConfig:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     sft: SFTConfig = field(default_factory=SFTConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     study: StudyConfig = field(default_factory=StudyConfig)
     # Self-evolution rounds (Sec. 3.5). A round job is launched with `+round=k`, which adds the

@@ -100,6 +100,81 @@ def _data(cfg: JobConfig) -> str:
     return f"task `{cfg.task.name}` (reward `{cfg.task.reward}`), `{cfg.data.name}` records at `{root}`"
 
 
+def pretrain_card(cfg: JobConfig, path: Path, summary: dict) -> str:
+    """The reading base's card: what pretrained it, for how long, and its reading check."""
+    p, check = cfg.pretrain, summary["reading_check"]
+    lines = [
+        _front_matter(["fire-vla", "pretrained", "tiny", "driving", "reaching"]),
+        "# Tiny Qwen2.5-VL that reads its context",
+        "",
+        f"Pretrained by the FIRE-VLA recipe (fire-vla {_version()}, commit {_commit()}, `stage=pretrain`, "
+        "`recipe.fire_vla.engine.training.pretrain`) from random weights: an induction phase (random-token "
+        "segments repeated once) and a reading phase (the driving and reaching prompts, text only, with a "
+        "`<priv>` block of waypoints that the answer copies across a reasoning sentence). A base for the "
+        "recipe's CPU runs whose privileged teacher can read `<priv>`; it knows no driving.",
+        "",
+        *_table(
+            [
+                ("command", f"`python -m recipe.fire_vla stage=pretrain {' '.join(_pretrain_keys(cfg))}`".rstrip()),
+                (
+                    "steps",
+                    f"{summary['induction_steps']} induction (batch {p.induction_batch} x {p.induction_length} "
+                    f"tokens, lr {p.induction_lr:g}) + {summary['reading_steps']} reading (batch {p.reading_batch}, "
+                    f"lr {p.reading_lr:g})",
+                ),
+                ("tokens", f"{summary['tokens']:,}"),
+                ("wall time", f"{summary['seconds'] / 60:.1f} min of steps on {_cpus()}"),
+                (
+                    "reading check",
+                    f"{check['n']} held-out prompts of both tasks: answer NLL "
+                    f"{check['reading_nll']:.4f} nats/token (max {check['reading_nll_max']:.4f}; target "
+                    f"<= {summary['reading_target']:g})",
+                ),
+                (
+                    "tokenizer",
+                    f"byte-level BPE, {cfg.model.tiny_vocab_size} target, trained on "
+                    f"{p.corpus_scenes} scenes of each task (seed {p.seed})",
+                ),
+            ]
+        ),
+        *_load(path),
+        *_config(cfg),
+    ]
+    return "\n".join(lines)
+
+
+def _pretrain_keys(cfg: JobConfig) -> list[str]:
+    """The keys of ``model`` and ``pretrain`` that differ from the schema's defaults."""
+    from ...config import ModelConfig, PretrainConfig
+
+    out = []
+    for name, now, default in (("model", cfg.model, ModelConfig()), ("pretrain", cfg.pretrain, PretrainConfig())):
+        base = asdict(default)
+        out += [f"{name}.{k}={v}" for k, v in asdict(now).items() if base[k] != v]
+    return out
+
+
+def _commit() -> str:
+    """The source tree's commit, marked when the tree differs from it."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        where = Path(__file__).parent
+        return subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, check=True).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "--short", "HEAD")
+        return commit + (" with uncommitted changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+
+
+def _cpus() -> str:
+    import os
+
+    return f"{os.cpu_count()} CPUs" if not __import__("torch").cuda.is_available() else "a GPU"
+
+
 def sft_card(cfg: JobConfig, path: Path, start: str, samples: int, steps: int, rows: list[dict], held_out: dict) -> str:
     """The SFT model's card: the common initial checkpoint of GRPO and FIRE-VLA."""
     s = cfg.sft
