@@ -45,7 +45,7 @@ from fire_plugin.trajectory import OPEN_TAG, format_answer
 
 from ...config import JobConfig
 from ...files import atomic_dir, atomic_write_json, read_json
-from ...saved_config import save_config
+from ...saved_config import resume_differences, save_config
 from ..models.model import load_model_and_processor
 from ..sampling.sequences import response_logits, teacher_forced_batch
 from .schedule import derive_seed
@@ -352,7 +352,8 @@ class Pretraining:
                     bar.set_postfix(check=f"{value:.3f}")
                 s.seconds += time.perf_counter() - start
                 log.write(
-                    s.total, {**row, "phase": s.phase, "phase_step": s.step, "tokens": s.tokens, "time_s": s.seconds}
+                    s.total - 1,
+                    {**row, "phase": s.phase, "phase_step": s.step, "tokens": s.tokens, "time_s": s.seconds},
                 )
                 bar.update(1)
                 if passed or s.step % self.p.save_every == 0 or s.step == budget:
@@ -365,7 +366,7 @@ class Pretraining:
         """Both phases from where the state is, the final reading check, then ``out/model``."""
         s = self.state
         log = MetricsLog.of_job(self.cfg, self.out, "pretrain", step_key="step")
-        log.truncate_after(s.total)
+        log.truncate_after(s.total - 1)  # lines are 0-based steps, as SFT's
         try:
             while True:
                 passed = self._phase(log)
@@ -411,10 +412,43 @@ class Pretraining:
         return summary
 
 
+#: What a pretraining run's result depends on: a resume (or a rerun of a finished run) that changes one
+#: is refused. Step budgets, targets and the check and save cadence may change (a longer run resumes).
+EXPERIMENT_KEYS = (
+    *(f"model.{k}" for k in ("tiny_hidden", "tiny_layers", "tiny_heads", "tiny_kv_heads", "tiny_vision_depth")),
+    *(f"model.{k}" for k in ("tiny_vision_hidden", "tiny_vocab_size", "seed", "max_pixels", "min_pixels")),
+    *(f"pretrain.{k}" for k in ("induction_batch", "induction_length", "induction_tokens", "induction_lr")),
+    *(f"pretrain.{k}" for k in ("reading_batch", "reading_lr", "check_samples", "corpus_scenes", "seed")),
+    "optim.grad_clip",
+)
+
+
+def _check_same_experiment(cfg: JobConfig, out: Path) -> None:
+    path = out / "config.json"
+    if not path.exists():
+        return
+    refused, _ = resume_differences(json.loads(path.read_text()), cfg)
+    changed = {k: v for k, v in refused.items() if k in EXPERIMENT_KEYS}
+    if changed:
+        changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in changed.items())
+        raise ValueError(
+            f"pretrain: these settings differ from the pretraining run in {out} ({path}): {changes}; rerun "
+            "with its settings, or with trainer.resume=never to start it over"
+        )
+
+
 def run_pretrain(cfg: JobConfig, out: Path) -> dict:
-    """``stage=pretrain`` into ``out``: skipped when finished, else resumed from its newest checkpoint."""
+    """``stage=pretrain`` into ``out``: skipped when finished, else resumed from its newest checkpoint
+    (``trainer.resume=never``: started over), refused when its settings changed the experiment."""
     from ..checkpoints import weights
 
+    if cfg.trainer.resume == "never":
+        for old in ("checkpoints", "model", "done.json", "metrics.jsonl", "config.json"):
+            target = out / old
+            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+    elif cfg.trainer.resume != "auto":
+        raise ValueError("trainer.resume: stage=pretrain resumes from its own run dir (auto) or starts over (never)")
+    _check_same_experiment(cfg, out)
     finished = weights.trusted_summary(out / "done.json", out / "model", "weights_sha256")
     if finished is not None:
         print(f"pretrain: already finished ({out / 'done.json'} matches {out / 'model'}); nothing to do", flush=True)
