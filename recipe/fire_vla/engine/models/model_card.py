@@ -107,7 +107,7 @@ def pretrain_card(cfg: JobConfig, path: Path, summary: dict) -> str:
         _front_matter(["fire-vla", "pretrained", "tiny", "driving", "reaching"]),
         "# Tiny Qwen2.5-VL that reads its context",
         "",
-        f"Pretrained by the FIRE-VLA recipe (fire-vla {_version()}, commit {_commit()}, `stage=pretrain`, "
+        f"Pretrained by the FIRE-VLA recipe (fire-vla {_version()}, commit {' then '.join(summary['commits'])}, `stage=pretrain`, "
         "`recipe.fire_vla.engine.training.pretrain`) from random weights: an induction phase (random-token "
         "segments repeated once) and a reading phase (the driving and reaching prompts, text only, with a "
         "`<priv>` block of waypoints that the answer copies across a reasoning sentence). A base for the "
@@ -154,7 +154,7 @@ def _pretrain_keys(cfg: JobConfig) -> list[str]:
     return out
 
 
-def _commit() -> str:
+def source_commit() -> str:
     """The source tree's commit, marked when the tree differs from it."""
     import subprocess
 

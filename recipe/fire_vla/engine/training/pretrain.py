@@ -33,7 +33,7 @@ import json
 import pickle
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -223,6 +223,7 @@ class _State:
     tokens: int = 0
     seconds: float = 0.0  # in steps and checks, not in start-up
     last_check: dict | None = None
+    commits: list = field(default_factory=list)  # the source commit of each start (a resume may span several)
 
 
 def _checkpoints(out: Path) -> list[Path]:
@@ -279,6 +280,10 @@ class Pretraining:
         self.target = {"induction": p.induction_target, "reading": p.reading_target}
         self.lr = {"induction": p.induction_lr, "reading": p.reading_lr}
         self.state, self.optimizer = self._resume()
+        from ..models.model_card import source_commit
+
+        if source_commit() not in self.state.commits:
+            self.state.commits.append(source_commit())
 
     def _resume(self):
         """The newest intact checkpoint's state, its weights loaded and its optimizer (a fresh
@@ -399,6 +404,7 @@ class Pretraining:
             "seconds": round(s.seconds, 1),
             "reading_check": final,
             "reading_target": self.p.reading_target,
+            "commits": s.commits,
         }
         card = pretrain_card(self.cfg, self.out / "model", summary)
         checkpoint.save_merged_hf(self.model, self.out / "model", processor=self.processor, card=card)
