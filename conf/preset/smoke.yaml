@@ -9,6 +9,7 @@ data:
   calib_scenes: 1
   eval_scenes: 1
 model:
+  tiny_base: random        # the seconds-sized model the tests train (the reader's sizes are the demo's)
   tiny_vocab_size: 512
 trainer:
   prompts_per_update: 2

@@ -98,6 +98,17 @@ def run_command(overrides) -> dict:
     return run(c, given)
 
 
+def stopped_text(stage: str) -> str:
+    """What a stopped stage left, for its one line."""
+    if stage == "eval":  # evaluate.py appends each finished batch to <split>.jsonl.partial
+        return "the evaluation's finished batches are kept (.partial); the same command resumes after them"
+    if stage in EVAL_STAGES:  # written whole or not at all (calibrate: one file; report: one set)
+        return f"the {stage} stage left its previous output as it was; the same command writes it again"
+    if stage == "pretrain":
+        return "finished checkpoints intact; the same command resumes from the last one"
+    return "workers and Ray shut down, finished files intact; the same command resumes from the last checkpoint"
+
+
 TRACEBACK_ENV = "FIRE_VLA_TRACEBACK"  # 1: a user error's traceback too, not only its one line
 
 
@@ -125,12 +136,7 @@ def main(cfg: DictConfig) -> None:
             f"error: {type(err).__name__}: {getattr(err, 'cause', None) or err} ({TRACEBACK_ENV}=1 shows the traceback)"
         ) from None
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM, after the workers and Ray were shut down
-        print(
-            f"stopped ({err or 'SIGINT'}): workers and Ray shut down, finished files intact; the same "
-            "command resumes from the last checkpoint",
-            file=sys.stderr,
-            flush=True,
-        )
+        print(f"stopped ({err or 'SIGINT'}): {stopped_text(c.stage)}", file=sys.stderr, flush=True)
         raise SystemExit(getattr(err, "exit_code", 130)) from None
     print(json.dumps({k: v for k, v in summary.items() if k != "prompt_ids_in_order"}, indent=1, default=str))
 

@@ -50,15 +50,24 @@ def choices(default: list, allowed: tuple):
 TRACKERS = ("console", "tensorboard", "wandb", "mlflow")
 
 
+#: The shipped tiny base that reads its context (``model.tiny_base=reader``), made once by
+#: ``stage=pretrain`` (its README says with which command, commit, steps and reading check).
+TINY_READER = Path(__file__).resolve().parent / "assets" / "tiny_reader"
+
+
 @dataclass
 class ModelConfig:
     name: str = "tiny"
-    # HF directory SFT starts from (the base model). Empty for `tiny`: built (offline, random)
-    # under the run dir. RL jobs start from `init_checkpoint` or the run dir's convention instead.
+    # HF directory SFT starts from (the base model). Empty for `tiny`: model.tiny_base. RL jobs
+    # start from `init_checkpoint` or the run dir's convention instead.
     path: str = ""
+    # `tiny`'s base: `reader`, the shipped pretrained tiny model whose teacher can read <priv>
+    # (TINY_READER; its sizes are fixed), or `random`, built offline under the run dir from the
+    # tiny_* sizes below (a from-scratch model: its teacher cannot read, docs/results.md)
+    tiny_base: str = choice("random", "reader")
     max_pixels: int = knob(196_608, 1)  # App. B: images contain at most 196,608 pixels
     min_pixels: int = knob(3_136, 1)
-    # Only used when building the tiny random model.
+    # The random tiny model's sizes and seed (model.tiny_base=random, and stage=pretrain's start).
     tiny_hidden: int = knob(128, 1)
     tiny_layers: int = knob(2, 1)
     tiny_heads: int = knob(4, 1)
@@ -264,7 +273,7 @@ class StudyConfig:
     """``python -m recipe.fire_vla.study`` (recipe/fire_vla/study.py): these arms x these training seeds,
     from one SFT checkpoint, each run evaluated, one table. Measured here: see docs/results.md, "Study"."""
 
-    seeds: list = knob([1, 2], 0)  # trainer.seed of each run: the prompt order and the rollouts' sampling
+    seeds: list = knob([1, 2, 3], 0)  # trainer.seed of each run: the prompt order and the rollouts' sampling
     arms: list = field(
         default_factory=lambda: ["grpo", "fire", "noisy_teacher", "random_route", "frozen_teacher", "no_psd"]
     )

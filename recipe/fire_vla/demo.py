@@ -163,7 +163,7 @@ def run_demo(overrides: list[str]) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    controller_main(run_demo, argv)
+    controller_main(run_demo, argv, __doc__)
 
 
 if __name__ == "__main__":

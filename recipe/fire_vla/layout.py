@@ -48,14 +48,10 @@ class RunLayout:
     def eval_records(self, name: str, split: str) -> Path:
         return self.eval / name / f"{split}.jsonl"
 
-    def method_model(self, name: str) -> Path:
-        """The checkpoint a method name refers to (``sft``, ``grpo``; ``fire``: the last round's)."""
-        if name == "fire":
-            rounds = sorted((self.root / "fire").glob("round*/model"), key=lambda p: int(p.parent.name[5:] or 0))
-            if not rounds:
-                raise FileNotFoundError(f"no FIRE-VLA round model under {self.root / 'fire'}; pass eval.model=DIR")
-            return rounds[-1]
-        return self.merged(self.root / name)
+    def method_model(self, name: str, rounds: int) -> Path:
+        """The checkpoint a method name refers to (``sft``, ``grpo``; ``fire``: the last of the
+        ``rounds`` configured rounds, whether or not it is there: ``evaluate.method_checkpoint``)."""
+        return self.merged(self.fire_round(rounds) if name == "fire" else self.root / name)
 
     def dataset(self, data) -> tuple[Path, str]:
         """``(dataset dir, image root)`` of a ``data`` config section: ``data.root`` / ``data.image_root`` (a nuScenes run keeps its

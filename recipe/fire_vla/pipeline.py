@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from .config import JobConfig
+from .config import TINY_READER, JobConfig
 from .data.records import load_records
 from .data.splits import SplitManifest, round_prompts
-from .engine.training.schedule import derive_seed
-from .engine.training.trainer import Job, Trainer, num_updates
+from .engine.training.schedule import derive_seed, num_updates
+from .engine.training.trainer import Job, Trainer
 from .files import job_lock, read_json
 from .layout import RunLayout
 from .tasks import Task, make_task
@@ -44,12 +44,15 @@ def prepare_data(cfg: JobConfig, layout: RunLayout, task: Task):
 
 
 def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: dict) -> str:
-    """HF dir of the model SFT starts from: ``model.path``, or the tiny random model built here."""
+    """HF dir of the model SFT starts from: ``model.path``, the shipped tiny reader, or the tiny
+    random model built here (``model.tiny_base``)."""
     m = cfg.model
     if m.path:
         return m.path
     if m.name != "tiny":
         raise ValueError(f"model.path: required for model.name={m.name} (a local HF directory)")
+    if m.tiny_base == "reader":
+        return str(TINY_READER)
     from .engine.models.tiny_model import build_tiny_model
 
     with job_lock(layout.base_model, "base-model writer", wait=True):
@@ -147,9 +150,10 @@ def rl_job(cfg: JobConfig, layout: RunLayout, task: Task, data: tuple | None = N
     else:
         init = _given_start(cfg) or str(layout.merged(layout.fire_round(k - 1)))
         if not (Path(init) / "config.json").exists():
+            partial = " (the model dir is there without it)" if Path(init).is_dir() else ""
             raise FileNotFoundError(
-                f"round {k} starts from round {k - 1}'s merged checkpoint, not found at {init} "
-                f"(run round {k - 1} first, or name a start with init_checkpoint=DIR)"
+                f"round {k} starts from round {k - 1}'s merged checkpoint, but {Path(init) / 'config.json'} "
+                f"is missing{partial}: run round {k - 1} (again), or name a start with init_checkpoint=DIR"
             )
     records, manifest = data or prepare_data(cfg, layout, task)
     if cfg.algorithm.name == "grpo":

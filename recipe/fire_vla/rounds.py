@@ -4,7 +4,8 @@
 ``python -m recipe.fire_vla +round=k`` for k = 1..rounds as separate jobs, one after another:
 round k starts from round k-1's merged checkpoint with a teacher frozen from the same weights,
 a fresh optimizer and a fresh scheduler. A finished round (``done.json`` whose weights hash matches
-its merged model) is skipped on re-run;
+its merged model) is skipped on re-run when the settings are its own (a setting that changes it is
+refused, naming the key; ``trainer.resume=never`` trains it again);
 an interrupted one resumes from its last checkpoint (``trainer.resume=auto``).
 Provenance of all rounds goes to ``run_dir/fire/rounds.json``.
 """
@@ -14,10 +15,11 @@ from __future__ import annotations
 import json
 import sys
 
-from .config import compose_config
+from .config import as_config, compose_config
 from .engine.checkpoints import weights
 from .files import atomic_write_json, read_json
 from .layout import RunLayout
+from .saved_config import finished_job
 from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
@@ -52,7 +54,15 @@ def run_rounds(overrides: list[str]) -> dict:
     layout = RunLayout(cfg.run_dir)
     for k in range(1, cfg.rounds + 1):
         out = layout.fire_round(k)
-        if weights.trusted_summary(out / "done.json", out / "model", "final_weights_sha256") is not None:
+        done = weights.trusted_summary(out / "done.json", out / "model", "final_weights_sha256")
+        # skipped only when it is the round these settings would train (a changed one is refused)
+        launch = as_config(compose_config(round_command(k, cfg.rounds, overrides)[3:]))
+        try:
+            # which teacher a round 1 has does not depend on promotion (it is the start model either way)
+            finished = finished_job(out, launch, done, f"round {k}", ignore=("algorithm.teacher_promotion",) * (k == 1))
+        except ValueError as err:
+            raise SystemExit(f"error: {err}") from None
+        if finished is not None:
             print(f"round {k}: finished, skipped")
             continue
         print(f"round {k}: launching", flush=True)
@@ -65,7 +75,7 @@ def run_rounds(overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    provenance = controller_main(run_rounds, argv)
+    provenance = controller_main(run_rounds, argv, __doc__)
     print(json.dumps({k: v for k, v in provenance.items() if k != "rounds"}, indent=1))
 
 

@@ -38,38 +38,85 @@ RESUMABLE_KEYS = (
     "trainer.project_name",
     "trainer.experiment_name",
 )
-RESUMABLE_SECTIONS = ("eval.", "study.")
+RESUMABLE_SECTIONS = ("eval.", "study.", "pretrain.")
+
+#: Settings the SFT stage never reads (the RL jobs' and the controllers'): a finished SFT checkpoint
+#: is the same SFT whatever they are (a study or an RL launch with another optim.lr reuses it).
+NOT_SFT = (
+    *("algorithm.", "rounds", "init_checkpoint", "optim.lr", "optim.warmup_ratio", "optim.schedule", "optim.betas"),
+    *("rollout.temperature", "rollout.top_p", "rollout.backend", "rollout.gpu_memory_utilization"),
+    *("rollout.enforce_eager", "rollout.batch_size", "rollout.eval_single_temperature", "rollout.eval_group_size"),
+    *("trainer.prompts_per_update", "trainer.updates", "trainer.micro_batch_size", "trainer.world_size"),
+    *("trainer.gradient_checkpointing", "trainer.teacher_probe_prompts", "round"),
+)
 
 
-def resume_differences(saved: dict, cfg: JobConfig) -> tuple[dict, dict]:
+def resume_differences(saved: dict, cfg: JobConfig, ignore: tuple = ()) -> tuple[dict, dict]:
     """``(refused, recorded)``: the settings in which ``cfg`` differs from the ``saved`` config of
     the job it resumes (``config.json``), each ``key: (saved, now)``. ``recorded`` holds those of
     :data:`RESUMABLE_KEYS` / :data:`RESUMABLE_SECTIONS`; a key the saved config lacks (a knob added
-    since) counts as the schema's default, one it has that was removed since is dropped."""
+    since) counts as the schema's default, one it has that was removed since is dropped. Keys in
+    ``ignore`` (a name, or a section ending in ".") are not the job's and count as neither."""
     before = _flat(asdict(as_config(current_keys(saved))))
     now = _flat(asdict(cfg))
     refused, recorded = {}, {}
     for key in sorted(now):
+        if any(key == p or (p.endswith(".") and key.startswith(p)) for p in ignore):
+            continue
         if before.get(key) != now[key]:
             resumable = key in RESUMABLE_KEYS or key.startswith(RESUMABLE_SECTIONS)
             (recorded if resumable else refused)[key] = (before.get(key), now[key])
     return refused, recorded
 
 
-def check_resume(config_path, cfg: JobConfig, where: str) -> dict:
+def check_resume(
+    config_path, cfg: JobConfig, where: str, run: str = "the run it would resume", ignore: tuple = ()
+) -> dict:
     """One ValueError naming every refused difference (:func:`resume_differences`) between the job
-    being resumed and ``config_path``; returns the recorded ones. Nothing to compare: ``{}``."""
+    being resumed (or a finished job rerun: ``run`` says which) and ``config_path``; returns the
+    recorded ones. Nothing to compare: ``{}``."""
     path = Path(config_path)
     if not path.exists():
         return {}
-    refused, recorded = resume_differences(json.loads(path.read_text()), cfg)
+    refused, recorded = resume_differences(json.loads(path.read_text()), cfg, ignore)
     if refused:
         changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in refused.items())
         raise ValueError(
-            f"{where}: these settings differ from the run it would resume ({path}): {changes}; "
+            f"{where}: these settings differ from {run} ({path}): {changes}; "
             "rerun with the run's settings, or with trainer.resume=never to start it over"
         )
     return recorded
+
+
+#: Beside a job's config.json: what each resume, or rerun of the finished job, changed of the
+#: settings that cannot change what it trains (:data:`RESUMABLE_KEYS`), in order.
+RESUMES_FILE = "resumes.json"
+
+
+def record_changes(out_dir, entry: dict) -> None:
+    """Append ``entry`` (``{"checkpoint" | "finished": ..., "changed": {...}}``) to ``RESUMES_FILE``."""
+    from .files import atomic_write_json, read_json
+
+    path = Path(out_dir) / RESUMES_FILE
+    atomic_write_json(path, [*(read_json(path) if path.exists() else []), entry])
+
+
+def finished_job(out_dir, cfg: JobConfig, summary: dict | None, name: str, ignore: tuple = ()) -> dict | None:
+    """A finished job (``summary``: its trusted done.json, or None) rerun with ``cfg``: its summary when
+    ``cfg`` runs the same experiment (watch-only changes recorded), one ValueError naming each key that
+    changes it, or None to train it again (``trainer.resume=never``: start over) or when unfinished."""
+    if summary is None or cfg.trainer.resume == "never":
+        return None
+    where = f"{name}: already finished"
+    changed = check_resume(Path(out_dir) / "config.json", cfg, where, "the run it finished", ignore)
+    if changed:
+        record_changes(out_dir, {"finished": True, "changed": changed})
+    print(
+        f"{name}: already finished ({Path(out_dir) / 'done.json'} matches its model); nothing to do, its "
+        f"config.json is the one it ran with" + (f" (changed {', '.join(changed)}: recorded)" if changed else ""),
+        flush=True,
+    )
+    return summary
 
 
 def run_config(run_dir) -> dict:
@@ -105,6 +152,19 @@ def load_run_config(run_dir) -> JobConfig:
     """:func:`run_config` through the schema: the run's settings, the schema's defaults where it
     saved none (or no config at all)."""
     return as_config(saved_run_config(run_dir))
+
+
+def flat_settings(saved: dict) -> dict:
+    """A saved config as flat ``{dotted key: value}``, through the schema (defaults where it saved none)."""
+    return _flat(asdict(as_config(current_keys(saved))))
+
+
+def non_default_settings(saved: dict) -> dict:
+    """:func:`flat_settings` less the values equal to the schema's defaults."""
+    from .config import JobConfig
+
+    default = _flat(asdict(JobConfig()))
+    return {k: v for k, v in flat_settings(saved).items() if default.get(k) != v}
 
 
 #: The stages that read a finished run instead of training one.

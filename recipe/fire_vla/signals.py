@@ -89,11 +89,33 @@ def _stop(children: Sequence[subprocess.Popen], signum: int) -> None:
             child.wait()
 
 
+def _stop_with_parent(parent: int):
+    """A ``preexec_fn``: the stage gets SIGTERM (a clean stop) when the controller that started it
+    dies, however it dies: a SIGKILLed controller leaves no stage running on (Linux's
+    ``PR_SET_PDEATHSIG``; elsewhere nothing). A controller that died before the call is caught by
+    the parent pid having changed."""
+
+    def arm() -> None:
+        if not sys.platform.startswith("linux"):
+            return
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        if os.getppid() != parent:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return arm
+
+
+def _popen(cmd: list[str], **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(cmd, preexec_fn=_stop_with_parent(os.getpid()), **kwargs)
+
+
 def run_child(cmd: list[str]) -> int:
     """Run one stage as a child process and return its exit status. A :class:`Stopped` (or Ctrl-C)
     received meanwhile is sent on to the child (a terminal's Ctrl-C reaches it too; the child ignores
     the repeat), which gets :data:`STOP_GRACE_S` to stop before it is killed; then it propagates."""
-    child = subprocess.Popen(cmd)
+    child = _popen(cmd)
     try:
         return child.wait()
     except KeyboardInterrupt as err:
@@ -115,11 +137,11 @@ class Child:
 def _start(child: Child, env: dict) -> subprocess.Popen:
     if child.log is None:
         print(f"\n=== {child.title}: python {' '.join(child.cmd[1:])}", flush=True)
-        return subprocess.Popen(child.cmd, env=env)
+        return _popen(child.cmd, env=env)
     child.log.parent.mkdir(parents=True, exist_ok=True)
     print(f"=== {child.title}: started, output in {child.log}", flush=True)
     with open(child.log, "w") as out:  # the child holds its own copy of the handle
-        return subprocess.Popen(child.cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+        return _popen(child.cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
 
 
 def run_children(children: Sequence[Child], width: int, threads: int | None = None) -> dict[str, int]:
@@ -160,12 +182,48 @@ def run_children(children: Sequence[Child], width: int, threads: int | None = No
         raise
 
 
-def controller_main(run, argv: list[str] | None = None):
-    """The command line of a controller that runs stages as children (demo, rounds, study): the stop
-    handlers, then ``run(overrides)``; a Ctrl-C or SIGTERM, passed on to the running stage and waited
-    for (:func:`run_child`), ends the command with the stage's exit status (130 or 143)."""
+def controller_main(run, argv: list[str] | None = None, usage: str = ""):
+    """The command line of a controller that runs stages as children (demo, rounds, study): ``--help``
+    prints ``usage`` (the controller's docstring) and exits 0; then the stop handlers and
+    ``run(overrides)``. An override Hydra cannot parse, an unknown key or a value of the wrong type
+    is one line (``config error: ...``, exit 1) before any stage starts. A Ctrl-C or SIGTERM, passed
+    on to the running stage and waited for (:func:`run_child`), ends the command with the stage's
+    exit status (130 or 143)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in args):
+        print(usage.strip() + "\n\n" + OVERRIDES_HELP)
+        raise SystemExit(0)
     install_stop_handlers()
     try:
-        return run(list(sys.argv[1:] if argv is None else argv))
+        return run(args)
     except KeyboardInterrupt as err:
         raise SystemExit(getattr(err, "exit_code", 130)) from None
+    except Exception as err:
+        if not _is_config_error(err):
+            raise
+        raise SystemExit(f"config error: {config_error_text(err)}") from None
+
+
+#: What every controller's --help ends with: where its key=value overrides come from.
+OVERRIDES_HELP = (
+    "Overrides are key=value, as for `python -m recipe.fire_vla` (its --help lists the stages and the\n"
+    "option groups; every key is typed in recipe/fire_vla/config.py), and go to every job it starts."
+)
+
+
+def _is_config_error(err: Exception) -> bool:
+    """Hydra's and OmegaConf's errors for an override: unparsable, an unknown key or group, a wrong type."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    return isinstance(err, (HydraException, OmegaConfBaseException))
+
+
+def config_error_text(err: Exception) -> str:
+    """The first line of an override error, without Hydra's traceback advice or OmegaConf's key dump."""
+    cause = err
+    while cause.__cause__ is not None and str(cause.__cause__):  # Hydra wraps the OmegaConf error
+        cause = cause.__cause__
+    lines = [ln.strip() for ln in str(cause).splitlines() if ln.strip()]
+    keep = [ln for ln in lines if not ln.startswith(("full_key:", "object_type=", "reference_type=", "Set the"))]
+    return " ".join(keep[:2]) if keep else type(err).__name__

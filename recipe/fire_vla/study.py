@@ -83,6 +83,26 @@ def run_overrides(root: Path, arm: str, seed: int, overrides: list[str]) -> list
     ]
 
 
+def reuse_round_one(root: Path, seed: int) -> None:
+    """``frozen_teacher``'s round 1 is ``fire``'s: the same start, the same teacher (the SFT model,
+    promoted or not), the same seed and prompts. A finished one of ``fire`` is copied, not trained
+    again (the round controller then skips it: ``teacher_promotion`` cannot change a round 1)."""
+    import shutil
+
+    from .engine.checkpoints import weights
+
+    src = RunLayout(run_dir_of(root, "fire", seed)).fire_round(1)
+    dst = RunLayout(run_dir_of(root, "frozen_teacher", seed)).fire_round(1)
+    if dst.exists() or weights.trusted_summary(src / "done.json", src / "model", "final_weights_sha256") is None:
+        return
+    shutil.copytree(src, dst.with_name(dst.name + ".copy"), ignore=shutil.ignore_patterns("checkpoints", ".*lock"))
+    atomic_write_json(
+        dst.with_name(dst.name + ".copy") / "copied_from.json", {"round": str(src), "why": reuse_round_one.__doc__}
+    )
+    dst.with_name(dst.name + ".copy").rename(dst)
+    print(f"=== study: frozen_teacher, seed {seed}: round 1 is fire's ({src}), copied", flush=True)
+
+
 def _stage(title: str, module: str, args: list[str]) -> None:
     print(f"\n=== study: {title}", flush=True)
     code = run_child([sys.executable, "-m", module, *args])
@@ -135,6 +155,46 @@ def summarize(per_run: dict[str, dict[int, dict]], baseline: str = "grpo", metho
     return out
 
 
+#: Keys every run sets to its own place (paths, its seed): not settings of an arm.
+OWN_KEYS = ("run_dir", "data.root", "init_checkpoint", "trainer.seed", "round")
+
+
+def arm_settings(root: Path, arms: list[str], seeds: list[int]) -> dict:
+    """What each arm ran with, from its runs' saved configs: ``shared`` (the non-default settings
+    every run has alike) and per arm the rest (its ablation keys, and any setting its seeds differ in,
+    as a list of values)."""
+    from .saved_config import flat_settings, non_default_settings
+
+    full, keys = {}, set()
+    for arm in arms:
+        for seed in seeds:
+            layout = RunLayout(run_dir_of(root, arm, seed))
+            saved = json.loads(((layout.grpo if arm == "grpo" else layout.fire_round(1)) / "config.json").read_text())
+            full[(arm, seed)] = flat_settings(saved)
+            keys |= set(non_default_settings(saved)) - set(OWN_KEYS)
+    first = next(iter(full.values()))
+    shared = {k: first[k] for k in sorted(keys) if all(s[k] == first[k] for s in full.values())}
+    out = {"shared": shared, "arms": {}}
+    for arm in arms:
+        own = {}
+        for k in sorted(keys - set(shared)):
+            values = [full[(arm, seed)][k] for seed in seeds]
+            own[k] = values[0] if all(v == values[0] for v in values) else values
+        out["arms"][arm] = own
+    return out
+
+
+def _settings_lines(settings: dict) -> list[str]:
+    shared = ", ".join(f"`{k}={v}`" for k, v in settings["shared"].items()) or "none"
+    lines = ["", "## Settings", "", f"Every run (besides its paths and trainer.seed): {shared}.", ""]
+    lines += ["| arm | its own settings |", "|---|---|"]
+    for arm, own in settings["arms"].items():
+        lines.append(
+            f"| {arm} | " + (", ".join(f"`{k}={v}`" for k, v in own.items()) or "(the shared ones only)") + " |"
+        )
+    return lines
+
+
 def study_markdown(summary: dict, seeds: list[int]) -> str:
     arms = summary["arms"]
     lines = [
@@ -176,6 +236,8 @@ def study_markdown(summary: dict, seeds: list[int]) -> str:
             "Lower is better for L2, CVaR and the severe rate; higher for reward. With a handful of seeds "
             "a pooled difference smaller than its spread is no evidence either way.",
         ]
+    if "settings" in summary:
+        lines += _settings_lines(summary["settings"])
     return "\n".join(lines) + "\n"
 
 
@@ -202,6 +264,8 @@ def run_study(overrides: list[str]) -> dict:
             if name == "grpo":
                 _stage(f"{arm}, seed {seed}", "recipe.fire_vla", args)
             else:
+                if arm == "frozen_teacher" and "fire" in arms:
+                    reuse_round_one(root, seed)
                 _stage(f"{arm}, seed {seed}: {cfg.rounds} rounds", "recipe.fire_vla.rounds", args)
             records = RunLayout(run).eval_records(name, "evaluation")
             if not sidecar(records, "summary").exists():
@@ -214,6 +278,7 @@ def run_study(overrides: list[str]) -> dict:
             per_run.setdefault(arm, {})[seed] = run_metrics(rows, cfg.task.severe_threshold)
     summary = summarize(per_run)
     summary.update(seeds=seeds, per_run={a: {str(k): v for k, v in s.items()} for a, s in per_run.items()})
+    summary["settings"] = arm_settings(root, arms, seeds)
     out = root / "study"
     atomic_write_json(out / "study.json", summary)
     atomic_write_text(out / "study.md", study_markdown(summary, seeds))
@@ -222,7 +287,7 @@ def run_study(overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    controller_main(run_study, argv)
+    controller_main(run_study, argv, __doc__)
 
 
 if __name__ == "__main__":

@@ -9,12 +9,13 @@ choices are written beside their fields in ``config.py`` (:func:`~recipe.fire_vl
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import fields, is_dataclass
 
 from fire_plugin.settings import FireSettings, check_range
 
-from .config import FireVLAConfig, round_index
+from .config import TINY_READER, FireVLAConfig, round_index
 from .engine.training.tracking import check_trackers
 
 
@@ -96,6 +97,8 @@ def validate_config(cfg, cpus: int | None = None) -> None:
             "or run verl's host (actor_rollout_ref.actor.use_kl_loss with its reference worker)"
         )
     _check_ablations(cfg)
+    _check_tiny_base(cfg)
+    _check_updates(cfg)
     _check_world(cfg, (os.cpu_count() or 1) if cpus is None else cpus)
 
 
@@ -139,6 +142,56 @@ def _check_ablations(cfg) -> None:
             "algorithm.teacher_promotion=false: with rounds=1 the only teacher is the SFT model "
             "either way; promotion needs rounds >= 2"
         )
+
+
+def _check_updates(cfg) -> None:
+    """An RL job's update count against the prompts a generated dataset gives it (data.rl_prompts,
+    split over the rounds for FIRE-VLA), before Ray starts; a dataset read from data.root is checked
+    when it is read (pipeline.train_stage)."""
+    from .engine.training.schedule import num_updates
+
+    if cfg.stage != "rl" or cfg.data.root:
+        return
+    fire = cfg.algorithm.name == "fire"
+    prompts = cfg.data.rl_prompts // cfg.rounds if fire else cfg.data.rl_prompts
+    try:
+        num_updates(cfg.trainer, prompts)
+    except ValueError as err:
+        whose = f"data.rl_prompts={cfg.data.rl_prompts} over rounds={cfg.rounds}" if fire else "data.rl_prompts"
+        raise ValueError(f"{err} ({whose})") from None
+
+
+#: the random build's size keys (model.tiny_*) and where the shipped reader's config.json has each
+READER_SIZES = {
+    "tiny_hidden": ("text_config", "hidden_size"),
+    "tiny_layers": ("text_config", "num_hidden_layers"),
+    "tiny_heads": ("text_config", "num_attention_heads"),
+    "tiny_kv_heads": ("text_config", "num_key_value_heads"),
+    "tiny_vision_depth": ("vision_config", "depth"),
+    "tiny_vision_hidden": ("vision_config", "hidden_size"),
+}
+
+
+def _check_tiny_base(cfg) -> None:
+    """The shipped reader is there and the ``model.tiny_*`` sizes are its own: a size it does not
+    have would otherwise be silently ignored (stage=pretrain builds from them instead)."""
+    m = cfg.model
+    if m.name != "tiny" or m.path or m.tiny_base != "reader" or cfg.stage not in ("sft", "rl"):
+        return
+    config = TINY_READER / "config.json"
+    if not config.is_file():
+        raise ValueError(
+            f"model.tiny_base=reader: the shipped reading base is missing ({config}); reinstall the "
+            "package, or set model.tiny_base=random"
+        )
+    shipped = json.loads(config.read_text())
+    for key, (section, name) in READER_SIZES.items():
+        if getattr(m, key) != shipped[section][name]:
+            raise ValueError(
+                f"model.{key}: {getattr(m, key)}, but the shipped reading base (model.tiny_base=reader, "
+                f"{TINY_READER}) has {shipped[section][name]}; its sizes are fixed: leave model.{key} at "
+                f"{shipped[section][name]}, or set model.tiny_base=random to build a random model of this size"
+            )
 
 
 def _check_world(cfg, cpus: int) -> None:

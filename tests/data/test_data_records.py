@@ -78,6 +78,15 @@ def test_negative_zero_is_written_as_zero(tmp_path):
         ("history", HISTORY[:2] + [{"t": 0.0, "x": 0.0}], "field 'history[2].y' is missing"),
         ("history", HISTORY[:2] + [{"t": 0.0, "x": 0.0, "y": 0.0, "speed": 3}], "unknown keys ['speed']"),
         ("image", "missing.png", "field 'image': file not found"),
+        # implausible values: a unit or conversion error, refused at load naming the field
+        ("future", FUTURE[:5] + [[1e308, 0.0]], "field 'future[5].x' is 1e+308, beyond the plausible +-1000"),
+        ("future", FUTURE[:5] + [[12.0, -2000.0]], "field 'future[5].y' is -2000.0, beyond the plausible +-1000"),
+        ("history", [{"t": -1.0, "x": -8.0, "y": 0.0, "v": 1e308}, *HISTORY[1:]], "'history[0].v' is 1e+308"),
+        ("history", [{"t": -1e9, "x": -8.0, "y": 0.0}, *HISTORY[1:]], "'history[0].t' is -1000000000.0"),
+        # an image outside the dataset's directory: absolute, or climbing out of it
+        ("image", "/etc/hostname", "field 'image' is '/etc/hostname', outside the dataset's image directory"),
+        ("image", "../../../etc/hostname", "field 'image' is '../../../etc/hostname', outside"),
+        ("image", "images/../../x.png", "outside the dataset's image directory"),
         ("scene_id", "", "field 'scene_id' must be a non-empty string"),
     ],
 )

@@ -12,8 +12,9 @@ from fire_plugin.hooks import ADVANTAGES, GRPOAdvantage
 from recipe.fire_vla.engine.checkpoints import resume, weights
 from recipe.fire_vla.engine.checkpoints.checkpoint import full_model_state_dict
 from recipe.fire_vla.engine.sampling.sequences import Response
+from recipe.fire_vla.engine.training.schedule import num_updates
 from recipe.fire_vla.engine.training.sft import sft_batches, target_ids
-from recipe.fire_vla.engine.training.trainer import Job, MetricsLog, Trainer, num_updates, update_order
+from recipe.fire_vla.engine.training.trainer import Job, MetricsLog, Trainer, update_order
 from recipe.fire_vla.engine.workers.actor import ActorWorker, lr_lambda
 from recipe.fire_vla.engine.workers.dist import rendezvous_file
 from recipe.fire_vla.engine.workers.group import WorkerGroup

@@ -126,5 +126,6 @@ def test_the_stage_resumes_bit_for_bit_and_refuses_a_changed_experiment(tmp_path
     AutoTokenizer.from_pretrained(model_dir, local_files_only=True)
     AutoImageProcessor.from_pretrained(model_dir, local_files_only=True)
     AutoModelForImageTextToText.from_pretrained(model_dir, local_files_only=True)
+    assert json.loads((model_dir / pretrain.PROVENANCE_FILE).read_text())["steps"] == 4
     card = (model_dir / "README.md").read_text()
     assert "stage=pretrain" in card and "reading check" in card and "tokens" in card

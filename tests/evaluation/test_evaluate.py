@@ -200,11 +200,31 @@ def test_evaluate_cli_reads_run_layout(tiny, tmp_path):
     assert [r["sample_id"] for r in rows] == _ids(samples[:2])
     settings = json.loads((run / "eval" / "sft" / "evaluation.config.json").read_text())["settings"]
     assert settings["group"]["n"] == 4 and settings["single"]["max_new_tokens"] == 3
-    # --model omitted: the run layout decides; fire = the last round (round10 after round2)
-    for k in (1, 2, 10):
-        (run / "fire" / f"round{k}" / "model").mkdir(parents=True)
-    assert RunLayout(run).method_model("fire") == run / "fire" / "round10" / "model"
-    assert RunLayout(run).method_model("grpo") == run / "grpo" / "model"
+    assert RunLayout(run).method_model("grpo", 2) == run / "grpo" / "model"
+
+
+def test_eval_name_fire_is_the_last_configured_round_finished(tiny, tmp_path):
+    """eval.name=fire: round `rounds` only, and only when every round finished (its done.json
+    matches its model); an unfinished round is one error naming it, never an earlier round's model."""
+    import shutil
+
+    from recipe.fire_vla.engine.checkpoints.weights import dir_weights_hash
+    from recipe.fire_vla.evaluation.evaluate import method_checkpoint
+
+    path, _ = tiny
+    layout = RunLayout(tmp_path / "run")
+    for k in (1, 2, 10):  # round 10 is not one of rounds=2's
+        shutil.copytree(path, layout.fire_round(k) / "model")
+    done = {"final_weights_sha256": dir_weights_hash(layout.fire_round(1) / "model")}
+    (layout.fire_round(1) / "done.json").write_text(json.dumps(done))
+    with pytest.raises(ValueError, match=r"eval.name=fire: .*rounds=2, but round 2 is not finished"):
+        method_checkpoint(layout, "fire", 2)
+    (layout.fire_round(2) / "done.json").write_text(json.dumps(done))  # same weights: a copy of one model
+    assert method_checkpoint(layout, "fire", 2) == layout.fire_round(2) / "model"
+    assert method_checkpoint(layout, "fire", 1) == layout.fire_round(1) / "model"
+    (layout.fire_round(1) / "done.json").unlink()  # round 1 redone and not finished: round 2 is stale
+    with pytest.raises(ValueError, match="round 1 is not finished"):
+        method_checkpoint(layout, "fire", 2)
 
 
 def test_evaluate_and_calibrate_find_an_external_dataset(tiny, tmp_path):

@@ -348,3 +348,71 @@ def test_training_series_put_the_rounds_on_one_update_axis(tmp_path):
         3,
     ]
     assert training_series(tmp_path / "nothing") == {}
+
+
+def test_a_stopped_report_leaves_the_previous_set_whole(run, tmp_path, monkeypatch):
+    """The report's files are one set: a report stopped while writing (SIGTERM is a KeyboardInterrupt
+    here) leaves the previous report.md, report.html, tables.json and figures as they were, and no
+    staging dir; the next run replaces the set whole (a figure it no longer draws goes too)."""
+    import shutil
+
+    root, _ = run
+    shutil.copytree(root, tmp_path / "run")
+    view = run_view(tmp_path / "run", "eval.n_boot=50", "eval.seed=0")
+    report = tmp_path / "run" / "report"
+    before = {p.relative_to(report): p.read_bytes() for p in report.rglob("*") if p.is_file()}
+    assert {"report.md", "report.html", "tables.json"} <= {str(p) for p in before}
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt("SIGTERM")
+
+    monkeypatch.setattr(R, "render", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        R.write_report(view)
+    assert {p.relative_to(report): p.read_bytes() for p in report.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in report.parent.iterdir() if p.name.startswith("report")) == ["report"]
+    monkeypatch.undo()
+    (report / "figures" / "stale.png").write_bytes(b"old")
+    R.write_report(view)
+    assert not (report / "figures" / "stale.png").exists() and (report / "report.md").exists()
+
+
+def test_the_mechanism_picture_draws_routed_prompts_with_both_answers(run, tmp_path):
+    """Issue 45, item 5: per round, routed prompts' student answers (as their update logged them) and
+    the teacher's greedy answer (its probe) beside the truth, in report.html as fig:mechanism."""
+    import shutil
+
+    from recipe.fire_vla.evaluation.mechanism_figure import mechanism_examples
+
+    root, _ = run
+    other = tmp_path / "run"
+    shutil.copytree(root, other, ignore=shutil.ignore_patterns("report"))
+    good = "ok <answer>" + ", ".join(f"({2.0 * t:.2f}, 0.00)" for t in range(1, 7)) + "</answer>"
+    for k, (sid, later) in enumerate((("s01", "s02"), ("s04", "s05")), start=1):
+        job = other / "fire" / f"round{k}"
+        job.mkdir(parents=True)
+        rows = [
+            {
+                "update": 0,
+                "routed_prompt_ids": [sid],
+                "routed_answers": [["none", good, "x", "y"]],
+                "routed_rewards": [[0.0, 1.0, 0.0, 0.0]],
+            },
+            {"update": 1, "routed_prompt_ids": [later], "routed_answers": [[good] * 4], "routed_rewards": [[1.0] * 4]},
+        ]
+        (job / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        probe = [
+            {"sample_id": s, "teacher_answer": good, "teacher_reward": 1.0, "student_reward": 0.25}
+            for s in (sid, "s99")
+        ]
+        summary = {"routed_prompts": 2, "prompts": 2, "sample_ids": [sid, "s99"], "teacher": "greedy, c^T"}
+        summary.update(student="mean", teacher_reward=1.0, teacher_valid=1.0, student_reward=0.25)
+        (job / "teacher_probe.json").write_text(json.dumps({**summary, "per_prompt": probe}))
+    examples = mechanism_examples(other)
+    assert [(e["round"], e["sample_id"]) for e in examples] == [(1, "s01"), (2, "s04")]  # s99 was never routed
+    assert examples[0]["student_rewards"] == [0.0, 1.0, 0.0, 0.0] and examples[0]["teacher_answer"] == good
+    result = R.write_report(run_view(other, "eval.n_boot=10"))
+    assert other / "report" / "figures" / "mechanism.png" in result["figures"]
+    assert "fig:mechanism" in result["markdown"].read_text()
+    with Image.open(other / "report" / "figures" / "mechanism.png") as im:
+        assert im.size[1] > 400  # two rows

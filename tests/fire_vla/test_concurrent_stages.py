@@ -240,3 +240,38 @@ def test_the_read_stages_and_the_round_controller_start_without_transformers():
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _gone(pid: int) -> bool:
+    """The process ended (gone, or a zombie waiting for whoever adopted it to reap it)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.parametrize("how", ["run_child", "run_children"])
+def test_a_sigkilled_controller_takes_its_running_stage_with_it(tmp_path, how):
+    """Issue 46, case 7: SIGKILL cannot be passed on, so each stage is started to get SIGTERM when
+    its controller dies (a round job then stops as on Ctrl-C): none runs on without rounds.json."""
+    pid_file = tmp_path / "stage.pid"
+    stage = f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+    call = (
+        f"S.run_child([sys.executable, '-c', {stage!r}])"
+        if how == "run_child"
+        else f"S.run_children([S.Child('s', [sys.executable, '-c', {stage!r}], Path({str(tmp_path / 's.log')!r}))], 1)"
+    )
+    controller = subprocess.Popen(
+        [sys.executable, "-c", f"import sys; from pathlib import Path; import recipe.fire_vla.signals as S; {call}"],
+        cwd=os.getcwd(),
+    )
+    deadline = time.monotonic() + 60
+    while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    stage_pid = int(pid_file.read_text())
+    controller.kill()
+    controller.wait(timeout=30)
+    while not _gone(stage_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(stage_pid)

@@ -70,8 +70,8 @@ def test_the_fire_vla_command_is_the_module_entry(tmp_path):
     assert command.returncode == module.returncode == 1
     assert command.stderr.strip() == module.stderr.strip() == BAD_LINE
     shown = _command("--help", cwd=tmp_path, tmp=tmp_path / "tmp")
-    assert shown.returncode == 0 and shown.stdout.startswith("fire-vla is powered by Hydra.")
-    for group in ("algorithm: fire, grpo", "preset: demo, paper, smoke", "task: driving, reaching"):
+    assert shown.returncode == 0 and shown.stdout.startswith("fire-vla: FIRE-VLA's jobs")
+    for group in ("algorithm=fire|grpo", "preset=demo|smoke|paper", "task=driving|reaching"):
         assert group in shown.stdout, group
 
 

@@ -82,10 +82,28 @@ def test_sft_is_reproducible_from_the_same_inputs(chain, tmp_path):
 
 
 def test_a_rerun_of_a_finished_job_says_so_and_keeps_its_config(chain):
+    """Issue 46, case 2: a finished job, round or SFT rerun with a setting that changes it is refused,
+    naming each key with both values; settings it does not read (SFT and optim.lr) or that only watch
+    it (trainer.logger) are allowed, and recorded beside its config."""
     run, common = chain
-    before = {job: (run / job / "config.json").read_text() for job in ("sft", "grpo")}
-    out = _run(["recipe.fire_vla", "algorithm=grpo", *common, "optim.lr=0.5", "trainer.seed=7"])
-    assert "grpo: already finished" in out.stdout
+    before = {job: (run / job / "config.json").read_text() for job in ("sft", "grpo", "fire/round1")}
+    out = _run(["recipe.fire_vla", "algorithm=grpo", *common, "optim.lr=0.5", "trainer.seed=7"], check=False)
+    assert out.returncode == 1
+    assert re.search(
+        r"grpo: already finished: these settings differ from the run it finished .*optim\.lr 0\.001 -> 0\.5, trainer\.seed 42 -> 7.*trainer\.resume=never",
+        out.stderr,
+    ), out.stderr
+    out = _run(["recipe.fire_vla.rounds", "rounds=2", *common, "algorithm.psd_lambda=0.9"], check=False)
+    assert out.returncode == 1 and "round 1: already finished" in out.stderr
+    assert "algorithm.psd_lambda 0.1 -> 0.9" in out.stderr and "round 1: launching" not in out.stdout
+    out = _run(["recipe.fire_vla", "stage=sft", *common, "optim.lr=0.5"])  # not an SFT setting
+    assert "sft: already finished" in out.stdout
+    out = _run(["recipe.fire_vla", "stage=sft", *common, "sft.lr=0.5"], check=False)
+    assert out.returncode == 1 and "sft.lr 1e-05 -> 0.5" in out.stderr
+    out = _run(["recipe.fire_vla.rounds", "rounds=2", *common, "trainer.logger=[tensorboard]"])
+    assert "round 1: finished, skipped" in out.stdout and "round 2: finished, skipped" in out.stdout
+    recorded = json.loads((run / "fire" / "round1" / "resumes.json").read_text())[-1]
+    assert recorded == {"finished": True, "changed": {"trainer.logger": [["console", "tensorboard"], ["tensorboard"]]}}
     # a task whose records the run's data cannot satisfy fails before anything is written
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     failed = subprocess.run(
@@ -96,8 +114,21 @@ def test_a_rerun_of_a_finished_job_says_so_and_keeps_its_config(chain):
         text=True,
     )
     assert failed.returncode != 0
-    assert {job: (run / job / "config.json").read_text() for job in ("sft", "grpo")} == before
-    assert json.loads(before["grpo"])["optim"]["lr"] != 0.5
+    assert {job: (run / job / "config.json").read_text() for job in ("sft", "grpo", "fire/round1")} == before
+
+
+def test_a_finished_sft_trains_again_when_asked_to_start_over(chain, tmp_path):
+    import shutil
+
+    run, _ = chain
+    again = tmp_path / "again"
+    for part in ("data", "base_model", "sft"):
+        shutil.copytree(run / part, again / part)
+    common = ["stage=sft", "preset=smoke", f"run_dir={again}", "sft.lr=0.5"]
+    out = _run(["recipe.fire_vla", *common, "trainer.resume=never"])
+    assert "already finished" not in out.stdout
+    assert json.loads((again / "sft" / "config.json").read_text())["sft"]["lr"] == 0.5
+    assert _done(again / "sft")["weights_sha256"] != _done(run / "sft")["weights_sha256"]
 
 
 def test_round_start_has_fresh_optimizer_and_scheduler(chain):
@@ -131,6 +162,10 @@ def test_killed_controller_resumes_without_repeating_rounds(chain, tmp_path):
         start_new_session=True,
     )
     ckpts = copy / "fire" / "round2" / "checkpoints"
+    # imported now, not on the poll that first sees a checkpoint (seconds on a busy machine, in which
+    # the round could finish before the kill)
+    import recipe.fire_vla.engine.checkpoints.dcp_metadata  # noqa: F401
+
     deadline = time.time() + 120
     while time.time() < deadline and not resume.latest_checkpoint(ckpts):
         time.sleep(0.2)
@@ -258,6 +293,10 @@ def test_a_signal_to_the_controller_stops_the_round_job_cleanly(chain, tmp_path,
         start_new_session=True,
     )
     ckpts = copy / "fire" / "round2" / "checkpoints"
+    # imported now, not on the poll that first sees a checkpoint (seconds on a busy machine, in which
+    # the round could finish before the kill)
+    import recipe.fire_vla.engine.checkpoints.dcp_metadata  # noqa: F401
+
     deadline = time.time() + 120
     while time.time() < deadline and not resume.latest_checkpoint(ckpts):
         time.sleep(0.2)
@@ -338,3 +377,21 @@ def test_a_stopped_worker_fails_the_job_naming_it_and_its_stage(chain, tmp_path)
         last,
     ), last
     assert not (copy / "grpo" / "done.json").exists()
+
+
+def test_round_2_without_round_1s_model_config_names_the_file(tmp_path):
+    """Issue 46, case 7: round 1's merged model dir without its config.json is named as such."""
+    from recipe.fire_vla.config import as_config, compose_config
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.pipeline import rl_job
+    from recipe.fire_vla.tasks import make_task
+
+    cfg = as_config(compose_config(["preset=smoke", f"run_dir={tmp_path}", "+round=2"]))
+    layout = RunLayout(tmp_path)
+    model = layout.merged(layout.fire_round(1))
+    with pytest.raises(FileNotFoundError, match=r"round1/model/config\.json is missing: run round 1"):
+        rl_job(cfg, layout, make_task(cfg.task))
+    model.mkdir(parents=True)
+    (model / "model.safetensors").write_bytes(b"")
+    with pytest.raises(FileNotFoundError, match=r"config\.json is missing \(the model dir is there without it\)"):
+        rl_job(cfg, layout, make_task(cfg.task))

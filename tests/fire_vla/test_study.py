@@ -53,3 +53,54 @@ def test_summary_by_hand():
     assert diff["std"] == pytest.approx(2**0.5)
     text = S.study_markdown(out, [1, 2])
     assert "| fire | pooled | +0.0000 +- 1.4142" in text and "| grpo | standard GRPO" in text
+
+
+def test_study_records_each_arms_settings(tmp_path):
+    """Issue 46, case 2: study.json and study.md say what every arm ran with: the settings all runs
+    share once, then each arm's own (its ablation key, any setting its seeds differ in)."""
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.saved_config import save_config
+
+    root, seeds = tmp_path / "run", [1, 2]
+    for arm in ("grpo", "fire", "no_psd"):
+        for seed in seeds:
+            extra = ["optim.lr=0.01"] + (["sft.lr=0.5"] if (arm, seed) == ("no_psd", 2) else [])
+            cfg = as_config(compose_config(S.run_overrides(root, arm, seed, ["preset=smoke", *extra])))
+            layout = RunLayout(cfg.run_dir)
+            save_config(cfg, layout.grpo if arm == "grpo" else layout.fire_round(1))
+    settings = S.arm_settings(root, ["grpo", "fire", "no_psd"], seeds)
+    assert settings["shared"]["optim.lr"] == 0.01 and settings["shared"]["trainer.prompts_per_update"] == 2
+    assert not any(k in settings["shared"] for k in S.OWN_KEYS)
+    grpo, fire = settings["arms"]["grpo"], settings["arms"]["fire"]
+    assert grpo["algorithm.name"] == "grpo" and grpo["algorithm.loss_terms"] == [] and grpo["sft.lr"] == 1e-05
+    assert fire["algorithm.name"] == "fire" and fire["algorithm.loss_terms"] == ["psd"]
+    assert fire["algorithm.psd_lambda"] == 0.1 and settings["arms"]["no_psd"]["algorithm.psd_lambda"] == 0.0
+    assert settings["arms"]["no_psd"]["sft.lr"] == [1e-05, 0.5]  # seed 1, seed 2
+    text = S.study_markdown({**S.summarize({}), "settings": settings}, seeds)
+    assert "## Settings" in text and "`optim.lr=0.01`" in text and "| no_psd | " in text
+
+
+def test_frozen_teachers_round_one_is_fires_copied_once_finished(tmp_path):
+    """Issue 45, item 4: frozen_teacher's round 1 is the same computation as fire's (the SFT teacher
+    either way), so a finished one is copied instead of trained again; an unfinished one is not."""
+    import json
+
+    from recipe.fire_vla.engine.checkpoints.weights import dir_weights_hash
+    from recipe.fire_vla.layout import RunLayout
+
+    root = tmp_path / "run"
+    src = RunLayout(S.run_dir_of(root, "fire", 1)).fire_round(1)
+    dst = RunLayout(S.run_dir_of(root, "frozen_teacher", 1)).fire_round(1)
+    import torch
+    from safetensors.torch import save_file
+
+    (src / "model").mkdir(parents=True)
+    save_file({"w": torch.arange(3.0)}, str(src / "model" / "model.safetensors"))
+    (src / "model" / "config.json").write_text("{}")
+    (src / "checkpoints").mkdir()
+    S.reuse_round_one(root, 1)
+    assert not dst.exists()  # no done.json: not finished
+    (src / "done.json").write_text(json.dumps({"final_weights_sha256": dir_weights_hash(src / "model")}))
+    S.reuse_round_one(root, 1)
+    assert dir_weights_hash(dst / "model") == dir_weights_hash(src / "model") and not (dst / "checkpoints").exists()
+    assert json.loads((dst / "copied_from.json").read_text())["round"] == str(src)

@@ -148,3 +148,16 @@ def test_a_bad_dataset_row_is_one_line_and_the_traceback_is_behind_a_flag(tmp_pa
         command, cwd=ROOT, capture_output=True, text=True, timeout=120, env={**os.environ, "FIRE_VLA_TRACEBACK": "1"}
     )
     assert shown.returncode == 1 and "Traceback" in shown.stderr and "RecordError" in shown.stderr
+
+
+def test_an_update_count_the_rounds_cannot_fill_is_refused_before_ray():
+    """Issue 46, case 7: smoke's 8 RL prompts over 2 rounds give a round 4 prompts, 2 an update."""
+    from recipe.fire_vla.config import compose_config
+    from recipe.fire_vla.validation import validate_config
+
+    with pytest.raises(ValueError, match=r"trainer.updates=3 .* exceeds the 4 prompts .*rounds=2"):
+        validate_config(compose_config(["preset=smoke", "+round=1", "trainer.updates=3"]))
+    validate_config(compose_config(["preset=smoke", "+round=1", "trainer.updates=2"]))
+    validate_config(compose_config(["preset=smoke", "algorithm=grpo", "trainer.updates=4"]))  # GRPO: all 8
+    with pytest.raises(ValueError, match=r"exceeds the 8 prompts"):
+        validate_config(compose_config(["preset=smoke", "algorithm=grpo", "trainer.updates=5"]))

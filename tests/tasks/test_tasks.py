@@ -153,6 +153,14 @@ def test_reaching_records_round_trip_with_their_schema(tmp_path):
     np.testing.assert_allclose(records[0].future, fresh[0].future, atol=1e-6)
     with pytest.raises(RecordError, match="row 1: field 'history\\[0\\]' has unknown keys \\['z'\\]"):
         load_records(str(tmp_path / "records.jsonl"))  # the driving schema
+    # the reaching schema's own plausible range: an arm moves metres, not the driving task's kilometre
+    import json
+
+    rows = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    rows[1]["future"][2][2] = 40.0
+    (tmp_path / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    with pytest.raises(RecordError, match=r"row 2: field 'future\[2\]\.z' is 40\.0, beyond the plausible \+-5"):
+        load_records(str(tmp_path / "records.jsonl"), schema=task.schema)
 
 
 def test_reaching_prompts():

@@ -44,6 +44,21 @@ class RecordSchema:
     num_points: int = NUM_WAYPOINTS
     coords: tuple[str, ...] = ("x", "y")
     optional: tuple[str, ...] = HISTORY_OPTIONAL
+    #: the largest magnitude a value can plausibly have, per history key (``coord``: any coordinate of
+    #: the history or the future): a larger one is a unit or conversion error, refused at load rather
+    #: than trained on (driving: 1 km, a minute of history, 100 m/s, 50 m/s2, 10 rad/s, 10 rad)
+    limits: tuple[tuple[str, float], ...] = (
+        ("coord", 1000.0),
+        ("t", 60.0),
+        ("v", 100.0),
+        ("a", 50.0),
+        ("yaw_rate", 10.0),
+        ("steer", 10.0),
+    )
+
+    def limit(self, key: str) -> float:
+        """The plausible magnitude bound of history key ``key`` (a coordinate: ``coord``'s)."""
+        return dict(self.limits)["coord" if key in self.coords else key]
 
     @property
     def dim(self) -> int:
@@ -115,11 +130,13 @@ def _where(source: str, row: int) -> str:
     return f"{source}: row {row}"
 
 
-def _finite(value: Any, where: str, name: str) -> float:
+def _finite(value: Any, where: str, name: str, limit: float = math.inf) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise RecordError(f"{where}: field {name!r} must be a number, got {value!r}")
     if not math.isfinite(value):
         raise RecordError(f"{where}: field {name!r} is not finite ({value!r})")
+    if abs(value) > limit:
+        raise RecordError(f"{where}: field {name!r} is {value!r}, beyond the plausible +-{limit:g} of this task")
     return float(value)
 
 
@@ -139,10 +156,10 @@ def validate_history(history: Any, where: str, schema: RecordSchema = DRIVING_SC
         for key in schema.required:
             if key not in state:
                 raise RecordError(f"{where}: field '{name}.{key}' is missing")
-            entry[key] = _finite(state[key], where, f"{name}.{key}")
+            entry[key] = _finite(state[key], where, f"{name}.{key}", schema.limit(key))
         for key in schema.optional:
             if state.get(key) is not None:
-                entry[key] = _finite(state[key], where, f"{name}.{key}")
+                entry[key] = _finite(state[key], where, f"{name}.{key}", schema.limit(key))
         clean.append(entry)
     times = [s["t"] for s in clean]
     if any(b <= a for a, b in zip(times, times[1:])):
@@ -166,6 +183,13 @@ def validate_future(future: Any, where: str, schema: RecordSchema = DRIVING_SCHE
         raise RecordError(f"{where}: field 'future' must have {schema.num_points} waypoints, got {arr.shape[0]}")
     if not np.all(np.isfinite(arr)):
         raise RecordError(f"{where}: field 'future' contains non-finite values")
+    bound = schema.limit(schema.coords[0])
+    if np.any(np.abs(arr) > bound):
+        point, axis = (int(i) for i in np.argwhere(np.abs(arr) > bound)[0])
+        raise RecordError(
+            f"{where}: field 'future[{point}].{schema.coords[axis]}' is {float(arr[point, axis])!r}, beyond the "
+            f"plausible +-{bound:g} of this task"
+        )
     return arr
 
 
@@ -179,7 +203,13 @@ def record_from_dict(row_data: Any, root: str, where: str, schema: RecordSchema 
     for key in ("sample_id", "scene_id", "image"):
         if not isinstance(row_data[key], str) or not row_data[key]:
             raise RecordError(f"{where}: field {key!r} must be a non-empty string")
-    image_path = os.path.join(root, row_data["image"])
+    image = row_data["image"]
+    image_path = os.path.normpath(os.path.join(root, image))
+    if os.path.isabs(image) or os.path.relpath(image_path, os.path.normpath(root)).split(os.sep)[0] == "..":
+        raise RecordError(
+            f"{where}: field 'image' is {image!r}, outside the dataset's image directory {root}: image "
+            "paths are relative to it and stay inside it"
+        )
     if not os.path.isfile(image_path):
         raise RecordError(f"{where}: field 'image': file not found: {image_path}")
     meta = row_data.get("meta") or {}

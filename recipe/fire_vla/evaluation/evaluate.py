@@ -314,6 +314,25 @@ def summarize(rows: Sequence[dict]) -> dict:
 # --- the stage -------------------------------------------------------------------------------------
 
 
+def method_checkpoint(layout, name: str, rounds: int) -> Path:
+    """The finished checkpoint of method ``name``: for ``fire`` the last configured round's
+    (``rounds``), whose ``done.json`` matches its weights; an unfinished round is one error naming
+    it, so that an earlier round is never evaluated under the method's name."""
+    if name != "fire":
+        return layout.method_model(name, rounds)
+    from ..engine.checkpoints.weights import trusted_summary
+
+    for k in range(1, rounds + 1):
+        job = layout.fire_round(k)
+        if trusted_summary(job / "done.json", layout.merged(job), "final_weights_sha256") is None:
+            raise ValueError(
+                f"eval.name=fire: FIRE-VLA is the last of rounds={rounds}, but round {k} is not finished "
+                f"({job} has no done.json matching its model): finish it (python -m recipe.fire_vla.rounds "
+                f"rounds={rounds}), or evaluate a model of your choice with eval.model=DIR"
+            )
+    return layout.method_model(name, rounds)
+
+
 def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     """``stage=eval``: one checkpoint (``eval.model``, else the run layout's for ``eval.name``) on
     ``eval.split`` of the run's dataset, sampled with the run's ``rollout.eval_*`` settings.
@@ -335,7 +354,7 @@ def run_eval(cfg: JobConfig, given: frozenset = frozenset()) -> dict:
     samples = [records[i] for i in (ids[: e.limit] if e.limit else ids)]
     summary = evaluate_checkpoint(
         view,
-        Path(e.model) if e.model else layout.method_model(e.name),
+        Path(e.model) if e.model else method_checkpoint(layout, e.name, cfg.rounds),
         samples,
         layout.eval_records(e.name, e.split),
         pixels=pixels,

@@ -25,12 +25,13 @@ from matplotlib.figure import Figure
 from fire_plugin.router import FrozenDetector
 
 from ..config import JobConfig
-from ..files import atomic_savefig, atomic_write_json, atomic_write_text
+from ..files import atomic_dir, atomic_savefig, atomic_write_json, atomic_write_text
 from . import report_sections as S
 from . import tables as RT
 from .calibrate import check_evaluation_against, load_detector
 from .curves import curve_figures, training_series
 from .mechanism import movement_table, teacher_nll_table, teacher_probe_table
+from .mechanism_figure import mechanism_examples, mechanism_figure
 from .qualitative import QualitativeCriteria, bev_figure, select_qualitative
 from .records import load_eval_records, sidecar
 from .view import RunView
@@ -185,16 +186,14 @@ def _frozen_detector(detector) -> tuple[FrozenDetector, dict, str]:
     return (*load_detector(detector), str(detector))
 
 
-def _front_images(view: RunView) -> dict:
-    """``{sample_id: image}`` of the run's dataset (``view.dataset()``), or {} without records."""
+def _dataset_records(view: RunView) -> dict:
+    """``{sample_id: sample}`` of the run's dataset (``view.dataset()``), or {} without records."""
     from ..data.records import load_records
 
     data_dir, image_root = view.dataset()
     if not (data_dir / "records.jsonl").exists():
         return {}
-    return {
-        r.sample_id: r.image for r in load_records(str(data_dir / "records.jsonl"), image_root, schema=view.task.schema)
-    }
+    return {r.sample_id: r for r in load_records(str(data_dir / "records.jsonl"), image_root, schema=view.task.schema)}
 
 
 def _report_tables(data: RT.ReportData, n_boot: int, seed: int, fallback_text: str) -> list:
@@ -273,39 +272,44 @@ def write_report(
     criteria = QualitativeCriteria().scaled(threshold / 10.0) if criteria is None else criteria
     data, settings = load_report_data(paths, detector, threshold, task.horizons, task.settings.winsor_caps)
     check_evaluation_against(det_info, data.scenes)
-    images = _front_images(view)
-    figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
-
+    records = _dataset_records(view)
+    images = {k: r.image for k, r in records.items()}
     fallback_text = S.fallback_text_of(settings, task.agent)
     tables = _report_tables(data, n_boot, seed, fallback_text)
     selections = select_qualitative(data, criteria)
-    dist_png, bev_png, has_bev = _draw_figures(data, selections, images, figures)
     series = training_series(layout.root)
-    curves = curve_figures(series, figures)
     probe = teacher_probe_table(layout.root)
     mechanism = [t for t in (teacher_nll_table(layout.root), movement_table(layout.root)) if t]
-
-    blocks = [
-        *S.intro_blocks(data, names, paths, settings, fallback_text, n_boot, seed, task),
-        *S.detector_and_validity_blocks(data, det_info, detector_source, fallback_text, tables[-1]),
-        *S.results_blocks(tables, curves, probe, mechanism, dist_png),
-        *S.qualitative_blocks(selections, criteria, has_bev, bev_png),
-    ]
-    md, page = render(blocks)
-    result = {
+    # One set: every file is written into a staging dir that replaces the report dir whole, so a
+    # stopped report leaves the previous set (or none), never a new report.md beside older tables.
+    with atomic_dir(out) as staging:
+        figures = staging / "figures"
+        figures.mkdir()
+        dist_png, bev_png, has_bev = _draw_figures(data, selections, images, figures)
+        curves = curve_figures(series, figures)
+        mechanism_png = figures / "mechanism.png"
+        if not mechanism_figure(mechanism_examples(layout.root), records, mechanism_png, task.num_points, task.dim):
+            mechanism_png = None
+        blocks = [
+            *S.intro_blocks(data, names, paths, settings, fallback_text, n_boot, seed, task),
+            *S.detector_and_validity_blocks(data, det_info, detector_source, fallback_text, tables[-1]),
+            *S.results_blocks(tables, curves, probe, mechanism, dist_png, mechanism_png),
+            *S.qualitative_blocks(selections, criteria, has_bev, bev_png),
+        ]
+        md, page = render(blocks)
+        atomic_write_text(staging / "report.md", md)
+        atomic_write_text(staging / "report.html", page)
+        payload = _tables_payload(tables, probe, mechanism, selections, data, det_info, paths, n_boot, seed, series)
+        atomic_write_json(staging / "tables.json", payload)
+    drawn = (
+        [dist_png] + ([bev_png] if has_bev else []) + [png for png, _ in curves] + [mechanism_png] * bool(mechanism_png)
+    )
+    return {
         "markdown": out / "report.md",
         "html": out / "report.html",
         "tables": out / "tables.json",
-        "figures": [dist_png] + ([bev_png] if has_bev else []) + [png for png, _ in curves],
+        "figures": [out / "figures" / png.name for png in drawn],
     }
-    atomic_write_text(result["markdown"], md)
-    atomic_write_text(result["html"], page)
-    atomic_write_json(
-        result["tables"],
-        _tables_payload(tables, probe, mechanism, selections, data, det_info, paths, n_boot, seed, series),
-    )
-    return result
 
 
 def run_report(cfg: JobConfig) -> dict:

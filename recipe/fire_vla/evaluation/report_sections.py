@@ -107,9 +107,17 @@ def detector_and_validity_blocks(data, det_info: dict, detector_source: str, fal
     ]
 
 
-def results_blocks(tables: list, curves: list, probe, mechanism: list, dist_png) -> list:
+#: The caption of fig:mechanism (evaluation/mechanism_figure.py).
+MECHANISM_CAPTION = (
+    "fig:mechanism. Routed prompts of each FIRE-VLA round: the front image, then top-down (x forward up, "
+    "y left drawn left) the truth (black), the student's G answers when the prompt was routed (blue) and "
+    "the frozen teacher's greedy answer from its privileged context c^T (red), each with its reward."
+)
+
+
+def results_blocks(tables: list, curves: list, probe, mechanism: list, dist_png, mechanism_png=None) -> list:
     """The planning, paired, tail and correlation tables, the training curves, the teacher probe and
-    mechanism tables, and the error-distribution figure."""
+    mechanism tables with the mechanism's picture, and the error-distribution figure."""
     nominal, stochastic, full, clustered, tail, dist, winsor, correlations, recovery, _validity = tables
     return [
         ("h", "Planning results", 2),
@@ -133,6 +141,7 @@ def results_blocks(tables: list, curves: list, probe, mechanism: list, dist_png)
         ("h", "Where PSD applies: does the teacher know better?", 2),
         ("table", probe) if probe else ("p", "No FIRE-VLA round saved a teacher probe (teacher_probe.json)."),
         *[("table", t) for t in mechanism],
+        *([("img", mechanism_png, MECHANISM_CAPTION)] if mechanism_png else []),
         ("h", "Figures", 2),
         ("img", dist_png, "Candidate Avg. L2 distributions (log scale)."),
     ]

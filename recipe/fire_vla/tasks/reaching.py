@@ -95,7 +95,10 @@ class ReachingConfig:
 
     @property
     def schema(self) -> RecordSchema:
-        return RecordSchema(num_points=self.num_points, coords=("x", "y", "z"), optional=())
+        # an arm's reach: 5 m of end-effector motion, a minute of history
+        return RecordSchema(
+            num_points=self.num_points, coords=("x", "y", "z"), optional=(), limits=(("coord", 5.0), ("t", 60.0))
+        )
 
 
 def _min_jerk(s: float) -> float:

@@ -409,6 +409,7 @@ class Pretraining:
         card = pretrain_card(self.cfg, self.out / "model", summary)
         checkpoint.save_merged_hf(self.model, self.out / "model", processor=self.processor, card=card)
         summary["weights_sha256"] = weights.dir_weights_hash(self.out / "model")
+        write_provenance(self.out / "model", self.cfg, summary)
         atomic_write_json(self.out / "done.json", summary)
         print(
             f"pretrain: {self.out / 'model'}: reading NLL {final['reading_nll']:.4f} after {s.total} steps, "
@@ -416,6 +417,18 @@ class Pretraining:
             flush=True,
         )
         return summary
+
+
+PROVENANCE_FILE = "pretrain.json"
+
+
+def write_provenance(model_dir: Path, cfg: JobConfig, summary: dict) -> None:
+    """``model_dir/pretrain.json``: the run's summary (steps, tokens, time, commits, the final reading
+    check) with its ``pretrain`` and ``model`` settings, which a test of the model reads back."""
+    atomic_write_json(
+        Path(model_dir) / PROVENANCE_FILE,
+        {**summary, "seed": cfg.pretrain.seed, "pretrain": asdict(cfg.pretrain), "model": asdict(cfg.model)},
+    )
 
 
 #: What a pretraining run's result depends on: a resume (or a rerun of a finished run) that changes one

@@ -36,3 +36,19 @@ def lr_lambda(total_steps: int, warmup_ratio: float, schedule: str):
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / (total_steps - warmup))))
 
     return factor
+
+
+def num_updates(trainer, num_samples: int) -> int:
+    """The job's update count: ``trainer.updates``, or 0 for one epoch; more than one epoch's
+    worth is refused (the entry calls this as soon as the data is read, before SFT or any worker)."""
+    if trainer.updates * trainer.prompts_per_update > num_samples:
+        raise ValueError(
+            f"trainer.updates={trainer.updates} x trainer.prompts_per_update="
+            f"{trainer.prompts_per_update} exceeds the {num_samples} prompts of this job "
+            "(one epoch without replacement)"
+        )
+    if num_samples < trainer.prompts_per_update:
+        raise ValueError(
+            f"trainer.prompts_per_update={trainer.prompts_per_update} exceeds the {num_samples} prompts of this job"
+        )
+    return trainer.updates or num_samples // trainer.prompts_per_update

@@ -2,7 +2,7 @@
 checkpoint that GRPO and FIRE-VLA both start from (paper Sec. 4.1).
 
 Single process on purpose: it is a plain supervised loop over a small split. Run it with
-``python -m recipe.fire_vla stage=sft`` (or ``python -m recipe.fire_vla.sft``).
+``python -m recipe.fire_vla stage=sft``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from fire_plugin.reward import REWARDS, compute_score
 
 from ...config import JobConfig
 from ...files import atomic_write_json
-from ...saved_config import save_config
+from ...saved_config import NOT_SFT, finished_job, save_config
 from ...tasks import Task
 from ..checkpoints import checkpoint, weights
 from ..models.model import load_model_and_processor
@@ -181,13 +181,8 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     with the task's reward, save ``out_dir/model``."""
     done_file = out_dir / "done.json"
     finished = weights.trusted_summary(done_file, out_dir / "model", "weights_sha256")
-    if finished is not None:
-        print(
-            f"sft: already finished ({done_file} matches {out_dir / 'model'}); nothing to do, "
-            f"its config.json is the one it ran with",
-            flush=True,
-        )
-        return finished
+    if (summary := finished_job(out_dir, cfg, finished, "sft", ignore=NOT_SFT)) is not None:
+        return summary
     save_config(cfg, out_dir)  # only for a stage that runs, after its data loaded
     out_dir.mkdir(parents=True, exist_ok=True)
     sft, seed = cfg.sft, cfg.trainer.seed

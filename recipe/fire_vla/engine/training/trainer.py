@@ -24,20 +24,17 @@ from fire_plugin.hooks import ADVANTAGES, REWARD_HOOKS
 from fire_plugin.psd import routed_answer_tokens
 from fire_plugin.settings import FireSettings
 
-from ...config import JobConfig, TrainerConfig
-from ...files import atomic_write_json, read_json
-from ...saved_config import check_resume, save_config
+from ...config import JobConfig
+from ...files import atomic_write_json
+from ...saved_config import RESUMES_FILE, check_resume, finished_job, record_changes, save_config
 from ...tasks import Task
 from ..checkpoints import weights
 from ..checkpoints.resume import resolve_resume
 from ..models.model_card import rl_card
 from ..sampling.sequences import Sampling, answer_mask_of, group_prompts, response_budget
 from .probe import RoundProbes
-from .schedule import derive_seed
+from .schedule import derive_seed, num_updates
 from .tracking import MetricsLog
-
-# what each resume changed of the settings a resume may change (saved_config.check_resume), in order
-RESUMES_FILE = "resumes.json"
 
 logger = logging.getLogger(__name__)
 
@@ -64,22 +61,6 @@ def update_order(num_samples: int, prompts_per_update: int, updates: int, seed: 
     """Seeded shuffle without replacement; one epoch = every prompt once (App. B schedule)."""
     order = np.random.default_rng(seed).permutation(num_samples)
     return order[: updates * prompts_per_update].reshape(updates, prompts_per_update)
-
-
-def num_updates(trainer: TrainerConfig, num_samples: int) -> int:
-    """The job's update count: ``trainer.updates``, or 0 for one epoch; more than one epoch's
-    worth is refused (the entry calls this as soon as the data is read, before SFT or any worker)."""
-    if trainer.updates * trainer.prompts_per_update > num_samples:
-        raise ValueError(
-            f"trainer.updates={trainer.updates} x trainer.prompts_per_update="
-            f"{trainer.prompts_per_update} exceeds the {num_samples} prompts of this job "
-            "(one epoch without replacement)"
-        )
-    if num_samples < trainer.prompts_per_update:
-        raise ValueError(
-            f"trainer.prompts_per_update={trainer.prompts_per_update} exceeds the {num_samples} prompts of this job"
-        )
-    return trainer.updates or num_samples // trainer.prompts_per_update
 
 
 class Trainer:
@@ -202,6 +183,9 @@ class Trainer:
             # what the teacher probe (probe.py) reads back at the round's end, resumed or not
             "routed_prompt_ids": [samples[g].sample_id for g in routed_groups],
             "routed_reward_mean": [float(rewards[g].mean()) for g in routed_groups],
+            # the routed groups' answers and rewards, for the report's picture of the mechanism
+            "routed_answers": [[r.text for r in responses[g * self.G : (g + 1) * self.G]] for g in routed_groups],
+            "routed_rewards": [[float(x) for x in rewards[g]] for g in routed_groups],
             **mechanism,
         }
 
@@ -272,13 +256,8 @@ class Trainer:
         out, final = self.job.out_dir, self.job.out_dir / "model"
         out.mkdir(parents=True, exist_ok=True)
         finished = weights.trusted_summary(out / "done.json", final, "final_weights_sha256")
-        if finished is not None:
-            print(
-                f"{self.job.name}: already finished ({out / 'done.json'} matches {final}); nothing to do, "
-                f"its config.json is the one it ran with",
-                flush=True,
-            )
-            return finished
+        if (summary := finished_job(out, self.cfg, finished, self.job.name)) is not None:
+            return summary
         resume = self._checked_start(out)
         factory = self.workers_factory or WorkerGroup
         workers = factory(self.cfg, self.job.init_path, self.updates, self.job.teacher_path)
@@ -322,8 +301,7 @@ class Trainer:
         if resume is not None:  # the run it resumes is the run it continues: same settings (saved_config.check_resume)
             changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
             if changed:
-                earlier = read_json(out / RESUMES_FILE) if (out / RESUMES_FILE).exists() else []
-                atomic_write_json(out / RESUMES_FILE, [*earlier, {"checkpoint": str(resume), "changed": changed}])
+                record_changes(out, {"checkpoint": str(resume), "changed": changed})
                 print(
                     f"{self.job.name}: resuming with changed {', '.join(changed)} (recorded in {out / RESUMES_FILE})",
                     flush=True,
