@@ -224,6 +224,10 @@ class SFTConfig:
     batch_size: int = knob(8, 1)
     max_steps: int = knob(0, 0)  # 0 = epochs decide
     eval_samples: int = knob(32, 0)
+    # share of each batch whose rows read their sample's teacher context c^T instead of c^S (same
+    # target): keeps a reading base reading through SFT (engine/training/sft.py, reading_rows); 0 =
+    # student-only SFT
+    reading_mix: float = knob(0.0, 0.0, 1.0)
 
 
 @dataclass

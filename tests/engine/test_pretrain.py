@@ -129,3 +129,29 @@ def test_the_stage_resumes_bit_for_bit_and_refuses_a_changed_experiment(tmp_path
     assert json.loads((model_dir / pretrain.PROVENANCE_FILE).read_text())["steps"] == 4
     card = (model_dir / "README.md").read_text()
     assert "stage=pretrain" in card and "reading check" in card and "tokens" in card
+
+
+def test_sft_reading_mix_reads_the_teacher_context_in_its_share_of_rows(tmp_path):
+    """sft.reading_mix: round(mix x batch) rows of each step read their sample's c^T (the same target),
+    drawn from (seed, step); 0 is student-only SFT."""
+    from engine_utils import fake_samples, fake_task, load_tiny_vl
+
+    from recipe.fire_vla.config import as_config, compose_config
+    from recipe.fire_vla.engine.training.schedule import derive_seed
+    from recipe.fire_vla.engine.training.sft import _SFTData, reading_rows
+
+    assert reading_rows(8, 0.0, 1) == set() and len(reading_rows(8, 0.25, 1)) == 2 and len(reading_rows(8, 1.0, 3)) == 8
+    assert reading_rows(8, 0.5, 7) == reading_rows(8, 0.5, 7) != reading_rows(8, 0.5, 8)
+    _, processor = load_tiny_vl(tmp_path)
+    samples = fake_samples(4)
+    cfg = as_config(compose_config(["preset=smoke", "sft.reading_mix=0.5", "rollout.max_response_tokens=200"]))
+    data = _SFTData.of(cfg, fake_task(), processor, samples)
+    priv = processor.tokenizer.convert_tokens_to_ids("<priv>")
+    for step in range(3):
+        batch = data.batch([0, 1, 2, 3], step)
+        reads = {r for r in range(4) if (batch["input_ids"][r, : batch["prompt_len"]] == priv).any()}
+        assert reads == reading_rows(4, 0.5, derive_seed(data.seed, step=step))
+    plain = _SFTData.of(
+        as_config(compose_config(["preset=smoke", "rollout.max_response_tokens=200"])), fake_task(), processor, samples
+    )
+    assert plain.teacher is None and not (plain.batch([0, 1, 2, 3])["input_ids"] == priv).any()

@@ -231,10 +231,16 @@ def with_responses(batch: dict, responses: Sequence[Sequence[int]], pad_id: int)
     return out
 
 
-def encode_prompts(processor, messages: Sequence[Sequence[dict]], forbidden: Sequence[Sequence[str]]) -> list[dict]:
+def encode_prompts(
+    processor, messages: Sequence[Sequence[dict]], forbidden: Sequence[Sequence[str]] | None, privileged: bool = False
+) -> list[dict]:
     """Each student prompt's model inputs on its own (``chat_inputs`` of one, the leak guard
-    included): for a loop that reads the same prompts every epoch, encoded once."""
-    return [_model_inputs(chat_inputs(processor, [m], forbidden=[f])) for m, f in zip(messages, forbidden)]
+    included; ``privileged``: teacher contexts c^T, no guard): for a loop that reads the same prompts
+    every epoch, encoded once."""
+    guards = [None] * len(messages) if privileged else [[f] for f in forbidden]
+    return [
+        _model_inputs(chat_inputs(processor, [m], forbidden=g, privileged=privileged)) for m, g in zip(messages, guards)
+    ]
 
 
 def collate_prompts(encoded: Sequence[dict], pad_id: int) -> dict:

@@ -111,13 +111,17 @@ def format_validity(
 @dataclass
 class _SFTData:
     """The SFT split as the loop reads it: student prompts, what the leak guard refuses in each,
-    target ids, and the prompts encoded once (:func:`prompt_cache`; None: encoded per step)."""
+    target ids, and the prompts encoded once (:func:`prompt_cache`; None: encoded per step); with
+    ``sft.reading_mix`` also each sample's teacher context c^T (:func:`reading_rows`)."""
 
     processor: object
     messages: list
     forbidden: list
     targets: list
     encoded: list | None
+    teacher: list | None = None  # c^T of each sample, encoded (sft.reading_mix > 0)
+    mix: float = 0.0
+    seed: int = 0
 
     @classmethod
     def of(cls, cfg: JobConfig, task: Task, processor, train: Sequence) -> _SFTData:
@@ -127,17 +131,37 @@ class _SFTData:
         texts = [task.sft_target(s) for s in train]
         response_budget(tok, [s.future for s in train], cfg.rollout.max_response_tokens, "sft", texts)
         targets = [target_ids(tok, t) for t in texts]
-        return cls(processor, messages, forbidden, targets, prompt_cache(processor, messages, forbidden))
+        teacher = None
+        if cfg.sft.reading_mix > 0:
+            teacher_messages = [task.teacher_context(s, m) for s, m in zip(train, messages)]
+            teacher = encode_prompts(processor, teacher_messages, None, privileged=True)
+        encoded = prompt_cache(processor, messages, forbidden)
+        return cls(processor, messages, forbidden, targets, encoded, teacher, cfg.sft.reading_mix, cfg.trainer.seed)
 
-    def batch(self, idx) -> dict:
+    def batch(self, idx, step: int = 0) -> dict:
         """The teacher-forced batch of samples ``idx``; the leak guard refuses prompts holding
-        their ``forbidden`` (e.g. the answer being taught): here, or when they were encoded."""
+        their ``forbidden`` (e.g. the answer being taught): here, or when they were encoded. The
+        rows :func:`reading_rows` picks for ``step`` read the sample's c^T instead."""
         pad, targets = self.processor.tokenizer.pad_token_id, [self.targets[i] for i in idx]
+        rows = reading_rows(len(idx), self.mix, derive_seed(self.seed, step=step)) if self.teacher else []
         if self.encoded is not None:
-            return with_responses(collate_prompts([self.encoded[i] for i in idx], pad), targets, pad)
+            prompts = [self.teacher[i] if r in rows else self.encoded[i] for r, i in enumerate(idx)]
+            return with_responses(collate_prompts(prompts, pad), targets, pad)
+        if rows:
+            raise ValueError("sft.reading_mix: needs the prompts encoded once (they exceed PROMPT_CACHE_BYTES)")
         return teacher_forced_batch(
             self.processor, [self.messages[i] for i in idx], targets, forbidden=[self.forbidden[i] for i in idx]
         )
+
+
+def reading_rows(batch_size: int, mix: float, seed: int) -> set[int]:
+    """The rows of one SFT batch that read their sample's teacher context c^T (the same target, the
+    future in ``<priv>``): ``round(mix * batch_size)`` of them, drawn from ``seed``. A replay of the
+    base's reading skill, so that a reading base (model.tiny_base=reader) keeps it through SFT's
+    high learning rate and the frozen teacher can read what it is shown; 0 (the default) is the
+    paper's student-only SFT."""
+    k = round(mix * batch_size)
+    return set(np.random.default_rng(seed).choice(batch_size, k, replace=False).tolist()) if k else set()
 
 
 def _train(cfg: JobConfig, model, data: _SFTData, out_dir: Path, total: int) -> tuple[float, list]:
@@ -153,7 +177,7 @@ def _train(cfg: JobConfig, model, data: _SFTData, out_dir: Path, total: int) -> 
     try:
         batches = sft_batches(len(data.targets), sft.batch_size, total, cfg.trainer.seed)
         for step, idx in enumerate(tqdm(batches, desc="sft", dynamic_ncols=True, disable=not log.console)):
-            batch = data.batch(idx)
+            batch = data.batch(idx, step)
             loss = sft_loss(model, batch)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip))
