@@ -9,3 +9,7 @@ optim:
   lr: 5.0e-7
 rollout:
   max_response_tokens: 384
+model:
+  # meant for a real model (model.path); with model=tiny the schema's random sizes, as before (the
+  # shipped reader has the demo's sizes)
+  tiny_base: random

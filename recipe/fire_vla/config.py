@@ -61,10 +61,11 @@ class ModelConfig:
     # HF directory SFT starts from (the base model). Empty for `tiny`: model.tiny_base. RL jobs
     # start from `init_checkpoint` or the run dir's convention instead.
     path: str = ""
-    # `tiny`'s base: `reader`, the shipped pretrained tiny model whose teacher can read <priv>
-    # (TINY_READER; its sizes are fixed), or `random`, built offline under the run dir from the
-    # tiny_* sizes below (a from-scratch model: its teacher cannot read, docs/results.md)
-    tiny_base: str = choice("random", "reader")
+    # `tiny`'s base: `reader`, the shipped pretrained tiny model whose teacher reads <priv>
+    # (TINY_READER, made by stage=pretrain; its sizes are fixed), or `random`, built offline under
+    # the run dir from the tiny_* sizes below (a from-scratch model: its teacher cannot read,
+    # docs/results.md)
+    tiny_base: str = choice("reader", "random")
     max_pixels: int = knob(196_608, 1)  # App. B: images contain at most 196,608 pixels
     min_pixels: int = knob(3_136, 1)
     # The random tiny model's sizes and seed (model.tiny_base=random, and stage=pretrain's start).

@@ -84,6 +84,7 @@ def _step(tmp_path, samples, tokenizer, *overrides, step=0):
                 "preset=smoke",
                 f"run_dir={tmp_path}",
                 "trainer.prompts_per_update=6",
+                "data.rl_prompts=12",  # 6 a round: the job's own 6 samples
                 "algorithm.route_quantile=0.5",
                 *overrides,
             ]

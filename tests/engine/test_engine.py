@@ -454,15 +454,15 @@ def test_sft_stops_at_a_non_finite_loss_and_saves_nothing(tiny, tmp_path, monkey
 
 
 def test_an_update_count_the_data_cannot_fill_is_refused_before_sft(tmp_path):
-    """``trainer.updates`` past one epoch: one ValueError once the data is read, before the SFT stage
-    that an empty run dir would run first (it failed inside the trainer, after SFT)."""
+    """``trainer.updates`` past one epoch: one ValueError at the entry, before the data, Ray and the SFT
+    stage that an empty run dir would run first (it failed inside the trainer, after SFT)."""
     from recipe.fire_vla.__main__ import run_command
 
     run_dir = tmp_path / "run"
     with pytest.raises(
         ValueError,
         match=r"^trainer.updates=100 x trainer.prompts_per_update=\d+ exceeds the \d+ "
-        r"prompts of this job \(one epoch without replacement\)$",
+        r"prompts of this job \(one epoch without replacement\) \(data.rl_prompts\)$",
     ):
         run_command(["preset=smoke", "algorithm=grpo", f"run_dir={run_dir}", "trainer.updates=100"])
-    assert (run_dir / "data" / "records.jsonl").exists() and not (run_dir / "sft").exists()
+    assert not (run_dir / "data").exists() and not (run_dir / "sft").exists()

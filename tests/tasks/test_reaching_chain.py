@@ -36,8 +36,8 @@ def run(tmp_path_factory):
     routed = ["algorithm.route_quantile=1.0", "algorithm.route_min_valid=0.0"]
     out = _run(["recipe.fire_vla", "+round=1", *common, *routed]).stdout
     assert "running the SFT stage first" in out and (run / "sft" / "done.json").exists()
-    for name in ("sft", "fire"):
-        run_command(["stage=eval", f"run_dir={run}", f"eval.name={name}", "eval.split=evaluation"])
+    for name in ("sft", "fire"):  # FIRE-VLA is the last round of rounds=1 here (one round trained)
+        run_command(["stage=eval", f"run_dir={run}", f"eval.name={name}", "eval.split=evaluation", "rounds=1"])
     return run
 
 

@@ -446,8 +446,9 @@ def _check_same_experiment(cfg: JobConfig, out: Path) -> None:
     path = out / "config.json"
     if not path.exists():
         return
-    refused, _ = resume_differences(json.loads(path.read_text()), cfg)
-    changed = {k: v for k, v in refused.items() if k in EXPERIMENT_KEYS}
+    refused, recorded = resume_differences(json.loads(path.read_text()), cfg)
+    # (the RL jobs record pretrain.* as settings they never read; this stage reads them)
+    changed = {k: v for k, v in {**refused, **recorded}.items() if k in EXPERIMENT_KEYS}
     if changed:
         changes = ", ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in changed.items())
         raise ValueError(
