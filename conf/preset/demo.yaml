@@ -23,3 +23,7 @@ sft:
   # 125 s; 6 at 3e-3 29/32 in 96 s; the former 20 at 1e-3 took 331 s
   lr: 2.0e-3
   epochs: 8
+  # a quarter of each batch reads its sample's c^T: student-only SFT at this learning rate erases the
+  # reader's copying (teacher NLL with c^T 0.887 vs 0.820 with c^S after it; the reader itself 0.119 vs
+  # 2.068, 2026-12-25), so the frozen teacher could not read its <priv> block
+  reading_mix: 0.25

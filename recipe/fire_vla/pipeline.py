@@ -53,24 +53,11 @@ def prepare_base_model(cfg: JobConfig, layout: RunLayout, task: Task, records: d
         raise ValueError(f"model.path: required for model.name={m.name} (a local HF directory)")
     if m.tiny_base == "reader":
         return str(TINY_READER)
-    from .engine.models.tiny_model import build_tiny_model
+    from .engine.models.tiny_model import build_tiny_model_of
 
     with job_lock(layout.base_model, "base-model writer", wait=True):
         if not (layout.base_model / "config.json").exists():
-            build_tiny_model(
-                layout.base_model,
-                task.text_corpus(records.values()),
-                seed=m.seed,
-                vocab_size=m.tiny_vocab_size,
-                hidden=m.tiny_hidden,
-                layers=m.tiny_layers,
-                heads=m.tiny_heads,
-                kv_heads=m.tiny_kv_heads,
-                vision_depth=m.tiny_vision_depth,
-                vision_hidden=m.tiny_vision_hidden,
-                max_pixels=m.max_pixels,
-                min_pixels=m.min_pixels,
-            )
+            build_tiny_model_of(layout.base_model, task.text_corpus(records.values()), m)
     return str(layout.base_model)
 
 

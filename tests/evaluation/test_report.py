@@ -408,6 +408,8 @@ def test_the_mechanism_picture_draws_routed_prompts_with_both_answers(run, tmp_p
         summary = {"routed_prompts": 2, "prompts": 2, "sample_ids": [sid, "s99"], "teacher": "greedy, c^T"}
         summary.update(student="mean", teacher_reward=1.0, teacher_valid=1.0, student_reward=0.25)
         (job / "teacher_probe.json").write_text(json.dumps({**summary, "per_prompt": probe}))
+    for name in ("rounds.json", "rounds.log"):  # the controller's files beside the rounds
+        (other / "fire" / name).write_text("{}")
     examples = mechanism_examples(other)
     assert [(e["round"], e["sample_id"]) for e in examples] == [(1, "s01"), (2, "s04")]  # s99 was never routed
     assert examples[0]["student_rewards"] == [0.0, 1.0, 0.0, 0.0] and examples[0]["teacher_answer"] == good

@@ -25,7 +25,8 @@ def mechanism_examples(root: Path, per_round: int = PER_ROUND) -> list[dict]:
     teacher_reward, student_answers, student_rewards}`` (the student's answers of the last update that
     routed it); none for a round without a probe or without logged answers."""
     layout, out = RunLayout(root), []
-    for job in sorted(layout.root.glob("fire/round*"), key=lambda p: int(p.name[5:] or 0)):
+    jobs = [p for p in layout.root.glob("fire/round*") if p.is_dir() and p.name[5:].isdigit()]  # not rounds.json
+    for job in sorted(jobs, key=lambda p: int(p.name[5:])):
         probe, metrics = job / "teacher_probe.json", job / "metrics.jsonl"
         if not (probe.exists() and metrics.exists()):
             continue

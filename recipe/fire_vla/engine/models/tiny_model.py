@@ -227,3 +227,22 @@ def build_tiny_model(
     model.save_pretrained(out, safe_serialization=True)
     save_processor(processor, out)
     return (out, model, processor) if return_objects else out
+
+
+def build_tiny_model_of(out_dir, corpus: Iterable[str], m) -> Path:
+    """:func:`build_tiny_model` with the sizes, pixel limits and seed of a ``model`` config section
+    (``model.tiny_*``, ``model.max_pixels``, ``model.min_pixels``, ``model.seed``)."""
+    return build_tiny_model(
+        out_dir,
+        corpus,
+        seed=m.seed,
+        vocab_size=m.tiny_vocab_size,
+        hidden=m.tiny_hidden,
+        layers=m.tiny_layers,
+        heads=m.tiny_heads,
+        kv_heads=m.tiny_kv_heads,
+        vision_depth=m.tiny_vision_depth,
+        vision_hidden=m.tiny_vision_hidden,
+        max_pixels=m.max_pixels,
+        min_pixels=m.min_pixels,
+    )

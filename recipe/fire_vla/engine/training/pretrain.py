@@ -239,25 +239,12 @@ def _optimizer(model, lr: float):
 
 def build_base(cfg: JobConfig, out: Path, corpus: Corpus) -> Path:
     """The random start (``RUN/pretrain/random``): the tiny model with the fixed two-task tokenizer."""
-    from ..models.tiny_model import build_tiny_model
+    from ..models.tiny_model import build_tiny_model_of
 
-    base, m = out / "random", cfg.model
+    base = out / "random"
     if not (base / "config.json").exists():
         with atomic_dir(base) as tmp:
-            build_tiny_model(
-                tmp,
-                corpus.texts(),
-                seed=m.seed,
-                vocab_size=m.tiny_vocab_size,
-                hidden=m.tiny_hidden,
-                layers=m.tiny_layers,
-                heads=m.tiny_heads,
-                kv_heads=m.tiny_kv_heads,
-                vision_depth=m.tiny_vision_depth,
-                vision_hidden=m.tiny_vision_hidden,
-                max_pixels=m.max_pixels,
-                min_pixels=m.min_pixels,
-            )
+            build_tiny_model_of(tmp, corpus.texts(), cfg.model)
     return base
 
 
