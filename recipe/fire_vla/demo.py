@@ -74,23 +74,42 @@ TRAINING = {"grpo": "standard GRPO baseline", "fire": "FIRE-VLA self-evolution r
 
 def training_stages(layout: RunLayout, rounds: int, overrides: list[str]) -> list[Child]:
     """The training stages still to run after SFT: the GRPO baseline and the FIRE-VLA round
-    controller, each unless its output is complete (its ``done.json`` matches its merged model).
+    controller, each unless its output is complete (its ``done.json`` matches its merged model) and
+    was trained with these settings (one that differs is refused naming it: ``finished_launch``).
     They are independent of each other: both start from the SFT checkpoint."""
+    from .rounds import round_command
+
     py = [sys.executable, "-m"]
+    rounds_jobs = [
+        (layout.fire_round(k), round_command(k, rounds, overrides)[3:], f"round {k}") for k in range(1, rounds + 1)
+    ]
     jobs = [
-        (TRAINING["grpo"], [layout.grpo], ["recipe.fire_vla", "algorithm=grpo"], layout.grpo / "job.log"),
         (
-            TRAINING["fire"],
-            [layout.fire_round(k) for k in range(1, rounds + 1)],
-            ["recipe.fire_vla.rounds"],
-            layout.rounds_file.with_name("rounds.log"),
+            TRAINING["grpo"],
+            [(layout.grpo, ["algorithm=grpo", *overrides], "grpo")],
+            ["recipe.fire_vla", "algorithm=grpo"],
+            layout.grpo / "job.log",
         ),
+        (TRAINING["fire"], rounds_jobs, ["recipe.fire_vla.rounds"], layout.rounds_file.with_name("rounds.log")),
     ]
     return [
         Child(title, [*py, *args, *overrides], log)
         for title, outs, args, log in jobs
-        if any(weights.trusted_summary(o / "done.json", layout.merged(o), "final_weights_sha256") is None for o in outs)
+        if not all(finished_launch(out, launch, name) for out, launch, name in outs)
     ]
+
+
+def finished_launch(out: Path, launch: list[str], name: str) -> bool:
+    """Whether the job in ``out`` finished as ``launch`` (its overrides) would train it; a finished
+    one whose settings differ is one ValueError naming each key (``saved_config.finished_job``)."""
+    from .config import as_config
+    from .saved_config import finished_job, not_read_by
+
+    done = weights.trusted_summary(out / "done.json", out / "model", "final_weights_sha256")
+    if done is None:
+        return False
+    cfg = as_config(compose_config(launch))
+    return finished_job(out, cfg, done, name, not_read_by(cfg)) is not None
 
 
 def evaluation_stages(layout: RunLayout, overrides: list[str]) -> list[Child]:
@@ -137,7 +156,10 @@ def run_demo(overrides: list[str]) -> Path:
         raise SystemExit(f"demo: {problem}")
     layout = RunLayout(cfg.run_dir)
     _stage("SFT (common initial checkpoint)", ["recipe.fire_vla", "stage=sft", *overrides])
-    stages = training_stages(layout, cfg.rounds, overrides) + evaluation_stages(layout, overrides)
+    try:
+        stages = training_stages(layout, cfg.rounds, overrides) + evaluation_stages(layout, overrides)
+    except ValueError as err:  # a finished job trained with other settings
+        raise SystemExit(f"error: {err}") from None
     titles = {s.title for s in stages}
     width, threads = stage_width(cfg, sum(s.after not in titles for s in stages))
     if width == 1:  # one at a time: each writes to this terminal, as the SFT stage does

@@ -19,7 +19,7 @@ from .config import as_config, compose_config
 from .engine.checkpoints import weights
 from .files import atomic_write_json, read_json
 from .layout import RunLayout
-from .saved_config import finished_job
+from .saved_config import finished_job, not_read_by
 from .signals import controller_main, run_child
 from .validation import exit_on_invalid
 
@@ -58,8 +58,7 @@ def run_rounds(overrides: list[str]) -> dict:
         # skipped only when it is the round these settings would train (a changed one is refused)
         launch = as_config(compose_config(round_command(k, cfg.rounds, overrides)[3:]))
         try:
-            # which teacher a round 1 has does not depend on promotion (it is the start model either way)
-            finished = finished_job(out, launch, done, f"round {k}", ignore=("algorithm.teacher_promotion",) * (k == 1))
+            finished = finished_job(out, launch, done, f"round {k}", ignore=not_read_by(launch))
         except ValueError as err:
             raise SystemExit(f"error: {err}") from None
         if finished is not None:

@@ -49,6 +49,23 @@ NOT_SFT = (
     *("trainer.prompts_per_update", "trainer.updates", "trainer.micro_batch_size", "trainer.world_size"),
     *("trainer.gradient_checkpointing", "trainer.teacher_probe_prompts", "round"),
 )
+#: Settings the GRPO baseline never reads (FIRE-VLA's route, PSD and teacher; the round count).
+NOT_GRPO = (
+    *("algorithm.route", "algorithm.route_quantile", "algorithm.route_min_valid", "algorithm.top_k"),
+    *("algorithm.jsd_beta", "algorithm.jsd_cap", "algorithm.psd_lambda", "algorithm.teacher_context"),
+    *("algorithm.teacher_promotion", "trainer.teacher_probe_prompts", "rounds", "round"),
+)
+
+
+def not_read_by(cfg: JobConfig) -> tuple:
+    """The settings the job of ``cfg`` never reads (its resume and finished checks ignore them): SFT's
+    :data:`NOT_SFT`, GRPO's :data:`NOT_GRPO`; round 1 ignores teacher promotion (its teacher is its
+    start model either way)."""
+    if cfg.stage == "sft":
+        return NOT_SFT
+    if cfg.algorithm.name == "grpo":
+        return NOT_GRPO
+    return ("algorithm.teacher_promotion",) if (cfg.round or 1) == 1 else ()
 
 
 def resume_differences(saved: dict, cfg: JobConfig, ignore: tuple = ()) -> tuple[dict, dict]:

@@ -174,6 +174,28 @@ def test_the_demo_trains_grpo_and_the_fire_rounds_from_sft_unless_they_finished(
     assert [s.title for s in training_stages(layout, 2, [])] == [TRAINING["grpo"]]
 
 
+def test_the_demo_refuses_a_finished_job_trained_with_other_settings(tmp_path):
+    """Issue 46, case 2, for the demo: a finished stage is left out only when these settings train it."""
+    from recipe.fire_vla.config import as_config, compose_config
+    from recipe.fire_vla.demo import training_stages
+    from recipe.fire_vla.layout import RunLayout
+    from recipe.fire_vla.rounds import round_command
+    from recipe.fire_vla.saved_config import save_config
+
+    layout, common = RunLayout(tmp_path), [f"run_dir={tmp_path}"]
+    _finish(layout.grpo)
+    save_config(as_config(compose_config(["algorithm=grpo", *common])), layout.grpo)
+    for k in (1, 2):
+        _finish(layout.fire_round(k))
+        save_config(as_config(compose_config(round_command(k, 2, common)[3:])), layout.fire_round(k))
+    assert training_stages(layout, 2, common) == []
+    assert training_stages(layout, 2, [*common, "trainer.logger=[]"]) == []  # watch-only: recorded
+    with pytest.raises(ValueError, match=r"grpo: already finished: .*optim\.lr 2e-05 -> 0\.5"):
+        training_stages(layout, 2, [*common, "optim.lr=0.5"])
+    with pytest.raises(ValueError, match=r"round 1: already finished: .*algorithm\.psd_lambda 0\.1 -> 0\.9"):
+        training_stages(layout, 2, [*common, "algorithm.psd_lambda=0.9"])  # not GRPO's: it stays finished
+
+
 def test_the_demo_evaluates_what_is_missing_and_calibrates_after_the_sft_calibration_records(tmp_path):
     from recipe.fire_vla.demo import CALIBRATE, TRAINING, evaluation_stages
     from recipe.fire_vla.evaluation.records import sidecar

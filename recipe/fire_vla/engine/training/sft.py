@@ -22,7 +22,7 @@ from fire_plugin.reward import REWARDS, compute_score
 
 from ...config import JobConfig
 from ...files import atomic_write_json
-from ...saved_config import NOT_SFT, finished_job, save_config
+from ...saved_config import finished_job, not_read_by, save_config
 from ...tasks import Task
 from ..checkpoints import checkpoint, weights
 from ..models.model import load_model_and_processor
@@ -205,7 +205,7 @@ def run_sft(cfg: JobConfig, task: Task, init_path: str, out_dir: Path, train: Se
     with the task's reward, save ``out_dir/model``."""
     done_file = out_dir / "done.json"
     finished = weights.trusted_summary(done_file, out_dir / "model", "weights_sha256")
-    if (summary := finished_job(out_dir, cfg, finished, "sft", ignore=NOT_SFT)) is not None:
+    if (summary := finished_job(out_dir, cfg, finished, "sft", ignore=not_read_by(cfg))) is not None:
         return summary
     save_config(cfg, out_dir)  # only for a stage that runs, after its data loaded
     out_dir.mkdir(parents=True, exist_ok=True)

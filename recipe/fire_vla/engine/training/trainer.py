@@ -26,7 +26,7 @@ from fire_plugin.settings import FireSettings
 
 from ...config import JobConfig
 from ...files import atomic_write_json
-from ...saved_config import RESUMES_FILE, check_resume, finished_job, record_changes, save_config
+from ...saved_config import RESUMES_FILE, check_resume, finished_job, not_read_by, record_changes, save_config
 from ...tasks import Task
 from ..checkpoints import weights
 from ..checkpoints.resume import resolve_resume
@@ -256,7 +256,7 @@ class Trainer:
         out, final = self.job.out_dir, self.job.out_dir / "model"
         out.mkdir(parents=True, exist_ok=True)
         finished = weights.trusted_summary(out / "done.json", final, "final_weights_sha256")
-        if (summary := finished_job(out, self.cfg, finished, self.job.name)) is not None:
+        if (summary := finished_job(out, self.cfg, finished, self.job.name, not_read_by(self.cfg))) is not None:
             return summary
         resume = self._checked_start(out)
         factory = self.workers_factory or WorkerGroup
@@ -299,7 +299,8 @@ class Trainer:
             check_model_dir(path)  # here, in seconds, not inside a worker after minutes of building
         resume = resolve_resume(out / "checkpoints", self.cfg.trainer.resume)
         if resume is not None:  # the run it resumes is the run it continues: same settings (saved_config.check_resume)
-            changed = check_resume(out / "config.json", self.cfg, f"{self.job.name}: resuming from {resume}")
+            where = f"{self.job.name}: resuming from {resume}"
+            changed = check_resume(out / "config.json", self.cfg, where, ignore=not_read_by(self.cfg))
             if changed:
                 record_changes(out, {"checkpoint": str(resume), "changed": changed})
                 print(
